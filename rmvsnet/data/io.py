@@ -1,0 +1,350 @@
+"""Readers and writers for the MVSNet file formats: ``cam.txt``, ``pair.txt``, PFM, images.
+
+Every reader raises :class:`rmvsnet.errors.InputError` naming the file and what was expected;
+every writer is atomic (temp file in the same folder + ``os.replace``), so an interrupted run
+never leaves a half-written file behind.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import os
+import re
+import tempfile
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from PIL import Image, UnidentifiedImageError
+
+from rmvsnet.errors import InputError
+
+__all__ = [
+    "CamFile",
+    "atomic_path",
+    "read_cam",
+    "write_cam",
+    "read_pair",
+    "write_pair",
+    "read_pfm",
+    "write_pfm",
+    "read_image",
+    "write_image",
+    "write_text",
+]
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[Path]:
+    """Yield a temporary path beside ``path``; on success it is renamed onto ``path``.
+
+    Example:
+        >>> import tempfile, pathlib
+        >>> d = pathlib.Path(tempfile.mkdtemp())
+        >>> with atomic_path(d / "x.txt") as tmp:
+        ...     _ = tmp.write_text("hi")
+        >>> (d / "x.txt").read_text(), sorted(p.name for p in d.iterdir())
+        ('hi', ['x.txt'])
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix or path.suffix or ".tmp", dir=path.parent)
+    os.close(fd)
+    tmp = Path(tmp)
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def write_text(path: str | os.PathLike, text: str) -> None:
+    """Write text atomically."""
+    with atomic_path(path) as tmp:
+        tmp.write_text(text)
+
+
+def _read_text(path: str | os.PathLike, what: str) -> str:
+    try:
+        return Path(path).read_text()
+    except FileNotFoundError:
+        raise InputError(f"file not found; expected {what}", path) from None
+    except IsADirectoryError:
+        raise InputError(f"is a directory; expected {what}", path) from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise InputError(f"cannot read ({e.__class__.__name__}); expected {what}", path) from None
+
+
+# ----------------------------------------------------------------------------- cam.txt
+
+
+@dataclass
+class CamFile:
+    """Contents of an MVSNet ``cam.txt``.
+
+    ``extrinsic`` is the 4×4 world→camera matrix, ``intrinsic`` the 3×3 K (at the resolution of the
+    image it belongs to). ``depth_max`` is always filled in on reading: given directly, or as
+    ``depth_min + depth_interval·(depth_num − 1)`` when only an interval and count are known.
+    """
+
+    extrinsic: np.ndarray
+    intrinsic: np.ndarray
+    depth_min: float
+    depth_interval: float | None = None
+    depth_num: int | None = None
+    depth_max: float | None = None
+    extra: dict = field(default_factory=dict)
+
+
+def _parse_floats(tokens: list[str], path, what: str) -> list[float]:
+    try:
+        vals = [float(t) for t in tokens]
+    except ValueError:
+        raise InputError(f"non-numeric value in {what}: {' '.join(tokens)[:80]!r}", path) from None
+    if not all(math.isfinite(v) for v in vals):
+        raise InputError(f"non-finite value in {what}: {' '.join(tokens)[:80]!r}", path)
+    return vals
+
+
+def read_cam(path: str | os.PathLike, validate: bool = True) -> CamFile:
+    """Read an MVSNet ``cam.txt``.
+
+    Layout: ``extrinsic`` + 4 rows, ``intrinsic`` + 3 rows, then a depth line with 1–4 numbers
+    ``DEPTH_MIN DEPTH_INTERVAL [DEPTH_NUM [DEPTH_MAX]]``; the PatchmatchNet/IterMVS form
+    ``DEPTH_MIN DEPTH_MAX`` is recognised when the second number exceeds the first.
+
+    With ``validate``: the rotation must be orthonormal with det +1, focal lengths > 0, and the
+    depth range must satisfy 0 < d_min < d_max (when a depth line is present).
+    """
+    text = _read_text(path, "an MVSNet cam.txt (extrinsic 4x4, intrinsic 3x3, depth line)")
+    lines = [ln.strip() for ln in text.splitlines()]
+    lines = [ln for ln in lines if ln and not ln.startswith("#")]
+    try:
+        ie = [i for i, ln in enumerate(lines) if ln.lower() == "extrinsic"][0]
+        ii = [i for i, ln in enumerate(lines) if ln.lower() == "intrinsic"][0]
+    except IndexError:
+        raise InputError("missing 'extrinsic' or 'intrinsic' header; expected an MVSNet cam.txt", path) from None
+    ext_rows = lines[ie + 1 : ie + 5]
+    int_rows = lines[ii + 1 : ii + 4]
+    ext = [_parse_floats(r.split(), path, "extrinsic") for r in ext_rows]
+    intr = [_parse_floats(r.split(), path, "intrinsic") for r in int_rows]
+    if len(ext) != 4 or any(len(r) != 4 for r in ext):
+        raise InputError("extrinsic must be 4 rows of 4 numbers", path)
+    if len(intr) != 3 or any(len(r) != 3 for r in intr):
+        raise InputError("intrinsic must be 3 rows of 3 numbers", path)
+    E = np.array(ext, dtype=np.float64)
+    K = np.array(intr, dtype=np.float64)
+    rest = lines[max(ie + 5, ii + 4) :]
+    cam = CamFile(E, K, depth_min=0.0)
+    if rest:
+        vals = _parse_floats(rest[0].split(), path, "the depth line")
+        if not 1 <= len(vals) <= 4:
+            raise InputError(f"depth line must hold 1-4 numbers (DEPTH_MIN DEPTH_INTERVAL [DEPTH_NUM [DEPTH_MAX]]), got {len(vals)}", path)
+        cam.depth_min = vals[0]
+        if len(vals) == 2 and vals[1] > vals[0]:
+            cam.depth_max = vals[1]
+        elif len(vals) >= 2:
+            cam.depth_interval = vals[1]
+            if len(vals) >= 3:
+                if vals[2] != int(vals[2]) or vals[2] < 2:
+                    raise InputError(f"DEPTH_NUM must be an integer >= 2, got {vals[2]}", path)
+                cam.depth_num = int(vals[2])
+            if len(vals) == 4:
+                cam.depth_max = vals[3]
+            elif cam.depth_num is not None:
+                cam.depth_max = cam.depth_min + cam.depth_interval * (cam.depth_num - 1)
+    if validate:
+        validate_cam(cam, path, need_depth=False)
+    return cam
+
+
+def validate_cam(cam: CamFile, path=None, need_depth: bool = True) -> None:
+    """Check a camera for the mistakes that otherwise surface as garbage deep in the pipeline."""
+    R = cam.extrinsic[:3, :3]
+    if not np.allclose(R @ R.T, np.eye(3), atol=1e-3) or np.linalg.det(R) < 0:
+        raise InputError("extrinsic rotation is not orthonormal with det +1; expected a world->camera [R|t]", path)
+    if not np.allclose(cam.extrinsic[3], [0, 0, 0, 1], atol=1e-6):
+        raise InputError("extrinsic last row must be 0 0 0 1", path)
+    K = cam.intrinsic
+    if K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise InputError(f"focal lengths must be > 0, got fx={K[0, 0]}, fy={K[1, 1]}", path)
+    if not np.allclose(K[2], [0, 0, 1], atol=1e-6):
+        raise InputError("intrinsic last row must be 0 0 1", path)
+    if need_depth or cam.depth_min != 0 or cam.depth_max is not None:
+        if cam.depth_max is None:
+            raise InputError("depth line gives no depth range; expected DEPTH_MIN DEPTH_MAX or "
+                             "DEPTH_MIN DEPTH_INTERVAL DEPTH_NUM", path)
+        if not (0 < cam.depth_min < cam.depth_max):
+            raise InputError(f"depth range must satisfy 0 < d_min < d_max, got {cam.depth_min} .. {cam.depth_max}", path)
+
+
+def write_cam(path: str | os.PathLike, cam: CamFile) -> None:
+    """Write an MVSNet ``cam.txt`` (depth line ``DEPTH_MIN DEPTH_INTERVAL DEPTH_NUM DEPTH_MAX`` as far
+    as known)."""
+    out = ["extrinsic"]
+    out += [" ".join(f"{v:.10g}" for v in row) for row in cam.extrinsic]
+    out += ["", "intrinsic"]
+    out += [" ".join(f"{v:.10g}" for v in row) for row in cam.intrinsic]
+    out.append("")
+    vals = [cam.depth_min]
+    if cam.depth_interval is not None:
+        vals.append(cam.depth_interval)
+        if cam.depth_num is not None:
+            vals.append(cam.depth_num)
+            if cam.depth_max is not None:
+                vals.append(cam.depth_max)
+    elif cam.depth_max is not None:
+        vals.append(cam.depth_max)
+    out.append(" ".join(f"{v:.10g}" for v in vals))
+    write_text(path, "\n".join(out) + "\n")
+
+
+# ----------------------------------------------------------------------------- pair.txt
+
+
+def read_pair(path: str | os.PathLike) -> dict[int, list[tuple[int, float]]]:
+    """Read ``pair.txt``: N, then per view its id and ``K id score id score …``.
+
+    Returns:
+        {ref_id: [(src_id, score), …]} in file order (best first).
+    """
+    text = _read_text(path, "pair.txt (N, then per view: id, K id score ...)")
+    tok = text.split()
+    if not tok:
+        raise InputError("empty file; expected N followed by N view entries", path)
+    pos = 0
+
+    def nxt(what: str) -> str:
+        nonlocal pos
+        if pos >= len(tok):
+            raise InputError(f"truncated: expected {what} at token {pos + 1}", path)
+        pos += 1
+        return tok[pos - 1]
+
+    def as_int(s: str, what: str) -> int:
+        try:
+            v = int(s)
+        except ValueError:
+            raise InputError(f"expected an integer {what}, got {s!r}", path) from None
+        if v < 0:
+            raise InputError(f"expected a non-negative {what}, got {v}", path)
+        return v
+
+    n = as_int(nxt("the number of views"), "number of views")
+    if n == 0:
+        raise InputError("declares 0 views; expected at least one", path)
+    pairs: dict[int, list[tuple[int, float]]] = {}
+    for _ in range(n):
+        ref = as_int(nxt("a view id"), "view id")
+        if ref in pairs:
+            raise InputError(f"view {ref} listed twice", path)
+        k = as_int(nxt(f"the source count of view {ref}"), f"source count of view {ref}")
+        srcs = []
+        for _ in range(k):
+            s = as_int(nxt(f"a source id of view {ref}"), f"source id of view {ref}")
+            sc = nxt(f"a score of view {ref}")
+            try:
+                score = float(sc)
+            except ValueError:
+                raise InputError(f"expected a numeric score for view {ref}, got {sc!r}", path) from None
+            if not math.isfinite(score):
+                raise InputError(f"non-finite score for view {ref}", path)
+            if s == ref:
+                raise InputError(f"view {ref} lists itself as a source", path)
+            srcs.append((s, score))
+        pairs[ref] = srcs
+    if pos != len(tok):
+        raise InputError(f"{len(tok) - pos} unexpected tokens after {n} view entries; check the count N", path)
+    return pairs
+
+
+def write_pair(path: str | os.PathLike, pairs: dict[int, list[tuple[int, float]]]) -> None:
+    """Write ``pair.txt`` (inverse of :func:`read_pair`)."""
+    out = [str(len(pairs))]
+    for ref, srcs in pairs.items():
+        out.append(str(ref))
+        out.append(" ".join([str(len(srcs))] + [f"{s} {sc:.6g}" for s, sc in srcs]))
+    write_text(path, "\n".join(out) + "\n")
+
+
+# ----------------------------------------------------------------------------- PFM
+
+
+def read_pfm(path: str | os.PathLike) -> np.ndarray:
+    """Read a PFM: (H, W) float32 for ``Pf`` or (H, W, 3) for ``PF``, rows top-to-bottom."""
+    try:
+        with open(path, "rb") as f:
+            header = f.readline().rstrip()
+            dims = f.readline()
+            scale_line = f.readline()
+            data = f.read()
+    except FileNotFoundError:
+        raise InputError("file not found; expected a PFM depth map", path) from None
+    except OSError as e:
+        raise InputError(f"cannot read ({e.__class__.__name__}); expected a PFM", path) from None
+    if header not in (b"Pf", b"PF"):
+        raise InputError(f"bad PFM header {header[:10]!r}; expected 'Pf' or 'PF'", path)
+    m = re.fullmatch(rb"\s*(\d+)\s+(\d+)\s*", dims)
+    if not m:
+        raise InputError(f"bad PFM size line {dims[:30]!r}; expected 'W H'", path)
+    w, h = int(m.group(1)), int(m.group(2))
+    try:
+        scale = float(scale_line)
+    except ValueError:
+        raise InputError(f"bad PFM scale line {scale_line[:30]!r}", path) from None
+    if scale == 0 or not math.isfinite(scale):
+        raise InputError("bad PFM scale 0 or non-finite; expected a negative (little-endian) or positive value", path)
+    c = 3 if header == b"PF" else 1
+    need = w * h * c * 4
+    if len(data) < need:
+        raise InputError(f"truncated PFM: {len(data)} data bytes, expected {need} for {w}x{h}x{c}", path)
+    arr = np.frombuffer(data[:need], dtype="<f4" if scale < 0 else ">f4").reshape(h, w, c)
+    arr = np.flipud(arr).astype(np.float32)
+    return arr[..., 0].copy() if c == 1 else arr.copy()
+
+
+def write_pfm(path: str | os.PathLike, array: np.ndarray) -> None:
+    """Write (H, W) or (H, W, 3) float32 as little-endian PFM, atomically."""
+    a = np.asarray(array, dtype=np.float32)
+    if a.ndim == 3 and a.shape[2] == 1:
+        a = a[..., 0]
+    if a.ndim not in (2, 3) or (a.ndim == 3 and a.shape[2] != 3):
+        raise ValueError(f"PFM needs (H, W) or (H, W, 3), got {a.shape}")
+    header = b"PF\n" if a.ndim == 3 else b"Pf\n"
+    h, w = a.shape[:2]
+    body = np.flipud(a).astype("<f4").tobytes()
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            f.write(header + f"{w} {h}\n".encode() + b"-1\n" + body)
+
+
+# ----------------------------------------------------------------------------- images
+
+
+def read_image(path: str | os.PathLike) -> np.ndarray:
+    """Read an image as (H, W, 3) float32 in [0, 1]."""
+    try:
+        with Image.open(path) as im:
+            im.load()
+            arr = np.asarray(im.convert("RGB"), dtype=np.float32) / 255.0
+    except FileNotFoundError:
+        raise InputError("file not found; expected an image", path) from None
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as e:
+        raise InputError(f"unreadable or truncated image ({e.__class__.__name__}); expected PNG/JPEG", path) from None
+    return arr
+
+
+def write_image(path: str | os.PathLike, image: np.ndarray, quality: int = 95) -> None:
+    """Write (H, W, 3) or (H, W) float in [0, 1] or uint8, atomically (format from the suffix)."""
+    a = np.asarray(image)
+    if a.dtype != np.uint8:
+        a = (np.clip(a, 0, 1) * 255 + 0.5).astype(np.uint8)
+    im = Image.fromarray(a)
+    with atomic_path(path) as tmp:
+        fmt = {".jpg": "JPEG", ".jpeg": "JPEG"}.get(Path(path).suffix.lower(), "PNG")
+        im.save(tmp, format=fmt, **({"quality": quality} if fmt == "JPEG" else {}))
+
+

@@ -1,0 +1,190 @@
+"""Pinhole cameras as batches of tensors: intrinsics ``K`` (B, 3, 3) and world→camera extrinsics
+``E`` (B, 4, 4).
+
+Convention:
+    * Extrinsics map world to camera: ``X_cam = R @ X_world + t`` with ``E = [[R, t], [0, 1]]``
+      (the MVSNet ``cam.txt`` convention). The camera looks down its +z axis, x right, y down.
+    * Depth is z-depth (the camera-frame z coordinate), never ray length.
+    * Pixel centres are at integer coordinates (as in Kornia): pixel (0, 0) covers [-0.5, 0.5]².
+      Resizing an image by factor ``s`` therefore maps ``u' = s·(u + 0.5) − 0.5``, so
+      ``f' = s·f`` and ``c' = s·(c + 0.5) − 0.5``. Cropping at ``(x0, y0)`` maps ``c' = c − x0``.
+"""
+
+from __future__ import annotations
+
+import torch
+from kornia.geometry.camera import PinholeCamera
+from kornia.geometry.conversions import convert_points_to_homogeneous
+from kornia.geometry.linalg import transform_points
+
+from rmvsnet.geometry._checks import check_shape
+
+__all__ = [
+    "backproject",
+    "camera_centers",
+    "from_pinhole_camera",
+    "intrinsics_crop",
+    "intrinsics_scale",
+    "project",
+    "relative_pose",
+    "to_pinhole_camera",
+]
+
+
+def intrinsics_scale(K: torch.Tensor, sx: float, sy: float | None = None) -> torch.Tensor:
+    """Intrinsics of an image resized by ``(sx, sy)`` (new size = old size × s).
+
+    Args:
+        K: (*, 3, 3) intrinsics.
+        sx, sy: scale factors along x and y (``sy`` defaults to ``sx``).
+
+    Returns:
+        (*, 3, 3) intrinsics under the integer pixel-centre convention (module docstring).
+
+    Example:
+        >>> K = torch.tensor([[100.0, 0, 63.5], [0, 100.0, 47.5], [0, 0, 1]])
+        >>> intrinsics_scale(K, 0.25)[:2].tolist()
+        [[25.0, 0.0, 15.5], [0.0, 25.0, 11.5]]
+    """
+    check_shape(K, ["*", 3, 3], "K")
+    sy = sx if sy is None else sy
+    out = K.clone()
+    out[..., 0, 0] = K[..., 0, 0] * sx
+    out[..., 0, 1] = K[..., 0, 1] * sx
+    out[..., 0, 2] = (K[..., 0, 2] + 0.5) * sx - 0.5
+    out[..., 1, 1] = K[..., 1, 1] * sy
+    out[..., 1, 2] = (K[..., 1, 2] + 0.5) * sy - 0.5
+    return out
+
+
+def intrinsics_crop(K: torch.Tensor, x0: float, y0: float) -> torch.Tensor:
+    """Intrinsics of the crop whose top-left pixel is ``(x0, y0)`` of the original image.
+
+    Example:
+        >>> K = torch.tensor([[100.0, 0, 64], [0, 100.0, 48], [0, 0, 1]])
+        >>> intrinsics_crop(K, 4, 8)[:2, 2].tolist()
+        [60.0, 40.0]
+    """
+    check_shape(K, ["*", 3, 3], "K")
+    out = K.clone()
+    out[..., 0, 2] = K[..., 0, 2] - x0
+    out[..., 1, 2] = K[..., 1, 2] - y0
+    return out
+
+
+def relative_pose(E_ref: torch.Tensor, E_src: torch.Tensor) -> torch.Tensor:
+    """Pose that maps reference-camera coordinates to source-camera coordinates.
+
+    Args:
+        E_ref, E_src: (B, 4, 4) world→camera extrinsics.
+
+    Returns:
+        (B, 4, 4) ``E_src @ E_ref⁻¹`` (ref camera → src camera).
+
+    Example:
+        >>> E = torch.eye(4)[None]
+        >>> torch.allclose(relative_pose(E, E), E)
+        True
+    """
+    check_shape(E_ref, ["B", 4, 4], "E_ref")
+    check_shape(E_src, ["B", 4, 4], "E_src")
+    return E_src @ torch.linalg.inv(E_ref)
+
+
+def camera_centers(E: torch.Tensor) -> torch.Tensor:
+    """Camera centres in world coordinates, ``C = −Rᵀ t``.
+
+    Args:
+        E: (*, 4, 4) world→camera extrinsics.
+
+    Returns:
+        (*, 3) centres.
+
+    Example:
+        >>> E = torch.eye(4); E[2, 3] = 5.0
+        >>> camera_centers(E).tolist()
+        [-0.0, -0.0, -5.0]
+    """
+    check_shape(E, ["*", 4, 4], "E")
+    R = E[..., :3, :3]
+    t = E[..., :3, 3:]
+    return -(R.transpose(-1, -2) @ t)[..., 0]
+
+
+def project(points: torch.Tensor, K: torch.Tensor, E: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Project world points into a camera.
+
+    Args:
+        points: (B, N, 3) world points.
+        K: (B, 3, 3) intrinsics. E: (B, 4, 4) world→camera extrinsics.
+
+    Returns:
+        pixels (B, N, 2) as (u, v) and z-depths (B, N). Points behind the camera get their
+        (meaningless) projection; callers mask with ``depth > 0``.
+
+    Example:
+        >>> K = torch.tensor([[[10.0, 0, 5], [0, 10, 5], [0, 0, 1]]]); E = torch.eye(4)[None]
+        >>> uv, z = project(torch.tensor([[[1.0, 0.0, 2.0]]]), K, E)
+        >>> uv.tolist(), z.tolist()
+        ([[[10.0, 5.0]]], [[2.0]])
+    """
+    check_shape(points, ["B", "N", 3], "points")
+    check_shape(K, ["B", 3, 3], "K")
+    check_shape(E, ["B", 4, 4], "E")
+    cam = transform_points(E, points)  # (B, N, 3)
+    z = cam[..., 2]
+    pix = cam @ K.transpose(-1, -2)  # K acts on rays; dividing by z gives pixels
+    return pix[..., :2] / pix[..., 2:3], z
+
+
+def backproject(pixels: torch.Tensor, depth: torch.Tensor, K: torch.Tensor, E: torch.Tensor) -> torch.Tensor:
+    """Lift pixels with z-depths to world points (inverse of :func:`project`).
+
+    Args:
+        pixels: (B, N, 2) (u, v). depth: (B, N) z-depths.
+        K: (B, 3, 3). E: (B, 4, 4) world→camera.
+
+    Returns:
+        (B, N, 3) world points.
+
+    Example:
+        >>> K = torch.tensor([[[10.0, 0, 5], [0, 10, 5], [0, 0, 1]]]); E = torch.eye(4)[None]
+        >>> backproject(torch.tensor([[[10.0, 5.0]]]), torch.tensor([[2.0]]), K, E).tolist()
+        [[[1.0, 0.0, 2.0]]]
+    """
+    check_shape(pixels, ["B", "N", 2], "pixels")
+    check_shape(depth, ["B", "N"], "depth")
+    rays = convert_points_to_homogeneous(pixels) @ torch.linalg.inv(K).transpose(-1, -2)
+    rays = rays / rays[..., 2:3]  # unit z
+    cam = rays * depth[..., None]
+    return transform_points(torch.linalg.inv(E), cam)
+
+
+def to_pinhole_camera(K: torch.Tensor, E: torch.Tensor, height: int, width: int) -> PinholeCamera:
+    """Wrap (K, E) in a :class:`kornia.geometry.camera.PinholeCamera` (same conventions).
+
+    Example:
+        >>> cam = to_pinhole_camera(torch.eye(3)[None], torch.eye(4)[None], 4, 6)
+        >>> cam.batch_size, int(cam.width[0])
+        (1, 6)
+    """
+    check_shape(K, ["B", 3, 3], "K")
+    check_shape(E, ["B", 4, 4], "E")
+    B = K.shape[0]
+    K4 = torch.eye(4, dtype=K.dtype, device=K.device).repeat(B, 1, 1)
+    K4[:, :3, :3] = K
+    h = torch.full((B,), float(height), dtype=K.dtype, device=K.device)
+    w = torch.full((B,), float(width), dtype=K.dtype, device=K.device)
+    return PinholeCamera(K4, E, h, w)
+
+
+def from_pinhole_camera(camera: PinholeCamera) -> tuple[torch.Tensor, torch.Tensor]:
+    """(K (B, 3, 3), E (B, 4, 4)) from a Kornia ``PinholeCamera``.
+
+    Example:
+        >>> K, E = from_pinhole_camera(to_pinhole_camera(torch.eye(3)[None], torch.eye(4)[None], 4, 6))
+        >>> K.shape, E.shape
+        (torch.Size([1, 3, 3]), torch.Size([1, 4, 4]))
+    """
+    return camera.intrinsics[:, :3, :3], camera.extrinsics
+
