@@ -19,8 +19,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from PIL import Image
 import torch
+from PIL import Image
 
 from rmvsnet.data.io import CamFile, read_cam, read_image, read_pair, read_pfm, validate_cam
 from rmvsnet.errors import InputError

@@ -19,9 +19,19 @@ from rmvsnet.geometry.homography import (
     warp_to_plane,
     warp_to_planes,
 )
-from rmvsnet.geometry.hypotheses import depth_hypotheses, nearest_hypothesis_index, num_depth_from_resolution
+from rmvsnet.geometry.hypotheses import (
+    depth_hypotheses,
+    nearest_hypothesis_index,
+    num_depth_from_resolution,
+)
 from rmvsnet.geometry.photometric import image_gradients, window_mean, zncc
-from rmvsnet.geometry.reprojection import depth_to_points, geometric_consistency, reproject_depth, sample_map
+from rmvsnet.geometry.reprojection import (
+    depth_to_points,
+    geometric_consistency,
+    reproject_depth,
+    sample_map,
+)
+from rmvsnet.geometry.view_selection import select_source_views, view_selection_scores
 
 __all__ = [
     "backproject",
@@ -41,6 +51,8 @@ __all__ = [
     "relative_pose",
     "reproject_depth",
     "sample_map",
+    "select_source_views",
+    "view_selection_scores",
     "to_pinhole_camera",
     "warp_to_plane",
     "warp_to_planes",
