@@ -98,6 +98,16 @@ class CamFile:
     depth_max: float | None = None
     extra: dict = field(default_factory=dict)
 
+    def depth_range(self, num_depth: int | None = None) -> tuple[float, float]:
+        """(d_min, d_max); when the file gives only ``DEPTH_MIN DEPTH_INTERVAL``, d_max follows from
+        ``num_depth`` planes (the MVSNet convention: d_max = d_min + interval·(D − 1))."""
+        if self.depth_max is not None:
+            return self.depth_min, self.depth_max
+        if self.depth_interval is not None and num_depth is not None:
+            return self.depth_min, self.depth_min + self.depth_interval * (num_depth - 1)
+        raise InputError("the depth line gives DEPTH_MIN DEPTH_INTERVAL but no DEPTH_NUM; pass the number of "
+                         "depth planes (--num-depth)")
+
 
 def _parse_floats(tokens: list[str], path, what: str) -> list[float]:
     try:
@@ -173,21 +183,25 @@ def validate_cam(cam: CamFile, path=None, need_depth: bool = True) -> None:
         raise InputError(f"focal lengths must be > 0, got fx={K[0, 0]}, fy={K[1, 1]}", path)
     if not np.allclose(K[2], [0, 0, 1], atol=1e-6):
         raise InputError("intrinsic last row must be 0 0 1", path)
-    if need_depth or cam.depth_min != 0 or cam.depth_max is not None:
-        if cam.depth_max is None:
-            raise InputError("depth line gives no depth range; expected DEPTH_MIN DEPTH_MAX or "
-                             "DEPTH_MIN DEPTH_INTERVAL DEPTH_NUM", path)
-        if not (0 < cam.depth_min < cam.depth_max):
-            raise InputError(f"depth range must satisfy 0 < d_min < d_max, got {cam.depth_min} .. {cam.depth_max}", path)
+    has_line = cam.depth_min != 0 or cam.depth_max is not None or cam.depth_interval is not None
+    if need_depth and not has_line:
+        raise InputError("no depth line; expected DEPTH_MIN DEPTH_INTERVAL [DEPTH_NUM [DEPTH_MAX]] "
+                         "or DEPTH_MIN DEPTH_MAX after the intrinsics", path)
+    if has_line:
+        dmax = cam.depth_max
+        if not cam.depth_min > 0 or (dmax is not None and not dmax > cam.depth_min):
+            raise InputError(f"depth range must satisfy 0 < d_min < d_max, got {cam.depth_min} .. {dmax}", path)
+        if cam.depth_interval is not None and not cam.depth_interval > 0:
+            raise InputError(f"DEPTH_INTERVAL must be > 0, got {cam.depth_interval}", path)
 
 
 def write_cam(path: str | os.PathLike, cam: CamFile) -> None:
     """Write an MVSNet ``cam.txt`` (depth line ``DEPTH_MIN DEPTH_INTERVAL DEPTH_NUM DEPTH_MAX`` as far
     as known)."""
     out = ["extrinsic"]
-    out += [" ".join(f"{v:.10g}" for v in row) for row in cam.extrinsic]
+    out += [" ".join(repr(float(v)) for v in row) for row in cam.extrinsic]  # repr: exact round trip
     out += ["", "intrinsic"]
-    out += [" ".join(f"{v:.10g}" for v in row) for row in cam.intrinsic]
+    out += [" ".join(repr(float(v)) for v in row) for row in cam.intrinsic]
     out.append("")
     vals = [cam.depth_min]
     if cam.depth_interval is not None:
@@ -198,7 +212,7 @@ def write_cam(path: str | os.PathLike, cam: CamFile) -> None:
                 vals.append(cam.depth_max)
     elif cam.depth_max is not None:
         vals.append(cam.depth_max)
-    out.append(" ".join(f"{v:.10g}" for v in vals))
+    out.append(" ".join(str(v) if isinstance(v, int) else repr(float(v)) for v in vals))
     write_text(path, "\n".join(out) + "\n")
 
 

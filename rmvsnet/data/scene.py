@@ -203,8 +203,13 @@ class Scene:
         return srcs
 
     # ------------------------------------------------------------------ loading
-    def load_view(self, vid: int, scale: float = 1.0, multiple: int = 4, with_depth: bool = True) -> LoadedView:
-        """Load view ``vid`` resized by ``scale`` and cropped to a multiple of ``multiple``."""
+    def load_view(
+        self, vid: int, scale: float = 1.0, multiple: int = 4, with_depth: bool = True, num_depth: int | None = None
+    ) -> LoadedView:
+        """Load view ``vid`` resized by ``scale`` and cropped to a multiple of ``multiple``.
+
+        ``num_depth`` completes the depth range of cams that give only ``DEPTH_MIN DEPTH_INTERVAL``.
+        """
 
         v = self.views[vid]
         img = read_image(v.image_path)
@@ -234,5 +239,8 @@ class Scene:
         img = np.ascontiguousarray(img[:Hc, :Wc])
         if depth is not None:
             depth = np.ascontiguousarray(depth[:Hc, :Wc])
-        cam = v.cam
-        return LoadedView(vid, img, K.numpy(), cam.extrinsic.copy(), float(cam.depth_min), float(cam.depth_max), depth)
+        try:
+            dmin, dmax = v.cam.depth_range(num_depth)
+        except InputError as e:
+            raise InputError(e.message, v.cam_path) from None
+        return LoadedView(vid, img, K.numpy(), v.cam.extrinsic.copy(), float(dmin), float(dmax), depth)

@@ -1,0 +1,83 @@
+"""Plane-sweep warp against an explicit float64 back-project / transform / project of every pixel."""
+
+import numpy as np
+import torch
+from kornia.geometry.transform import warp_perspective
+
+from rmvsnet.geometry import plane_sweep_homographies, warp_to_plane, warp_to_planes
+from rmvsnet.geometry.homography import homography_source_coords
+
+
+def _bruteforce_coords(K_ref, E_ref, K_src, E_src, d, H, W):
+    Kr, Ks = K_ref[0].numpy(), K_src[0].numpy()
+    Er, Es = E_ref[0].numpy(), E_src[0].numpy()
+    out = np.zeros((H, W, 2))
+    for v in range(H):
+        for u in range(W):
+            x_cam = d * np.linalg.inv(Kr) @ np.array([u, v, 1.0])  # point on the plane z = d
+            X = np.linalg.inv(Er) @ np.append(x_cam, 1.0)
+            xs = (Es @ X)[:3]
+            q = Ks @ xs
+            out[v, u] = q[:2] / q[2]
+    return out
+
+
+def test_homography_coords_match_bruteforce_reprojection(two_cameras):
+    K_ref, E_ref, K_src, E_src = two_cameras
+    H, W = 12, 16
+    depths = torch.tensor([[3.7, 5.0, 6.4]], dtype=torch.float64)
+    coords, w = homography_source_coords(plane_sweep_homographies(K_ref, E_ref, K_src, E_src, depths), H, W)
+    for i, d in enumerate(depths[0].tolist()):
+        want = _bruteforce_coords(K_ref, E_ref, K_src, E_src, d, H, W)
+        assert np.abs(coords[0, i].numpy() - want).max() < 1e-6
+    assert (w > 0).all()
+
+
+def test_batched_and_single_depth_warps_agree(two_cameras):
+    K_ref, E_ref, K_src, E_src = (t.float() for t in two_cameras)
+    src = torch.rand(1, 4, 48, 64)
+    depths = torch.tensor([[4.0, 4.5, 5.0, 6.0]])
+    vol, mask = warp_to_planes(src, K_ref, E_ref, K_src, E_src, depths)
+    assert vol.shape == (1, 4, 4, 48, 64) and mask.shape == (1, 4, 48, 64)
+    for i in range(4):
+        one, m1 = warp_to_plane(src, K_ref, E_ref, K_src, E_src, depths[:, i])
+        assert torch.equal(one, vol[:, :, i]) and torch.equal(m1, mask[:, i])
+    # out-of-view samples are exactly zero
+    assert (vol.abs().sum(1)[~mask] == 0).all()
+    assert 0.2 < mask.float().mean() < 1.0
+
+
+def test_matches_kornia_warp_perspective(two_cameras):
+    K_ref, E_ref, K_src, E_src = two_cameras
+    src = torch.rand(1, 3, 48, 64, dtype=torch.float64)
+    d = torch.tensor([5.0], dtype=torch.float64)
+    ours, mask = warp_to_plane(src, K_ref, E_ref, K_src, E_src, d)
+    Hm = plane_sweep_homographies(K_ref, E_ref, K_src, E_src, d[:, None])[:, 0]
+    theirs = warp_perspective(src, torch.linalg.inv(Hm), (48, 64), align_corners=True)
+    assert torch.allclose(ours[:, :, mask[0]], theirs[:, :, mask[0]], atol=1e-9)
+
+
+def test_warp_samples_the_source_pixel_it_projects_to(two_cameras):
+    K_ref, E_ref, K_src, E_src = two_cameras
+    H, W = 48, 64
+    yy, xx = torch.meshgrid(torch.arange(H, dtype=torch.float64), torch.arange(W, dtype=torch.float64), indexing="ij")
+    src = torch.stack([xx, yy])[None]  # source "features" = their own pixel coordinates
+    d = 5.2
+    out, mask = warp_to_plane(src, K_ref, E_ref, K_src, E_src, torch.tensor([d], dtype=torch.float64))
+    want = _bruteforce_coords(K_ref, E_ref, K_src, E_src, d, H, W)  # bilinear of a linear ramp is exact
+    got = out[0].permute(1, 2, 0).numpy()
+    assert np.abs(got[mask[0].numpy()] - want[mask[0].numpy()]).max() < 1e-6
+
+
+def test_gradcheck_wrt_features_and_depths(two_cameras):
+    K_ref, E_ref, K_src, E_src = two_cameras
+    src = torch.rand(1, 2, 6, 8, dtype=torch.float64, requires_grad=True)
+    depths = torch.tensor([[4.9, 5.3]], dtype=torch.float64, requires_grad=True)
+    K_ref, K_src = K_ref.clone(), K_src.clone()
+    K_ref[:, :2] /= 8
+    K_src[:, :2] /= 8  # keep most samples inside the tiny image
+
+    def f(x, d):
+        return warp_to_planes(x, K_ref, E_ref, K_src, E_src, d)[0]
+
+    assert torch.autograd.gradcheck(f, (src, depths), atol=1e-6)
