@@ -1,0 +1,83 @@
+"""Streaming winner-take-all over depth with an exact online softmax probability.
+
+While scores arrive plane by plane (or chunk by chunk) we keep, per pixel, only the best score, its
+plane index and an online log-sum-exp: a running maximum ``m`` and a sum ``s`` of ``exp(x − m)``
+rescaled whenever ``m`` grows, ``s ← s·exp(m_old − m_new) + Σ exp(x − m_new)``. The winner's softmax
+probability over all D planes is then ``exp(best − (m + log s))``: exact, and it never overflows
+(the reference implementation summed raw exponentials).
+
+Convention: ties resolve to the lowest plane index whatever the sweep order, which matches
+``torch.argmax`` over a volume stored in ascending depth order.
+"""
+
+from __future__ import annotations
+
+import torch
+
+__all__ = ["logsumexp_update", "StreamingWinnerTakeAll"]
+
+
+def logsumexp_update(
+    m: torch.Tensor | None, s: torch.Tensor | None, x: torch.Tensor, dim: int = 1
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Fold new values into a running log-sum-exp ``m + log(s)``.
+
+    Args:
+        m, s: running maximum and rescaled sum (shape of ``x`` without ``dim``), or None to start.
+        x: new finite values; ``dim`` is reduced.
+
+    Returns:
+        the updated (m, s).
+
+    Example:
+        >>> x = torch.tensor([[1e4, -1e4, 3.0, 1e4 - 1.0]])
+        >>> m, s = logsumexp_update(None, None, x[:, :2])
+        >>> m, s = logsumexp_update(m, s, x[:, 2:])
+        >>> bool(torch.isclose(m + s.log(), torch.logsumexp(x, 1)).all())
+        True
+    """
+    m_chunk = x.amax(dim=dim)
+    m_new = m_chunk if m is None else torch.maximum(m, m_chunk)
+    s_chunk = torch.exp(x - m_new.unsqueeze(dim)).sum(dim=dim)
+    s_new = s_chunk if s is None else s * torch.exp(m - m_new) + s_chunk
+    return m_new, s_new
+
+
+class StreamingWinnerTakeAll:
+    """Accumulates per-pixel scores over depth planes with O(h·w) memory.
+
+    Example:
+        >>> acc = StreamingWinnerTakeAll()
+        >>> x = torch.randn(2, 6, 3, 4)
+        >>> acc.update(x[:, 3:], torch.arange(3, 6)); acc.update(x[:, :3], torch.arange(3))
+        >>> best, index, lse = acc.result()
+        >>> bool((index == x.argmax(1)).all()), bool(torch.allclose(lse, torch.logsumexp(x, 1)))
+        (True, True)
+    """
+
+    def __init__(self) -> None:
+        self.best: torch.Tensor | None = None
+        self.index: torch.Tensor | None = None
+        self.m: torch.Tensor | None = None
+        self.s: torch.Tensor | None = None
+
+    def update(self, scores: torch.Tensor, indices: torch.Tensor) -> None:
+        """Add scores (B, c, h, w) of the planes ``indices`` (c,) (any order, each plane once)."""
+        indices = indices.to(scores.device)
+        order = torch.argsort(indices)  # ascending, so ``max`` returns the lowest index among ties
+        scores, indices = scores[:, order], indices[order]
+        best, arg = scores.max(dim=1)
+        index = indices[arg]
+        if self.best is None:
+            self.best, self.index = best, index
+        else:
+            better = (best > self.best) | ((best == self.best) & (index < self.index))
+            self.best = torch.where(better, best, self.best)
+            self.index = torch.where(better, index, self.index)
+        self.m, self.s = logsumexp_update(self.m, self.s, scores, dim=1)
+
+    def result(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(best score, best index (long), log-sum-exp), each (B, h, w)."""
+        if self.best is None:
+            raise RuntimeError("no scores were accumulated")
+        return self.best, self.index, self.m + torch.log(self.s)
