@@ -1,0 +1,35 @@
+"""``rmvsnet demo [-o OUT]``: synthetic scene → reconstruction with the shipped weights → metrics."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("demo", help="generate a synthetic scene, reconstruct it, evaluate against its GT")
+    p.add_argument("-o", "--out", default="demo_out", help="output folder (default demo_out)")
+    p.add_argument("--seed", type=int, default=7)
+    p.add_argument("--kind", choices=("ring", "walk"), default="ring")
+    p.add_argument("--weights", help="weights file (default: shipped)")
+    p.add_argument("--no-refine", action="store_true", help="skip the variational refinement")
+    p.add_argument("--json", action="store_true", help="print the metrics as one JSON line")
+
+
+def run(args: argparse.Namespace) -> int:
+    from rmvsnet.pipeline.demo import DemoConfig, run_demo
+
+    r = run_demo(args.out, DemoConfig(seed=args.seed, kind=args.kind, refine=not args.no_refine), args.weights)
+    c, d = r["cloud"], r["depth"]
+    if args.json:
+        print(json.dumps({**c, "depth": d, "ply": r["ply"]}))
+        return 0
+    print(f"\nrmvsnet demo: {r['scene']} reconstructed into {r['points']} points")
+    print(f"  point cloud  : {r['ply']}  (picture {r['picture']})")
+    print(f"  depth maps   : {r['depth_dir']}/*_init.png, *_prob.png, *_refined.png")
+    print(f"  cloud vs GT  : accuracy {c['accuracy']:.4f}  completeness {c['completeness']:.4f}  "
+          f"overall {c['overall']:.4f}  (scene units)")
+    print(f"                 precision {c['precision']:.3f}  recall {c['recall']:.3f}  F-score {c['fscore']:.3f}"
+          f"  at tau={r['tau']:.4f}")
+    print("  depth vs GT  : " + "  ".join(f"{k} {v:.4f}" for k, v in d.items()))
+    return 0

@@ -1,0 +1,28 @@
+"""``rmvsnet depth SCENE -o OUT``: per-view depth and probability maps (MVSNet-compatible PFMs + PNGs)."""
+
+from __future__ import annotations
+
+import argparse
+
+from rmvsnet.cli._common import add_depth_arguments, depth_options, load_model
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("depth", help="depth + probability maps per reference view",
+                       description="Writes OUT/depths/{v:08d}_init.pfm, _prob.pfm (and _refined.pfm) plus PNGs.")
+    p.add_argument("scene", help="scene folder (images/, cams/, pair.txt) or a BlendedMVS scene")
+    p.add_argument("-o", "--out", required=True, help="output folder")
+    p.add_argument("--ref", type=int, nargs="+", help="reference view ids (default: all)")
+    add_depth_arguments(p)
+
+
+def run(args: argparse.Namespace) -> int:
+    from rmvsnet.data.scene import Scene
+    from rmvsnet.pipeline.depth import run_depth
+
+    opts = depth_options(args)
+    scene = Scene.from_folder(args.scene)
+    model = load_model(args.regularizer, args.weights)
+    done = run_depth(scene, args.out, args.ref, model, opts)
+    print(f"wrote depth maps of {len(done)} views to {args.out}/depths")
+    return 0

@@ -1,0 +1,39 @@
+"""``rmvsnet reconstruct SCENE -o OUT``: depth → refine → filter → fuse → ``OUT/fused.ply``."""
+
+from __future__ import annotations
+
+import argparse
+
+from rmvsnet.cli._common import add_depth_arguments, depth_options, load_model, positive_int
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("reconstruct", help="scene → fused coloured point cloud (OUT/fused.ply)",
+                       description="Per-view depth (resumable), refinement, photometric + geometric filtering, "
+                       "visibility-based fusion; writes OUT/fused.ply, OUT/fused.png and per-view PFM/PNG maps.")
+    p.add_argument("scene", help="scene folder")
+    p.add_argument("-o", "--out", required=True, help="output folder")
+    add_depth_arguments(p)
+    p.add_argument("--prob-thresh", type=float, default=0.3, help="photometric filter: min probability (0.3)")
+    p.add_argument("--min-consistent", type=positive_int, default=3, help="geometric filter: min consistent views (3)")
+    p.add_argument("--reproj-px", type=float, default=1.0, help="geometric filter: max reprojection error px (1)")
+    p.add_argument("--rel-depth", type=float, default=0.01, help="geometric filter: max relative depth diff (0.01)")
+    p.add_argument("--no-photometric", action="store_true", help="skip the photometric filter (ablation)")
+    p.add_argument("--no-geometric", action="store_true", help="skip the geometric filter (ablation)")
+    p.add_argument("--no-visibility", action="store_true", help="plain union instead of visibility fusion (ablation)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from rmvsnet.data.scene import Scene
+    from rmvsnet.pipeline.reconstruct import ReconstructOptions, reconstruct
+
+    opts = ReconstructOptions(
+        depth=depth_options(args), prob_thresh=args.prob_thresh, min_consistent=args.min_consistent,
+        reproj_px=args.reproj_px, rel_depth=args.rel_depth, photometric_filter=not args.no_photometric,
+        geometric_filter=not args.no_geometric, visibility_fusion=not args.no_visibility,
+    )
+    scene = Scene.from_folder(args.scene)
+    model = load_model(args.regularizer, args.weights)
+    res = reconstruct(scene, args.out, model, opts)
+    print(f"fused {res.num_points} points from {len(res.views)} views -> {res.ply} (picture: {res.picture})")
+    return 0

@@ -1,0 +1,192 @@
+"""Per-view depth estimation: load the reference and its best source views, build the depth
+hypotheses, run the model (streaming), optionally refine, and write MVSNet-compatible outputs.
+
+Outputs in ``OUT/depths/``: ``{v:08d}_init.pfm`` and ``{v:08d}_prob.pfm`` at 1/4 of the image
+resolution (the network's), ``{v:08d}_refined.pfm`` (1/4 × upsample) when refining, colour-mapped
+PNGs of each, and ``OUT/cams/{v:08d}_cam.txt`` with K at the ``_init`` resolution.
+Every file is written atomically; a view whose outputs all exist is skipped (resume).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from rmvsnet.data.io import CamFile, read_pfm, write_cam, write_pfm
+from rmvsnet.data.scene import LoadedView, Scene
+from rmvsnet.errors import InputError
+from rmvsnet.geometry import depth_hypotheses, intrinsics_scale, num_depth_from_resolution
+from rmvsnet.geometry.refinement import RefinementConfig, refine_depth
+
+__all__ = ["DepthOptions", "ViewDepth", "choose_num_depth", "estimate_view_depth", "run_depth", "view_outputs"]
+
+FEATURE_SCALE = 0.25  # the network predicts at 1/4 resolution
+
+
+@dataclass
+class DepthOptions:
+    """How ``rmvsnet depth`` / ``reconstruct`` estimate each view's depth.
+
+    num_depth: D; None takes DEPTH_NUM from the cam file, else the resolution formula.
+    auto_depth: always use the resolution formula (paper supplementary).
+    inverse_depth: inverse-depth hypotheses (default at test time) or uniform.
+    chunk: depth planes warped per streaming step (memory stays independent of D).
+    scale: resize images by this factor before everything (K follows).
+    refine / refinement: the variational refinement and its parameters (upsample in it).
+    """
+
+    num_views: int = 5
+    num_depth: int | None = None
+    auto_depth: bool = False
+    inverse_depth: bool = True
+    chunk: int = 4
+    scale: float = 1.0
+    refine: bool = False
+    refinement: RefinementConfig = field(default_factory=RefinementConfig)
+    max_num_depth: int = 4096
+
+
+@dataclass
+class ViewDepth:
+    """Depth results of one reference view (numpy, (h, w))."""
+
+    view: int
+    depth: np.ndarray
+    prob: np.ndarray
+    K: np.ndarray  # intrinsics at the depth resolution
+    E: np.ndarray
+    depth_min: float
+    depth_max: float
+    num_depth: int
+    refined: np.ndarray | None = None
+
+
+def choose_num_depth(scene: Scene, view: LoadedView, opts: DepthOptions) -> int:
+    """D from the flag, the cam file's DEPTH_NUM, or the resolution formula (in that order)."""
+    cam = scene.views[view.id].cam
+    if opts.num_depth is not None and not opts.auto_depth:
+        d = int(opts.num_depth)
+    elif cam.depth_num is not None and not opts.auto_depth:
+        d = int(cam.depth_num)
+    else:
+        K = torch.from_numpy(intrinsics_scale(torch.from_numpy(view.K), FEATURE_SCALE).numpy())[None]
+        d = int(num_depth_from_resolution(K, torch.from_numpy(view.E)[None],
+                                          torch.tensor([view.depth_min], dtype=torch.float64),
+                                          torch.tensor([view.depth_max], dtype=torch.float64))[0])
+    if d < 2:
+        raise InputError(f"number of depth planes must be >= 2, got {d}", scene.views[view.id].cam_path)
+    if d > opts.max_num_depth:
+        raise InputError(f"D={d} exceeds --max-num-depth {opts.max_num_depth}; pass --num-depth", scene.views[view.id].cam_path)
+    return d
+
+
+def view_outputs(out: Path, vid: int, refine: bool) -> list[Path]:
+    d = out / "depths"
+    names = [f"{vid:08d}_init.pfm", f"{vid:08d}_prob.pfm"] + ([f"{vid:08d}_refined.pfm"] if refine else [])
+    return [d / n for n in names] + [out / "cams" / f"{vid:08d}_cam.txt"]
+
+
+def _check_views(scene: Scene, views: list[LoadedView], ids: list[int]) -> None:
+    H, W = views[0].image.shape[:2]
+    for v in views[1:]:
+        if v.image.shape[:2] != (H, W):
+            raise InputError(
+                f"image is {v.image.shape[1]}x{v.image.shape[0]} but reference view {ids[0]} is {W}x{H}; "
+                "all views of a sample must share one size", scene.views[v.id].image_path)
+    for v in views:
+        if not np.isfinite(v.image).all():
+            raise InputError("image contains non-finite values", scene.views[v.id].image_path)
+    if H < 16 or W < 16:
+        raise InputError(f"image is {W}x{H}; at least 16x16 is needed", scene.views[ids[0]].image_path)
+
+
+def estimate_view_depth(scene: Scene, ref: int, model: torch.nn.Module, opts: DepthOptions) -> ViewDepth:
+    """Run the model (and the refinement) for one reference view."""
+    src = scene.source_ids(ref, opts.num_views)
+    ids = [ref] + src
+    views = [scene.load_view(v, scale=opts.scale, with_depth=False, num_depth=opts.num_depth) for v in ids]
+    _check_views(scene, views, ids)
+    D = choose_num_depth(scene, views[0], opts)
+    dmin, dmax = views[0].depth_min, views[0].depth_max
+    param = next(iter(model.parameters()), None)
+    dtype = param.dtype if param is not None else torch.float32
+    device = param.device if param is not None else torch.device("cpu")
+    imgs = torch.from_numpy(np.stack([v.image for v in views])).permute(0, 3, 1, 2)[None].to(device, dtype)
+    K = torch.from_numpy(np.stack([v.K for v in views]))[None].to(device, dtype)
+    E = torch.from_numpy(np.stack([v.E for v in views]))[None].to(device, dtype)
+    hyp = depth_hypotheses(dmin, dmax, D, inverse=opts.inverse_depth).to(device, dtype)
+    with torch.no_grad():
+        res = model.infer(imgs, K, E, hyp, chunk=opts.chunk)
+    depth = res["depth"][0]
+    prob = res["prob"][0]
+    Kd = intrinsics_scale(K[0, 0].double(), depth.shape[1] / imgs.shape[-1], depth.shape[0] / imgs.shape[-2])
+    refined = None
+    if opts.refine:
+        if opts.inverse_depth:  # plane spacing at each pixel: d² · Δ(1/d)
+            interval = depth.double() ** 2 * (1 / dmin - 1 / dmax) / (D - 1)
+        else:
+            interval = torch.full_like(depth, (dmax - dmin) / (D - 1)).double()
+        refined = refine_depth(
+            depth[None].double(), imgs[:, 0].double(), imgs[:, 1:].double(), K[:, 0].double(), E[:, 0].double(),
+            K[:, 1:].double(), E[:, 1:].double(), interval[None], valid=(depth > 0)[None], config=opts.refinement,
+        )[0].float()
+    clean = lambda t: torch.nan_to_num(t.float(), nan=0.0, posinf=0.0, neginf=0.0).cpu().numpy()  # noqa: E731
+    return ViewDepth(ref, clean(depth), clean(prob).clip(0, 1), Kd.numpy(), views[0].E, dmin, dmax, D,
+                     None if refined is None else clean(refined))
+
+
+def write_view_depth(out: Path, vd: ViewDepth) -> None:
+    """Write a view's outputs (PFMs, PNGs, cam at the depth resolution), each atomically; the cam last
+    so that its presence marks a complete view."""
+    from rmvsnet.pipeline.pictures import colorize_depth, colorize_probability, save_png
+
+    d = out / "depths"
+    stem = f"{vd.view:08d}"
+    write_pfm(d / f"{stem}_init.pfm", vd.depth)
+    write_pfm(d / f"{stem}_prob.pfm", vd.prob)
+    save_png(d / f"{stem}_init.png", colorize_depth(vd.depth, vd.depth_min, vd.depth_max))
+    save_png(d / f"{stem}_prob.png", colorize_probability(vd.prob))
+    if vd.refined is not None:
+        write_pfm(d / f"{stem}_refined.pfm", vd.refined)
+        save_png(d / f"{stem}_refined.png", colorize_depth(vd.refined, vd.depth_min, vd.depth_max))
+    interval = (vd.depth_max - vd.depth_min) / (vd.num_depth - 1)
+    write_cam(out / "cams" / f"{stem}_cam.txt",
+              CamFile(vd.E, vd.K, vd.depth_min, interval, vd.num_depth, vd.depth_max))
+
+
+def read_view_depth(out: Path, vid: int) -> ViewDepth:
+    """Read back a view written by :func:`write_view_depth`."""
+    from rmvsnet.data.io import read_cam
+
+    d = out / "depths"
+    cam = read_cam(out / "cams" / f"{vid:08d}_cam.txt")
+    ref = d / f"{vid:08d}_refined.pfm"
+    return ViewDepth(vid, read_pfm(d / f"{vid:08d}_init.pfm"), read_pfm(d / f"{vid:08d}_prob.pfm"), cam.intrinsic,
+                     cam.extrinsic, cam.depth_min, cam.depth_max, cam.depth_num or 2,
+                     read_pfm(ref) if ref.exists() else None)
+
+
+def run_depth(scene: Scene, out: str | Path, refs: list[int] | None, model: torch.nn.Module, opts: DepthOptions,
+              progress: bool = True) -> list[int]:
+    """Depth for each reference view (default all), skipping views already complete in ``out``.
+
+    Returns:
+        the view ids processed or found complete.
+    """
+    from tqdm import tqdm
+
+    out = Path(out)
+    refs = scene.ids if not refs else refs
+    for r in refs:  # validate everything before computing anything
+        scene.source_ids(r, opts.num_views)
+    done = []
+    for r in tqdm(refs, desc="depth", unit="view", disable=not progress):
+        if all(p.exists() for p in view_outputs(out, r, opts.refine)):
+            done.append(r)
+            continue
+        write_view_depth(out, estimate_view_depth(scene, r, model, opts))
+        done.append(r)
+    return done

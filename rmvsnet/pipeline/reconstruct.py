@@ -1,0 +1,112 @@
+"""Scene reconstruction: depth per view → (refinement) → photometric filter → geometric filter →
+visibility-based fusion with mean averaging → coloured ``OUT/fused.ply`` (+ ``OUT/fused.png``).
+
+Each stage is optional so that the paper's post-processing ablation can be run; the defaults are
+the paper's. Every output is written atomically and views already done are skipped, so a killed
+run re-run produces the same point cloud as an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from rmvsnet.data.scene import Scene
+from rmvsnet.geometry import intrinsics_scale
+from rmvsnet.pipeline.depth import DepthOptions, read_view_depth, run_depth
+from rmvsnet.pipeline.filtering import geometric_filter, photometric_mask
+from rmvsnet.pipeline.fusion import FusedCloud, FusionConfig, fuse_depth_maps
+from rmvsnet.pipeline.pictures import render_point_cloud, save_png
+from rmvsnet.pipeline.pointcloud import write_ply
+
+__all__ = ["ReconstructOptions", "ReconstructResult", "reconstruct", "fuse_scene"]
+
+
+@dataclass
+class ReconstructOptions:
+    """Post-processing parameters with the paper's defaults (GRU model: probability ≥ 0.3; consistent
+    in ≥ 3 views with reprojection error < 1 px and relative depth difference < 0.01)."""
+
+    depth: DepthOptions = field(default_factory=lambda: DepthOptions(refine=True))
+    prob_thresh: float = 0.3
+    min_consistent: int = 3
+    reproj_px: float = 1.0
+    rel_depth: float = 0.01
+    max_sources: int = 10
+    photometric_filter: bool = True
+    geometric_filter: bool = True
+    visibility_fusion: bool = True
+    fusion: FusionConfig = field(default_factory=FusionConfig)
+
+
+@dataclass
+class ReconstructResult:
+    ply: Path
+    picture: Path
+    num_points: int
+    views: list[int]
+
+
+def _colours_at(scene: Scene, vid: int, scale: float, h: int, w: int) -> torch.Tensor:
+    img = torch.from_numpy(scene.load_view(vid, scale=scale, with_depth=False).image).permute(2, 0, 1)[None]
+    return F.interpolate(img, size=(h, w), mode="area")[0]  # (3, h, w)
+
+
+def fuse_scene(scene: Scene, out: str | Path, views: list[int], opts: ReconstructOptions) -> FusedCloud:
+    """Filter and fuse the depth maps already written in ``out`` for ``views``."""
+    out = Path(out)
+    vds = [read_view_depth(out, v) for v in views]
+    depths, probs, Ks = [], [], []
+    for vd in vds:
+        d = vd.refined if vd.refined is not None else vd.depth
+        h, w = d.shape
+        K = intrinsics_scale(torch.from_numpy(vd.K), w / vd.depth.shape[1], h / vd.depth.shape[0])
+        p = torch.from_numpy(vd.prob)[None, None]
+        p = F.interpolate(p, size=(h, w), mode="nearest")[0, 0] if p.shape[-2:] != (h, w) else p[0, 0]
+        depths.append(torch.from_numpy(d))
+        probs.append(p)
+        Ks.append(K)
+    shapes = {tuple(d.shape) for d in depths}
+    if len(shapes) != 1:  # different image sizes across views: fuse at a common size is not defined
+        raise ValueError(f"depth maps of different sizes cannot be fused together: {sorted(shapes)}")
+    D = torch.stack(depths).double()
+    P = torch.stack(probs).double()
+    K = torch.stack(Ks).double()
+    E = torch.from_numpy(np.stack([vd.E for vd in vds])).double()
+    index = {v: i for i, v in enumerate(views)}
+    sources = [[index[s] for s, _ in scene.views[v].sources if s in index][: opts.max_sources] for v in views]
+    mask = D > 0
+    if opts.photometric_filter:
+        mask &= photometric_mask(P, opts.prob_thresh)
+    fused_depth = D
+    if opts.geometric_filter:
+        g = geometric_filter(D, K, E, sources, reproj_px=opts.reproj_px, rel_depth=opts.rel_depth,
+                             min_consistent=opts.min_consistent, valid=mask)
+        mask &= g.mask
+        fused_depth = torch.where(g.mask, g.mean_depth, D)
+    h, w = D.shape[-2:]
+    colours = torch.stack([_colours_at(scene, v, opts.depth.scale, h, w) for v in views]).double()
+    cfg = opts.fusion if opts.visibility_fusion else FusionConfig(**{**opts.fusion.__dict__, "visibility": False})
+    return fuse_depth_maps(fused_depth, colours, K, E, sources, mask, cfg)
+
+
+def reconstruct(scene: Scene, out: str | Path, model: torch.nn.Module, opts: ReconstructOptions | None = None,
+                progress: bool = True) -> ReconstructResult:
+    """Depth maps for every view, then filtering and fusion into ``out/fused.ply``."""
+    opts = opts or ReconstructOptions()
+    out = Path(out)
+    views = run_depth(scene, out, None, model, opts.depth, progress=progress)
+    cloud = fuse_scene(scene, out, views, opts)
+    ply = out / "fused.ply"
+    write_ply(ply, cloud.points, cloud.colors)
+    # picture of the cloud from the first view's camera, at the image resolution
+    v0 = scene.load_view(views[0], scale=opts.depth.scale, with_depth=False)
+    H, W = v0.image.shape[:2]
+    img = render_point_cloud(np.asarray(cloud.points), np.asarray(cloud.colors), v0.K, v0.E, W, H, point_size=2)
+    pic = out / "fused.png"
+    save_png(pic, img)
+    return ReconstructResult(ply, pic, int(len(cloud.points)), views)

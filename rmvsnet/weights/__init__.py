@@ -1,0 +1,81 @@
+"""Shipped weights and checkpoint loading.
+
+A weights file is a ``torch.save`` dict ``{"format": "rmvsnet-weights-v1", "regularizer": str,
+"state_dict": ..., "meta": {...}}``. Lightning checkpoints (``*.ckpt`` from ``rmvsnet fit``) load too.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import torch
+
+from rmvsnet.errors import InputError
+
+__all__ = ["SHIPPED", "load_pretrained", "load_state", "save_weights", "shipped_path"]
+
+FORMAT = "rmvsnet-weights-v1"
+SHIPPED = {"gru": "rmvsnet_gru.pt", "spatial": "rmvsnet_spatial.pt", "wta": "rmvsnet_wta.pt",
+           "cnn3d": "rmvsnet_cnn3d.pt"}
+
+
+def shipped_path(regularizer: str = "gru") -> Path:
+    return Path(__file__).with_name(SHIPPED.get(regularizer, f"rmvsnet_{regularizer}.pt"))
+
+
+def save_weights(path: str | os.PathLike, model: torch.nn.Module, regularizer: str, meta: dict | None = None) -> None:
+    """Save a model's weights atomically in the shipped format (float32, small)."""
+    from rmvsnet.data.io import atomic_path
+
+    state = {k: v.detach().float().cpu() if v.is_floating_point() else v.cpu() for k, v in model.state_dict().items()}
+    with atomic_path(path) as tmp:
+        torch.save({"format": FORMAT, "regularizer": regularizer, "state_dict": state, "meta": meta or {}}, tmp)
+
+
+def load_state(path: str | os.PathLike, regularizer: str) -> dict:
+    """State dict for ``regularizer`` from a weights file or a Lightning checkpoint, with clear errors."""
+    path = Path(path)
+    if not path.exists():
+        raise InputError("weights file not found", path)
+    try:
+        obj = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as e:
+        raise InputError(f"cannot read weights ({e.__class__.__name__}); expected an rmvsnet .pt or Lightning .ckpt",
+                         path) from None
+    if isinstance(obj, dict) and obj.get("format") == FORMAT:
+        if obj.get("regularizer") != regularizer:
+            raise InputError(f"weights are for the '{obj.get('regularizer')}' regularizer, not '{regularizer}'", path)
+        return obj["state_dict"]
+    if isinstance(obj, dict) and "state_dict" in obj:  # Lightning checkpoint
+        hp = obj.get("hyper_parameters", {})
+        if hp.get("regularizer", regularizer) != regularizer:
+            raise InputError(f"checkpoint is for the '{hp.get('regularizer')}' regularizer, not '{regularizer}'", path)
+        sd = {k[len("model."):]: v for k, v in obj["state_dict"].items() if k.startswith("model.")}
+        if sd:
+            return sd
+    raise InputError("not an rmvsnet weights file or Lightning checkpoint of an rmvsnet model", path)
+
+
+def load_pretrained(regularizer: str = "gru", path: str | os.PathLike | None = None) -> torch.nn.Module:
+    """The model with the shipped weights (or those at ``path``), in eval mode.
+
+    Raises:
+        InputError: no weights are shipped for ``regularizer`` or the file belongs to another model.
+    """
+    from rmvsnet.models import build_model
+
+    model = build_model(regularizer)
+    if regularizer == "zncc":
+        return model.eval()
+    p = Path(path) if path is not None else shipped_path(regularizer)
+    if path is None and not p.exists():
+        raise InputError(f"no shipped weights for the '{regularizer}' regularizer; train them with rmvsnet fit "
+                         "and pass --weights", p)
+    state = load_state(p, regularizer)
+    try:
+        model.load_state_dict(state)
+    except RuntimeError as e:
+        first = str(e).splitlines()[0][:200]
+        raise InputError(f"weights do not fit the '{regularizer}' model ({first})", p) from None
+    return model.eval()
