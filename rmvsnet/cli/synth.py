@@ -1,0 +1,57 @@
+"""``rmvsnet synth OUT``: render a synthetic scene with exact ground truth (plain scene layout)."""
+
+from __future__ import annotations
+
+import argparse
+import re
+
+from rmvsnet.errors import InputError
+
+_SIZE = re.compile(r"\s*(\d+)\s*[xX×]\s*(\d+)\s*")
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    """``"WxH"`` → (W, H); anything else raises :class:`InputError`.
+
+    Example:
+        >>> parse_size("320x256")
+        (320, 256)
+    """
+    m = _SIZE.fullmatch(text)
+    if not m:
+        raise InputError(f"--size must be WxH in pixels (e.g. 320x256), got {text!r}")
+    w, h = int(m.group(1)), int(m.group(2))
+    if w < 8 or h < 8:
+        raise InputError(f"--size must be at least 8x8 pixels, got {text!r}")
+    return w, h
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    p = subparsers.add_parser(
+        "synth",
+        help="render a synthetic scene with exact ground truth (images, cams, GT depths, masks, pair.txt, gt.ply)",
+        description="Render a synthetic multi-view scene with exact ground truth into OUT (plain scene layout).",
+    )
+    p.add_argument("out", metavar="OUT", help="output scene folder")
+    p.add_argument("--seed", type=int, default=0, help="scene seed (default 0)")
+    p.add_argument("--views", type=int, default=5, help="number of views (default 5)")
+    p.add_argument("--size", default="320x256", help="image size WxH (default 320x256)")
+    p.add_argument("--kind", choices=("ring", "walk", "stereo"), default="ring",
+                   help="ring: DTU-like inward ring; walk: street walk-through (wide depth range); "
+                        "stereo: rectified small-baseline views (default ring)")
+    p.add_argument("--num-depth", type=int, default=128, help="DEPTH_NUM written into the cams (default 128)")
+    p.add_argument("--jpg", action="store_true", help="write JPEG images instead of PNG")
+    p.add_argument("--no-jitter", action="store_true", help="no per-view photometric variation")
+    p.add_argument("--supersample", type=int, default=2, help="sub-pixel rays per axis for colour (default 2)")
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    from rmvsnet.data.synthetic import describe_scene, generate_scene
+
+    size = parse_size(args.size)
+    out = generate_scene(args.out, seed=args.seed, num_views=args.views, size=size, kind=args.kind,
+                         num_depth=args.num_depth, image_format="jpg" if args.jpg else "png",
+                         photometric_jitter=0.0 if args.no_jitter else 1.0, supersample=args.supersample)
+    print(describe_scene(out))
+    return 0

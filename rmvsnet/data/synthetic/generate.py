@@ -1,0 +1,267 @@
+"""``generate_scene``: render a synthetic scene with exact ground truth into the plain scene layout."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+import torch
+
+from rmvsnet.data.io import CamFile, atomic_path, read_cam, write_cam, write_image, write_pair, write_pfm, write_text
+from rmvsnet.data.synthetic.render import apply_photometric, render_view, rowmul, sample_photometric, shade_points
+from rmvsnet.data.synthetic.scenes import (
+    KINDS,
+    STREAM_GT,
+    STREAM_PHOTOMETRIC,
+    SyntheticScene,
+    build_scene,
+    make_cameras,
+    scene_rng,
+)
+from rmvsnet.errors import InputError
+from rmvsnet.geometry.view_selection import select_source_views, view_selection_scores
+
+__all__ = ["generate_scene", "surface_samples", "point_visibility", "depth_range", "describe_scene", "DEFAULTS"]
+
+DEFAULTS = {
+    "photometric_jitter": 1.0,  # 0/False: identical camera response in every view; 1/True: modest variation
+    "image_format": "png",  # or "jpg"
+    "jpeg_quality": 90,
+    "supersample": 2,  # sub-pixel rays per axis for the colour (depth is always at the pixel centre)
+    "shadows": True,
+    "num_sources": 10,  # source views kept per view in pair.txt
+    "gt_samples": 1_000_000,  # area-uniform candidate samples on all surfaces ...
+    "gt_min_views": 2,  # ... of which those seen by at least this many views ...
+    "gt_points": 100_000,  # ... are kept (at most this many, a random subset) in gt.ply and score the views
+    "depth_quantile": 0.0005,  # depth range from these GT-depth quantiles (each tail) ...
+    "depth_margin": 0.02,  # ... widened by this relative margin
+    "unit_scale": 1.0,  # multiply every length (e.g. 1000 for millimetres)
+}
+_VIS_EPS = 1e-3  # relative slack at the end of a visibility ray (the sample lies on the surface it ends on)
+
+
+def surface_samples(scene: SyntheticScene, num: int, rng: np.random.Generator) -> tuple[np.ndarray, ...]:
+    """Area-uniform random samples on all meshes: points (P, 3), unit normals (P, 3) (interpolated
+    vertex normals on smooth objects, as rendered; face normals elsewhere) and object ids (P,)."""
+    tris = [o.vertices[o.triangles] for o in scene.objects]  # each (T, 3, 3)
+    areas = np.concatenate([0.5 * np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1) for t in tris])
+    owner_all = np.concatenate([np.full(len(t), k) for k, t in enumerate(tris)])
+    local_all = np.concatenate([np.arange(len(t)) for t in tris])
+    idx = rng.choice(len(areas), size=num, p=areas / areas.sum())
+    r1, r2 = rng.random(num), rng.random(num)
+    s = np.sqrt(r1)
+    w = np.stack([1 - s, s * (1 - r2), s * r2], 1)  # uniform barycentric weights
+    t = np.concatenate(tris)[idx]
+    pts = (w[:, :, None] * t).sum(1)
+    n = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+    owner = owner_all[idx]
+    for k, o in enumerate(scene.objects):
+        sel = owner == k
+        if o.smooth and sel.any():
+            vn = o.vertex_normals[o.triangles[local_all[idx[sel]]]]  # (n, 3, 3)
+            n[sel] = (w[sel, :, None] * vn).sum(1)
+    n /= np.linalg.norm(n, axis=1, keepdims=True).clip(1e-18)
+    return pts, n, owner
+
+
+def point_visibility(rc: o3d.t.geometry.RaycastingScene, points: np.ndarray, K: np.ndarray, E: np.ndarray,
+                     size: tuple[int, int]) -> np.ndarray:
+    """(V, P) bool: sample p is inside view v's image, in front of it and not occluded.
+
+    A sample is occluded when the segment from the camera centre to it hits any surface before
+    ``1 − 1e-3`` of its length.
+    """
+    W, H = size
+    vis = np.zeros((E.shape[0], points.shape[0]), dtype=bool)
+    for v, Ev in enumerate(E):
+        cam = rowmul(points, Ev[:3, :3].T) + Ev[:3, 3]
+        z = cam[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = rowmul(cam, K.T)[:, :2] / z[:, None]
+        inside = (z > 0) & (uv[:, 0] > -0.5) & (uv[:, 0] < W - 0.5) & (uv[:, 1] > -0.5) & (uv[:, 1] < H - 0.5)
+        idx = np.nonzero(inside)[0]
+        if idx.size == 0:
+            continue
+        c = -Ev[:3, :3].T @ Ev[:3, 3]
+        rays = np.concatenate([np.broadcast_to(c, (idx.size, 3)), points[idx] - c], 1).astype(np.float32)
+        occ = rc.test_occlusions(o3d.core.Tensor(rays), 0.0, 1.0 - _VIS_EPS).numpy()
+        vis[v, idx[~occ]] = True
+    return vis
+
+
+def depth_range(depth: np.ndarray, quantile: float = 0.0005, margin: float = 0.02) -> tuple[float, float] | None:
+    """(d_min, d_max) holding all but ``2·quantile`` of the valid depths, widened by ``margin``; None if empty.
+
+    Example:
+        >>> depth_range(np.array([[0.0, 1.0], [2.0, 4.0]]), 0.0, 0.0)
+        (1.0, 4.0)
+    """
+    d = depth[depth > 0]
+    if d.size == 0:
+        return None
+    lo, hi = np.quantile(d.astype(np.float64), [quantile, 1 - quantile])
+    return float(lo * (1 - margin)), float(hi * (1 + margin))
+
+
+def _options(options: dict) -> dict:
+    unknown = sorted(set(options) - set(DEFAULTS))
+    if unknown:
+        raise InputError(f"unknown option(s) {', '.join(unknown)}; expected some of {', '.join(DEFAULTS)}")
+    opt = {**DEFAULTS, **options}
+    pj = opt["photometric_jitter"]
+    opt["photometric_jitter"] = float(pj) if not isinstance(pj, bool) else (1.0 if pj else 0.0)
+    fmt = str(opt["image_format"]).lower().lstrip(".")
+    fmt = "jpg" if fmt == "jpeg" else fmt
+    if fmt not in ("png", "jpg"):
+        raise InputError(f"image_format must be 'png' or 'jpg', got {opt['image_format']!r}")
+    opt["image_format"] = fmt
+    if int(opt["supersample"]) < 1:
+        raise InputError(f"supersample must be >= 1, got {opt['supersample']}")
+    if not float(opt["unit_scale"]) > 0:
+        raise InputError(f"unit_scale must be > 0, got {opt['unit_scale']}")
+    return opt
+
+
+def generate_scene(
+    out: str | os.PathLike,
+    seed: int = 0,
+    num_views: int = 5,
+    size: tuple[int, int] = (320, 256),
+    kind: str = "ring",
+    num_depth: int = 128,
+    **options,
+) -> Path:
+    """Render a synthetic scene with exact ground truth into the plain scene layout.
+
+    Writes (every file atomically; same arguments → byte-identical files)::
+
+        OUT/images/{v:08d}.png|jpg   rendered view (photometric variation per view)
+        OUT/cams/{v:08d}_cam.txt     K, world→camera E, DEPTH_MIN DEPTH_INTERVAL DEPTH_NUM DEPTH_MAX
+        OUT/depths/{v:08d}.pfm       GT z-depth at pixel centres, 0 = background
+        OUT/masks/{v:08d}.png        GT valid mask (255 = surface)
+        OUT/gt.ply                   GT surface samples seen by >= gt_min_views views, colours and normals
+        OUT/synth.json               parameters and per-view depth ranges
+        OUT/pair.txt                 sources ranked by the MVSNet view score over the GT samples (last)
+
+    Args:
+        out: output folder (created).
+        seed: scene seed (>= 0). Layout, cameras, photometric variation and GT sampling draw from
+            separate streams of it.
+        num_views: number of views (>= 2).
+        size: (W, H) in pixels.
+        kind: ``"ring"`` (DTU-like inward ring), ``"walk"`` (street walk-through, wide depth range) or
+            ``"stereo"`` (rectified sideways-translated cameras, small baseline).
+        num_depth: DEPTH_NUM written into the cams.
+        **options: see :data:`DEFAULTS` (``photometric_jitter``, ``image_format``, ``supersample``, ...).
+
+    Returns:
+        ``Path(out)``.
+
+    Example:
+        >>> import tempfile
+        >>> p = generate_scene(tempfile.mkdtemp(), seed=0, num_views=2, size=(32, 24), gt_samples=2000)
+        >>> sorted(q.name for q in p.iterdir())
+        ['cams', 'depths', 'gt.ply', 'images', 'masks', 'pair.txt', 'synth.json']
+    """
+    if kind not in KINDS:
+        raise InputError(f"kind must be one of {', '.join(KINDS)}, got {kind!r}")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise InputError(f"seed must be a non-negative integer, got {seed!r}")
+    try:
+        W, H = (int(x) for x in size)
+    except (TypeError, ValueError):
+        raise InputError(f"size must be (W, H), got {size!r}") from None
+    if W < 8 or H < 8:
+        raise InputError(f"size must be at least 8x8 pixels, got {W}x{H}")
+    if int(num_views) < 2:
+        raise InputError(f"num_views must be >= 2, got {num_views}")
+    if int(num_depth) < 2:
+        raise InputError(f"num_depth must be >= 2, got {num_depth}")
+    opt = _options(options)
+    out = Path(out)
+    V = int(num_views)
+
+    scene = build_scene(int(seed), kind, unit_scale=float(opt["unit_scale"]))
+    rc = scene.raycasting_scene()
+    K, E = make_cameras(scene, V, (W, H))
+    prng = scene_rng(int(seed), kind, STREAM_PHOTOMETRIC)
+    ext = opt["image_format"]
+
+    ranges = []
+    for v in range(V):
+        r = render_view(scene, rc, K, E[v], (W, H), supersample=int(opt["supersample"]), shadows=bool(opt["shadows"]))
+        params = sample_photometric(prng, opt["photometric_jitter"])
+        img = apply_photometric(r.image, params, prng)
+        stem = f"{v:08d}"
+        write_image(out / "images" / f"{stem}.{ext}", img, quality=int(opt["jpeg_quality"]))
+        write_pfm(out / "depths" / f"{stem}.pfm", r.depth)
+        write_image(out / "masks" / f"{stem}.png", (r.mask * 255).astype(np.uint8))
+        ranges.append(depth_range(r.depth, float(opt["depth_quantile"]), float(opt["depth_margin"])))
+
+    # views that see no surface get the range of the scene's bounding box
+    lo, hi = scene.bounds()
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    for v in range(V):
+        if ranges[v] is None:
+            z = rowmul(corners, E[v, :3, :3].T)[:, 2] + E[v, 2, 3]
+            ranges[v] = (max(float(z.min()), 1e-3 * float(z.max())), float(z.max()))
+        dmin, dmax = ranges[v]
+        write_cam(out / "cams" / f"{v:08d}_cam.txt",
+                  CamFile(E[v], K, dmin, (dmax - dmin) / (int(num_depth) - 1), int(num_depth), dmax))
+
+    # GT samples: colours from the un-jittered shading, visibility by raycasting
+    grng = scene_rng(int(seed), kind, STREAM_GT)
+    pts, normals, owner = surface_samples(scene, int(opt["gt_samples"]), grng)
+    vis = point_visibility(rc, pts, K, E, (W, H))
+    keep = np.nonzero(vis.sum(0) >= int(opt["gt_min_views"]))[0]
+    if keep.size > int(opt["gt_points"]):
+        keep = np.sort(grng.choice(keep, int(opt["gt_points"]), replace=False))
+    pts, normals, owner, vis = pts[keep], normals[keep], owner[keep], vis[:, keep]
+    centers = np.stack([-Ev[:3, :3].T @ Ev[:3, 3] for Ev in E])
+    colors = shade_points(scene, rc, pts, normals, owner, bool(opt["shadows"]))
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    pcd.colors = o3d.utility.Vector3dVector(np.clip(colors, 0, 1).astype(np.float64))
+    pcd.normals = o3d.utility.Vector3dVector(normals)
+    with atomic_path(out / "gt.ply") as tmp:
+        if not o3d.io.write_point_cloud(str(tmp), pcd, write_ascii=False, compressed=False, print_progress=False):
+            raise OSError(f"open3d could not write {tmp}")
+
+    info = {
+        "generator": "rmvsnet.data.synthetic",
+        "seed": int(seed), "kind": kind, "num_views": V, "size": [W, H], "num_depth": int(num_depth),
+        "options": opt, "light_dir": scene.light_dir.tolist(), "ambient": scene.ambient,
+        "gt_points": int(keep.size),
+        "depth_ranges": [[float(a), float(b)] for a, b in ranges],
+    }
+    write_text(out / "synth.json", json.dumps(info, indent=1) + "\n")
+
+    scores = view_selection_scores(torch.from_numpy(pts), torch.from_numpy(centers), torch.from_numpy(vis))
+    pairs = select_source_views(scores, int(opt["num_sources"]))
+    write_pair(out / "pair.txt", {v: pairs[v] for v in range(V)})
+    return out
+
+
+def describe_scene(path: str | os.PathLike) -> str:
+    """One-line summary of a generated scene: path, views, size, depth range over all views.
+
+    Example:
+        >>> import tempfile
+        >>> p = generate_scene(tempfile.mkdtemp(), num_views=2, size=(32, 24), gt_samples=2000)
+        >>> "2 views" in describe_scene(p)
+        True
+    """
+    path = Path(path)
+    info_path = path / "synth.json"
+    try:
+        info = json.loads(info_path.read_text())
+    except FileNotFoundError:
+        raise InputError("no synth.json; expected a folder written by generate_scene", info_path) from None
+    cams = [read_cam(path / "cams" / f"{v:08d}_cam.txt") for v in range(info["num_views"])]
+    dmin = min(c.depth_min for c in cams)
+    dmax = max(c.depth_max for c in cams)
+    W, H = info["size"]
+    return (f"{path}: {info['num_views']} views ({info['kind']}, seed {info['seed']}, {W}x{H}), "
+            f"depth {dmin:.4g}..{dmax:.4g}, {info['gt_points']} GT points")

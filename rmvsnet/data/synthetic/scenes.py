@@ -1,0 +1,500 @@
+"""Scene layouts (meshes + materials + light + background) and camera rigs for the synthetic
+generator.
+
+World frame: z up, ground top at z = 0 (scene units before ``unit_scale``). Cameras use the
+project convention: world→camera ``E = [[R, t], [0, 1]]``, x right, y down, z forward.
+
+Kinds:
+* ``ring``: objects on a table, cameras on rows of a hemisphere around them looking in (DTU-like,
+  depth range about 1.5–2.5×);
+* ``walk``: a street between buildings with objects, cameras walking along it (depths ~2–40);
+* ``stereo``: objects in front of a back wall, cameras translated sideways with one orientation
+  (rectified, small baseline, Middlebury-like).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import open3d as o3d
+
+from rmvsnet.data.synthetic.textures import Material, ValueNoise, random_material
+
+__all__ = ["SceneObject", "Background", "SyntheticScene", "build_scene", "make_cameras", "look_at", "KINDS"]
+
+KINDS = ("ring", "walk", "stereo")
+_KIND_CODE = {k: i for i, k in enumerate(KINDS)}
+# Streams of the per-scene random generator (separate so that, e.g., more views do not change the meshes).
+STREAM_LAYOUT, STREAM_CAMERAS, STREAM_PHOTOMETRIC, STREAM_GT = 0, 1, 2, 3
+_SPHERE_RES = 24
+_TORUS_RES = (48, 20)
+_CYL_RES = 40
+
+
+def scene_rng(seed: int, kind: str, stream: int) -> np.random.Generator:
+    """Independent deterministic generator for one (seed, kind, stream)."""
+    return np.random.default_rng(np.random.SeedSequence([int(seed), _KIND_CODE[kind], stream]))
+
+
+@dataclass
+class SceneObject:
+    """A mesh with its material; ``R``/``t`` map the object's local texture frame to world."""
+
+    name: str
+    mesh: o3d.geometry.TriangleMesh
+    material: Material
+    smooth: bool
+    R: np.ndarray
+    t: np.ndarray
+
+    def __post_init__(self):
+        self.mesh.compute_vertex_normals()
+        self.triangles = np.asarray(self.mesh.triangles, dtype=np.int64)
+        self.vertices = np.asarray(self.mesh.vertices, dtype=np.float64)
+        self.vertex_normals = np.asarray(self.mesh.vertex_normals, dtype=np.float64)
+
+
+@dataclass
+class Background:
+    """What rays that hit nothing see, as a function of direction only (at infinity, so view-consistent)."""
+
+    kind: str  # "sky" (gradient + clouds), "noise" (textured backdrop) or "photo" (panorama)
+    colors: np.ndarray  # (2, 3) horizon, zenith
+    period: float = 0.5
+    photo: str | None = None
+
+    def color(self, d: np.ndarray, noise: ValueNoise) -> np.ndarray:
+        """Colours (N, 3) for unit directions ``d`` (N, 3)."""
+        from rmvsnet.data.synthetic.textures import _sample_wrap, photo_texture
+
+        up = np.clip(d[:, 2:3], -1, 1).astype(np.float32)
+        base = self.colors[0] * (1 - np.abs(up)) + self.colors[1] * np.abs(up)
+        if self.kind == "sky":
+            clouds = noise.fbm(d / self.period + 50.0, 4)[:, None]
+            return (base + 0.35 * np.clip(clouds - 0.45, 0, 1) * (up > 0)).astype(np.float32)
+        if self.kind == "photo":
+            img = photo_texture(self.photo) if self.photo else None
+            if img is not None:
+                lon = np.arctan2(d[:, 1], d[:, 0])
+                lat = np.arcsin(np.clip(d[:, 2], -1, 1))
+                s = max(img.shape[:2]) / (2 * np.pi * self.period)
+                return (0.8 * _sample_wrap(img, lon * s, -lat * s)).astype(np.float32)
+        t = noise.fbm(d / self.period * 4 + 80.0, 5)[:, None]
+        return (base * (0.6 + 0.8 * t)).astype(np.float32)
+
+
+@dataclass
+class SyntheticScene:
+    """Meshes, materials, light and background of one synthetic scene.
+
+    ``light_dir`` is the unit direction towards the light; shading is
+    ``albedo·(ambient + (1 − ambient)·max(0, n·light_dir)·unshadowed)·light_color`` — it depends on the
+    surface only, so it is the same in every view.
+    """
+
+    kind: str
+    seed: int
+    objects: list[SceneObject]
+    light_dir: np.ndarray
+    ambient: float
+    light_color: np.ndarray
+    background: Background
+    noise: ValueNoise
+    layout: dict = field(default_factory=dict)
+    unit_scale: float = 1.0
+
+    @property
+    def meshes(self) -> list[o3d.geometry.TriangleMesh]:
+        """The legacy Open3D meshes, in geometry-id order of :meth:`raycasting_scene`."""
+        return [o.mesh for o in self.objects]
+
+    def raycasting_scene(self) -> o3d.t.geometry.RaycastingScene:
+        """A fresh :class:`open3d.t.geometry.RaycastingScene` holding every mesh (geometry id = index)."""
+        rc = o3d.t.geometry.RaycastingScene()
+        for o in self.objects:
+            rc.add_triangles(
+                o3d.core.Tensor(o.vertices.astype(np.float32)), o3d.core.Tensor(o.triangles.astype(np.uint32))
+            )
+        return rc
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Axis-aligned bounds (min (3,), max (3,)) of all meshes."""
+        vs = np.concatenate([o.vertices for o in self.objects])
+        return vs.min(0), vs.max(0)
+
+
+# ----------------------------------------------------------------------------- primitives
+
+
+def _rot_z(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+
+
+def _rot_x(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[1.0, 0, 0], [0, c, -s], [0, s, c]])
+
+
+def _random_rotation(rng: np.random.Generator) -> np.ndarray:
+    q = rng.normal(size=4)
+    q /= np.linalg.norm(q)
+    w, x, y, z = q
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def _primitive(shape: str, dims: tuple[float, ...]) -> tuple[o3d.geometry.TriangleMesh, bool]:
+    """Mesh centred at the origin in its local frame, and whether it is smooth-shaded."""
+    M = o3d.geometry.TriangleMesh
+    if shape == "box":
+        w, d, h = dims
+        m = M.create_box(w, d, h)
+        m.translate((-w / 2, -d / 2, -h / 2))
+        return m, False
+    if shape == "sphere":
+        return M.create_sphere(dims[0], _SPHERE_RES), True
+    if shape == "torus":
+        return M.create_torus(dims[0], dims[1], *_TORUS_RES), True
+    if shape == "cylinder":
+        m = M.create_cylinder(dims[0], dims[1], _CYL_RES, 1)
+        return m, False
+    if shape == "cone":
+        m = M.create_cone(dims[0], dims[1], _CYL_RES, 1)
+        m.translate((0, 0, -dims[1] / 2))
+        return m, False
+    raise ValueError(shape)
+
+
+def _place(shape, dims, R, center, material, name, rest_on: float | None = None) -> SceneObject:
+    """Rotate by R, translate to ``center``; with ``rest_on`` the lowest vertex is put at that height."""
+    mesh, smooth = _primitive(shape, dims)
+    mesh.rotate(R, center=(0, 0, 0))
+    t = np.asarray(center, dtype=np.float64).copy()
+    if rest_on is not None:
+        t[2] = rest_on - np.asarray(mesh.vertices)[:, 2].min()
+    mesh.translate(t)
+    return SceneObject(name, mesh, material, smooth, R, t)
+
+
+def _random_object(rng, feature_scale, size, weights=(0.35, 0.2, 0.15, 0.15, 0.15)):
+    """Random shape with dims scaled by ``size``; returns (shape, dims, R, footprint radius)."""
+    shape = ("box", "sphere", "torus", "cylinder", "cone")[rng.choice(5, p=np.asarray(weights) / np.sum(weights))]
+    if shape == "box":
+        dims = tuple(size * rng.uniform(0.3, 1.0, 3))
+        R = _rot_z(rng.uniform(0, np.pi))
+        if rng.random() < 0.2:
+            R = _random_rotation(rng)
+        rad = 0.5 * np.linalg.norm(dims[:2]) if rng.random() >= 0.2 else 0.5 * np.linalg.norm(dims)
+    elif shape == "sphere":
+        dims = (size * rng.uniform(0.2, 0.5),)
+        R = _random_rotation(rng)
+        rad = dims[0]
+    elif shape == "torus":
+        r0 = size * rng.uniform(0.25, 0.45)
+        dims = (r0, r0 * rng.uniform(0.2, 0.45))
+        R = _rot_z(rng.uniform(0, np.pi)) @ _rot_x(rng.choice([0.0, np.pi / 2, rng.uniform(0, np.pi)]))
+        rad = dims[0] + dims[1]
+    else:
+        dims = (size * rng.uniform(0.12, 0.35), size * rng.uniform(0.4, 1.2))
+        R = _rot_z(rng.uniform(0, np.pi))
+        if shape == "cylinder" and rng.random() < 0.25:  # a log lying on its side
+            R = R @ _rot_x(np.pi / 2)
+            rad = max(dims[0], dims[1] / 2)
+        else:
+            rad = dims[0]
+    return shape, dims, R, rad
+
+
+def _scatter(rng, n, sample_xy, radii, min_gap=0.02, tries=60):
+    """Place up to n discs without overlap; sample_xy() draws a candidate centre."""
+    placed = []
+    for r in radii[:n]:
+        for _ in range(tries):
+            xy = sample_xy(r)
+            if xy is None:
+                continue
+            if all(p is None or np.hypot(*(xy - p)) >= r + q + min_gap for p, q in placed):
+                placed.append((xy, r))
+                break
+        else:
+            placed.append((None, r))
+    return [p for p, _ in placed]
+
+
+def _light(rng, elev_range=(25, 75)):
+    el = np.deg2rad(rng.uniform(*elev_range))
+    az = rng.uniform(0, 2 * np.pi)
+    return np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+
+
+def _background(rng, feature_scale):
+    from rmvsnet.data.synthetic.textures import PHOTO_NAMES, _random_color
+
+    kind = ("sky", "noise", "photo")[rng.choice(3, p=[0.4, 0.3, 0.3])]
+    if kind == "sky":
+        horizon = rng.uniform([0.65, 0.7, 0.75], [0.9, 0.9, 0.95])
+        colors = np.stack([horizon, rng.uniform([0.2, 0.35, 0.6], [0.45, 0.6, 0.9])])
+    else:
+        colors = np.stack([_random_color(rng, 0.2, 0.8), _random_color(rng, 0.2, 0.8)])
+    return Background(kind, colors, period=rng.uniform(0.15, 0.6), photo=PHOTO_NAMES[rng.integers(len(PHOTO_NAMES))])
+
+
+# ----------------------------------------------------------------------------- layouts
+
+
+def _layout_ring(rng):
+    fs = 1.0
+    objects = []
+    mat = random_material(rng, fs, weights=(0.35, 0.1, 0.15, 0.35, 0.05))
+    table_r = rng.uniform(0.95, 1.2)
+    if rng.random() < 0.5:
+        objects.append(_place("cylinder", (table_r, 0.1), np.eye(3), (0, 0, -0.05), mat, "table"))
+    else:
+        s = 2 * table_r * 0.9
+        objects.append(_place("box", (s, s, 0.1), _rot_z(rng.uniform(0, np.pi / 2)), (0, 0, -0.05), mat, "table"))
+    n = int(rng.integers(4, 9))
+    specs = [_random_object(rng, fs, rng.uniform(0.3, 0.6)) for _ in range(n)]
+    area = 0.7 * table_r
+
+    def sample_xy(r):
+        xy = rng.uniform(-area, area, 2)
+        return xy if np.hypot(*xy) + r < area + 0.1 else None
+
+    spots = _scatter(rng, n, sample_xy, [s[3] for s in specs])
+    for i, ((shape, dims, R, _), xy) in enumerate(zip(specs, spots, strict=True)):
+        if xy is None:
+            continue
+        objects.append(_place(shape, dims, R, (xy[0], xy[1], 0), random_material(rng, fs), f"{shape}{i}", rest_on=0.0))
+    return objects, {"target": np.array([0.0, 0.0, 0.12]), "table_radius": table_r}, fs
+
+
+def _layout_walk(rng):
+    fs = 4.0
+    objects = []
+    half = rng.uniform(3.0, 5.0)  # half street width
+    end_y = rng.uniform(32.0, 38.0)
+    path_len = 20.0
+    ground_mat = random_material(rng, fs, weights=(0.4, 0.05, 0.1, 0.45, 0.0))
+    objects.append(_place("box", (80.0, 80.0, 0.2), np.eye(3), (0, end_y / 2, -0.1), ground_mat, "ground"))
+    for side in (-1, 1):
+        y = -12.0
+        k = 0
+        while y < end_y:
+            length = rng.uniform(3.0, 10.0)
+            gap = rng.choice([0.0, rng.uniform(0.5, 3.0)], p=[0.6, 0.4])
+            depth = rng.uniform(4.0, 10.0)
+            height = rng.uniform(3.0, 16.0)
+            setback = rng.uniform(0.0, 1.5)
+            cx = side * (half + setback + depth / 2)
+            mat = random_material(rng, fs, weights=(0.25, 0.15, 0.2, 0.3, 0.1))
+            objects.append(_place("box", (depth, length, height), np.eye(3), (cx, y + length / 2, height / 2), mat,
+                                  f"building{side:+d}_{k}"))
+            y += length + gap
+            k += 1
+    width = 2 * half + 30
+    h_end = rng.uniform(8.0, 20.0)
+    objects.append(_place("box", (width, 6.0, h_end), np.eye(3), (0, end_y + 3.0, h_end / 2),
+                          random_material(rng, fs), "end_building"))
+    if rng.random() < 0.5:  # a bridge over the street occludes part of the sky
+        by = rng.uniform(8.0, end_y - 5)
+        objects.append(_place("box", (2 * half + 2, rng.uniform(1.5, 3.0), 1.0), np.eye(3),
+                              (0, by, rng.uniform(4.5, 7.0)), random_material(rng, fs), "bridge"))
+    n = int(rng.integers(8, 17))
+    corridor = 1.3  # keep the camera path free
+
+    def sample_xy(r):
+        x = rng.uniform(-half + r, half - r)
+        if abs(x) < corridor + r:
+            return None
+        return np.array([x, rng.uniform(1.5, end_y - 1)])
+
+    specs = []
+    for _ in range(n):
+        u = rng.random()
+        if u < 0.25:  # car-like box
+            dims = (rng.uniform(1.6, 2.0), rng.uniform(3.5, 4.6), rng.uniform(1.2, 1.7))
+            specs.append(("box", dims, _rot_z(rng.choice([0, np.pi]) + rng.normal(0, 0.1)),
+                          0.5 * np.hypot(dims[0], dims[1])))
+        elif u < 0.45:  # pole
+            dims = (rng.uniform(0.06, 0.15), rng.uniform(2.5, 5.0))
+            specs.append(("cylinder", dims, np.eye(3), dims[0]))
+        else:
+            specs.append(_random_object(rng, fs, rng.uniform(0.8, 2.2)))
+    spots = _scatter(rng, n, sample_xy, [s[3] for s in specs], min_gap=0.2)
+    for i, ((shape, dims, R, _), xy) in enumerate(zip(specs, spots, strict=True)):
+        if xy is None:
+            continue
+        objects.append(_place(shape, dims, R, (xy[0], xy[1], 0), random_material(rng, fs), f"{shape}{i}", rest_on=0.0))
+    return objects, {"half_width": half, "path_length": path_len, "end_y": end_y}, fs
+
+
+def _layout_stereo(rng):
+    fs = 2.0
+    objects = []
+    wall_y = rng.uniform(6.0, 9.0)
+    objects.append(_place("box", (30.0, 40.0, 0.2), np.eye(3), (0, wall_y - 15, -0.1),
+                          random_material(rng, fs, weights=(0.4, 0.05, 0.1, 0.3, 0.15)), "floor"))
+    objects.append(_place("box", (30.0, 0.4, 12.0), np.eye(3), (0, wall_y + 0.2, 6.0),
+                          random_material(rng, fs, weights=(0.35, 0.1, 0.1, 0.25, 0.2)), "wall"))
+    n = int(rng.integers(5, 11))
+    specs = [_random_object(rng, fs, rng.uniform(0.5, 1.3)) for _ in range(n)]
+    # Middlebury scenes hold many textureless surfaces: raise the share of constant materials
+    weights = (0.25, 0.1, 0.1, 0.3, 0.25)
+
+    def sample_xy(r):
+        y = rng.uniform(2.0, wall_y - 0.5 - r)
+        x = rng.uniform(-0.55, 0.55) * y
+        return np.array([x, y])
+
+    spots = _scatter(rng, n, sample_xy, [s[3] for s in specs], min_gap=0.05)
+    for i, ((shape, dims, R, _), xy) in enumerate(zip(specs, spots, strict=True)):
+        if xy is None:
+            continue
+        lift = 0.0 if rng.random() < 0.7 else rng.uniform(0.3, 1.2)  # some objects sit on hidden stands
+        objects.append(_place(shape, dims, R, (xy[0], xy[1], 0), random_material(rng, fs, weights=weights),
+                              f"{shape}{i}", rest_on=lift))
+    return objects, {"wall_y": wall_y}, fs
+
+
+_LAYOUTS = {"ring": _layout_ring, "walk": _layout_walk, "stereo": _layout_stereo}
+
+
+def build_scene(seed: int = 0, kind: str = "ring", unit_scale: float = 1.0) -> SyntheticScene:
+    """Build the meshes, materials, light and background of scene ``(seed, kind)``.
+
+    The layout does not depend on the number of views or the image size, so tests can rebuild it
+    and raycast against exactly the surfaces :func:`rmvsnet.data.synthetic.generate_scene` rendered.
+
+    Example:
+        >>> s = build_scene(0, "ring")
+        >>> s.kind, len(s.meshes) >= 3, s.objects[0].name
+        ('ring', True, 'table')
+    """
+    if kind not in _LAYOUTS:
+        raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
+    rng = scene_rng(seed, kind, STREAM_LAYOUT)
+    noise = ValueNoise(rng)
+    objects, layout, fs = _LAYOUTS[kind](rng)
+    light = _light(rng, (35, 75) if kind == "walk" else (25, 70))
+    ambient = float(rng.uniform(0.25, 0.5))
+    light_color = rng.uniform(0.9, 1.1, 3) * rng.uniform(0.9, 1.15)
+    bg = _background(rng, fs)
+    if kind == "walk":
+        bg.kind = "sky"
+    if unit_scale != 1.0:
+        for o in objects:
+            o.mesh.scale(unit_scale, center=(0, 0, 0))
+            o.t = o.t * unit_scale
+            o.__post_init__()
+        layout = {k: v * unit_scale for k, v in layout.items()}
+    layout["feature_scale"] = fs
+    return SyntheticScene(kind, int(seed), objects, light, ambient, light_color, bg, noise, layout, float(unit_scale))
+
+
+# ----------------------------------------------------------------------------- cameras
+
+
+def look_at(center: np.ndarray, target: np.ndarray, up: np.ndarray | None = None, roll: float = 0.0) -> np.ndarray:
+    """World→camera E (4, 4) of a camera at ``center`` looking at ``target`` (x right, y down, z forward;
+    ``up`` defaults to world +z).
+
+    Example:
+        >>> E = look_at(np.array([0.0, -2.0, 0.0]), np.zeros(3))
+        >>> (E[:3, :3] @ np.zeros(3) + E[:3, 3]).round(6).tolist()  # target on the optical axis
+        [0.0, 0.0, 2.0]
+    """
+    up = np.array([0.0, 0.0, 1.0]) if up is None else up
+    f = target - center
+    f = f / np.linalg.norm(f)
+    r = np.cross(f, up)
+    r = r / np.linalg.norm(r)
+    d = np.cross(f, r)
+    R = np.stack([r, d, f])
+    if roll:
+        c, s = np.cos(roll), np.sin(roll)
+        R = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]]) @ R
+    E = np.eye(4)
+    E[:3, :3] = R
+    E[:3, 3] = -R @ center
+    return E
+
+
+def _intrinsics(rng, size, hfov_range):
+    W, H = size
+    hfov = np.deg2rad(rng.uniform(*hfov_range))
+    f = (W / 2) / np.tan(hfov / 2)
+    K = np.array([[f, 0, (W - 1) / 2 + rng.uniform(-0.02, 0.02) * W],
+                  [0, f, (H - 1) / 2 + rng.uniform(-0.02, 0.02) * H],
+                  [0, 0, 1.0]])
+    return K
+
+
+def make_cameras(scene: SyntheticScene, num_views: int, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Intrinsics K (3, 3) (shared by all views) and world→camera extrinsics E (V, 4, 4).
+
+    Deterministic in ``(scene.seed, scene.kind, num_views, size)``.
+
+    Example:
+        >>> K, E = make_cameras(build_scene(0, "stereo"), 3, (64, 48))
+        >>> K.shape, E.shape, bool(np.allclose(E[0, :3, :3], E[2, :3, :3]))  # rectified: one orientation
+        ((3, 3), (3, 4, 4), True)
+    """
+    rng = scene_rng(scene.seed, scene.kind, STREAM_CAMERAS)
+    s = scene.unit_scale
+    L = scene.layout
+    V = int(num_views)
+    Es = []
+    if scene.kind == "ring":
+        K = _intrinsics(rng, size, (38, 50))
+        radius = rng.uniform(2.3, 2.8)
+        per_row = max(2, min(V, int(rng.integers(7, 13))))
+        rows = int(np.ceil(V / per_row))
+        step = np.deg2rad(rng.uniform(9.0, 16.0))
+        az0 = rng.uniform(0, 2 * np.pi)
+        el0 = rng.uniform(25.0, 45.0) if rows == 1 else rng.uniform(20.0, 30.0)
+        el_step = rng.uniform(8.0, 12.0)
+        for v in range(V):
+            row, k = divmod(v, per_row)
+            k = k if row % 2 == 0 else per_row - 1 - k  # snake order keeps neighbours close
+            az = az0 + (k - (per_row - 1) / 2) * step + (row % 2) * step / 2
+            el = np.deg2rad(min(el0 + row * el_step, 75.0) + rng.normal(0, 1.0))
+            r = radius * (1 + rng.normal(0, 0.03))
+            c = L["target"] / s + r * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+            tgt = L["target"] / s + rng.normal(0, 0.04, 3)
+            Es.append(look_at(c * s, tgt * s, roll=np.deg2rad(rng.normal(0, 2.0))))
+    elif scene.kind == "walk":
+        K = _intrinsics(rng, size, (60, 75))
+        step = min(rng.uniform(0.4, 0.8), L["path_length"] / s / max(V - 1, 1))
+        phase = rng.uniform(0, 2 * np.pi, 3)
+        yaw_amp = np.deg2rad(rng.uniform(5, 20))
+        pitch = np.deg2rad(rng.uniform(-10, -2))
+        height = rng.uniform(1.5, 1.8)
+        for v in range(V):
+            y = v * step
+            x = 0.4 * np.sin(phase[0] + 0.15 * y)
+            yaw = yaw_amp * np.sin(phase[1] + 0.2 * y) + np.deg2rad(rng.normal(0, 1.5))
+            p = pitch + np.deg2rad(rng.normal(0, 1.0))
+            c = np.array([x, y, height + 0.03 * np.sin(phase[2] + 3 * y)])
+            fwd = np.array([np.sin(yaw) * np.cos(p), np.cos(yaw) * np.cos(p), np.sin(p)])
+            Es.append(look_at(c * s, (c + fwd) * s, roll=np.deg2rad(rng.normal(0, 1.0))))
+    else:  # stereo: one orientation, sideways translation
+        K = _intrinsics(rng, size, (45, 60))
+        baseline = rng.uniform(0.08, 0.2)
+        height = rng.uniform(0.8, 1.6)
+        pitch = np.deg2rad(rng.uniform(-15, -5))
+        yaw = np.deg2rad(rng.uniform(-8, 8))
+        c0 = np.array([-(V - 1) / 2 * baseline, 0.0, height])
+        fwd = np.array([np.sin(yaw) * np.cos(pitch), np.cos(yaw) * np.cos(pitch), np.sin(pitch)])
+        E0 = look_at(c0, c0 + fwd)
+        right = E0[0, :3]
+        for v in range(V):
+            c = c0 + v * baseline * right
+            E = E0.copy()
+            E[:3, 3] = -E0[:3, :3] @ (c * s)
+            Es.append(E)
+    return K, np.stack(Es)

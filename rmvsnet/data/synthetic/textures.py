@@ -1,0 +1,255 @@
+"""View-consistent surface appearance: solid textures evaluated at 3D surface points.
+
+Every texture is a function of the surface point (in the object's own frame) and, for the
+triplanar photo projection, of the surface normal — never of the viewing ray — so a point has
+the same albedo in every view. Kinds:
+
+* ``noise``: multi-octave value noise (fBm) between two colours, at a random base frequency;
+* ``stripes``: sine stripes along a random direction, optionally warped by noise (repetitive);
+* ``checker``: a 3D checkerboard (repetitive, strong corners);
+* ``photo``: a photograph shipped with scikit-image used as a texture map by triplanar projection
+  (exact planar mapping on box faces); falls back to ``noise`` when scikit-image is missing;
+* ``constant``: one colour (textureless).
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = ["ValueNoise", "Material", "random_material", "photo_texture", "PHOTO_NAMES", "MATERIAL_KINDS"]
+
+# Photographs bundled with scikit-image (no download needed).
+PHOTO_NAMES = (
+    "astronaut", "coffee", "chelsea", "rocket", "immunohistochemistry", "hubble_deep_field", "colorwheel",
+    "camera", "brick", "grass", "gravel", "coins", "moon", "page", "text", "clock",
+)
+MATERIAL_KINDS = ("noise", "stripes", "checker", "photo", "constant")
+# Default sampling weights of the material kinds (photo and noise dominate, as real scenes are mostly textured).
+MATERIAL_WEIGHTS = (0.3, 0.12, 0.1, 0.3, 0.18)
+_PHOTO_MAX_SIDE = 512  # larger photos are downsampled once on load
+_HASH_BITS = 16
+# Large odd constants for the lattice hash (any distinct odd 64-bit numbers work).
+_HASH_MULT = np.array([0x9E3779B97F4A7C15, 0xC2B2AE3D27D4EB4F, 0x165667B19E3779F9], dtype=np.uint64)
+_MIX_MULT = np.uint64(0xFF51AFD7ED558CCD)
+
+
+class ValueNoise:
+    """Seeded 3D value noise: random values on the integer lattice, smoothstep-interpolated.
+
+    Example:
+        >>> n = ValueNoise(np.random.default_rng(0))
+        >>> v = n(np.random.default_rng(1).normal(size=(1000, 3)) * 5)
+        >>> bool((v >= 0).all() and (v <= 1).all()), v.shape
+        (True, (1000,))
+        >>> bool(np.allclose(n(np.zeros((1, 3))), n(np.zeros((1, 3)))))
+        True
+    """
+
+    def __init__(self, rng: np.random.Generator):
+        self.table = rng.random(1 << _HASH_BITS).astype(np.float32)
+
+    def _lattice(self, ix: np.ndarray, iy: np.ndarray, iz: np.ndarray) -> np.ndarray:
+        h = ix * _HASH_MULT[0] ^ iy * _HASH_MULT[1] ^ iz * _HASH_MULT[2]
+        h ^= h >> np.uint64(29)
+        h *= _MIX_MULT
+        h ^= h >> np.uint64(32)
+        return self.table[(h & np.uint64((1 << _HASH_BITS) - 1)).astype(np.intp)]
+
+    def __call__(self, p: np.ndarray) -> np.ndarray:
+        """Noise at points ``p`` (N, 3) → (N,) in [0, 1]."""
+        pf = np.floor(p)
+        f = (p - pf).astype(np.float32)
+        w = f * f * (3 - 2 * f)
+        i = pf.astype(np.int64).view(np.uint64)
+        one = np.uint64(1)
+        x0, y0, z0 = i[:, 0], i[:, 1], i[:, 2]
+        x1, y1, z1 = x0 + one, y0 + one, z0 + one
+        wx, wy, wz = w[:, 0], w[:, 1], w[:, 2]
+        c00 = self._lattice(x0, y0, z0) * (1 - wx) + self._lattice(x1, y0, z0) * wx
+        c10 = self._lattice(x0, y1, z0) * (1 - wx) + self._lattice(x1, y1, z0) * wx
+        c01 = self._lattice(x0, y0, z1) * (1 - wx) + self._lattice(x1, y0, z1) * wx
+        c11 = self._lattice(x0, y1, z1) * (1 - wx) + self._lattice(x1, y1, z1) * wx
+        c0 = c00 * (1 - wy) + c10 * wy
+        c1 = c01 * (1 - wy) + c11 * wy
+        return c0 * (1 - wz) + c1 * wz
+
+    def fbm(self, p: np.ndarray, octaves: int = 4, lacunarity: float = 2.0, gain: float = 0.5) -> np.ndarray:
+        """Fractal sum of ``octaves`` noise layers, normalised to [0, 1] (N,)."""
+        total = np.zeros(p.shape[0], dtype=np.float32)
+        amp, freq, norm = 1.0, 1.0, 0.0
+        for o in range(octaves):
+            # a per-octave offset decorrelates the lattices of successive octaves
+            total += amp * self(p * freq + 17.0 * o)
+            norm += amp
+            amp *= gain
+            freq *= lacunarity
+        return total / norm
+
+
+@functools.cache
+def photo_texture(name: str) -> np.ndarray | None:
+    """A scikit-image photograph as (H, W, 3) float32 in [0, 1], or None when unavailable.
+
+    Example:
+        >>> t = photo_texture("coffee")
+        >>> t is None or (t.ndim == 3 and t.shape[2] == 3 and max(t.shape[:2]) <= 512)
+        True
+    """
+    try:
+        import skimage.data
+    except ImportError:  # scikit-image is optional; procedural textures remain
+        return None
+    try:
+        img = np.asarray(getattr(skimage.data, name)())
+    except Exception:  # a data file that this scikit-image build would have to download
+        return None
+    if img.dtype == bool:
+        img = img.astype(np.float32)
+    img = img.astype(np.float32)
+    if img.max() > 1.0:
+        img = img / 255.0
+    if img.ndim == 2:
+        img = np.repeat(img[..., None], 3, axis=2)
+    img = img[..., :3]
+    step = int(np.ceil(max(img.shape[:2]) / _PHOTO_MAX_SIDE))
+    if step > 1:  # box-downsample so the texture itself is not aliased
+        H, W = (img.shape[0] // step) * step, (img.shape[1] // step) * step
+        img = img[:H, :W].reshape(H // step, step, W // step, step, 3).mean(axis=(1, 3))
+    return np.ascontiguousarray(img, dtype=np.float32)
+
+
+def _sample_wrap(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Bilinear lookup of (H, W, 3) at texel coordinates (u, v) with mirrored tiling (no seams)."""
+    H, W = img.shape[:2]
+
+    def mirror(x: np.ndarray, n: int) -> np.ndarray:
+        x = np.mod(x, 2 * n - 2)
+        return np.where(x > n - 1, 2 * n - 2 - x, x)
+
+    u = mirror(u, W)
+    v = mirror(v, H)
+    x0 = np.clip(np.floor(u).astype(np.intp), 0, W - 2)
+    y0 = np.clip(np.floor(v).astype(np.intp), 0, H - 2)
+    fx = (u - x0)[:, None].astype(np.float32)
+    fy = (v - y0)[:, None].astype(np.float32)
+    top = img[y0, x0] * (1 - fx) + img[y0, x0 + 1] * fx
+    bot = img[y0 + 1, x0] * (1 - fx) + img[y0 + 1, x0 + 1] * fx
+    return top * (1 - fy) + bot * fy
+
+
+@dataclass
+class Material:
+    """A surface's albedo as a function of the local surface point and normal.
+
+    ``period`` is the texture's base wavelength in scene units (noise cell, stripe period,
+    checker cell, or the width one photograph covers).
+    """
+
+    kind: str
+    colors: np.ndarray  # (2, 3) the two colours a scalar texture blends between
+    period: float = 0.2
+    octaves: int = 4
+    direction: np.ndarray = field(default_factory=lambda: np.array([1.0, 0.0, 0.0]))
+    warp: float = 0.0
+    sharpness: float = 1.0
+    photo: str | None = None
+    tint: np.ndarray = field(default_factory=lambda: np.ones(3))
+    offset: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    detail: float = 0.0  # amplitude of fine noise multiplied onto photo textures
+
+    def albedo(self, q: np.ndarray, n: np.ndarray, noise: ValueNoise) -> np.ndarray:
+        """Albedo (N, 3) float32 at local points ``q`` (N, 3) with local unit normals ``n`` (N, 3)."""
+        c0, c1 = self.colors[0].astype(np.float32), self.colors[1].astype(np.float32)
+        p = q / self.period + self.offset
+        if self.kind == "constant":
+            return np.broadcast_to(c0, (q.shape[0], 3)).copy()
+        if self.kind == "noise":
+            t = noise.fbm(p, self.octaves)
+            t = np.clip(0.5 + (t - 0.5) * self.sharpness, 0, 1)
+        elif self.kind == "stripes":
+            phase = 2 * np.pi * np.einsum("ij,j->i", p, self.direction)
+            if self.warp > 0:
+                phase = phase + self.warp * 2 * np.pi * noise.fbm(p * 0.5, 3)
+            t = 0.5 + 0.5 * np.tanh(self.sharpness * np.sin(phase)) / np.tanh(self.sharpness)
+        elif self.kind == "checker":
+            t = (np.floor(p).astype(np.int64).sum(axis=1) % 2).astype(np.float32)
+            t = 0.15 + 0.7 * t + 0.15 * noise(p * 4.0)
+        elif self.kind == "photo":
+            return self._photo(q, n, noise)
+        else:
+            raise ValueError(f"unknown material kind {self.kind!r}")
+        t = t.astype(np.float32)[:, None]
+        return c0 * (1 - t) + c1 * t
+
+    def _photo(self, q: np.ndarray, n: np.ndarray, noise: ValueNoise) -> np.ndarray:
+        img = photo_texture(self.photo) if self.photo else None
+        if img is None:
+            return Material("noise", self.colors, self.period, self.octaves).albedo(q, n, noise)
+        texels = max(img.shape[:2]) / self.period  # texels per scene unit
+        w = np.abs(n) ** 4  # triplanar blend weights; one-hot on axis-aligned (box) faces
+        w = (w / w.sum(axis=1, keepdims=True).clip(1e-12)).astype(np.float32)
+        out = np.zeros((q.shape[0], 3), dtype=np.float32)
+        o = self.offset * max(img.shape[:2])
+        for axis, (a, b) in enumerate(((1, 2), (0, 2), (0, 1))):
+            sel = w[:, axis] > 1e-3
+            if not sel.any():
+                continue
+            # image rows run down: v grows against the second planar axis
+            col = _sample_wrap(img, q[sel, a] * texels + o[a], -q[sel, b] * texels + o[b])
+            out[sel] += w[sel, axis : axis + 1] * col
+        out *= self.tint.astype(np.float32)
+        if self.detail > 0:
+            out *= (1 - self.detail) + 2 * self.detail * noise(q / (self.period * 0.05))[:, None]
+        return out
+
+
+def _random_color(rng: np.random.Generator, lo: float = 0.08, hi: float = 0.95) -> np.ndarray:
+    # random hue, varied saturation and value, so materials range from grey to vivid
+    h = rng.random()
+    s = rng.uniform(0.0, 0.8)
+    v = rng.uniform(lo, hi)
+    k = (np.array([5.0, 3.0, 1.0]) + h * 6) % 6
+    return v - v * s * np.clip(np.minimum(k, 4 - k), 0, 1)
+
+
+def random_material(
+    rng: np.random.Generator,
+    feature_scale: float = 1.0,
+    weights: tuple[float, ...] = MATERIAL_WEIGHTS,
+    kind: str | None = None,
+) -> Material:
+    """Draw a material; ``feature_scale`` (scene units) sets the typical texture wavelength.
+
+    Example:
+        >>> m = random_material(np.random.default_rng(3), kind="stripes")
+        >>> m.kind, m.colors.shape
+        ('stripes', (2, 3))
+    """
+    kind = kind or MATERIAL_KINDS[rng.choice(len(MATERIAL_KINDS), p=np.asarray(weights) / np.sum(weights))]
+    c0 = _random_color(rng)
+    c1 = _random_color(rng)
+    if np.abs(c0 - c1).sum() < 0.4:  # keep scalar textures visible
+        c1 = np.clip(1.0 - c0 + rng.uniform(-0.1, 0.1, 3), 0.05, 0.95)
+    d = rng.normal(size=3)
+    m = Material(kind=kind, colors=np.stack([c0, c1]), offset=rng.uniform(0, 100, 3), direction=d / np.linalg.norm(d))
+    if kind == "noise":
+        m.period = feature_scale * rng.uniform(0.03, 0.3)
+        m.octaves = int(rng.integers(3, 6))
+        m.sharpness = rng.uniform(1.0, 3.0)
+    elif kind == "stripes":
+        m.period = feature_scale * rng.uniform(0.03, 0.15)
+        m.warp = rng.choice([0.0, rng.uniform(0.2, 1.5)])
+        m.sharpness = rng.uniform(0.5, 6.0)
+    elif kind == "checker":
+        m.period = feature_scale * rng.uniform(0.03, 0.15)
+    elif kind == "photo":
+        m.photo = PHOTO_NAMES[rng.integers(len(PHOTO_NAMES))]
+        m.period = feature_scale * rng.uniform(0.4, 2.0)
+        m.tint = rng.uniform(0.75, 1.1, 3)
+        m.offset = rng.uniform(0, 1, 3)
+        m.detail = rng.choice([0.0, rng.uniform(0.05, 0.2)])
+        m.octaves = 4
+    return m
