@@ -1,0 +1,103 @@
+"""Streaming inference (O(h·w) state) must equal the full-volume path of the same weights."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from rmvsnet.geometry import depth_hypotheses
+from rmvsnet.models import RMVSNet
+
+NUM_DEPTH = 12
+LOGIT_SPREAD = 2.0  # target std of the random logits over depth
+
+
+def _randomize_batchnorm(model: torch.nn.Module, seed: int = 0) -> None:
+    """Non-trivial running statistics so eval-mode BatchNorm is not the identity."""
+    g = torch.Generator().manual_seed(seed)
+    for m in model.modules():
+        if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
+            m.running_mean.copy_(torch.randn(m.running_mean.shape, generator=g) * 0.1)
+            m.running_var.copy_(torch.rand(m.running_var.shape, generator=g) + 0.5)
+
+
+@pytest.fixture(scope="module", params=["gru", "spatial", "wta"])
+def model_and_inputs(request, plane_scene):
+    torch.manual_seed(1)
+    model = RMVSNet(regularizer=request.param)
+    _randomize_batchnorm(model)
+    model = model.double().eval()
+    s = plane_scene
+    images, K, E = s.images[:, :3], s.K[:, :3], s.E[:, :3]
+    depths = depth_hypotheses(s.depth_min, s.depth_max, NUM_DEPTH)
+    with torch.no_grad():
+        # sharpen the random scores (the last conv is linear) so the softmax is far from uniform
+        spread = model(images, K, E, depths)[0].std(dim=1).mean()
+        last_conv = [m for m in model.regularizer.modules() if isinstance(m, torch.nn.Conv2d)][-1]
+        last_conv.weight.mul_(LOGIT_SPREAD / spread)
+        logits = model(images, K, E, depths, ("forward", "backward"))
+    return model, (images, K, E, depths), logits
+
+
+@pytest.mark.parametrize("direction", ["forward", "backward"])
+@pytest.mark.parametrize("chunk", [1, 3])
+def test_streaming_matches_full_volume(model_and_inputs, direction, chunk):
+    model, (images, K, E, depths), logits = model_and_inputs
+    full = logits[0 if direction == "forward" else 1]  # (B, D, h, w), ascending depth
+    prob_full, index_full = torch.softmax(full, dim=1).max(dim=1)
+    out = model.infer(images, K, E, depths, direction=direction, chunk=chunk)
+    assert out["index"].dtype == torch.int64
+    assert torch.equal(out["index"], index_full)
+    assert torch.allclose(out["prob"], prob_full, atol=1e-5, rtol=0)
+    assert torch.equal(out["depth"], depths[0][index_full])
+    # probabilities actually vary (the comparison is not between constants)
+    assert float(prob_full.max() - prob_full.min()) > 1e-3
+
+
+def test_directions_stacked_equal_separate_runs(model_and_inputs):
+    model, (images, K, E, depths), logits = model_and_inputs
+    with torch.no_grad():
+        fwd = model(images, K, E, depths, ("forward",))[0]
+        bwd = model(images, K, E, depths, ("backward",))[0]
+        # an independent backward sweep: the regularizer on the depth-flipped volume, flipped back
+        feats = model.features(images)
+        vol = model.cost_volume(feats, model.feature_intrinsics(K), E, depths)
+        bwd_manual = model.regularizer(vol.flip(2)).flip(1)
+    assert torch.allclose(logits[0], fwd, atol=1e-12)
+    assert torch.allclose(logits[1], bwd, atol=1e-12)
+    assert torch.allclose(bwd, bwd_manual, atol=1e-12)
+    if model.regularizer.recurrent:  # the GRU sees the planes in a different order
+        assert not torch.allclose(fwd, bwd, atol=1e-6)
+    else:
+        assert torch.allclose(fwd, bwd, atol=1e-12)
+
+
+def test_full_volume_infer_equals_streaming(model_and_inputs):
+    model, (images, K, E, depths), _ = model_and_inputs
+    a = model.infer(images, K, E, depths, streaming=True, chunk=4)
+    b = model.infer(images, K, E, depths, streaming=False)
+    assert torch.equal(a["index"], b["index"])
+    assert torch.allclose(a["prob"], b["prob"], atol=1e-10)
+
+
+def test_cnn3d_full_volume_infer(plane_scene):
+    torch.manual_seed(0)
+    model = RMVSNet(regularizer="cnn3d", cnn3d_base_channels=4).double().eval()
+    s = plane_scene
+    images, K, E = s.images[:, :2], s.K[:, :2], s.E[:, :2]
+    depths = depth_hypotheses(s.depth_min, s.depth_max, 11)  # not a multiple of 8: padded inside
+    with torch.no_grad():
+        logits = model(images, K, E, depths)[0]
+    assert logits.shape == (1, 11, 16, 20)
+    out = model.infer(images, K, E, depths)
+    prob, index = torch.softmax(logits, 1).max(1)
+    assert torch.equal(out["index"], index)
+    assert torch.allclose(out["prob"], prob, atol=1e-10)
+
+
+def test_float32_model_accepts_float64_cameras(plane_scene):
+    model = RMVSNet().eval()
+    s = plane_scene
+    out = model.infer(s.images[:, :2].float(), s.K[:, :2], s.E[:, :2], depth_hypotheses(s.depth_min, s.depth_max, 4))
+    assert out["depth"].dtype == torch.float32 and out["prob"].dtype == torch.float32
+    assert bool(((out["prob"] > 0) & (out["prob"] <= 1)).all())
