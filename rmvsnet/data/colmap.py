@@ -22,10 +22,15 @@ Convention (view order):
     ``{v: {"name", "colmap_image_id", "camera_id"}}``.
 
 Depth range per view: the camera-space z of the sparse points the image observes, sorted;
-``d_lo = z[⌊0.01·n⌋]``, ``d_hi = z[⌊0.99·n⌋]`` (as COLMAP's own ``ComputeDepthRanges``), widened by
-``depth_margin`` times the range on each side: ``d_min = max(d_lo − m·(d_hi − d_lo), d_lo / 2)``,
-``d_max = d_hi + m·(d_hi − d_lo)``. (colmap2mvsnet and COLMAP stretch by 25 % of the depth instead,
-which wastes planes on distant scenes.)
+``d_lo = z[⌊0.01·n⌋]``, ``d_hi = z[⌊0.99·n⌋]`` (as COLMAP's own ``ComputeDepthRanges``), then widened
+in inverse depth, where the planes are spaced, by ``depth_margin`` times the inverse range on each
+side: with ``s = 1/d_lo − 1/d_hi``, ``d_min = 1 / (1/d_lo + m·s)`` and
+``d_max = 1 / max(1/d_hi − m·s, 1/(2·d_hi))`` (at most twice the far percentile). The inverse range,
+and so D, grows by ``1 + 2m`` (unless the far limit applies). Sparse points under-sample far, grazing
+surfaces. Measured on a rendered 8-view ring (640×480, `rmvsnet sfm`): m = 0.25 kept ≥ 99.2 % of every
+view's ground-truth depths with D ≈ 390–440; the same margin taken in depth (0.25 of d_hi − d_lo)
+kept only 98.2 % with the same D; COLMAP's and colmap2mvsnet's stretch (×0.75, ×1.25 in depth) kept
+100 % but needed D ≈ 490–520.
 """
 
 from __future__ import annotations
@@ -45,10 +50,20 @@ import numpy as np
 import torch
 from PIL import Image
 
-from rmvsnet.data.io import CamFile, atomic_path, read_image, read_pfm, write_cam, write_image, write_pair, write_text
+from rmvsnet.data.io import (
+    CamFile,
+    atomic_path,
+    read_cam,
+    read_image,
+    read_pfm,
+    write_cam,
+    write_image,
+    write_pair,
+    write_text,
+)
 from rmvsnet.data.scene import Scene
 from rmvsnet.errors import InputError
-from rmvsnet.geometry import num_depth_from_resolution, select_source_views, view_selection_scores
+from rmvsnet.geometry import intrinsics_scale, num_depth_from_resolution, select_source_views, view_selection_scores
 
 __all__ = [
     "ConversionReport",
@@ -66,7 +81,8 @@ __all__ = [
 logger = logging.getLogger(__name__)
 
 DEPTH_PERCENTILES = (1.0, 99.0)  # of the sparse points' z per view (colmap2mvsnet, COLMAP)
-DEPTH_MARGIN = 0.1  # fraction of the percentile range added on each side
+DEPTH_MARGIN = 0.25  # fraction of the inverse-depth range added on each side
+FAR_LIMIT = 2.0  # d_max is at most this times the far percentile
 COLMAP_PIXEL_OFFSET = 0.5  # COLMAP sparse models: centre of the top-left pixel at (0.5, 0.5)
 MIN_POINTS_PER_VIEW = 2  # fewer observed points give no depth range
 IMAGE_FILE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
@@ -244,7 +260,7 @@ class ConversionReport:
             d = [v.num_depth for v in self.views]
             lines.append(f"depth planes per view: {min(d)}..{max(d)}; depth range "
                          f"{min(v.depth_min for v in self.views):.4g}..{max(v.depth_max for v in self.views):.4g} "
-                         f"(1-99 % of the sparse points' z, margin {self.depth_margin:g} of the range)")
+                         f"(1-99 % of the sparse points' z, widened by {self.depth_margin:g} of the inverse range)")
         if self.unregistered:
             lines.append(f"skipped {len(self.unregistered)} image(s) not registered in the model: "
                          + ", ".join(self.unregistered[:10]) + (" ..." if len(self.unregistered) > 10 else ""))
@@ -271,10 +287,10 @@ def _depth_range(z: np.ndarray, margin: float, percentiles: tuple[float, float])
     n = len(z)
     lo = z[min(n - 1, int(math.floor(n * percentiles[0] / 100)))]
     hi = z[min(n - 1, int(math.floor(n * percentiles[1] / 100)))]
-    span = hi - lo
+    span = 1 / lo - 1 / hi
     if span <= 0:  # all points at one depth: still give the sweep some room
-        span = hi
-    return float(max(lo - margin * span, lo / 2)), float(hi + margin * span)
+        span = 1 / hi
+    return float(1 / (1 / lo + margin * span)), float(1 / max(1 / hi - margin * span, 1 / (FAR_LIMIT * hi)))
 
 
 def _pair_scores(points: np.ndarray, centers: np.ndarray, visible: np.ndarray, theta0: float, sigma1: float,
@@ -330,7 +346,8 @@ def colmap_to_scene(
         num_depth: depth planes D for every view; default: from each view's resolution
             (:func:`rmvsnet.geometry.num_depth_from_resolution`).
         num_sources: source views kept per view in ``pair.txt``.
-        depth_margin: widening of each view's depth range, as a fraction of the range per side.
+        depth_margin: widening of each view's depth range, as a fraction of its inverse-depth range
+            per side (D grows by ``1 + 2·depth_margin``).
         theta0, sigma1, sigma2: view-selection score parameters (degrees; MVSNet's 5, 1, 10).
         depth_percentiles: percentiles of the sparse points' z giving the range before the margin.
 
@@ -608,23 +625,31 @@ class ExportReport:
                    f"`colmap stereo_fusion --workspace_path {self.out_dir} --output_path fused.ply`"
 
 
-def _depth_grid(W: int, H: int, Wd: int, Hd: int) -> tuple[int, float, float]:
-    """How a (Hd, Wd) depth map sits on a (H, W) image: ``(n, sx, sy)``.
+def _depth_grid(W: int, H: int, Wd: int, Hd: int) -> tuple[float, float]:
+    """Scale factors from a (H, W) image to a (Hd, Wd) depth map computed from it.
 
-    ``n > 0``: the map is the top-left ``n·Wd × n·Hd`` crop (Scene.load_view crops to a multiple
-    of 4) downsized by the integer ``n``; else ``n = 0`` and the whole image is resized by (sx, sy).
+    A map ``n`` times smaller (integer n) is taken as the network's output on the top-left crop to a
+    multiple of 4 (Scene.load_view), i.e. exactly 1/n; any other size as a resize of the whole image.
     """
     n = round(W / Wd)
     if n >= 1 and 0 <= W - n * Wd < NETWORK_MULTIPLE * n and 0 <= H - n * Hd < NETWORK_MULTIPLE * n:
-        return n, 1.0 / n, 1.0 / n
-    return 0, Wd / W, Hd / H
+        return 1.0 / n, 1.0 / n
+    return Wd / W, Hd / H
 
 
 def _scaled_K(K: np.ndarray, sx: float, sy: float) -> np.ndarray:
-    out = K.copy()  # integer pixel-centre rule, as rmvsnet.geometry.intrinsics_scale
-    out[0, 0], out[0, 1], out[0, 2] = K[0, 0] * sx, K[0, 1] * sx, (K[0, 2] + 0.5) * sx - 0.5
-    out[1, 1], out[1, 2] = K[1, 1] * sy, (K[1, 2] + 0.5) * sy - 0.5
-    return out
+    return intrinsics_scale(torch.from_numpy(np.asarray(K, dtype=np.float64)), sx, sy).numpy()
+
+
+def _pfm_size(path: Path) -> tuple[int, int] | None:
+    """(W, H) from a PFM header, None when unreadable."""
+    try:
+        with open(path, "rb") as f:
+            f.readline()
+            w, h = (int(x) for x in f.readline().split())
+        return w, h
+    except (OSError, ValueError):
+        return None
 
 
 def _normals_from_depth(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
@@ -640,27 +665,18 @@ def _normals_from_depth(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
     valid = depth > 0
 
     def tangent(axis: int) -> tuple[np.ndarray, np.ndarray]:
-        fwd = np.zeros_like(P)
-        bwd = np.zeros_like(P)
-        okf = np.zeros_like(valid)
-        okb = np.zeros_like(valid)
-        sl = (slice(None), slice(None))
-        a, b = list(sl), list(sl)
-        a[axis], b[axis] = slice(0, -1), slice(1, None)
-        a, b = tuple(a), tuple(b)
-        fwd[a] = P[b] - P[a]
-        okf[a] = valid[a] & valid[b]
-        bwd[b] = P[b] - P[a]
-        okb[b] = valid[a] & valid[b]
+        lo = (slice(None), slice(0, -1)) if axis == 1 else (slice(0, -1), slice(None))
+        hi = (slice(None), slice(1, None)) if axis == 1 else (slice(1, None), slice(None))
+        fwd, bwd = np.zeros_like(P), np.zeros_like(P)
+        okf, okb = np.zeros_like(valid), np.zeros_like(valid)
+        fwd[lo] = bwd[hi] = P[hi] - P[lo]
+        okf[lo] = okb[hi] = valid[lo] & valid[hi]
         use_f = okf & (~okb | (np.abs(fwd[..., 2]) <= np.abs(bwd[..., 2])))
-        t = np.where(use_f[..., None], fwd, bwd)
-        return t, okf | okb
+        return np.where(use_f[..., None], fwd, bwd), okf | okb
 
     tx, okx = tangent(1)
     ty, oky = tangent(0)
-    n = np.cross(tx, ty)
-    ok = valid & okx & oky
-    n = np.where(ok[..., None], n, -rays)
+    n = np.where((valid & okx & oky)[..., None], np.cross(tx, ty), -rays)
     n = np.where((n * rays).sum(-1, keepdims=True) > 0, -n, n)  # face the camera
     n = n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
     return np.where(valid[..., None], n, 0).astype(np.float32)
@@ -672,12 +688,95 @@ def _resize_nearest(a: np.ndarray, H: int, W: int) -> np.ndarray:
     return a[ys][:, xs]
 
 
+def _image_on_grid(path: Path, K_img: np.ndarray, K_d: np.ndarray, Wd: int, Hd: int) -> np.ndarray:
+    """The image resampled (area average) onto the depth map's pixel grid, from the two intrinsics."""
+    img = Image.open(path).convert("RGB")
+    ax, ay = K_img[0, 0] / K_d[0, 0], K_img[1, 1] / K_d[1, 1]  # image pixels per depth pixel
+    # depth-pixel edges -0.5 and Wd - 0.5 in image coordinates (centres at integers), then PIL's edge coordinates
+    x0, y0 = (-0.5 - K_d[0, 2]) * ax + K_img[0, 2] + 0.5, (-0.5 - K_d[1, 2]) * ay + K_img[1, 2] + 0.5
+    box = (x0, y0, x0 + Wd * ax, y0 + Hd * ay)
+    if np.allclose(box, (0, 0, *img.size), atol=1e-6) and img.size == (Wd, Hd):
+        return np.asarray(img)
+    return np.asarray(img.resize((Wd, Hd), Image.BOX, box=box))
+
+
 def _find_depth(depths_dir: Path, v: int, kinds: Sequence[str]) -> Path | None:
     for k in kinds:
         p = depths_dir / f"{v:08d}_{k}.pfm"
         if p.exists():
             return p
     return None
+
+
+@dataclass
+class _ExportView:
+    view: int
+    name: str
+    image_id: int
+    depth: np.ndarray  # (Hd, Wd), 0 = none
+    K: np.ndarray  # at the depth resolution, rmvsnet convention
+    E: np.ndarray
+    image: np.ndarray  # (Hd, Wd, 3) uint8
+
+
+def _depth_intrinsics(scene: Scene, v: int, depth_path: Path, depth: np.ndarray, run_cams: Path | None):
+    """K at the depth map's resolution: from the depth run's ``cams/`` (K at the ``_init`` resolution,
+    exact also after ``--scale``) when present, else from the scene camera and the size ratio."""
+    view = scene.views[v]
+    Hd, Wd = depth.shape
+    K_img = view.cam.intrinsic * np.array([[view.intrinsic_scale] * 3] * 2 + [[1, 1, 1]])
+    cam_path = None if run_cams is None else run_cams / f"{v:08d}_cam.txt"
+    if cam_path is not None and cam_path.exists():
+        K = read_cam(cam_path).intrinsic
+        init = _pfm_size(depth_path.with_name(f"{v:08d}_init.pfm")) or (Wd, Hd)
+        K = _scaled_K(K, Wd / init[0], Hd / init[1])
+    else:
+        with Image.open(view.image_path) as pil:
+            W, H = pil.size
+        K = _scaled_K(K_img, *_depth_grid(W, H, Wd, Hd))
+    if not (0 < K[0, 2] < Wd and 0 < K[1, 2] < Hd):
+        raise InputError(f"depth map is {Wd}x{Hd}, but its camera's principal point ({K[0, 2]:.1f}, {K[1, 2]:.1f}) "
+                         "lies outside it; the depth maps do not belong to this scene", depth_path)
+    return K, K_img
+
+
+def _overlap_points(views: list[_ExportView], per_view: int, rng: np.random.Generator):
+    """Depth samples with the views whose depth maps agree (COLMAP's fusion ranks views by shared points).
+
+    Returns:
+        world points (P, 3) and per view the observations [(xy (2,), point index)].
+    """
+    world, obs = [], [[] for _ in views]
+    for k, a in enumerate(views):
+        vv, uu = np.nonzero(a.depth > 0)
+        if len(vv) == 0:
+            continue
+        pick = rng.choice(len(vv), size=min(per_view, len(vv)), replace=False)
+        vv, uu = vv[pick], uu[pick]
+        d = a.depth[vv, uu].astype(np.float64)
+        cam = np.stack([(uu - a.K[0, 2]) / a.K[0, 0] * d, (vv - a.K[1, 2]) / a.K[1, 1] * d, d], -1)
+        X = (cam - a.E[:3, 3]) @ a.E[:3, :3]  # Rᵀ (x − t)
+        seen = np.full((len(X), len(views)), False)
+        xy = np.zeros((len(X), len(views), 2))
+        seen[:, k], xy[:, k] = True, np.stack([uu, vv], -1)
+        for k2, b in enumerate(views):
+            if k2 == k:
+                continue
+            c = X @ b.E[:3, :3].T + b.E[:3, 3]
+            z = c[:, 2]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                uv = np.stack([b.K[0, 0] * c[:, 0] / z + b.K[0, 2], b.K[1, 1] * c[:, 1] / z + b.K[1, 2]], -1)
+            iu, iv = np.round(uv[:, 0]), np.round(uv[:, 1])
+            inside = (z > 0) & (iu >= 0) & (iv >= 0) & (iu < b.depth.shape[1]) & (iv < b.depth.shape[0])
+            dz = np.zeros_like(z)
+            dz[inside] = b.depth[iv[inside].astype(int), iu[inside].astype(int)]
+            seen[:, k2] = inside & (dz > 0) & (np.abs(dz - z) < TRACK_DEPTH_TOLERANCE * dz)
+            xy[:, k2] = uv
+        for p in np.nonzero(seen.sum(1) >= 2)[0]:
+            for j in np.nonzero(seen[p])[0]:
+                obs[j].append((xy[p, j], len(world)))
+            world.append(X[p])
+    return np.asarray(world).reshape(-1, 3), obs
 
 
 def export_colmap_dense(
@@ -699,12 +798,15 @@ def export_colmap_dense(
         OUT/stereo/normal_maps/{name}.geometric.bin    camera-frame normals (from the depth map)
         OUT/stereo/patch-match.cfg, fusion.cfg         image names (sources from pair.txt)
 
-    Images and cameras are scaled to the depth maps' resolution (COLMAP's fusion rescales K
+    Images and cameras are brought to the depth maps' resolution (COLMAP's fusion rescales K
     without the half-pixel term, so equal sizes keep it exact); K is written in the convention of
-    COLMAP's dense code (module docstring). The sparse points are depth samples (``points_per_view``
-    per view) with tracks of the views whose depth maps agree within 1 %: COLMAP's fusion picks the
-    views to compare by shared sparse points. Names come from ``views.json`` when the scene has one
-    (a scene from :func:`colmap_to_scene`), else from the scene's image files.
+    COLMAP's dense code (module docstring). K at the depth resolution comes from the depth run's
+    ``cams/`` beside ``depths/`` when present (exact after ``rmvsnet depth --scale``), else from the
+    scene camera: a map n times smaller is the network's output on the crop to a multiple of 4.
+    The sparse points are depth samples (``points_per_view`` per view) with tracks of the views
+    whose depth maps agree within 1 %: COLMAP's fusion picks the views to compare by shared sparse
+    points. Names and COLMAP image ids come from ``views.json`` when the scene has one (a scene
+    from :func:`colmap_to_scene`), else from the scene's image files.
 
     Args:
         scene_dir: the scene the depth maps were computed for.
@@ -716,6 +818,7 @@ def export_colmap_dense(
     """
     import pycolmap
 
+    scene_dir = Path(scene_dir)
     scene = Scene.from_folder(scene_dir)
     depths_dir, out_dir = Path(depths_dir), Path(out_dir)
     if not depths_dir.is_dir():
@@ -723,10 +826,13 @@ def export_colmap_dense(
                          depths_dir)
     if not any(depths_dir.glob("*.pfm")) and (depths_dir / "depths").is_dir():
         depths_dir = depths_dir / "depths"
+    run_cams = depths_dir.parent / "cams"  # rmvsnet depth writes OUT/depths and OUT/cams (K at depth resolution)
+    if not run_cams.is_dir() or run_cams.resolve() == (scene_dir / "cams").resolve():
+        run_cams = None
     for t in input_types:
         if t not in ("geometric", "photometric"):
             raise InputError(f"unknown COLMAP input type {t!r}; expected geometric or photometric")
-    names_json = Path(scene_dir) / "views.json"
+    names_json = scene_dir / "views.json"
     meta = {}
     if names_json.exists():
         try:
@@ -735,7 +841,7 @@ def export_colmap_dense(
             raise InputError(f"unreadable views.json ({e.__class__.__name__}); expected "
                              '{"0": {"name": ..., "colmap_image_id": ...}, ...}', names_json) from None
 
-    entries = []  # (v, name, image_id, depth (Hd, Wd), K at depth res, E, image path, grid)
+    views: list[_ExportView] = []
     missing = []
     for v in scene.ids:
         path = _find_depth(depths_dir, v, depth_kinds)
@@ -747,111 +853,59 @@ def export_colmap_dense(
             raise InputError("depth map must be a 1-channel PFM (Pf)", path)
         depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0).astype(np.float32)
         if min_probability is not None:
-            prob_path = depths_dir / f"{v:08d}_prob.pfm"
-            prob = read_pfm(prob_path)
+            prob = read_pfm(depths_dir / f"{v:08d}_prob.pfm")
             if prob.shape != depth.shape:
                 prob = _resize_nearest(prob, *depth.shape)
             depth = np.where(prob >= min_probability, depth, 0).astype(np.float32)
-        view = scene.views[v]
-        with Image.open(view.image_path) as pil:
-            W, H = pil.size
-        Hd, Wd = depth.shape
-        n, sx, sy = _depth_grid(W, H, Wd, Hd)
-        K_img = view.cam.intrinsic * np.array([[view.intrinsic_scale] * 3] * 2 + [[1, 1, 1]])
+        K, K_img = _depth_intrinsics(scene, v, path, depth, run_cams)
         info = meta.get(v, {})
-        name = info.get("name") or view.image_path.name
-        entries.append((v, name, int(info.get("colmap_image_id", v + 1)), depth, _scaled_K(K_img, sx, sy),
-                        view.cam.extrinsic, view.image_path, (n, W, H)))
-    if not entries:
+        views.append(_ExportView(v, info.get("name") or scene.views[v].image_path.name,
+                                 int(info.get("colmap_image_id", v + 1)), depth, K, scene.views[v].cam.extrinsic,
+                                 _image_on_grid(scene.views[v].image_path, K_img, K, depth.shape[1], depth.shape[0])))
+    if not views:
         raise InputError(f"no depth maps {{v:08d}}_{{{'|'.join(depth_kinds)}}}.pfm for the scene's views",
                          depths_dir)
-    ids = [e[2] for e in entries]
-    if len(set(ids)) != len(ids):  # a hand-edited views.json; fall back to fresh ids
-        entries = [(*e[:2], i + 1, *e[3:]) for i, e in enumerate(entries)]
+    if len({x.image_id for x in views}) != len(views):  # a hand-edited views.json: fresh ids
+        for i, x in enumerate(views):
+            x.image_id = i + 1
 
-    # images at the depth resolution, depth and normal maps
-    for _, name, _, depth, K, _, img_path, (n, _, _) in entries:
-        img = Image.open(img_path).convert("RGB")
-        Hd, Wd = depth.shape
-        if n:
-            img = img.crop((0, 0, n * Wd, n * Hd))
-        if img.size != (Wd, Hd):
-            img = img.resize((Wd, Hd), Image.BOX)
-        write_image(out_dir / "images" / name, np.asarray(img))
-        normals = _normals_from_depth(depth, K)
+    for x in views:
+        write_image(out_dir / "images" / x.name, x.image)
+        normals = _normals_from_depth(x.depth, x.K)
         for t in input_types:
-            write_colmap_array(out_dir / "stereo" / "depth_maps" / f"{name}.{t}.bin", depth)
-            write_colmap_array(out_dir / "stereo" / "normal_maps" / f"{name}.{t}.bin", normals)
+            write_colmap_array(out_dir / "stereo" / "depth_maps" / f"{x.name}.{t}.bin", x.depth)
+            write_colmap_array(out_dir / "stereo" / "normal_maps" / f"{x.name}.{t}.bin", normals)
 
-    # sparse points from the depth maps: tracks of the views whose depths agree
-    rng = np.random.default_rng(0)
-    world_pts, obs = [], [[] for _ in entries]  # obs[k]: list of (xy, point index)
-    for k, (_, _, _, depth, K, E, _, _) in enumerate(entries):
-        vv, uu = np.nonzero(depth > 0)
-        if len(vv) == 0:
-            continue
-        pick = rng.choice(len(vv), size=min(points_per_view, len(vv)), replace=False)
-        vv, uu = vv[pick], uu[pick]
-        d = depth[vv, uu].astype(np.float64)
-        cam = np.stack([(uu - K[0, 2]) / K[0, 0] * d, (vv - K[1, 2]) / K[1, 1] * d, d], -1)
-        X = (cam - E[:3, 3]) @ E[:3, :3]  # R^T (x - t)
-        member = [np.stack([uu, vv], -1).astype(np.float64)]
-        views_of = [np.full(len(X), k)]
-        for k2, (_, _, _, depth2, K2, E2, _, _) in enumerate(entries):
-            if k2 == k:
-                continue
-            c2 = X @ E2[:3, :3].T + E2[:3, 3]
-            z2 = c2[:, 2]
-            with np.errstate(divide="ignore", invalid="ignore"):
-                u2 = K2[0, 0] * c2[:, 0] / z2 + K2[0, 2]
-                v2 = K2[1, 1] * c2[:, 1] / z2 + K2[1, 2]
-            iu, iv = np.round(u2), np.round(v2)
-            inside = (z2 > 0) & (iu >= 0) & (iv >= 0) & (iu < depth2.shape[1]) & (iv < depth2.shape[0])
-            dz = np.zeros_like(z2)
-            dz[inside] = depth2[iv[inside].astype(int), iu[inside].astype(int)]
-            agree = inside & (dz > 0) & (np.abs(dz - z2) < TRACK_DEPTH_TOLERANCE * dz)
-            member.append(np.where(agree[:, None], np.stack([u2, v2], -1), np.nan))
-            views_of.append(np.where(agree, k2, -1))
-        seen = np.stack(views_of, 1)  # (P, V) view index or -1
-        xy = np.stack(member, 1)  # (P, V, 2)
-        keep = (seen >= 0).sum(1) >= 2
-        for p in np.nonzero(keep)[0]:
-            idx = len(world_pts)
-            world_pts.append(X[p])
-            for j in np.nonzero(seen[p] >= 0)[0]:
-                obs[seen[p, j]].append((xy[p, j], idx))
-
+    world, obs = _overlap_points(views, points_per_view, np.random.default_rng(0))
     rec = pycolmap.Reconstruction()
-    point_obs: dict[int, list[tuple[int, int]]] = {}
-    for k, (_, name, image_id, depth, K, E, _, _) in enumerate(entries):
-        Hd, Wd = depth.shape
-        cam = pycolmap.Camera(camera_id=k + 1, model="PINHOLE", width=Wd, height=Hd,
-                              params=[K[0, 0], K[1, 1], K[0, 2], K[1, 2]])
-        rec.add_camera_with_trivial_rig(cam)
+    tracks: dict[int, list] = {}
+    for k, x in enumerate(views):
+        Hd, Wd = x.depth.shape
+        rec.add_camera_with_trivial_rig(pycolmap.Camera(camera_id=k + 1, model="PINHOLE", width=Wd, height=Hd,
+                                                        params=[x.K[0, 0], x.K[1, 1], x.K[0, 2], x.K[1, 2]]))
         kp = np.array([o[0] for o in obs[k]], dtype=np.float64).reshape(-1, 2)
-        image = pycolmap.Image(name=name, keypoints=kp, camera_id=k + 1, image_id=image_id)
-        rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(pycolmap.Rotation3d(E[:3, :3]), E[:3, 3]))
+        rec.add_image_with_trivial_frame(pycolmap.Image(name=x.name, keypoints=kp, camera_id=k + 1,
+                                                        image_id=x.image_id),
+                                         pycolmap.Rigid3d(pycolmap.Rotation3d(x.E[:3, :3]), x.E[:3, 3]))
         for i2d, (_, pidx) in enumerate(obs[k]):
-            point_obs.setdefault(pidx, []).append((image_id, i2d))
-    for pidx, track_obs in point_obs.items():
-        track = pycolmap.Track([pycolmap.TrackElement(iid, i2d) for iid, i2d in track_obs])
-        rec.add_point3D(world_pts[pidx], track)
+            tracks.setdefault(pidx, []).append(pycolmap.TrackElement(x.image_id, i2d))
+    for pidx, elements in tracks.items():
+        rec.add_point3D(world[pidx], pycolmap.Track(elements))
     sparse = out_dir / "sparse"
     sparse.mkdir(parents=True, exist_ok=True)
     with _staging(sparse) as tmp:
         rec.write(str(tmp))
 
-    names = [e[1] for e in entries]
-    by_v = {e[0]: e[1] for e in entries}
+    by_view = {x.view: x.name for x in views}
     pm = []
-    for v, name, *_ in entries:
-        srcs = [by_v[s] for s, _ in scene.views[v].sources if s in by_v]
-        pm += [name, ", ".join(srcs) if srcs else "__auto__, 20"]
+    for x in views:
+        srcs = [by_view[s] for s, _ in scene.views[x.view].sources if s in by_view]
+        pm += [x.name, ", ".join(srcs) if srcs else "__auto__, 20"]
     write_text(out_dir / "stereo" / "patch-match.cfg", "\n".join(pm) + "\n")
-    write_text(out_dir / "stereo" / "fusion.cfg", "\n".join(names) + "\n")
-    return ExportReport(out_dir, names, [out_dir / "stereo" / "depth_maps" / f"{n}.{input_types[0]}.bin"
-                                         for n in names],
-                        {e[1]: e[3].shape[::-1] for e in entries}, len(world_pts), missing)
+    write_text(out_dir / "stereo" / "fusion.cfg", "\n".join(x.name for x in views) + "\n")
+    return ExportReport(out_dir, [x.name for x in views],
+                        [out_dir / "stereo" / "depth_maps" / f"{x.name}.{input_types[0]}.bin" for x in views],
+                        {x.name: x.depth.shape[::-1] for x in views}, len(world), missing)
 
 
 @contextlib.contextmanager

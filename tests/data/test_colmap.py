@@ -15,11 +15,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from PIL import Image
 
-from rmvsnet.data import Scene, read_cam, read_pair, write_pfm
+from rmvsnet.data import CamFile, Scene, read_cam, read_pair, write_cam, write_pfm
 from rmvsnet.data.colmap import colmap_to_scene, export_colmap_dense, read_colmap_array, write_colmap_array
 from rmvsnet.errors import InputError
+from rmvsnet.geometry import intrinsics_scale
 
 pycolmap = pytest.importorskip("pycolmap")
 
@@ -191,7 +193,12 @@ def test_depth_ranges_contain_point_depths(world, converted):
         z = np.array([(c["R"] @ world["points"][j] + c["t"])[2] for _, j in world["obs"][iid]])
         cam = read_cam(converted["scene"] / "cams" / f"{v:08d}_cam.txt")
         assert cam.depth_min <= z.min() and z.max() <= cam.depth_max
-        assert cam.depth_max - cam.depth_min < 1.5 * (z.max() - z.min())  # a range, not the whole world
+        # the documented rule: 1st/99th percentile (floor index), widened by 0.25 of the inverse range per side
+        zs = np.sort(z)
+        lo, hi = zs[int(0.01 * len(zs))], zs[int(0.99 * len(zs))]
+        s = 1 / lo - 1 / hi
+        assert cam.depth_min == pytest.approx(1 / (1 / lo + 0.25 * s), rel=1e-9)
+        assert cam.depth_max == pytest.approx(1 / (1 / hi - 0.25 * s), rel=1e-9)
         # D from the resolution: pixel neighbours at d_min are d_min / fx apart
         fx = c["K"][0, 0]
         rho = cam.depth_min / fx
@@ -322,12 +329,13 @@ def test_export_feeds_colmap_fusion(world, converted, tmp_path):
     depths = tmp_path / "out" / "depths"
     num_valid = 0
     for v in scene.ids:
-        lv = scene.load_view(v, with_depth=False)
+        # view 1: a refined map at 1/2; view 2: `rmvsnet depth --scale 0.7` (K in OUT/cams); others: 1/4
+        lv = scene.load_view(v, scale=0.7 if v == 2 else 1.0, with_depth=False)
         n = 2 if v == 1 else 4
         Wd, Hd = lv.image.shape[1] // n, lv.image.shape[0] // n
-        Kd = lv.K.copy()
-        Kd[:2] *= 1 / n
-        Kd[:2, 2] = (lv.K[:2, 2] + 0.5) / n - 0.5
+        Kd = intrinsics_scale(torch.from_numpy(lv.K), Wd / lv.image.shape[1], Hd / lv.image.shape[0]).numpy()
+        if v == 2:
+            write_cam(tmp_path / "out" / "cams" / "00000002_cam.txt", CamFile(lv.E, Kd, 1.0, 0.1, 10, 1.9))
         depth = sphere_depth(Kd, lv.E, Wd, Hd)
         num_valid += int((depth > 0).sum())
         write_pfm(depths / f"{v:08d}_{'refined' if v == 1 else 'init'}.pfm", depth)
