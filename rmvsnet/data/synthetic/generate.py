@@ -33,7 +33,7 @@ DEFAULTS = {
     "supersample": 2,  # sub-pixel rays per axis for the colour (depth is always at the pixel centre)
     "shadows": True,
     "num_sources": 10,  # source views kept per view in pair.txt
-    "gt_samples": 1_000_000,  # area-uniform candidate samples on all surfaces ...
+    "gt_samples": 1_000_000,  # at most this many area-uniform candidate samples on all surfaces ...
     "gt_min_views": 2,  # ... of which those seen by at least this many views ...
     "gt_points": 100_000,  # ... are kept (at most this many, a random subset) in gt.ply and score the views
     "depth_quantile": 0.0005,  # depth range from these GT-depth quantiles (each tail) ...
@@ -90,6 +90,26 @@ def point_visibility(rc: o3d.t.geometry.RaycastingScene, points: np.ndarray, K: 
         occ = rc.test_occlusions(o3d.core.Tensor(rays), 0.0, 1.0 - _VIS_EPS).numpy()
         vis[v, idx[~occ]] = True
     return vis
+
+
+def _gt_samples(scene, rc, K, E, size, rng, num_points, max_candidates, min_views):
+    """Draw candidates in rounds until ``num_points`` are seen by ``min_views`` views (or candidates run out)."""
+    chunk = max(1000, min(max_candidates, 3 * num_points))
+    parts, drawn, kept = [], 0, 0
+    while drawn < max_candidates and kept < num_points:
+        n = min(chunk, max_candidates - drawn)
+        pts, normals, owner = surface_samples(scene, n, rng)
+        vis = point_visibility(rc, pts, K, E, size)
+        keep = vis.sum(0) >= min_views
+        parts.append((pts[keep], normals[keep], owner[keep], vis[:, keep]))
+        drawn += n
+        kept += int(keep.sum())
+    pts, normals, owner = (np.concatenate([p[i] for p in parts]) for i in range(3))
+    vis = np.concatenate([p[3] for p in parts], axis=1)
+    if pts.shape[0] > num_points:
+        sel = np.sort(rng.choice(pts.shape[0], num_points, replace=False))
+        pts, normals, owner, vis = pts[sel], normals[sel], owner[sel], vis[:, sel]
+    return pts, normals, owner, vis
 
 
 def depth_range(depth: np.ndarray, quantile: float = 0.0005, margin: float = 0.02) -> tuple[float, float] | None:
@@ -214,12 +234,8 @@ def generate_scene(
 
     # GT samples: colours from the un-jittered shading, visibility by raycasting
     grng = scene_rng(int(seed), kind, STREAM_GT)
-    pts, normals, owner = surface_samples(scene, int(opt["gt_samples"]), grng)
-    vis = point_visibility(rc, pts, K, E, (W, H))
-    keep = np.nonzero(vis.sum(0) >= int(opt["gt_min_views"]))[0]
-    if keep.size > int(opt["gt_points"]):
-        keep = np.sort(grng.choice(keep, int(opt["gt_points"]), replace=False))
-    pts, normals, owner, vis = pts[keep], normals[keep], owner[keep], vis[:, keep]
+    pts, normals, owner, vis = _gt_samples(scene, rc, K, E, (W, H), grng, int(opt["gt_points"]),
+                                           int(opt["gt_samples"]), int(opt["gt_min_views"]))
     centers = np.stack([-Ev[:3, :3].T @ Ev[:3, 3] for Ev in E])
     colors = shade_points(scene, rc, pts, normals, owner, bool(opt["shadows"]))
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
@@ -233,7 +249,7 @@ def generate_scene(
         "generator": "rmvsnet.data.synthetic",
         "seed": int(seed), "kind": kind, "num_views": V, "size": [W, H], "num_depth": int(num_depth),
         "options": opt, "light_dir": scene.light_dir.tolist(), "ambient": scene.ambient,
-        "gt_points": int(keep.size),
+        "gt_points": int(pts.shape[0]),
         "depth_ranges": [[float(a), float(b)] for a, b in ranges],
     }
     write_text(out / "synth.json", json.dumps(info, indent=1) + "\n")

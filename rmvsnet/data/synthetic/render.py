@@ -21,6 +21,7 @@ __all__ = [
     "pinhole_rays",
     "RenderedView",
     "render_view",
+    "render_rays",
     "shade_points",
     "apply_photometric",
     "PhotometricParams",
@@ -84,10 +85,13 @@ def _surface_normals(scene: SyntheticScene, gid: np.ndarray, prim: np.ndarray, b
 
 
 def shade_points(scene: SyntheticScene, rc: o3d.t.geometry.RaycastingScene, points: np.ndarray,
-                 normals: np.ndarray, gid: np.ndarray, shadows: bool = True) -> np.ndarray:
+                 normals: np.ndarray, gid: np.ndarray, shadows: bool = True,
+                 footprint: np.ndarray | None = None) -> np.ndarray:
     """Shaded colour (N, 3) float32 of surface points (N, 3) with unit normals (N, 3) on objects ``gid``.
 
-    Depends on the surface point only (albedo, normal, light), never on the viewer.
+    Depends on the surface point only (albedo, normal, light), never on the viewer; ``footprint``
+    (N,), the surface width a pixel covers in scene units, low-passes the texture as a pixel does
+    (None: the unfiltered albedo).
     """
     albedo = np.zeros((points.shape[0], 3), dtype=np.float32)
     for k, obj in enumerate(scene.objects):
@@ -96,7 +100,8 @@ def shade_points(scene: SyntheticScene, rc: o3d.t.geometry.RaycastingScene, poin
             continue
         q = rowmul(points[sel] - obj.t, obj.R / scene.unit_scale)  # local frame, canonical units
         nl = rowmul(normals[sel], obj.R)
-        albedo[sel] = obj.material.albedo(q, nl, scene.noise)
+        fp = None if footprint is None else footprint[sel] / scene.unit_scale
+        albedo[sel] = obj.material.albedo(q, nl, scene.noise, fp)
     L = scene.light_dir
     ndl = np.clip(rowmul(normals, L[:, None])[:, 0], 0, None).astype(np.float32)
     if shadows and points.shape[0]:
@@ -108,6 +113,43 @@ def shade_points(scene: SyntheticScene, rc: o3d.t.geometry.RaycastingScene, poin
         ndl = ndl * lit
     shade = scene.ambient + (1 - scene.ambient) * ndl
     return albedo * shade[:, None] * scene.light_color.astype(np.float32)
+
+
+def render_rays(scene: SyntheticScene, rc: o3d.t.geometry.RaycastingScene, rays: np.ndarray,
+                pixel_angle: float | None = None, shadows: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Colour of arbitrary rays (N, 6).
+
+    Args:
+        pixel_angle: angle (radians) one pixel subtends, for the texture low-pass (the footprint on a
+            surface is ``distance · pixel_angle / sqrt(|cos incidence|)``); None: unfiltered textures.
+
+    Returns:
+        colour (N, 3) float32, hit distance (N,) in units of each ray's direction (inf = miss) and
+        geometry id (N,) int64 (−1 = miss).
+    """
+    hit = _cast(rc, rays)
+    th = hit["t_hit"]
+    ok = np.isfinite(th)
+    color = np.empty((rays.shape[0], 3), dtype=np.float32)
+    d = rays[:, 3:].astype(np.float64)
+    dlen = np.linalg.norm(d, axis=1)
+    gid_all = np.where(ok, hit["geometry_ids"].astype(np.int64), -1)
+    if ok.any():
+        gid = gid_all[ok]
+        X = rays[ok, :3].astype(np.float64) + th[ok, None].astype(np.float64) * d[ok]
+        n = _surface_normals(scene, gid, hit["primitive_ids"][ok].astype(np.int64), hit["primitive_uvs"][ok],
+                             hit["primitive_normals"][ok])
+        cos = (n * d[ok]).sum(1) / dlen[ok]
+        # closed meshes seen from outside: this only orients open faces, never flips an outward normal
+        n = np.where((cos > 0)[:, None], -n, n)
+        fp = None
+        if pixel_angle is not None:
+            # geometric mean of the stretched and unstretched pixel axes at oblique incidence
+            fp = th[ok] * dlen[ok] * pixel_angle / np.sqrt(np.clip(np.abs(cos), 0.05, 1))
+        color[ok] = shade_points(scene, rc, X, n, gid, shadows, fp)
+    if (~ok).any():
+        color[~ok] = scene.background.color(d[~ok] / dlen[~ok, None], scene.noise, pixel_angle)
+    return color, th, gid_all
 
 
 @dataclass
@@ -122,8 +164,12 @@ class RenderedView:
 
 
 def render_view(scene: SyntheticScene, rc: o3d.t.geometry.RaycastingScene, K: np.ndarray, E: np.ndarray,
-                size: tuple[int, int], supersample: int = 2, shadows: bool = True) -> RenderedView:
+                size: tuple[int, int], supersample: int = 2, shadows: bool = True,
+                filter_textures: bool = True) -> RenderedView:
     """Render colour (box-filtered over ``supersample²`` sub-pixel rays) and exact GT depth at pixel centres.
+
+    With ``filter_textures`` texture detail finer than a pixel is removed analytically (what a
+    pixel's area integral does), so textures do not alias differently in different views.
 
     Example:
         >>> from rmvsnet.data.synthetic.scenes import build_scene, make_cameras
@@ -133,33 +179,22 @@ def render_view(scene: SyntheticScene, rc: o3d.t.geometry.RaycastingScene, K: np
         ((32, 40, 3), (32, 40), True)
     """
     W, H = size
-    # exact depth at the pixel centres
-    hit = _cast(rc, pinhole_rays(K, E, W, H, 1))
-    t = hit["t_hit"].reshape(H, W)
+    s = int(supersample)
+    pixel_angle = 1.0 / float(np.sqrt(K[0, 0] * K[1, 1])) if filter_textures else None
+    # exact depth at the pixel centres (t_hit along rays with camera-frame z = 1 is the z-depth)
+    centre_rays = pinhole_rays(K, E, W, H, 1).reshape(-1, 6)
+    if s == 1:
+        color, t, gid = render_rays(scene, rc, centre_rays, pixel_angle, shadows)
+    else:
+        hit = _cast(rc, centre_rays)
+        t = hit["t_hit"]
+        gid = np.where(np.isfinite(t), hit["geometry_ids"].astype(np.int64), -1)
+        color, _, _ = render_rays(scene, rc, pinhole_rays(K, E, W, H, s).reshape(-1, 6), pixel_angle, shadows)
+    t = t.reshape(H, W)
     mask = np.isfinite(t)
     depth = np.where(mask, t, 0).astype(np.float32)
-    gid_c = np.where(mask.reshape(-1), hit["geometry_ids"].astype(np.int64), -1).reshape(H, W)
-
-    s = int(supersample)
-    rays = pinhole_rays(K, E, W, H, s).reshape(-1, 6)
-    hit = hit if s == 1 else _cast(rc, rays)
-    th = hit["t_hit"]
-    ok = np.isfinite(th)
-    color = np.empty((rays.shape[0], 3), dtype=np.float32)
-    d = rays[:, 3:].astype(np.float64)
-    if ok.any():
-        gid = hit["geometry_ids"][ok].astype(np.int64)
-        X = rays[ok, :3].astype(np.float64) + th[ok, None].astype(np.float64) * d[ok]
-        n = _surface_normals(scene, gid, hit["primitive_ids"][ok].astype(np.int64), hit["primitive_uvs"][ok],
-                             hit["primitive_normals"][ok])
-        # closed meshes seen from outside: this only orients open faces, never flips an outward normal
-        n = np.where(((n * d[ok]).sum(1) > 0)[:, None], -n, n)
-        color[ok] = shade_points(scene, rc, X, n, gid, shadows)
-    if (~ok).any():
-        dn = d[~ok] / np.linalg.norm(d[~ok], axis=1, keepdims=True)
-        color[~ok] = scene.background.color(dn, scene.noise)
     img = color.reshape(H, s, W, s, 3).mean(axis=(1, 3)) if s > 1 else color.reshape(H, W, 3)
-    return RenderedView(img.astype(np.float32), depth, mask, gid_c)
+    return RenderedView(img.astype(np.float32), depth, mask, gid.reshape(H, W))
 
 
 # ----------------------------------------------------------------------------- photometric variation

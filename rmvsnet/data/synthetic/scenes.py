@@ -64,23 +64,25 @@ class Background:
     period: float = 0.5
     photo: str | None = None
 
-    def color(self, d: np.ndarray, noise: ValueNoise) -> np.ndarray:
-        """Colours (N, 3) for unit directions ``d`` (N, 3)."""
-        from rmvsnet.data.synthetic.textures import _sample_wrap, photo_texture
+    def color(self, d: np.ndarray, noise: ValueNoise, footprint: float | None = None) -> np.ndarray:
+        """Colours (N, 3) for unit directions ``d`` (N, 3); ``footprint`` is a pixel's angle (radians)."""
+        from rmvsnet.data.synthetic.textures import photo_pyramid, sample_mip
 
         up = np.clip(d[:, 2:3], -1, 1).astype(np.float32)
         base = self.colors[0] * (1 - np.abs(up)) + self.colors[1] * np.abs(up)
         if self.kind == "sky":
-            clouds = noise.fbm(d / self.period + 50.0, 4)[:, None]
-            return (base + 0.35 * np.clip(clouds - 0.45, 0, 1) * (up > 0)).astype(np.float32)
+            clouds = noise.fbm(d / self.period + 50.0, 4, None if footprint is None else footprint / self.period)
+            return (base + 0.35 * np.clip(clouds[:, None] - 0.45, 0, 1) * (up > 0)).astype(np.float32)
         if self.kind == "photo":
-            img = photo_texture(self.photo) if self.photo else None
-            if img is not None:
+            levels = photo_pyramid(self.photo) if self.photo else None
+            if levels is not None:
                 lon = np.arctan2(d[:, 1], d[:, 0])
                 lat = np.arcsin(np.clip(d[:, 2], -1, 1))
-                s = max(img.shape[:2]) / (2 * np.pi * self.period)
-                return (0.8 * _sample_wrap(img, lon * s, -lat * s)).astype(np.float32)
-        t = noise.fbm(d / self.period * 4 + 80.0, 5)[:, None]
+                s = max(levels[0].shape[:2]) / (2 * np.pi * self.period)  # texels per radian
+                fp = None if footprint is None else np.full(d.shape[0], footprint * s)
+                return (0.8 * sample_mip(levels, lon * s, -lat * s, fp)).astype(np.float32)
+        cell = self.period / 4
+        t = noise.fbm(d / cell + 80.0, 5, None if footprint is None else footprint / cell)[:, None]
         return (base * (0.6 + 0.8 * t)).astype(np.float32)
 
 

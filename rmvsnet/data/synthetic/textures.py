@@ -19,7 +19,17 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["ValueNoise", "Material", "random_material", "photo_texture", "PHOTO_NAMES", "MATERIAL_KINDS"]
+__all__ = [
+    "ValueNoise",
+    "Material",
+    "lod_fade",
+    "photo_pyramid",
+    "sample_mip",
+    "random_material",
+    "photo_texture",
+    "PHOTO_NAMES",
+    "MATERIAL_KINDS",
+]
 
 # Photographs bundled with scikit-image (no download needed).
 PHOTO_NAMES = (
@@ -76,17 +86,41 @@ class ValueNoise:
         c1 = c01 * (1 - wy) + c11 * wy
         return c0 * (1 - wz) + c1 * wz
 
-    def fbm(self, p: np.ndarray, octaves: int = 4, lacunarity: float = 2.0, gain: float = 0.5) -> np.ndarray:
-        """Fractal sum of ``octaves`` noise layers, normalised to [0, 1] (N,)."""
+    def fbm(self, p: np.ndarray, octaves: int = 4, footprint: np.ndarray | float | None = None,
+            lacunarity: float = 2.0, gain: float = 0.5) -> np.ndarray:
+        """Fractal sum of ``octaves`` noise layers, normalised to [0, 1] (N,).
+
+        ``footprint`` (N,) or scalar, in the units of ``p``, is the width one pixel covers on the
+        surface: octaves whose lattice cell is not larger than it are faded to their mean (0.5), the
+        analytic low-pass a camera's pixel applies (no aliasing, and finer octaves are skipped).
+        """
         total = np.zeros(p.shape[0], dtype=np.float32)
         amp, freq, norm = 1.0, 1.0, 0.0
         for o in range(octaves):
-            # a per-octave offset decorrelates the lattices of successive octaves
-            total += amp * self(p * freq + 17.0 * o)
+            fade = lod_fade(footprint, 1.0 / freq)
+            if fade is not None:
+                fade = np.broadcast_to(fade, total.shape)
+            if fade is None:  # no filtering
+                total += amp * self(p * freq + 17.0 * o)  # per-octave offset decorrelates the lattices
+            elif (fade > 0).any():
+                sel = fade > 0
+                total += amp * 0.5
+                total[sel] += amp * fade[sel] * (self(p[sel] * freq + 17.0 * o) - 0.5)
+            else:
+                total += amp * 0.5
             norm += amp
             amp *= gain
             freq *= lacunarity
         return total / norm
+
+
+def lod_fade(footprint: np.ndarray | float | None, cell: float) -> np.ndarray | None:
+    """Weight in [0, 1] of detail with lattice cell ``cell`` seen through a pixel of width ``footprint``:
+    1 while the cell spans >= 2 pixels, 0 once it is no larger than one (smoothstep between)."""
+    if footprint is None:
+        return None
+    r = np.clip(2.0 - 2.0 * np.atleast_1d(np.asarray(footprint, dtype=np.float32)) / cell, 0, 1)
+    return (r * r * (3 - 2 * r)).astype(np.float32)
 
 
 @functools.cache
@@ -121,6 +155,20 @@ def photo_texture(name: str) -> np.ndarray | None:
     return np.ascontiguousarray(img, dtype=np.float32)
 
 
+@functools.cache
+def photo_pyramid(name: str) -> tuple[np.ndarray, ...] | None:
+    """Mip pyramid of :func:`photo_texture` (2× box downsampling down to ~8 texels)."""
+    img = photo_texture(name)
+    if img is None:
+        return None
+    levels = [img]
+    while min(levels[-1].shape[:2]) >= 16:
+        a = levels[-1]
+        H, W = a.shape[0] // 2 * 2, a.shape[1] // 2 * 2
+        levels.append(a[:H, :W].reshape(H // 2, 2, W // 2, 2, 3).mean(axis=(1, 3)))
+    return tuple(levels)
+
+
 def _sample_wrap(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Bilinear lookup of (H, W, 3) at texel coordinates (u, v) with mirrored tiling (no seams)."""
     H, W = img.shape[:2]
@@ -138,6 +186,32 @@ def _sample_wrap(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     top = img[y0, x0] * (1 - fx) + img[y0, x0 + 1] * fx
     bot = img[y0 + 1, x0] * (1 - fx) + img[y0 + 1, x0 + 1] * fx
     return top * (1 - fy) + bot * fy
+
+
+def sample_mip(levels: tuple[np.ndarray, ...], u: np.ndarray, v: np.ndarray,
+               footprint: np.ndarray | None) -> np.ndarray:
+    """Trilinear (mip-mapped) lookup at level-0 texel coordinates; ``footprint`` (N,) in level-0 texels."""
+    if footprint is None:
+        return _sample_wrap(levels[0], u, v)
+    lod = np.clip(np.log2(np.maximum(footprint, 1e-6)), 0, len(levels) - 1)
+    l0 = np.floor(lod).astype(np.intp)
+    fr = (lod - l0).astype(np.float32)[:, None]
+    out = np.zeros((u.shape[0], 3), dtype=np.float32)
+    for level in np.unique(l0):
+        sel = l0 == level
+        a = _sample_wrap(levels[level], (u[sel] + 0.5) / 2.0**level - 0.5, (v[sel] + 0.5) / 2.0**level - 0.5)
+        nxt = min(level + 1, len(levels) - 1)
+        b = _sample_wrap(levels[nxt], (u[sel] + 0.5) / 2.0**nxt - 0.5, (v[sel] + 0.5) / 2.0**nxt - 0.5)
+        out[sel] = a * (1 - fr[sel]) + b * fr[sel]
+    return out
+
+
+def _filtered_square(x: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Box-filtered (width ``w``) square wave that is +1 on even and −1 on odd unit cells."""
+    def tri(t):  # integral of the square wave, a triangle wave
+        return np.abs(np.mod(t / 2.0, 1.0) - 0.5)
+
+    return 2.0 * (tri(x - 0.5 * w) - tri(x + 0.5 * w)) / w
 
 
 @dataclass
@@ -160,49 +234,69 @@ class Material:
     offset: np.ndarray = field(default_factory=lambda: np.zeros(3))
     detail: float = 0.0  # amplitude of fine noise multiplied onto photo textures
 
-    def albedo(self, q: np.ndarray, n: np.ndarray, noise: ValueNoise) -> np.ndarray:
-        """Albedo (N, 3) float32 at local points ``q`` (N, 3) with local unit normals ``n`` (N, 3)."""
+    def albedo(
+        self, q: np.ndarray, n: np.ndarray, noise: ValueNoise, footprint: np.ndarray | None = None
+    ) -> np.ndarray:
+        """Albedo (N, 3) float32 at local points ``q`` (N, 3) with local unit normals ``n`` (N, 3).
+
+        ``footprint`` (N,), in the units of ``q``, is the surface width one pixel covers: detail
+        finer than it is filtered out (analytically for noise, stripes and checker, by mip-mapping
+        for photos). None evaluates the unfiltered texture.
+        """
         c0, c1 = self.colors[0].astype(np.float32), self.colors[1].astype(np.float32)
         p = q / self.period + self.offset
+        w = None if footprint is None else np.maximum(footprint / self.period, 1e-6).astype(np.float32)
         if self.kind == "constant":
             return np.broadcast_to(c0, (q.shape[0], 3)).copy()
         if self.kind == "noise":
-            t = noise.fbm(p, self.octaves)
+            t = noise.fbm(p, self.octaves, w)
             t = np.clip(0.5 + (t - 0.5) * self.sharpness, 0, 1)
         elif self.kind == "stripes":
             phase = 2 * np.pi * np.einsum("ij,j->i", p, self.direction)
             if self.warp > 0:
-                phase = phase + self.warp * 2 * np.pi * noise.fbm(p * 0.5, 3)
-            t = 0.5 + 0.5 * np.tanh(self.sharpness * np.sin(phase)) / np.tanh(self.sharpness)
+                phase = phase + self.warp * 2 * np.pi * noise.fbm(p * 0.5, 3, None if w is None else w * 0.5)
+            sharp = self.sharpness if w is None else np.maximum(0.3, self.sharpness * np.clip(0.25 / w, 0, 1))
+            t = np.tanh(sharp * np.sin(phase)) / np.tanh(sharp)
+            if w is not None:  # a pixel-wide box attenuates the stripe wave about like this Gaussian
+                t = t * np.exp(-(np.pi**2) * w**2 / 2)
+            t = 0.5 + 0.5 * t
         elif self.kind == "checker":
-            t = (np.floor(p).astype(np.int64).sum(axis=1) % 2).astype(np.float32)
-            t = 0.15 + 0.7 * t + 0.15 * noise(p * 4.0)
+            if w is None:
+                t = (np.floor(p).astype(np.int64).sum(axis=1) % 2).astype(np.float32)
+            else:
+                sq = _filtered_square(p, w[:, None])
+                t = 0.5 - 0.5 * sq[:, 0] * sq[:, 1] * sq[:, 2]
+            t = 0.15 + 0.7 * t + 0.15 * noise.fbm(p * 4.0, 1, None if w is None else w * 4.0)
         elif self.kind == "photo":
-            return self._photo(q, n, noise)
+            return self._photo(q, n, noise, footprint)
         else:
             raise ValueError(f"unknown material kind {self.kind!r}")
-        t = t.astype(np.float32)[:, None]
+        t = np.asarray(t, dtype=np.float32)[:, None]
         return c0 * (1 - t) + c1 * t
 
-    def _photo(self, q: np.ndarray, n: np.ndarray, noise: ValueNoise) -> np.ndarray:
-        img = photo_texture(self.photo) if self.photo else None
-        if img is None:
-            return Material("noise", self.colors, self.period, self.octaves).albedo(q, n, noise)
-        texels = max(img.shape[:2]) / self.period  # texels per scene unit
+    def _photo(self, q: np.ndarray, n: np.ndarray, noise: ValueNoise, footprint: np.ndarray | None) -> np.ndarray:
+        levels = photo_pyramid(self.photo) if self.photo else None
+        if levels is None:
+            return Material("noise", self.colors, self.period, self.octaves).albedo(q, n, noise, footprint)
+        texels = max(levels[0].shape[:2]) / self.period  # texels per scene unit
+        fp = None if footprint is None else footprint * texels
         w = np.abs(n) ** 4  # triplanar blend weights; one-hot on axis-aligned (box) faces
         w = (w / w.sum(axis=1, keepdims=True).clip(1e-12)).astype(np.float32)
         out = np.zeros((q.shape[0], 3), dtype=np.float32)
-        o = self.offset * max(img.shape[:2])
+        o = self.offset * max(levels[0].shape[:2])
         for axis, (a, b) in enumerate(((1, 2), (0, 2), (0, 1))):
             sel = w[:, axis] > 1e-3
             if not sel.any():
                 continue
             # image rows run down: v grows against the second planar axis
-            col = _sample_wrap(img, q[sel, a] * texels + o[a], -q[sel, b] * texels + o[b])
+            col = sample_mip(levels, q[sel, a] * texels + o[a], -q[sel, b] * texels + o[b],
+                             None if fp is None else fp[sel])
             out[sel] += w[sel, axis : axis + 1] * col
         out *= self.tint.astype(np.float32)
         if self.detail > 0:
-            out *= (1 - self.detail) + 2 * self.detail * noise(q / (self.period * 0.05))[:, None]
+            cell = self.period * 0.05
+            d = noise.fbm(q / cell, 1, None if footprint is None else footprint / cell)
+            out *= (1 - self.detail) + 2 * self.detail * d[:, None]
         return out
 
 
