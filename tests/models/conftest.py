@@ -83,3 +83,13 @@ def render_plane_scene(
 @pytest.fixture(scope="session")
 def plane_scene() -> PlaneScene:
     return render_plane_scene()
+
+
+@pytest.fixture(autouse=True, scope="module")
+def single_thread():
+    """The model tests are tiny: one intra-op thread is fastest, and on a shared 2-core machine more
+    threads spin against other processes (a 1 s sweep took 5–16 s with 2 threads under load)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
