@@ -1,0 +1,396 @@
+"""Visibility-based fusion of filtered depth maps into one coloured point cloud, in the spirit of
+Merrell et al. 2007, "Real-time visibility-based fusion of depth maps" (ICCV), with mean fusion of
+the consistent depths and de-duplication across views.
+
+Convention: depth maps (V, H, W) z-depths, 0 = none; ``K`` (V, 3, 3) at the depth maps'
+resolution; ``E`` (V, 4, 4) world→camera; pixel centres at integers; ``sources[v]`` are indices
+into the V axis.
+
+The visibility evidence, for a candidate point X (reference view ``a``, pixel p, depth d) and a
+neighbour view ``b`` (a source of ``a``, or a view that lists ``a`` as a source), with X landing
+at pixel q in ``b`` at z-depth ``z`` and ``b``'s own depth ``D_b(q)`` there (bilinear when the four
+surrounding depths exist and agree within ``support_rel_depth``, else the nearest pixel's):
+
+* **support**: ``|D_b(q) − z| ≤ support_rel_depth · z`` — ``b`` saw the same surface point.
+* **free-space violation** (of X, counted for ``a``): ``D_b(q) − z > violation_rel_depth · z`` —
+  X lies in front of the surface ``b`` observed along its ray, i.e. in space ``b`` saw as empty;
+  had X existed, ``b`` would have seen it.
+* **occlusion** (counted for ``b``'s pixel q): the same event seen from ``b``: ``a``'s point X lies
+  on ``b``'s ray through q in front of ``b``'s candidate ``D_b(q)``, so ``b`` claims to see
+  through X. (Merrell: another view's depth, rendered into the reference view, lies in front of
+  the reference candidate.) Each neighbour view counts at most once per pixel.
+* ``D_b(q) − z < −violation_rel_depth · z`` (X behind ``b``'s surface) is no evidence for ``a``:
+  X may simply be hidden in ``b``. It is ``b``'s free-space violation, counted when ``b`` is the
+  reference.
+
+Stability rule: a candidate is kept when ``support ≥ min_support`` and
+``support > occlusions + free-space violations`` (support counts the *other* views that agree).
+Its fused depth is the mean of ``d`` and the supporting views' depths expressed along the
+reference ray (mean fusion), so fused points stay on the reference pixel's ray.
+
+De-duplication (``merge``): views are visited in index order; a view emits its kept pixels not
+yet marked as used, and marks, in every later neighbour view, the pixel its fused point lands on
+when that pixel's depth supports it (as fusibile / MVSNet's ``depthfusion`` do), so each surface
+point is emitted about once.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import torch
+
+from rmvsnet.geometry import camera_centers
+from rmvsnet.geometry._checks import check_shape
+from rmvsnet.pipeline.filtering import check_sources
+
+__all__ = ["FusionConfig", "FusedCloud", "fuse_depth_maps", "neighbour_views"]
+
+
+@dataclass(frozen=True)
+class FusionConfig:
+    """Thresholds of :func:`fuse_depth_maps`.
+
+    Attributes:
+        support_rel_depth: relative depth band of agreement (MVSNet's 0.01).
+        violation_rel_depth: relative margin in front of a view's surface beyond which a point
+            violates that view's free space (and occludes its candidate); between the two bands a
+            view is neither support nor violation.
+        min_support: least number of other views that must agree.
+        visibility: apply the stability rule; ``False`` keeps every candidate with enough
+            support (plain mean fusion).
+        merge: emit each surface point once (see module docstring); ``False`` emits every kept
+            pixel of every view.
+        normals: also estimate normals from the fused depth maps (central differences, oriented
+            towards the emitting camera).
+        chunk: points probed at once (memory and cache; no effect on results).
+    """
+
+    support_rel_depth: float = 0.01
+    violation_rel_depth: float = 0.01
+    min_support: int = 1
+    visibility: bool = True
+    merge: bool = True
+    normals: bool = False
+    chunk: int = 1 << 17
+
+
+@dataclass
+class FusedCloud:
+    """Fused points: ``points`` (P, 3) float32 world coordinates, ``colors`` (P, 3) float32 in
+    [0, 1], ``view_ids`` (P,) int64 index of the emitting view, ``normals`` (P, 3) or None, and
+    ``stats``: per-view (V,) int64 counts ``input`` (candidates), ``supported``, ``kept`` (after the
+    visibility rule) and ``emitted``."""
+
+    points: torch.Tensor
+    colors: torch.Tensor
+    view_ids: torch.Tensor
+    normals: torch.Tensor | None = None
+    stats: dict[str, torch.Tensor] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return int(self.points.shape[0])
+
+
+def neighbour_views(sources: list[list[int]]) -> list[list[int]]:
+    """Symmetric closure of the source graph: ``b`` neighbours ``a`` when either lists the other.
+
+    Occlusions of ``a`` come from views that project into ``a``, free-space violations from views
+    ``a`` projects into; the closure gives both directions for every pair.
+
+    Example:
+        >>> neighbour_views([[1], [2], []])
+        [[1], [0, 2], [1]]
+    """
+    nb = [set(s) for s in sources]
+    for a, srcs in enumerate(sources):
+        for b in srcs:
+            nb[b].add(a)
+    return [sorted(s) for s in nb]
+
+
+def _colors_at(images: torch.Tensor, v: int, idx: torch.Tensor, channels_first: bool) -> torch.Tensor:
+    img = images[v]
+    flat = img.reshape(3, -1) if channels_first else img.reshape(-1, 3).T
+    c = flat[:, idx].T
+    if c.dtype == torch.uint8:
+        return c.float() / 255.0
+    return c.float().clamp(0, 1)
+
+
+def _pixel_grid(idx: torch.Tensor, W: int, dtype: torch.dtype) -> torch.Tensor:
+    """(3, N) homogeneous pixel coordinates (u, v, 1) of flat pixel indices."""
+    return torch.stack([(idx % W).to(dtype), (idx // W).to(dtype), torch.ones(idx.shape, dtype=dtype,
+                                                                               device=idx.device)])
+
+
+def _projection_rows(K: torch.Tensor, E: torch.Tensor, a: int, nb: list[int], dtype) -> tuple[torch.Tensor,
+                                                                                               torch.Tensor]:
+    """Rows mapping ``a``'s camera points to the neighbours' homogeneous pixels + 1 (padded
+    tables), (n·3, 4), and the z-depth of each neighbour's centre in ``a``'s frame, (n,)."""
+    K64, E64 = K.double(), E.double()
+    rel = E64[nb] @ torch.linalg.inv(E64[a])  # (n, 4, 4) a-camera → b-camera
+    P = K64[nb] @ rel[:, :3, :]
+    P[:, :2] += P[:, 2:]  # pixel coordinates + 1: the probe tables' zero border
+    P = P.reshape(-1, 4)
+    centers = camera_centers(E64[nb])  # (n, 3) world
+    c_in_a = centers @ E64[a, :3, :3].T + E64[a, :3, 3]
+    return P.to(dtype), c_in_a[:, 2].to(dtype)
+
+
+def _probe_table(D: torch.Tensor) -> torch.Tensor:
+    """Per pixel of every view: inverse depth, its x and y slopes, and the largest inverse depth
+    of its 3×3 neighbourhood (the nearest surface within a pixel), with a border of zeros (= no
+    depth) one pixel wide, so that clamped out-of-image coordinates read "no evidence";
+    (V, (H+2)·(W+2), 4).
+
+    Slopes are minmod-limited one-sided differences (one-sided where only one neighbour has a
+    depth), so they are exact on planes (inverse depth is affine in pixel coordinates there) and
+    do not reach across depth edges.
+    """
+    V, H, W = D.shape
+    table = torch.zeros(V, H + 2, W + 2, 4, dtype=D.dtype, device=D.device)
+    for v in range(V):  # one view at a time bounds the temporaries
+        inv = torch.where(D[v] > 0, 1 / D[v], torch.zeros_like(D[v]))
+        ok = inv > 0
+        inner = table[v, 1:-1, 1:-1]
+        inner[..., 0] = inv
+        for k, axis in ((1, 1), (2, 0)):
+            fwd, fok = torch.zeros_like(inv), torch.zeros_like(ok)
+            bwd, bok = torch.zeros_like(inv), torch.zeros_like(ok)
+            if axis == 1:
+                fwd[:, :-1] = inv[:, 1:] - inv[:, :-1]
+                fok[:, :-1] = ok[:, 1:] & ok[:, :-1]
+                bwd[:, 1:], bok[:, 1:] = fwd[:, :-1], fok[:, :-1]
+            else:
+                fwd[:-1] = inv[1:] - inv[:-1]
+                fok[:-1] = ok[1:] & ok[:-1]
+                bwd[1:], bok[1:] = fwd[:-1], fok[:-1]
+            minmod = torch.where(fwd * bwd > 0, torch.sign(fwd) * torch.minimum(fwd.abs(), bwd.abs()),
+                                 torch.zeros_like(fwd))
+            inner[..., k] = torch.where(fok & bok, minmod, torch.where(fok, fwd, torch.where(bok, bwd, 0.0)))
+        inner[..., 3] = torch.nn.functional.max_pool2d(inv[None, None], 3, 1, 1)[0, 0]
+    return table.view(V, (H + 2) * (W + 2), 4)
+
+
+def _unpad(flat: torch.Tensor, H: int, W: int) -> torch.Tensor:
+    """(…, (H+2)·(W+2)) padded maps → (…, H·W)."""
+    return flat.unflatten(-1, (H + 2, W + 2))[..., 1:-1, 1:-1].flatten(-2)
+
+
+class _Probe(NamedTuple):
+    sup: torch.Tensor  # (M,) the neighbour's depth agrees with X
+    precise: torch.Tensor  # (M,) that depth is interpolated (lies on the neighbour's ray through X)
+    front: torch.Tensor  # (M,) X lies in front of every neighbour surface within a pixel
+    ratio: torch.Tensor  # (M,) z / D_b (0 = no evidence)
+    g: torch.Tensor  # (M,) int32 nearest pixel in the neighbour's padded table
+
+
+def _probe(table_b: torch.Tensor, P: torch.Tensor, cam: torch.Tensor, H: int, W: int, tau_s: float,
+           tau_v: float) -> _Probe:
+    """Project camera points (3, M) of one view into a neighbour and read the neighbour's depth
+    there (module docstring). ``P`` (3, 4) maps camera points to the neighbour's homogeneous
+    pixels shifted by +1 (the table's border); ``table_b`` is its padded probe table."""
+    h = torch.addmm(P[:, 3:], P[:, :3], cam)  # (3, M)
+    z = h[2]
+    rz = z.reciprocal()
+    u, v = h[0] * rz, h[1] * rz
+    ui, vi = u.round(), v.round()
+    # fmax/fmin send NaN (a point at the camera centre) to 0, the border, like any outside point
+    zero = torch.zeros((), dtype=u.dtype, device=u.device)
+    uc = torch.fmin(torch.fmax(ui, zero), zero + (W + 1))
+    vc = torch.fmin(torch.fmax(vi, zero), zero + (H + 1))
+    g = torch.add(uc, vc, alpha=W + 2).to(torch.int32)  # exact below 2**24 pixels per view
+    s = table_b.index_select(0, g).T  # (4, M)
+    # Behind the camera z < 0 makes every ratio negative: no support, no violation.
+    # Taylor step from the nearest pixel centre to (u, v) in inverse depth, else the nearest value
+    w_tay = torch.addcmul(torch.addcmul(s[0], s[1], u.sub_(ui)), s[2], v.sub_(vi)).mul_(z)
+    lo, hi = 1 / (1 + tau_s), 1 / (1 - tau_s)  # |D_b − z| ≤ τ z  ⇔  lo ≤ z / D_b ≤ hi
+    precise = (w_tay >= lo).logical_and_(w_tay <= hi)
+    ratio = torch.where(precise, w_tay, s[0] * z)
+    sup = (ratio >= lo).logical_and_(ratio <= hi)
+    w_front = s[3] * z
+    front = (w_front > 0).logical_and_(w_front < 1 / (1 + tau_v))  # D_near − z > τ_v z
+    return _Probe(sup, precise, front, ratio, g)
+
+
+def _normals(depth: torch.Tensor, Kinv: torch.Tensor) -> torch.Tensor:
+    """(H, W, 3) camera-frame unit normals of a depth map (central differences where both
+    neighbours exist, one-sided otherwise), facing the camera; the viewing ray's reverse where
+    no neighbour exists."""
+    H, W = depth.shape
+    ys, xs = torch.meshgrid(torch.arange(H, device=depth.device), torch.arange(W, device=depth.device),
+                            indexing="ij")
+    pix = torch.stack([xs, ys, torch.ones_like(xs)], -1).to(depth.dtype)
+    P = (pix @ Kinv.T) * depth[..., None]
+    ok = depth > 0
+
+    def diff(axis: int) -> torch.Tensor:
+        fwd_ok = torch.zeros_like(ok)
+        bwd_ok = torch.zeros_like(ok)
+        fwd = torch.zeros_like(P)
+        bwd = torch.zeros_like(P)
+        if axis == 1:
+            fwd[:, :-1] = P[:, 1:] - P[:, :-1]
+            fwd_ok[:, :-1] = ok[:, 1:] & ok[:, :-1]
+            bwd[:, 1:] = fwd[:, :-1]
+            bwd_ok[:, 1:] = fwd_ok[:, :-1]
+        else:
+            fwd[:-1] = P[1:] - P[:-1]
+            fwd_ok[:-1] = ok[1:] & ok[:-1]
+            bwd[1:] = fwd[:-1]
+            bwd_ok[1:] = fwd_ok[:-1]
+        return fwd * fwd_ok[..., None] + bwd * bwd_ok[..., None]
+
+    n = torch.linalg.cross(diff(1), diff(0), dim=-1)
+    norm = n.norm(dim=-1, keepdim=True)
+    ray = torch.nn.functional.normalize(pix @ Kinv.T, dim=-1)
+    n = torch.where(norm > 0, n / norm.clamp_min(1e-30), -ray)
+    flip = (n * ray).sum(-1, keepdim=True) > 0
+    return torch.where(flip, -n, n)
+
+
+def fuse_depth_maps(
+    depths: torch.Tensor,
+    images: torch.Tensor,
+    K: torch.Tensor,
+    E: torch.Tensor,
+    sources: list[list[int]] | None,
+    masks: torch.Tensor | None = None,
+    config: FusionConfig | None = None,
+) -> FusedCloud:
+    """Fuse depth maps into one coloured point cloud with visibility reasoning (module docstring).
+
+    Args:
+        depths: (V, H, W) z-depths, 0 = none.
+        images: (V, 3, H, W) or (V, H, W, 3) colours at the depth maps' resolution, float in
+            [0, 1] or uint8.
+        K: (V, 3, 3) intrinsics at the depth maps' resolution. E: (V, 4, 4) world→camera.
+        sources: per view, source indices into the V axis (``None``: all other views). Evidence is
+            gathered over the symmetric closure (:func:`neighbour_views`).
+        masks: (V, H, W) bool, pixels that passed photometric + geometric filtering (``None``: all
+            pixels with a depth). Masked-out pixels are neither candidates nor evidence.
+        config: :class:`FusionConfig` (defaults if ``None``).
+
+    Returns:
+        :class:`FusedCloud`.
+
+    Example:
+        >>> K = torch.tensor([[4.0, 0, 2], [0, 4.0, 2], [0, 0, 1]]).expand(2, 3, 3)
+        >>> E = torch.eye(4).repeat(2, 1, 1); E[1, 0, 3] = -0.1   # camera 1 shifted along +x
+        >>> cloud = fuse_depth_maps(torch.full((2, 5, 5), 2.0), torch.ones(2, 3, 5, 5), K, E, [[1], [0]])
+        >>> len(cloud), round(float(cloud.points[:, 2].max()), 4)   # view 0 emits 25, view 1 its 5 new
+        (30, 2.0)
+    """
+    cfg = config or FusionConfig()
+    check_shape(depths, ["V", "H", "W"], "depths")
+    V, H, W = depths.shape
+    HW = H * W
+    check_shape(K, [V, 3, 3], "K")
+    check_shape(E, [V, 4, 4], "E")
+    if images.dim() == 4 and images.shape[0] == V and tuple(images.shape[1:]) == (3, H, W):
+        channels_first = True
+    elif images.dim() == 4 and images.shape[0] == V and tuple(images.shape[1:]) == (H, W, 3):
+        channels_first = False
+    else:
+        check_shape(images, [V, 3, H, W], "images (or (V, H, W, 3))")
+    nbrs = neighbour_views(check_sources(sources, V))
+    dtype = depths.dtype if depths.dtype in (torch.float32, torch.float64) else torch.float32
+    D = torch.where(torch.isfinite(depths) & (depths > 0), depths, torch.zeros_like(depths)).to(dtype)
+    if masks is not None:
+        check_shape(masks, [V, H, W], "masks")
+        D = torch.where(masks.bool(), D, torch.zeros_like(D))
+    Dflat = D.reshape(-1)
+    table = _probe_table(D)  # (V, (H+2)·(W+2), 4)
+    HWp = table.shape[1]
+    dev = D.device
+    Kinv = torch.linalg.inv(K.double()).to(dtype)
+    support = torch.zeros(V, HW, dtype=torch.int16, device=dev)
+    free_space = torch.zeros(V, HW, dtype=torch.int16, device=dev)
+    occlusion = torch.zeros(V, HW, dtype=torch.int16, device=dev)
+    num_avg = torch.zeros(V, HW, dtype=torch.int16, device=dev)
+    depth_sum = D.reshape(V, HW).clone()
+    tau_s, tau_v = cfg.support_rel_depth, cfg.violation_rel_depth
+
+    # Pass 1: every view projects its candidates into its neighbours once; the same projection
+    # gives its support and free-space violations and the neighbours' occlusions.
+    for a in range(V):
+        idx = (Dflat[a * HW : (a + 1) * HW] > 0).nonzero().squeeze(1)
+        if not nbrs[a] or idx.numel() == 0:
+            continue
+        P, c = _projection_rows(K, E, a, nbrs[a], dtype)
+        N = idx.numel()
+        d_all = Dflat[a * HW + idx]
+        cams = [(Kinv[a] @ _pixel_grid(idx[s : s + cfg.chunk], W, dtype)) * d_all[s : s + cfg.chunk]
+                for s in range(0, N, cfg.chunk)]  # (3, M) camera points per chunk
+        sup_a = torch.zeros(N, dtype=torch.int16, device=dev)
+        front_a = torch.zeros(N, dtype=torch.int16, device=dev)
+        avg_a = torch.zeros(N, dtype=torch.int16, device=dev)
+        sum_a = d_all.clone()
+        for k, b in enumerate(nbrs[a]):  # one neighbour at a time keeps its table in cache
+            occ = torch.zeros(HWp, dtype=torch.bool, device=dev)
+            for j, cam in enumerate(cams):
+                sl = slice(j * cfg.chunk, j * cfg.chunk + cam.shape[1])
+                pr = _probe(table[b], P[3 * k : 3 * k + 3], cam, H, W, tau_s, tau_v)
+                sup_a[sl] += pr.sup
+                front_a[sl] += pr.front
+                # the neighbour's depth along its ray through X, as a depth along a's ray (only
+                # interpolated depths lie on that ray; a nearest pixel's lies up to 0.5 px aside)
+                avg = pr.sup.logical_and_(pr.precise)
+                conv = (d_all[sl] - c[k]).div_(pr.ratio).add_(c[k])
+                sum_a[sl] += torch.where(avg, conv, 0.0)
+                avg_a[sl] += avg
+                occ[pr.g[pr.front]] = True  # each neighbour counts once per pixel
+            occlusion[b] += _unpad(occ, H, W)
+        support[a, idx] = sup_a
+        free_space[a, idx] = front_a
+        num_avg[a, idx] = avg_a
+        depth_sum[a, idx] = sum_a
+
+    has = D.reshape(V, HW) > 0
+    supported = has & (support >= cfg.min_support)
+    kept = supported & (support > occlusion + free_space) if cfg.visibility else supported
+    fused = depth_sum / (1 + num_avg).to(dtype)
+    del depth_sum, num_avg, occlusion, free_space
+
+    # Pass 2: emit in view order, marking what later neighbours see of each emitted point.
+    used = torch.zeros(V, HWp, dtype=torch.bool, device=dev)  # padded like the tables
+    pts, cols, nrm, vids, emitted = [], [], [], [], torch.zeros(V, dtype=torch.long)
+    E64 = E.double()
+    for a in range(V):
+        sel = kept[a] & ~_unpad(used[a], H, W) if cfg.merge else kept[a]
+        idx = sel.nonzero().squeeze(1)
+        if idx.numel() == 0:
+            continue
+        d = fused[a, idx]
+        cam = (Kinv[a] @ _pixel_grid(idx, W, dtype)) * d  # (3, N)
+        later = [b for b in nbrs[a] if b > a]
+        if cfg.merge and later:
+            P, _ = _projection_rows(K, E, a, later, dtype)
+            for k, b in enumerate(later):
+                for s in range(0, idx.numel(), cfg.chunk):
+                    pr = _probe(table[b], P[3 * k : 3 * k + 3], cam[:, s : s + cfg.chunk], H, W, tau_s, tau_v)
+                    used[b, pr.g[pr.sup]] = True
+        R_inv = E64[a, :3, :3].T
+        world = ((cam.double().T - E64[a, :3, 3]) @ R_inv.T).to(torch.float32)
+        pts.append(world)
+        cols.append(_colors_at(images, a, idx, channels_first))
+        vids.append(torch.full((idx.numel(),), a, dtype=torch.long, device=dev))
+        emitted[a] = idx.numel()
+        if cfg.normals:
+            fd = torch.where(kept[a], fused[a], torch.zeros_like(fused[a])).view(H, W)
+            n_cam = _normals(fd, Kinv[a]).reshape(-1, 3)[idx]
+            nrm.append((n_cam.double() @ R_inv.T).to(torch.float32))
+    stats = {
+        "input": has.sum(1).cpu(),
+        "supported": supported.sum(1).cpu(),
+        "kept": kept.sum(1).cpu(),
+        "emitted": emitted,
+    }
+    if not pts:
+        empty = torch.zeros(0, 3, device=dev)
+        return FusedCloud(empty, empty.clone(), torch.zeros(0, dtype=torch.long, device=dev),
+                          empty.clone() if cfg.normals else None, stats)
+    return FusedCloud(torch.cat(pts), torch.cat(cols), torch.cat(vids), torch.cat(nrm) if cfg.normals else None,
+                      stats)
