@@ -244,7 +244,10 @@ class RMVSNet(nn.Module):
                 logits = self.forward(images, K, E, depths, (direction,))[0]  # (B, D, h, w)
                 acc.update(logits, torch.arange(D, device=logits.device))
             else:
-                feats = self.features(images)
+                if self.training:
+                    feats = self.features(images)
+                else:  # one view at a time: eval-mode BatchNorm gives the same result with a lower peak
+                    feats = torch.stack([self.feature_net(images[:, v]) for v in range(images.shape[1])], 1)
                 K_feat = self.feature_intrinsics(K)
                 order = _plane_order(D, direction, images.device)
                 reg = self.regularizer
