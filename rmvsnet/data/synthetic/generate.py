@@ -237,7 +237,7 @@ def generate_scene(
     pts, normals, owner, vis = _gt_samples(scene, rc, K, E, (W, H), grng, int(opt["gt_points"]),
                                            int(opt["gt_samples"]), int(opt["gt_min_views"]))
     centers = np.stack([-Ev[:3, :3].T @ Ev[:3, 3] for Ev in E])
-    colors = shade_points(scene, rc, pts, normals, owner, bool(opt["shadows"]))
+    colors = shade_points(scene, pts, normals, owner, bool(opt["shadows"]))
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
     pcd.colors = o3d.utility.Vector3dVector(np.clip(colors, 0, 1).astype(np.float64))
     pcd.normals = o3d.utility.Vector3dVector(normals)

@@ -84,12 +84,13 @@ def _surface_normals(scene: SyntheticScene, gid: np.ndarray, prim: np.ndarray, b
     return n / np.linalg.norm(n, axis=1, keepdims=True).clip(1e-12)
 
 
-def shade_points(scene: SyntheticScene, rc: o3d.t.geometry.RaycastingScene, points: np.ndarray,
-                 normals: np.ndarray, gid: np.ndarray, shadows: bool = True,
+def shade_points(scene: SyntheticScene, points: np.ndarray, normals: np.ndarray, gid: np.ndarray,
+                 shadows: bool = True,
                  footprint: np.ndarray | None = None) -> np.ndarray:
     """Shaded colour (N, 3) float32 of surface points (N, 3) with unit normals (N, 3) on objects ``gid``.
 
-    Depends on the surface point only (albedo, normal, light), never on the viewer; ``footprint``
+    Depends on the surface point only (albedo, normal, light, shadows from
+    :meth:`SyntheticScene.shadow_scene`), never on the viewer; ``footprint``
     (N,), the surface width a pixel covers in scene units, low-passes the texture as a pixel does
     (None: the unfiltered albedo).
     """
@@ -109,19 +110,21 @@ def shade_points(scene: SyntheticScene, rc: o3d.t.geometry.RaycastingScene, poin
         eps = _SHADOW_EPS * float(np.linalg.norm(hi - lo))
         o = points + normals * eps
         rays = np.concatenate([o, np.broadcast_to(L, o.shape)], 1).astype(np.float32)
-        lit = ~rc.test_occlusions(o3d.core.Tensor(rays)).numpy()
+        lit = ~scene.shadow_scene().test_occlusions(o3d.core.Tensor(rays)).numpy()
         ndl = ndl * lit
     shade = scene.ambient + (1 - scene.ambient) * ndl
     return albedo * shade[:, None] * scene.light_color.astype(np.float32)
 
 
 def render_rays(scene: SyntheticScene, rc: o3d.t.geometry.RaycastingScene, rays: np.ndarray,
-                pixel_angle: float | None = None, shadows: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                pixel_angle: float | None = None, shadows: bool = True,
+                background: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Colour of arbitrary rays (N, 6).
 
     Args:
         pixel_angle: angle (radians) one pixel subtends, for the texture low-pass (the footprint on a
             surface is ``distance · pixel_angle / sqrt(|cos incidence|)``); None: unfiltered textures.
+        background: colour the misses with the scene's background (else they are NaN).
 
     Returns:
         colour (N, 3) float32, hit distance (N,) in units of each ray's direction (inf = miss) and
@@ -146,9 +149,10 @@ def render_rays(scene: SyntheticScene, rc: o3d.t.geometry.RaycastingScene, rays:
         if pixel_angle is not None:
             # geometric mean of the stretched and unstretched pixel axes at oblique incidence
             fp = th[ok] * dlen[ok] * pixel_angle / np.sqrt(np.clip(np.abs(cos), 0.05, 1))
-        color[ok] = shade_points(scene, rc, X, n, gid, shadows, fp)
+        color[ok] = shade_points(scene, X, n, gid, shadows, fp)
     if (~ok).any():
-        color[~ok] = scene.background.color(d[~ok] / dlen[~ok, None], scene.noise, pixel_angle)
+        color[~ok] = scene.background.color(d[~ok] / dlen[~ok, None], scene.noise, pixel_angle) if background \
+            else np.nan
     return color, th, gid_all
 
 
@@ -189,7 +193,18 @@ def render_view(scene: SyntheticScene, rc: o3d.t.geometry.RaycastingScene, K: np
         hit = _cast(rc, centre_rays)
         t = hit["t_hit"]
         gid = np.where(np.isfinite(t), hit["geometry_ids"].astype(np.int64), -1)
-        color, _, _ = render_rays(scene, rc, pinhole_rays(K, E, W, H, s).reshape(-1, 6), pixel_angle, shadows)
+        color, _, _ = render_rays(scene, rc, pinhole_rays(K, E, W, H, s).reshape(-1, 6), pixel_angle, shadows,
+                                  background=False)
+        # the background is smooth at pixel scale: one evaluation per pixel serves all its sub-samples
+        color = color.reshape(H, s, W, s, 3)
+        miss = np.isnan(color[..., 0])  # (H, s, W, s)
+        px = miss.any(axis=(1, 3))  # (H, W)
+        if px.any():
+            d = centre_rays.reshape(H, W, 6)[px, 3:].astype(np.float64)
+            bg = scene.background.color(d / np.linalg.norm(d, axis=1, keepdims=True), scene.noise, pixel_angle)
+            full = np.zeros((H, W, 3), dtype=np.float32)
+            full[px] = bg
+            color = np.where(miss[..., None], full[:, None, :, None, :], color)
     t = t.reshape(H, W)
     mask = np.isfinite(t)
     depth = np.where(mask, t, 0).astype(np.float32)

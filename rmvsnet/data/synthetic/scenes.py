@@ -47,6 +47,7 @@ class SceneObject:
     smooth: bool
     R: np.ndarray
     t: np.ndarray
+    casts_shadow: bool = True  # rooms: walls and ceiling must not put everything in shadow
 
     def __post_init__(self):
         self.mesh.compute_vertex_normals()
@@ -119,6 +120,17 @@ class SyntheticScene:
                 o3d.core.Tensor(o.vertices.astype(np.float32)), o3d.core.Tensor(o.triangles.astype(np.uint32))
             )
         return rc
+
+    def shadow_scene(self) -> o3d.t.geometry.RaycastingScene:
+        """Raycasting scene of the shadow casters (cached; all objects unless some are marked otherwise)."""
+        if getattr(self, "_shadow_rc", None) is None:
+            rc = o3d.t.geometry.RaycastingScene()
+            for o in self.objects:
+                if o.casts_shadow:
+                    rc.add_triangles(o3d.core.Tensor(o.vertices.astype(np.float32)),
+                                     o3d.core.Tensor(o.triangles.astype(np.uint32)))
+            self._shadow_rc = rc
+        return self._shadow_rc
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """Axis-aligned bounds (min (3,), max (3,)) of all meshes."""
@@ -252,16 +264,16 @@ def _background(rng, feature_scale):
 def _layout_ring(rng):
     fs = 1.0
     objects = []
-    mat = random_material(rng, fs, weights=(0.35, 0.1, 0.15, 0.35, 0.05))
+    mat = random_material(rng, fs, weights=(0.4, 0.1, 0.15, 0.35, 0.0))
     table_r = rng.uniform(0.95, 1.2)
     if rng.random() < 0.5:
         objects.append(_place("cylinder", (table_r, 0.1), np.eye(3), (0, 0, -0.05), mat, "table"))
     else:
         s = 2 * table_r * 0.9
         objects.append(_place("box", (s, s, 0.1), _rot_z(rng.uniform(0, np.pi / 2)), (0, 0, -0.05), mat, "table"))
-    n = int(rng.integers(4, 9))
-    specs = [_random_object(rng, fs, rng.uniform(0.3, 0.6)) for _ in range(n)]
-    area = 0.7 * table_r
+    n = int(rng.integers(5, 11))
+    specs = [_random_object(rng, fs, rng.uniform(0.25, 0.6)) for _ in range(n)]
+    area = 0.75 * table_r
 
     def sample_xy(r):
         xy = rng.uniform(-area, area, 2)
@@ -271,18 +283,97 @@ def _layout_ring(rng):
     for i, ((shape, dims, R, _), xy) in enumerate(zip(specs, spots, strict=True)):
         if xy is None:
             continue
-        objects.append(_place(shape, dims, R, (xy[0], xy[1], 0), random_material(rng, fs), f"{shape}{i}", rest_on=0.0))
+        obj = _place(shape, dims, R, (xy[0], xy[1], 0), random_material(rng, fs), f"{shape}{i}", rest_on=0.0)
+        objects.append(obj)
+        if shape == "box" and np.allclose(R[2], [0, 0, 1]) and rng.random() < 0.4:  # stack a small object on top
+            top = obj.vertices[:, 2].max()
+            small = min(dims[0], dims[1]) * rng.uniform(0.4, 0.8)
+            shape2, dims2, R2, _ = _random_object(rng, fs, small, weights=(0.4, 0.3, 0.0, 0.15, 0.15))
+            objects.append(_place(shape2, dims2, R2 if shape2 != "cylinder" else np.eye(3), (xy[0], xy[1], 0),
+                                  random_material(rng, fs), f"{shape2}{i}_top", rest_on=top))
     return objects, {"target": np.array([0.0, 0.0, 0.12]), "table_radius": table_r}, fs
+
+
+def _layout_room(rng, fs):
+    """An indoor walk-through: a long room with furniture; walls and ceiling cast no shadows."""
+    objects = []
+    half = rng.uniform(2.5, 4.0)
+    end_y = rng.uniform(24.0, 30.0)
+    height = rng.uniform(2.8, 4.0)
+    wall_w = (0.3, 0.1, 0.15, 0.3, 0.15)
+    floor_mat = random_material(rng, fs, weights=(0.3, 0.1, 0.25, 0.35, 0.0))
+    objects.append(_place("box", (2 * half + 2, end_y + 8, 0.2), np.eye(3), (0, end_y / 2, -0.1), floor_mat, "floor"))
+    ceiling = _place("box", (2 * half + 2, end_y + 8, 0.2), np.eye(3), (0, end_y / 2, height + 0.1),
+                     random_material(rng, fs, weights=wall_w), "ceiling")
+    ceiling.casts_shadow = False
+    objects.append(ceiling)
+    for side in (-1, 1):
+        # wall segments with their own materials; wall boxes overlap the floor and ceiling edges
+        y = -4.0
+        k = 0
+        while y < end_y + 4:
+            length = rng.uniform(4.0, 12.0)
+            center = (side * (half + 0.15), y + length / 2, height / 2)
+            w = _place("box", (0.3, length, height + 0.4), np.eye(3), center,
+                       random_material(rng, fs, weights=wall_w), f"wall{side:+d}_{k}")
+            w.casts_shadow = False
+            objects.append(w)
+            y += length
+            k += 1
+    for name, y in (("end_wall", end_y + 0.15), ("back_wall", -4.15)):
+        w = _place("box", (2 * half + 2, 0.3, height + 0.4), np.eye(3), (0, y, height / 2),
+                   random_material(rng, fs, weights=wall_w), name)
+        w.casts_shadow = False
+        objects.append(w)
+    n = int(rng.integers(8, 16))
+    corridor = 1.1
+    specs = []
+    for _ in range(n):
+        u = rng.random()
+        if u < 0.3:  # shelf or cabinet against a wall
+            dims = (rng.uniform(0.4, 0.8), rng.uniform(0.8, 2.5), rng.uniform(0.8, min(2.4, height - 0.2)))
+            specs.append(("box", dims, np.eye(3), 0.5 * np.hypot(dims[0], dims[1]), "wall"))
+        elif u < 0.45:  # column
+            dims = (rng.uniform(0.12, 0.3), height + 0.1)
+            specs.append(("cylinder", dims, np.eye(3), dims[0], "free"))
+        elif u < 0.65:  # table
+            dims = (rng.uniform(0.6, 1.2), rng.uniform(0.6, 1.6), rng.uniform(0.7, 0.8))
+            specs.append(("box", dims, _rot_z(rng.normal(0, 0.2)), 0.5 * np.hypot(dims[0], dims[1]), "free"))
+        else:
+            shape, dims, R, rad = _random_object(rng, fs, rng.uniform(0.5, 1.0))
+            specs.append((shape, dims, R, rad, "free"))
+
+    def sample_xy_for(where):
+        def sample_xy(r):
+            if where == "wall":
+                side = rng.choice([-1, 1])
+                return np.array([side * (half - r - 0.02), rng.uniform(1.0, end_y - 1)])
+            x = rng.uniform(-half + r, half - r)
+            return None if abs(x) < corridor + r else np.array([x, rng.uniform(1.0, end_y - 1)])
+        return sample_xy
+
+    placed = []
+    for i, (shape, dims, R, rad, where) in enumerate(specs):
+        xy = _scatter(rng, 1, sample_xy_for(where), [rad], min_gap=0.1)[0]
+        if xy is None or any(np.hypot(*(xy - p)) < rad + q + 0.1 for p, q in placed):
+            continue
+        placed.append((xy, rad))
+        objects.append(_place(shape, dims, R, (xy[0], xy[1], 0), random_material(rng, fs), f"{shape}{i}", rest_on=0.0))
+    return objects, {"half_width": half, "path_length": 20.0, "end_y": end_y, "room": 1.0}, fs
 
 
 def _layout_walk(rng):
     fs = 4.0
+    if rng.random() < 0.35:
+        return _layout_room(rng, fs / 2)
     objects = []
     half = rng.uniform(3.0, 5.0)  # half street width
     end_y = rng.uniform(32.0, 38.0)
     path_len = 20.0
     ground_mat = random_material(rng, fs, weights=(0.4, 0.05, 0.1, 0.45, 0.0))
-    objects.append(_place("box", (80.0, 80.0, 0.2), np.eye(3), (0, end_y / 2, -0.1), ground_mat, "ground"))
+    # the ground reaches just past the buildings (y from -12 to behind the end building)
+    objects.append(_place("box", (2 * half + 26.0, end_y + 20.0, 0.2), np.eye(3), (0, end_y / 2 - 3.0, -0.1),
+                          ground_mat, "ground"))
     for side in (-1, 1):
         y = -12.0
         k = 0
@@ -339,9 +430,10 @@ def _layout_stereo(rng):
     fs = 2.0
     objects = []
     wall_y = rng.uniform(6.0, 9.0)
-    objects.append(_place("box", (30.0, 40.0, 0.2), np.eye(3), (0, wall_y - 15, -0.1),
+    # floor and wall just cover what the cameras (hfov <= 60 deg, yaw <= 8 deg) can see
+    objects.append(_place("box", (20.0, wall_y + 3.0, 0.2), np.eye(3), (0, (wall_y - 3.0) / 2, -0.1),
                           random_material(rng, fs, weights=(0.4, 0.05, 0.1, 0.3, 0.15)), "floor"))
-    objects.append(_place("box", (30.0, 0.4, 12.0), np.eye(3), (0, wall_y + 0.2, 6.0),
+    objects.append(_place("box", (20.0, 0.4, 8.0), np.eye(3), (0, wall_y + 0.2, 4.0),
                           random_material(rng, fs, weights=(0.35, 0.1, 0.1, 0.25, 0.2)), "wall"))
     n = int(rng.integers(5, 11))
     specs = [_random_object(rng, fs, rng.uniform(0.5, 1.3)) for _ in range(n)]
