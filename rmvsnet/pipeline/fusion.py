@@ -280,8 +280,10 @@ def fuse_depth_maps(
         >>> K = torch.tensor([[4.0, 0, 2], [0, 4.0, 2], [0, 0, 1]]).expand(2, 3, 3)
         >>> E = torch.eye(4).repeat(2, 1, 1); E[1, 0, 3] = -0.1   # camera 1 shifted along +x
         >>> cloud = fuse_depth_maps(torch.full((2, 5, 5), 2.0), torch.ones(2, 3, 5, 5), K, E, [[1], [0]])
-        >>> len(cloud), round(float(cloud.points[:, 2].max()), 4)   # view 0 emits 25, view 1 its 5 new
-        (30, 2.0)
+        >>> len(cloud), cloud.stats["kept"].tolist()   # view 1 sees what view 0 emitted: kept, not emitted
+        (25, [25, 25])
+        >>> round(float(cloud.points[:, 2].min()), 4), round(float(cloud.points[:, 2].max()), 4)
+        (2.0, 2.0)
     """
     cfg = config or FusionConfig()
     check_shape(depths, ["V", "H", "W"], "depths")
