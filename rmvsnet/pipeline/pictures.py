@@ -16,12 +16,15 @@ from rmvsnet.data.io import write_image
 
 __all__ = ["VIRIDIS", "colormap", "colorize_depth", "colorize_probability", "render_point_cloud", "save_png"]
 
-# Viridis (van der Walt & Smith, CC0) sampled at 17 evenly spaced points; interpolated linearly
+# Viridis (van der Walt & Smith, CC0) sampled at 33 evenly spaced points; interpolated linearly
 # to a 256-entry table. Perceptually uniform with monotonically increasing lightness.
 _VIRIDIS_ANCHORS = np.array(
-    [[68, 1, 84], [72, 24, 106], [71, 45, 123], [66, 64, 134], [59, 82, 139], [51, 99, 141], [44, 114, 142],
-     [38, 130, 142], [33, 145, 140], [31, 160, 136], [40, 174, 128], [63, 188, 115], [94, 201, 98],
-     [132, 212, 75], [173, 220, 48], [216, 226, 25], [253, 231, 37]], dtype=np.float64)
+    [[68, 1, 84], [71, 13, 96], [72, 24, 106], [72, 35, 116], [71, 45, 123], [69, 55, 129], [66, 64, 134],
+     [62, 73, 137], [59, 82, 139], [55, 91, 141], [51, 99, 141], [47, 107, 142], [44, 114, 142], [41, 122, 142],
+     [38, 130, 142], [35, 137, 142], [33, 145, 140], [31, 152, 139], [31, 160, 136], [34, 167, 133],
+     [40, 174, 128], [50, 182, 122], [63, 188, 115], [78, 195, 107], [94, 201, 98], [112, 207, 87],
+     [132, 212, 75], [152, 216, 62], [173, 220, 48], [194, 223, 35], [216, 226, 25], [236, 229, 27],
+     [253, 231, 37]], dtype=np.float64)
 
 
 def _lut(anchors: np.ndarray, size: int = 256) -> np.ndarray:
