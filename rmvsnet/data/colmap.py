@@ -89,6 +89,7 @@ IMAGE_FILE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
 MODEL_FILES = ("cameras", "images", "points3D")
 SCORE_CHUNK_ELEMENTS = 1 << 22  # bounds the (V, points, 3) temporaries of the view scores
 TRACK_DEPTH_TOLERANCE = 0.01  # export: relative depth agreement for a depth sample to join a track
+NORMAL_EDGE_RATIO = 3.0  # export normals: neighbouring depth steps this uneven mark an edge
 NETWORK_MULTIPLE = 4  # images are cropped to a multiple of this before the network (Scene.load_view)
 
 
@@ -655,8 +656,9 @@ def _pfm_size(path: Path) -> tuple[int, int] | None:
 def _normals_from_depth(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
     """(H, W, 3) camera-frame unit normals facing the camera; 0 where the depth is 0.
 
-    Each axis uses the forward or backward neighbour, whichever is valid and closer in depth
-    (so normals do not bridge depth edges); with neither, the normal faces the viewing ray.
+    Tangents are central differences where both neighbours are valid and neither step is more than
+    ``NORMAL_EDGE_RATIO`` times the other in depth; otherwise the valid one-sided difference closer
+    in depth (normals do not bridge depth edges). With no valid neighbour the normal faces the ray.
     """
     H, W = depth.shape
     u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
@@ -671,8 +673,11 @@ def _normals_from_depth(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
         okf, okb = np.zeros_like(valid), np.zeros_like(valid)
         fwd[lo] = bwd[hi] = P[hi] - P[lo]
         okf[lo] = okb[hi] = valid[lo] & valid[hi]
-        use_f = okf & (~okb | (np.abs(fwd[..., 2]) <= np.abs(bwd[..., 2])))
-        return np.where(use_f[..., None], fwd, bwd), okf | okb
+        zf, zb = np.abs(fwd[..., 2]), np.abs(bwd[..., 2])
+        smooth = okf & okb & (np.maximum(zf, zb) <= NORMAL_EDGE_RATIO * np.minimum(zf, zb) + 1e-12)
+        use_f = okf & (~okb | (zf <= zb))
+        t = np.where(use_f[..., None], fwd, bwd)
+        return np.where(smooth[..., None], (fwd + bwd) / 2, t), okf | okb
 
     tx, okx = tangent(1)
     ty, oky = tangent(0)
@@ -697,6 +702,11 @@ def _image_on_grid(path: Path, K_img: np.ndarray, K_d: np.ndarray, Wd: int, Hd: 
     box = (x0, y0, x0 + Wd * ax, y0 + Hd * ay)
     if np.allclose(box, (0, 0, *img.size), atol=1e-6) and img.size == (Wd, Hd):
         return np.asarray(img)
+    W, H = img.size
+    pad = max(0, math.ceil(max(-box[0], -box[1], box[2] - W, box[3] - H)))
+    if pad:  # the grid reaches past the image border (rounding in a resize): repeat the edge pixels
+        img = Image.fromarray(np.pad(np.asarray(img), ((pad, pad), (pad, pad), (0, 0)), mode="edge"))
+        box = tuple(b + pad for b in box)
     return np.asarray(img.resize((Wd, Hd), Image.BOX, box=box))
 
 

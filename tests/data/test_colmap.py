@@ -383,3 +383,52 @@ def test_export_input_errors(converted, tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(InputError, match="no depth maps"):
         export_colmap_dense(converted["scene"], tmp_path / "empty", tmp_path / "ws")
+
+
+def test_cli_colmap_and_export_colmap(converted, tmp_path, capsys):
+    from rmvsnet.cli import main
+
+    scene_dir = tmp_path / "scene"
+    assert main(["colmap", str(converted["sparse"]), str(converted["images"]), "-o", str(scene_dir),
+                 "--num-depth", "32", "--num-sources", "3"]) == 0
+    out = capsys.readouterr().out
+    assert f"{len(IMAGES)} views written" in out and EXTRA in out
+    assert all(read_cam(scene_dir / "cams" / f"{v:08d}_cam.txt").depth_num == 32 for v in range(len(IMAGES)))
+    assert max(len(s) for s in read_pair(scene_dir / "pair.txt").values()) == 3
+    assert main(["colmap", str(tmp_path / "nope"), str(converted["images"]), "-o", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("rmvsnet: error: ") and "nope" in err and "Traceback" not in err
+
+    scene = Scene.from_folder(scene_dir)
+    depths = tmp_path / "run" / "depths"
+    for v in scene.ids:
+        lv = scene.load_view(v, with_depth=False)
+        Wd, Hd = lv.image.shape[1] // 4, lv.image.shape[0] // 4
+        Kd = intrinsics_scale(torch.from_numpy(lv.K), 0.25).numpy()
+        write_pfm(depths / f"{v:08d}_init.pfm", sphere_depth(Kd, lv.E, Wd, Hd))
+        prob = np.ones((Hd, Wd), np.float32)
+        prob[:, : Wd // 2] = 0.1  # the left half is unsure
+        write_pfm(depths / f"{v:08d}_prob.pfm", prob)
+    ws = tmp_path / "ws"
+    assert main(["export-colmap", str(scene_dir), str(tmp_path / "run"), "-o", str(ws), "--min-prob", "0.3",
+                 "--photometric"]) == 0
+    assert "stereo_fusion" in capsys.readouterr().out
+    for name in NAME_ORDER:
+        geo = read_colmap_array(ws / "stereo" / "depth_maps" / f"{name}.geometric.bin")
+        assert np.array_equal(geo, read_colmap_array(ws / "stereo" / "depth_maps" / f"{name}.photometric.bin"))
+        assert not geo[:, : geo.shape[1] // 2].any() and geo[:, geo.shape[1] // 2 :].any()
+        normals = read_colmap_array(ws / "stereo" / "normal_maps" / f"{name}.geometric.bin")
+        assert normals.shape == (*geo.shape, 3)
+        np.testing.assert_allclose(np.linalg.norm(normals[geo > 0], axis=1), 1, atol=1e-5)
+        # against the sphere's true normals: camera-frame R·X/|X| at the back-projected pixels
+        im = pycolmap.Reconstruction(str(ws / "sparse")).find_image_with_name(name)
+        K = np.asarray(im.camera.calibration_matrix())
+        Rt = im.cam_from_world().matrix()
+        vv, uu = np.nonzero(geo > 0)
+        d = geo[vv, uu]
+        X_cam = np.stack([(uu - K[0, 2]) / K[0, 0] * d, (vv - K[1, 2]) / K[1, 1] * d, d], -1)
+        X = (X_cam - Rt[:, 3]) @ Rt[:, :3]
+        n_true = (X / np.linalg.norm(X, axis=1, keepdims=True)) @ Rt[:, :3].T
+        angle = np.degrees(np.arccos(np.clip((normals[vv, uu] * n_true).sum(1), -1, 1)))
+        assert np.median(angle) < 3, np.median(angle)  # finite differences on a ~20 px wide sphere
+    assert main(["export-colmap", str(scene_dir), str(tmp_path / "run"), "-o", str(ws), "--min-prob", "2"]) == 2

@@ -1,0 +1,47 @@
+"""``rmvsnet sfm IMAGES_DIR -o SCENE``: photos → calibrated scene with pycolmap on the CPU."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from rmvsnet.cli._common import positive_int
+
+CAMERA_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV", "FULL_OPENCV")
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    p = subparsers.add_parser(
+        "sfm",
+        help="structure from motion on a folder of photos (pycolmap, CPU), then convert to a scene",
+        description="Run COLMAP's SIFT extraction, exhaustive matching, incremental mapping and undistortion "
+        "(pycolmap, CPU) on IMAGES_DIR, then write the scene to SCENE (images/, cams/, pair.txt, views.json). "
+        "COLMAP's files stay in SCENE/colmap/. Next: rmvsnet reconstruct SCENE -o OUT.",
+    )
+    p.add_argument("images", metavar="IMAGES_DIR", help="folder of overlapping photos (PNG/JPEG/TIFF/BMP)")
+    p.add_argument("-o", "--out", required=True, metavar="SCENE", help="scene folder to write")
+    p.add_argument("--camera-model", choices=CAMERA_MODELS, default="SIMPLE_RADIAL",
+                   help="camera model estimated by SfM; undistortion makes it pinhole (default SIMPLE_RADIAL)")
+    p.add_argument("--per-image-camera", action="store_true",
+                   help="one camera per photo (zoom, several devices); default: all photos share one camera")
+    p.add_argument("--max-image-size", type=positive_int, default=3200,
+                   help="feature extraction downsizes larger photos to this (default 3200)")
+    p.add_argument("--work-dir", help="folder for COLMAP's files (default SCENE/colmap)")
+    p.add_argument("--num-depth", type=positive_int, help="depth planes D for every view (default: from resolution)")
+    p.add_argument("--num-sources", type=positive_int, default=10, help="source views per view (default 10)")
+    p.add_argument("--seed", type=int, default=0, help="COLMAP's random seed (default 0)")
+    p.add_argument("--verbose", action="store_true", help="show COLMAP's own log")
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from rmvsnet.data.colmap import run_sfm
+
+    report = run_sfm(args.images, args.work_dir or Path(args.out) / "colmap", args.out,
+                     camera_model=args.camera_model, single_camera=not args.per_image_camera,
+                     max_image_size=args.max_image_size, num_depth=args.num_depth, num_sources=args.num_sources,
+                     verbose=args.verbose, seed=args.seed, progress=lambda line: print(line, file=sys.stderr))
+    print(report.summary())
+    return 0

@@ -1,0 +1,131 @@
+"""`rmvsnet sfm` on a rendered, textured synthetic ring: pycolmap recovers the cameras (checked after a
+similarity alignment of the camera centres to the ground truth), the depth ranges hold the ground-truth
+depths, and the chosen source views agree with the ground-truth view scores."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from rmvsnet.cli import main
+from rmvsnet.data import Scene, read_pfm
+
+pytest.importorskip("pycolmap")
+synthetic = pytest.importorskip("rmvsnet.data.synthetic")
+
+NUM_VIEWS = 8
+SIZE = (640, 480)
+
+
+def umeyama(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """Similarity (s, R, t) minimising Σ‖dst − (s·R·src + t)‖² (Umeyama 1991).
+
+    Args:
+        src, dst: (N, 3) corresponding points, N ≥ 3 and not collinear.
+    """
+    mu_s, mu_d = src.mean(0), dst.mean(0)
+    a, b = src - mu_s, dst - mu_d
+    cov = b.T @ a / len(src)
+    U, S, Vt = np.linalg.svd(cov)
+    d = np.ones(3)
+    d[2] = np.sign(np.linalg.det(U) * np.linalg.det(Vt))  # no reflection
+    R = U @ np.diag(d) @ Vt
+    s = float((S * d).sum() / (a**2).sum(1).mean())
+    return s, R, mu_d - s * R @ mu_s
+
+
+def rotation_angle_deg(R: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0))))
+
+
+def test_umeyama_recovers_a_known_similarity():
+    rng = np.random.default_rng(0)
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    R = q * np.sign(np.linalg.det(q))
+    src = rng.normal(size=(8, 3))
+    dst = 2.5 * src @ R.T + np.array([1.0, -2.0, 0.5])
+    s, R_hat, t = umeyama(src, dst)
+    assert s == pytest.approx(2.5, rel=1e-12)
+    np.testing.assert_allclose(R_hat, R, atol=1e-12)
+    np.testing.assert_allclose(t, [1.0, -2.0, 0.5], atol=1e-12)
+
+
+@pytest.fixture(scope="module")
+def sfm_run(tmp_path_factory):
+    root = tmp_path_factory.mktemp("sfm")
+    gt_dir = synthetic.generate_scene(root / "gt", seed=0, num_views=NUM_VIEWS, size=SIZE, kind="ring",
+                                      num_depth=128, gt_samples=20000, gt_points=5000, supersample=1)
+    rc = main(["sfm", str(gt_dir / "images"), "-o", str(root / "scene")])
+    assert rc == 0
+    gt = Scene.from_folder(gt_dir)
+    est = Scene.from_folder(root / "scene")
+    names = json.loads((root / "scene" / "views.json").read_text())
+    to_gt = {v: int(names[str(v)]["name"].split(".")[0]) for v in est.ids}  # GT images are {v:08d}.png
+    centers = lambda E: -E[:3, :3].T @ E[:3, 3]  # noqa: E731
+    C_est = np.stack([centers(est.views[v].cam.extrinsic) for v in est.ids])
+    C_gt = np.stack([centers(gt.views[to_gt[v]].cam.extrinsic) for v in est.ids])
+    return dict(root=root, gt=gt, est=est, to_gt=to_gt, align=umeyama(C_est, C_gt), C_est=C_est, C_gt=C_gt)
+
+
+def test_sfm_registers_every_view_in_name_order(sfm_run):
+    est, to_gt = sfm_run["est"], sfm_run["to_gt"]
+    assert est.ids == list(range(NUM_VIEWS))
+    assert [to_gt[v] for v in est.ids] == list(range(NUM_VIEWS))  # names sort like the GT ids
+    assert (sfm_run["root"] / "scene" / "colmap" / "database.db").exists()
+
+
+def test_sfm_recovers_the_cameras(sfm_run):
+    """Centres after the Umeyama similarity; rotations gauge-free (relative rotations) and after the
+    best global rotation. (The centres of a ring lie on a short arc, so their alignment pins the
+    rotation about the arc's chord only to ~1°: measured 0.2–0.95° between runs, more than the SfM
+    error itself, which is why the rotations are not judged in the centres' frame.)"""
+    est, gt, to_gt = sfm_run["est"], sfm_run["gt"], sfm_run["to_gt"]
+    s, R, t = sfm_run["align"]
+    C_gt = sfm_run["C_gt"]
+    spread = np.sqrt(((C_gt - C_gt.mean(0)) ** 2).sum(1).mean())  # RMS distance of the centres to their mean
+    centre_err = np.linalg.norm(s * sfm_run["C_est"] @ R.T + t - C_gt, axis=1)
+    assert centre_err.max() < 0.01 * spread, centre_err / spread
+    R_est = [est.views[v].cam.extrinsic[:3, :3] for v in est.ids]
+    R_gt = [gt.views[to_gt[v]].cam.extrinsic[:3, :3] for v in est.ids]
+    for i in range(len(R_est)):
+        for j in range(i + 1, len(R_est)):
+            rel = (R_est[i] @ R_est[j].T) @ (R_gt[i] @ R_gt[j].T).T
+            assert rotation_angle_deg(rel) < 1.0, (i, j)
+    U, _, Vt = np.linalg.svd(sum(g.T @ e for g, e in zip(R_gt, R_est, strict=True)))  # R_gt ≈ R_est·A
+    A = U @ np.diag([1, 1, np.linalg.det(U @ Vt)]) @ Vt
+    errors = [rotation_angle_deg(g @ (e @ A.T).T) for g, e in zip(R_gt, R_est, strict=True)]
+    assert max(errors) < 1.0, errors
+
+
+def test_depth_ranges_hold_the_gt_depths(sfm_run):
+    est, gt, to_gt = sfm_run["est"], sfm_run["gt"], sfm_run["to_gt"]
+    s = sfm_run["align"][0]
+    for v in est.ids:
+        d = read_pfm(gt.views[to_gt[v]].depth_path)
+        z = d[d > 0] / s  # in the SfM model's units
+        cam = est.views[v].cam
+        inside = ((z >= cam.depth_min) & (z <= cam.depth_max)).mean()
+        assert inside >= 0.98, (v, inside)
+
+
+def test_source_views_agree_with_gt_scores(sfm_run):
+    est, gt, to_gt = sfm_run["est"], sfm_run["gt"], sfm_run["to_gt"]
+    same = 0
+    for v in est.ids:
+        ours = {to_gt[s] for s, _ in est.views[v].sources[:2]}
+        theirs = {s for s, _ in gt.views[to_gt[v]].sources[:2]}
+        assert ours & theirs, (v, ours, theirs)
+        same += ours == theirs
+    assert same >= 0.75 * NUM_VIEWS
+
+
+def test_sfm_needs_two_images(tmp_path, capsys):
+    (tmp_path / "one").mkdir()
+    synthetic_img = np.zeros((16, 16, 3), np.uint8)
+    from PIL import Image
+
+    Image.fromarray(synthetic_img).save(tmp_path / "one" / "a.png")
+    assert main(["sfm", str(tmp_path / "one"), "-o", str(tmp_path / "s")]) == 2
+    assert "at least 2" in capsys.readouterr().err
