@@ -3,6 +3,7 @@ GT depths, an analytic plane, brute-force view scores with our own raycasts, exa
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -182,7 +183,9 @@ def test_gt_ply_on_surfaces_and_seen(ring):
 
 def _brute_force_scores(path, n, seed, kind):
     """View scores from scratch: our own raycasts for visibility, the MVSNet score in float64 loops."""
-    pts = np.asarray(o3d.io.read_point_cloud(str(path / "gt.ply")).points)
+    stride = json.loads((path / "synth.json").read_text())["score_point_stride"]
+    assert stride == 1  # small scenes score every GT point
+    pts = np.asarray(o3d.io.read_point_cloud(str(path / "gt.ply")).points)[::stride]
     cams, _ = _views(path, n)
     W, H = SIZE
     rc = o3d.t.geometry.RaycastingScene()

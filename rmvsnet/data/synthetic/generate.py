@@ -36,6 +36,7 @@ DEFAULTS = {
     "gt_samples": 1_000_000,  # at most this many area-uniform candidate samples on all surfaces ...
     "gt_min_views": 2,  # ... of which those seen by at least this many views ...
     "gt_points": 100_000,  # ... are kept (at most this many, a random subset) in gt.ply and score the views
+    "score_budget": 5e7,  # view scores use every k-th GT point so that points × views² stays below this
     "depth_quantile": 0.0005,  # depth range from these GT-depth quantiles (each tail) ...
     "depth_margin": 0.02,  # ... widened by this relative margin
     "unit_scale": 1.0,  # multiply every length (e.g. 1000 for millimetres)
@@ -93,17 +94,20 @@ def point_visibility(rc: o3d.t.geometry.RaycastingScene, points: np.ndarray, K: 
 
 
 def _gt_samples(scene, rc, K, E, size, rng, num_points, max_candidates, min_views):
-    """Draw candidates in rounds until ``num_points`` are seen by ``min_views`` views (or candidates run out)."""
-    chunk = max(1000, min(max_candidates, 3 * num_points))
+    """Draw candidates in rounds until ``num_points`` are seen by ``min_views`` views (or candidates run out);
+    after the first round, each round's size follows the kept fraction observed so far."""
     parts, drawn, kept = [], 0, 0
+    n = max(1000, min(max_candidates, num_points))
     while drawn < max_candidates and kept < num_points:
-        n = min(chunk, max_candidates - drawn)
+        n = min(n, max_candidates - drawn)
         pts, normals, owner = surface_samples(scene, n, rng)
         vis = point_visibility(rc, pts, K, E, size)
         keep = vis.sum(0) >= min_views
         parts.append((pts[keep], normals[keep], owner[keep], vis[:, keep]))
         drawn += n
         kept += int(keep.sum())
+        frac = max(kept / drawn, 1e-3)
+        n = max(1000, int(1.2 * (num_points - kept) / frac))
     pts, normals, owner = (np.concatenate([p[i] for p in parts]) for i in range(3))
     vis = np.concatenate([p[3] for p in parts], axis=1)
     if pts.shape[0] > num_points:
@@ -245,16 +249,20 @@ def generate_scene(
         if not o3d.io.write_point_cloud(str(tmp), pcd, write_ascii=False, compressed=False, print_progress=False):
             raise OSError(f"open3d could not write {tmp}")
 
+    # the score costs O(V² P): beyond the budget, score every k-th GT point (k is recorded in synth.json)
+    stride = max(1, int(np.ceil(pts.shape[0] * V * V / float(opt["score_budget"]))))
+    scores = view_selection_scores(torch.from_numpy(pts[::stride]), torch.from_numpy(centers),
+                                   torch.from_numpy(vis[:, ::stride]))
     info = {
         "generator": "rmvsnet.data.synthetic",
         "seed": int(seed), "kind": kind, "num_views": V, "size": [W, H], "num_depth": int(num_depth),
         "options": opt, "light_dir": scene.light_dir.tolist(), "ambient": scene.ambient,
         "gt_points": int(pts.shape[0]),
+        "score_point_stride": stride,
         "depth_ranges": [[float(a), float(b)] for a, b in ranges],
     }
     write_text(out / "synth.json", json.dumps(info, indent=1) + "\n")
 
-    scores = view_selection_scores(torch.from_numpy(pts), torch.from_numpy(centers), torch.from_numpy(vis))
     pairs = select_source_views(scores, int(opt["num_sources"]))
     write_pair(out / "pair.txt", {v: pairs[v] for v in range(V)})
     return out
