@@ -43,6 +43,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--jpg", action="store_true", help="write JPEG images instead of PNG")
     p.add_argument("--no-jitter", action="store_true", help="no per-view photometric variation")
     p.add_argument("--supersample", type=int, default=2, help="sub-pixel rays per axis for colour (default 2)")
+    p.add_argument("--gt-points", type=int, default=100_000, help="points in gt.ply (default 100000)")
+    p.add_argument("--unit-scale", type=float, default=1.0,
+                   help="multiply every length, e.g. 1000 for millimetre-like depth ranges (default 1)")
     return p
 
 
@@ -52,6 +55,7 @@ def run(args: argparse.Namespace) -> int:
     size = parse_size(args.size)
     out = generate_scene(args.out, seed=args.seed, num_views=args.views, size=size, kind=args.kind,
                          num_depth=args.num_depth, image_format="jpg" if args.jpg else "png",
-                         photometric_jitter=0.0 if args.no_jitter else 1.0, supersample=args.supersample)
+                         photometric_jitter=0.0 if args.no_jitter else 1.0, supersample=args.supersample,
+                         gt_points=args.gt_points, unit_scale=args.unit_scale)
     print(describe_scene(out))
     return 0

@@ -82,7 +82,8 @@ def test_deterministic_by_seed(ring, tmp_path):
     assert a.keys() == b.keys()
     for name in a:
         assert a[name] == b[name], name
-    other = generate_scene(tmp_path / "other", seed=4, num_views=5, size=SIZE, kind="ring", num_depth=64, **FAST)
+    other = generate_scene(tmp_path / "other", seed=4, num_views=2, size=SIZE, kind="ring", num_depth=64,
+                           gt_points=1000, gt_samples=10_000)
     assert _files(other)["images/00000000.png"] != a["images/00000000.png"]
 
 
@@ -321,17 +322,29 @@ def test_texture_filter_removes_subpixel_detail():
         assert abs(means[3] - means[0]) < 0.1, (kind, means)
 
 
+def test_unit_scale_scales_depth_only(tmp_path):
+    kw = dict(seed=6, num_views=2, size=(64, 48), kind="walk", gt_points=1000, gt_samples=20_000)
+    a = generate_scene(tmp_path / "m", **kw)
+    b = generate_scene(tmp_path / "mm", unit_scale=1000.0, **kw)
+    da, db = read_pfm(a / "depths" / "00000001.pfm"), read_pfm(b / "depths" / "00000001.pfm")
+    np.testing.assert_array_equal(da > 0, db > 0)
+    np.testing.assert_allclose(db[da > 0], 1000 * da[da > 0], rtol=1e-5)
+    ia, ib = read_image(a / "images" / "00000001.png"), read_image(b / "images" / "00000001.png")
+    assert np.abs(ia - ib).mean() < 2e-3
+
+
 # ----------------------------------------------------------------------------- CLI
 
 
 def test_cli_synth(tmp_path, capsys):
     out = tmp_path / "s"
     assert main(["synth", str(out), "--seed", "1", "--views", "3", "--size", "64x48", "--kind", "walk", "--jpg",
-                 "--num-depth", "32"]) == 0
+                 "--num-depth", "32", "--gt-points", "2000", "--unit-scale", "1000"]) == 0
     line = capsys.readouterr().out.strip()
     assert str(out) in line and "3 views" in line and "depth" in line
     assert (out / "images" / "00000000.jpg").exists() and (out / "gt.ply").exists()
-    assert read_cam(out / "cams" / "00000002_cam.txt").depth_num == 32
+    cam = read_cam(out / "cams" / "00000002_cam.txt")
+    assert cam.depth_num == 32 and cam.depth_min > 500  # walk depths start around 2 units, here in "mm"
     Scene.from_folder(out)
 
 

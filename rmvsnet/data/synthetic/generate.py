@@ -144,6 +144,8 @@ def _options(options: dict) -> dict:
     opt["image_format"] = fmt
     if int(opt["supersample"]) < 1:
         raise InputError(f"supersample must be >= 1, got {opt['supersample']}")
+    if int(opt["gt_points"]) < 1 or int(opt["gt_samples"]) < 1:
+        raise InputError(f"gt_points and gt_samples must be >= 1, got {opt['gt_points']}, {opt['gt_samples']}")
     if not float(opt["unit_scale"]) > 0:
         raise InputError(f"unit_scale must be > 0, got {opt['unit_scale']}")
     return opt
