@@ -90,6 +90,8 @@ MODEL_FILES = ("cameras", "images", "points3D")
 SCORE_CHUNK_ELEMENTS = 1 << 22  # bounds the (V, points, 3) temporaries of the view scores
 TRACK_DEPTH_TOLERANCE = 0.01  # export: relative depth agreement for a depth sample to join a track
 NORMAL_EDGE_RATIO = 3.0  # export normals: neighbouring depth steps this uneven mark an edge
+SFM_MARKER = ".rmvsnet-sfm"  # marks a work folder that run_sfm may overwrite
+NETWORK_OUTPUT_SCALE = 0.25  # the network's depth maps are at 1/4 of the image (rmvsnet.pipeline.depth)
 NETWORK_MULTIPLE = 4  # images are cropped to a multiple of this before the network (Scene.load_view)
 
 
@@ -331,6 +333,7 @@ def colmap_to_scene(
     sigma1: float = 1.0,
     sigma2: float = 10.0,
     depth_percentiles: tuple[float, float] = DEPTH_PERCENTILES,
+    resolution_scale: float = NETWORK_OUTPUT_SCALE,
 ) -> ConversionReport:
     """Convert an undistorted COLMAP model and its images into a plain rmvsnet scene.
 
@@ -345,7 +348,8 @@ def colmap_to_scene(
         images_dir: the images the model was built from (``image.name`` is relative to it).
         out_dir: scene folder to write.
         num_depth: depth planes D for every view; default: from each view's resolution
-            (:func:`rmvsnet.geometry.num_depth_from_resolution`).
+            (:func:`rmvsnet.geometry.num_depth_from_resolution`) at ``resolution_scale`` times the
+            image size, by default the network's output (1/4), as ``rmvsnet depth --auto-depth``.
         num_sources: source views kept per view in ``pair.txt``.
         depth_margin: widening of each view's depth range, as a fraction of its inverse-depth range
             per side (D grows by ``1 + 2·depth_margin``).
@@ -444,7 +448,7 @@ def colmap_to_scene(
     dmin = torch.tensor([ranges[iid][0] for iid in kept], dtype=torch.float64)
     dmax = torch.tensor([ranges[iid][1] for iid in kept], dtype=torch.float64)
     if num_depth is None:
-        D = num_depth_from_resolution(K_t, E_t, dmin, dmax).tolist()
+        D = num_depth_from_resolution(intrinsics_scale(K_t, resolution_scale), E_t, dmin, dmax).tolist()
     else:
         D = [int(num_depth)] * len(kept)
     centers = np.stack([-Es[iid][:3, :3].T @ Es[iid][:3, 3] for iid in kept])
@@ -480,11 +484,16 @@ class SfmReport:
     reprojection_error: float
     seconds: dict[str, float]
     conversion: ConversionReport
+    unregistered: list[str] = field(default_factory=list)
 
     def summary(self) -> str:
         t = ", ".join(f"{k} {v:.1f} s" for k, v in self.seconds.items())
-        return (f"SfM registered {self.num_registered}/{self.num_images} images in {self.num_models} model(s) "
-                f"(mean reprojection error {self.reprojection_error:.3f} px; {t})\n" + self.conversion.summary())
+        lines = [f"SfM registered {self.num_registered}/{self.num_images} images in {self.num_models} model(s) "
+                 f"(mean reprojection error {self.reprojection_error:.3f} px; {t})"]
+        if self.unregistered:
+            lines.append(f"not registered (left out): {', '.join(self.unregistered[:10])}"
+                         + (" ..." if len(self.unregistered) > 10 else ""))
+        return "\n".join(lines + [self.conversion.summary()])
 
 
 @contextlib.contextmanager
@@ -519,7 +528,9 @@ def run_sfm(
     Stages: SIFT feature extraction, exhaustive matching, incremental mapping (the model with the
     most registered images is kept), undistortion to pinhole (``pycolmap.undistort_images``), then
     :func:`colmap_to_scene`. COLMAP's files stay in ``work_dir`` (``database.db``, ``sparse/``,
-    ``undistorted/``) for users who continue in COLMAP.
+    ``undistorted/``) for users who continue in COLMAP; ``work_dir`` must be new, empty or one an
+    earlier run wrote (its contents are replaced). Photos SfM cannot register are left out, listed
+    in the report and logged as a warning.
 
     Args:
         images_dir: folder of photos (sub-folders allowed).
@@ -546,7 +557,12 @@ def run_sfm(
     except KeyError:
         raise InputError(f"unknown COLMAP camera model {camera_model!r}; choose one of "
                          f"{', '.join(m for m in pycolmap.CameraModelId.__members__ if m != 'INVALID')}") from None
+    marker = work_dir / SFM_MARKER
+    if work_dir.is_dir() and any(work_dir.iterdir()) and not marker.exists():
+        raise InputError("work folder exists and was not made by rmvsnet sfm; its database.db, sparse/ and "
+                         "undistorted/ would be replaced: pass an empty or new folder", work_dir)
     work_dir.mkdir(parents=True, exist_ok=True)
+    write_text(marker, "folder written by rmvsnet sfm; re-runs replace its contents\n")
     db = work_dir / "database.db"
     if db.exists():  # a stale database would mix old features with new images
         db.unlink()
@@ -594,13 +610,17 @@ def run_sfm(
             logger.warning("SfM split the photos into %d models; keeping model %s with %d of %d images",
                            len(models), best, rec.num_reg_images(), len(names))
         model_dir = sparse_root / str(best)
+        unregistered = sorted(set(names) - {im.name for im in rec.images.values() if im.has_pose})
+        if unregistered:
+            logger.warning("SfM could not register %d of %d photos; left out: %s", len(unregistered), len(names),
+                           ", ".join(unregistered[:10]) + (" ..." if len(unregistered) > 10 else ""))
         stage("undistortion", "[4/5] undistorting to pinhole",
               lambda: pycolmap.undistort_images(undist, model_dir, images_dir))
     conversion = stage("conversion", "[5/5] writing the scene",
                        lambda: colmap_to_scene(undist / "sparse", undist / "images", out_dir, num_depth=num_depth,
                                                num_sources=num_sources, depth_margin=depth_margin))
     return SfmReport(work_dir, model_dir, len(names), rec.num_reg_images(), len(models),
-                     float(rec.compute_mean_reprojection_error()), seconds, conversion)
+                     float(rec.compute_mean_reprojection_error()), seconds, conversion, unregistered)
 
 
 # ============================================================================ export
@@ -622,8 +642,8 @@ class ExportReport:
              f"({self.num_points} sparse points for view overlap)")
         if self.missing:
             s += f"\nno depth map for view(s) {self.missing[:20]}: left out"
-        return s + f"\nnext: pycolmap.stereo_fusion('fused.ply', '{self.out_dir}') or " \
-                   f"`colmap stereo_fusion --workspace_path {self.out_dir} --output_path fused.ply`"
+        return s + (f"\nnext: `colmap stereo_fusion --workspace_path {self.out_dir} --output_path fused.ply` or, "
+                    f"in Python, pycolmap.stereo_fusion('fused.ply', '{self.out_dir}', output_type='PLY')")
 
 
 def _depth_grid(W: int, H: int, Wd: int, Hd: int) -> tuple[float, float]:

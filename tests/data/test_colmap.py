@@ -199,8 +199,8 @@ def test_depth_ranges_contain_point_depths(world, converted):
         s = 1 / lo - 1 / hi
         assert cam.depth_min == pytest.approx(1 / (1 / lo + 0.25 * s), rel=1e-9)
         assert cam.depth_max == pytest.approx(1 / (1 / hi - 0.25 * s), rel=1e-9)
-        # D from the resolution: pixel neighbours at d_min are d_min / fx apart
-        fx = c["K"][0, 0]
+        # D from the network's output resolution (1/4): pixel neighbours at d_min are d_min / fx apart
+        fx = c["K"][0, 0] / 4
         rho = cam.depth_min / fx
         want = (1 / cam.depth_min - 1 / cam.depth_max) / (1 / cam.depth_min - 1 / (cam.depth_min + rho))
         assert cam.depth_num == round(want)

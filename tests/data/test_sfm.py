@@ -4,10 +4,14 @@ depths, and the chosen source views agree with the ground-truth view scores."""
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
+import shutil
 
 import numpy as np
 import pytest
+from PIL import Image
 
 from rmvsnet.cli import main
 from rmvsnet.data import Scene, read_pfm
@@ -57,8 +61,13 @@ def sfm_run(tmp_path_factory):
     root = tmp_path_factory.mktemp("sfm")
     gt_dir = synthetic.generate_scene(root / "gt", seed=0, num_views=NUM_VIEWS, size=SIZE, kind="ring",
                                       num_depth=128, gt_samples=20000, gt_points=5000, supersample=1)
-    rc = main(["sfm", str(gt_dir / "images"), "-o", str(root / "scene")])
-    assert rc == 0
+    photos = root / "photos"
+    shutil.copytree(gt_dir / "images", photos)
+    Image.fromarray(np.full((SIZE[1], SIZE[0], 3), 128, np.uint8)).save(photos / "zz_blank.png")  # no features
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        rc = main(["sfm", str(photos), "-o", str(root / "scene")])
+    assert rc == 0, err.getvalue()
     gt = Scene.from_folder(gt_dir)
     est = Scene.from_folder(root / "scene")
     names = json.loads((root / "scene" / "views.json").read_text())
@@ -66,7 +75,8 @@ def sfm_run(tmp_path_factory):
     centers = lambda E: -E[:3, :3].T @ E[:3, 3]  # noqa: E731
     C_est = np.stack([centers(est.views[v].cam.extrinsic) for v in est.ids])
     C_gt = np.stack([centers(gt.views[to_gt[v]].cam.extrinsic) for v in est.ids])
-    return dict(root=root, gt=gt, est=est, to_gt=to_gt, align=umeyama(C_est, C_gt), C_est=C_est, C_gt=C_gt)
+    return dict(root=root, gt=gt, est=est, to_gt=to_gt, align=umeyama(C_est, C_gt), C_est=C_est, C_gt=C_gt,
+                stdout=out.getvalue(), stderr=err.getvalue())
 
 
 def test_sfm_registers_every_view_in_name_order(sfm_run):
@@ -74,6 +84,9 @@ def test_sfm_registers_every_view_in_name_order(sfm_run):
     assert est.ids == list(range(NUM_VIEWS))
     assert [to_gt[v] for v in est.ids] == list(range(NUM_VIEWS))  # names sort like the GT ids
     assert (sfm_run["root"] / "scene" / "colmap" / "database.db").exists()
+    assert "[1/5]" in sfm_run["stderr"] and "[5/5]" in sfm_run["stderr"]  # stage lines
+    assert "fusion.cc" not in sfm_run["stderr"] + sfm_run["stdout"]  # COLMAP's own log stays quiet
+    assert "not registered (left out): zz_blank.png" in sfm_run["stdout"]
 
 
 def test_sfm_recovers_the_cameras(sfm_run):
@@ -121,11 +134,14 @@ def test_source_views_agree_with_gt_scores(sfm_run):
     assert same >= 0.75 * NUM_VIEWS
 
 
-def test_sfm_needs_two_images(tmp_path, capsys):
+def test_sfm_input_errors(tmp_path, capsys):
     (tmp_path / "one").mkdir()
-    synthetic_img = np.zeros((16, 16, 3), np.uint8)
-    from PIL import Image
-
-    Image.fromarray(synthetic_img).save(tmp_path / "one" / "a.png")
+    Image.fromarray(np.zeros((16, 16, 3), np.uint8)).save(tmp_path / "one" / "a.png")
     assert main(["sfm", str(tmp_path / "one"), "-o", str(tmp_path / "s")]) == 2
     assert "at least 2" in capsys.readouterr().err
+    Image.fromarray(np.zeros((16, 16, 3), np.uint8)).save(tmp_path / "one" / "b.png")
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("keep me")
+    assert main(["sfm", str(tmp_path / "one"), "-o", str(tmp_path / "s"), "--work-dir", str(tmp_path / "mine")]) == 2
+    assert "not made by rmvsnet sfm" in capsys.readouterr().err
+    assert (tmp_path / "mine" / "notes.txt").read_text() == "keep me"
