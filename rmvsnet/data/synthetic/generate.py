@@ -44,27 +44,45 @@ DEFAULTS = {
 _VIS_EPS = 1e-3  # relative slack at the end of a visibility ray (the sample lies on the surface it ends on)
 
 
+def _triangle_table(scene: SyntheticScene) -> dict:
+    """All triangles of the scene with their area CDF, owners and face normals (cached on the scene)."""
+    table = getattr(scene, "_triangle_table", None)
+    if table is None:
+        tris = np.concatenate([o.vertices[o.triangles] for o in scene.objects])  # (T, 3, 3)
+        cross = np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0])
+        area = 0.5 * np.linalg.norm(cross, axis=1)
+        table = {
+            "tris": tris,
+            "cdf": np.cumsum(area),
+            "normals": cross / np.linalg.norm(cross, axis=1, keepdims=True).clip(1e-18),
+            "owner": np.concatenate([np.full(len(o.triangles), k) for k, o in enumerate(scene.objects)]),
+            "local": np.concatenate([np.arange(len(o.triangles)) for o in scene.objects]),
+        }
+        scene._triangle_table = table
+    return table
+
+
 def surface_samples(scene: SyntheticScene, num: int, rng: np.random.Generator) -> tuple[np.ndarray, ...]:
     """Area-uniform random samples on all meshes: points (P, 3), unit normals (P, 3) (interpolated
     vertex normals on smooth objects, as rendered; face normals elsewhere) and object ids (P,)."""
-    tris = [o.vertices[o.triangles] for o in scene.objects]  # each (T, 3, 3)
-    areas = np.concatenate([0.5 * np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1) for t in tris])
-    owner_all = np.concatenate([np.full(len(t), k) for k, t in enumerate(tris)])
-    local_all = np.concatenate([np.arange(len(t)) for t in tris])
-    idx = rng.choice(len(areas), size=num, p=areas / areas.sum())
+    tab = _triangle_table(scene)
+    cdf = tab["cdf"]
+    idx = np.minimum(np.searchsorted(cdf, rng.random(num) * cdf[-1], side="right"), len(cdf) - 1)
     r1, r2 = rng.random(num), rng.random(num)
     s = np.sqrt(r1)
     w = np.stack([1 - s, s * (1 - r2), s * r2], 1)  # uniform barycentric weights
-    t = np.concatenate(tris)[idx]
-    pts = (w[:, :, None] * t).sum(1)
-    n = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
-    owner = owner_all[idx]
+    t = tab["tris"][idx]
+    pts = np.einsum("pk,pkj->pj", w, t)
+    n = tab["normals"][idx]
+    owner = tab["owner"][idx]
     for k, o in enumerate(scene.objects):
+        if not o.smooth:
+            continue
         sel = owner == k
-        if o.smooth and sel.any():
-            vn = o.vertex_normals[o.triangles[local_all[idx[sel]]]]  # (n, 3, 3)
-            n[sel] = (w[sel, :, None] * vn).sum(1)
-    n /= np.linalg.norm(n, axis=1, keepdims=True).clip(1e-18)
+        if sel.any():
+            vn = o.vertex_normals[o.triangles[tab["local"][idx[sel]]]]  # (n, 3, 3)
+            nk = np.einsum("pk,pkj->pj", w[sel], vn)
+            n[sel] = nk / np.linalg.norm(nk, axis=1, keepdims=True).clip(1e-18)
     return pts, n, owner
 
 
@@ -72,17 +90,18 @@ def point_visibility(rc: o3d.t.geometry.RaycastingScene, points: np.ndarray, K: 
                      size: tuple[int, int]) -> np.ndarray:
     """(V, P) bool: sample p is inside view v's image, in front of it and not occluded.
 
-    A sample is occluded when the segment from the camera centre to it hits any surface before
-    ``1 − 1e-3`` of its length.
+    Inside means the projection lies in ``(−0.5, W − 0.5) × (−0.5, H − 0.5)`` (the pixel areas, centres
+    at integers). A sample is occluded when the segment from the camera centre to it hits any surface
+    before ``1 − 1e-3`` of its length.
     """
     W, H = size
     vis = np.zeros((E.shape[0], points.shape[0]), dtype=bool)
     for v, Ev in enumerate(E):
-        cam = rowmul(points, Ev[:3, :3].T) + Ev[:3, 3]
-        z = cam[:, 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            uv = rowmul(cam, K.T)[:, :2] / z[:, None]
-        inside = (z > 0) & (uv[:, 0] > -0.5) & (uv[:, 0] < W - 0.5) & (uv[:, 1] > -0.5) & (uv[:, 1] < H - 0.5)
+        P = K @ Ev[:3]  # (3, 4) projection; its third row gives the z-depth since K's last row is (0, 0, 1)
+        x = rowmul(points, P[:, :3].T) + P[:, 3]
+        z = x[:, 2]
+        inside = (z > 0) & (x[:, 0] > -0.5 * z) & (x[:, 0] < (W - 0.5) * z) & (x[:, 1] > -0.5 * z) \
+            & (x[:, 1] < (H - 0.5) * z)
         idx = np.nonzero(inside)[0]
         if idx.size == 0:
             continue
