@@ -2,7 +2,7 @@
 #   rmvsnet fit --config configs/synthetic.yaml                      # start (generates scenes on first run)
 #   rmvsnet fit --config configs/synthetic.yaml --ckpt_path runs/synthetic_gru/checkpoints/last.ckpt   # resume
 #   rmvsnet test --config configs/synthetic.yaml --ckpt_path runs/synthetic_gru/checkpoints/last.ckpt
-# Small crops at modest D (the GRU and the features are resolution-agnostic); both sweep directions
+# Random 128x96 crops at D=32 in training (160x128, D=48 at validation): small crops at modest D (the GRU and the features are resolution-agnostic); both sweep directions
 # in every step. Inverse-depth hypotheses in training as at test time: synthetic walk-through scenes
 # span a wide depth range, where uniform planes would be far too coarse near the camera.
 # Validation/test seeds (9000+) are never used in training (1000+).
@@ -11,9 +11,9 @@ trainer:
   accelerator: cpu
   devices: 1
   max_steps: 20000
-  val_check_interval: 250
+  val_check_interval: 200
   check_val_every_n_epoch: null
-  limit_val_batches: 24
+  limit_val_batches: 16
   log_every_n_steps: 10
   gradient_clip_val: 5.0
   num_sanity_val_steps: 0
@@ -360,8 +360,11 @@ data:
   synthetic_test: *id001
   num_views: 3
   test_num_views: 5
-  num_depth: 48
+  num_depth: 32
   test_num_depth: 48
+  crop:
+  - 96
+  - 128
   inverse_depth: true
   batch_size: 4
   num_workers: 1

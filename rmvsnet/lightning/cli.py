@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import sys
+
 from pytorch_lightning.cli import LightningCLI
 
 from rmvsnet.lightning.data import MVSDataModule
@@ -12,6 +14,15 @@ __all__ = ["run_lightning_cli"]
 
 
 def run_lightning_cli(argv: list[str]) -> int:
+    saved, sys.argv = sys.argv, sys.argv[:1]  # LightningCLI reads `args`; keep sys.argv out of it
+    try:
+        _run(argv)
+    finally:
+        sys.argv = saved
+    return 0
+
+
+def _run(argv: list[str]) -> None:
     LightningCLI(
         RMVSNetModule,
         MVSDataModule,
@@ -19,4 +30,3 @@ def run_lightning_cli(argv: list[str]) -> int:
         save_config_kwargs={"overwrite": True},
         parser_kwargs={"prog": "rmvsnet"},
     )
-    return 0

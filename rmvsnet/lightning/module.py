@@ -119,7 +119,10 @@ class RMVSNetModule(pl.LightningModule):
         exp = getattr(logger, "experiment", None)
         if exp is None or not hasattr(exp, "add_image"):
             return
-        from rmvsnet.pipeline.pictures import colorize_depth, colorize_probability
+        try:
+            from rmvsnet.pipeline.pictures import colorize_depth, colorize_probability
+        except ImportError:  # pictures are optional for training
+            return
 
         dmin, dmax = float(batch["depth_min"][0]), float(batch["depth_max"][0])
         pred = out["depth"][0].detach().cpu().numpy()

@@ -192,14 +192,16 @@ class RMVSNet(nn.Module):
         if not self.regularizer.recurrent:
             logits = self.regularizer(volume)  # (B, D, h, w)
             return torch.stack([logits] * len(directions))
-        orders = [_plane_order(D, d, volume.device) for d in directions]
         reg = self.regularizer
-        state = reg.initial_state(volume[:, :, 0].repeat(len(directions), 1, 1, 1))
+        # Both directions stacked in the batch: one GRU pass serves forward and backward. The planes
+        # come from one unbind (its backward is a single stack); indexing the volume per step would
+        # zero-fill a volume-sized gradient at every step (O(D²) work in backward).
+        stacked = torch.cat([volume if d == "forward" else volume.flip(2) for d in directions], 0)
+        planes = stacked.unbind(2)  # D × (nd·B, C, h, w)
+        state = reg.initial_state(planes[0])
         per_step = []
         for j in range(D):
-            # both directions stacked in the batch: one GRU pass serves forward and backward
-            plane = torch.cat([volume[:, :, int(o[j])] for o in orders], 0)  # (nd·B, C, h, w)
-            score, state = reg.step(plane, state)
+            score, state = reg.step(planes[j], state)
             per_step.append(score)
         swept = torch.stack(per_step, 1).reshape(len(directions), B, D, *volume.shape[-2:])
         out = [swept[k] if d == "forward" else swept[k].flip(1) for k, d in enumerate(directions)]

@@ -1,0 +1,64 @@
+"""Training: a few steps on a tiny generated scene lower the loss; labels and metrics are right."""
+
+import pytest
+import torch
+
+from rmvsnet.data.synthetic import generate_scene
+from rmvsnet.geometry import depth_hypotheses
+from rmvsnet.lightning import MVSDataset, RMVSNetModule
+from rmvsnet.lightning.module import depth_metrics_batch, masked_cross_entropy
+
+
+@pytest.fixture(scope="module")
+def tiny_scene(tmp_path_factory):
+    root = tmp_path_factory.mktemp("tiny") / "ring"
+    generate_scene(root, seed=3, num_views=4, size=(64, 48), kind="ring", num_depth=32)
+    return root
+
+
+def test_dataset_sample_shapes_and_gt_alignment(tiny_scene):
+    ds = MVSDataset([str(tiny_scene)], num_views=3, num_depth=16, inverse_depth=True)
+    s = ds[0]
+    assert s["images"].shape == (3, 3, 48, 64) and s["depth_gt"].shape == (12, 16)
+    assert s["K"].shape == (3, 3, 3) and s["E"].shape == (3, 4, 4)
+    hyp = depth_hypotheses(float(s["depth_min"]), float(s["depth_max"]), 16)[0].float()
+    assert torch.allclose(s["depths"], hyp)
+    # GT at feature resolution is the full-res GT sampled at the 1/4-grid centres
+    full = ds.scenes[0].load_view(0).depth
+    assert torch.equal(s["depth_gt"], torch.from_numpy(full[2::4, 2::4].copy()))
+
+
+def test_masked_cross_entropy_ignores_invalid_pixels():
+    logits = torch.randn(1, 5, 2, 2)
+    target = torch.tensor([[[0, 1], [2, 3]]])
+    valid = torch.tensor([[[True, False], [False, False]]])
+    want = -torch.log_softmax(logits[0, :, 0, 0], 0)[0]
+    assert torch.allclose(masked_cross_entropy(logits, target, valid), want)
+
+
+def test_depth_metrics_by_hand():
+    gt = torch.tensor([[[1.0, 2.0, 0.0, 3.0]]])
+    pred = torch.tensor([[[1.1, 2.5, 9.0, 3.0]]])
+    m = depth_metrics_batch(pred, gt, torch.tensor([1.0]), torch.tensor([3.0]), num_depth=5)  # interval 0.5
+    assert m["mae"].item() == pytest.approx((0.1 + 0.5 + 0.0) / 3)
+    assert m["within_1_interval"].item() == pytest.approx(1.0)
+    assert m["within_1pct_range"].item() == pytest.approx(1 / 3)  # only the exact pixel is within 0.02
+
+
+def test_a_few_training_steps_lower_the_loss(tiny_scene):
+    torch.manual_seed(0)
+    ds = MVSDataset([str(tiny_scene)], num_views=3, num_depth=16, inverse_depth=True)
+    batch = {k: torch.stack([ds[i][k] for i in range(len(ds))]) for k in ds[0]}
+    module = RMVSNetModule(inverse_depth=True, lr=1e-3)
+    opt = module.configure_optimizers()["optimizer"]
+    with torch.no_grad():
+        first, _ = module._loss(batch)
+    for _ in range(30):
+        loss, _ = module._loss(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        last, _ = module._loss(batch)
+    # log(16) = 2.77 at start; measured 2.6-2.66 after 30 steps on this scene
+    assert last < first - 0.05, (float(first), float(last))
