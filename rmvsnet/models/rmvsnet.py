@@ -196,7 +196,10 @@ class RMVSNet(nn.Module):
         # Both directions stacked in the batch: one GRU pass serves forward and backward. The planes
         # come from one unbind (its backward is a single stack); indexing the volume per step would
         # zero-fill a volume-sized gradient at every step (O(D²) work in backward).
-        stacked = torch.cat([volume if d == "forward" else volume.flip(2) for d in directions], 0)
+        if directions == ("forward",):
+            stacked = volume  # no copy of the volume (the full-volume inference baseline)
+        else:
+            stacked = torch.cat([volume if d == "forward" else volume.flip(2) for d in directions], 0)
         planes = stacked.unbind(2)  # D × (nd·B, C, h, w)
         state = reg.initial_state(planes[0])
         per_step = []
