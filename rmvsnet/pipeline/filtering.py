@@ -108,7 +108,8 @@ def geometric_filter(
         max_pixels_per_chunk: bound on pixels processed at once (memory), not a result parameter.
 
     Returns:
-        :class:`GeometricResult` with mask, count and mean_depth, each (V, H, W).
+        :class:`GeometricResult` with mask, count and mean_depth, each (V, H, W) (computed in
+        float32; mean_depth in the input's floating dtype).
 
     Example:
         >>> K = torch.tensor([[2.0, 0, 1], [0, 2.0, 1], [0, 0, 1]]).expand(2, 3, 3)
@@ -122,7 +123,9 @@ def geometric_filter(
     check_shape(K, [V, 3, 3], "K")
     check_shape(E, [V, 4, 4], "E")
     sources = check_sources(sources, V)
-    d = torch.where(torch.isfinite(depths) & (depths > 0), depths, torch.zeros_like(depths))
+    out_dtype = depths.dtype if depths.is_floating_point() else torch.float32
+    # float32 is ample for the 1 px / 1 % criteria and about twice as fast as float64
+    d = torch.where(torch.isfinite(depths) & (depths > 0), depths, torch.zeros_like(depths)).float()
     if valid is not None:
         check_shape(valid, [V, H, W], "valid")
         d = torch.where(valid.bool(), d, torch.zeros_like(d))
@@ -141,4 +144,4 @@ def geometric_filter(
     has = d > 0
     mask = has & (count >= min_consistent)
     mean_depth = torch.where(has, depth_sum / (1 + count).to(d.dtype), torch.zeros_like(d))
-    return GeometricResult(mask, count, mean_depth)
+    return GeometricResult(mask, count, mean_depth.to(out_dtype))

@@ -8,30 +8,40 @@ into the V axis.
 
 The visibility evidence, for a candidate point X (reference view ``a``, pixel p, depth d) and a
 neighbour view ``b`` (a source of ``a``, or a view that lists ``a`` as a source), with X landing
-at pixel q in ``b`` at z-depth ``z`` and ``b``'s own depth ``D_b(q)`` there (bilinear when the four
-surrounding depths exist and agree within ``support_rel_depth``, else the nearest pixel's):
+at pixel coordinates q in ``b`` at z-depth ``z``:
 
+* ``D_b(q)``, ``b``'s depth at q: the nearest pixel's inverse depth plus a first-order step to q
+  (minmod-limited slopes, so it is exact on planes and never reaches across a depth edge) when
+  that agrees with ``z`` within ``support_rel_depth``, else the nearest pixel's depth.
 * **support**: ``|D_b(q) − z| ≤ support_rel_depth · z`` — ``b`` saw the same surface point.
-* **free-space violation** (of X, counted for ``a``): ``D_b(q) − z > violation_rel_depth · z`` —
-  X lies in front of the surface ``b`` observed along its ray, i.e. in space ``b`` saw as empty;
-  had X existed, ``b`` would have seen it.
-* **occlusion** (counted for ``b``'s pixel q): the same event seen from ``b``: ``a``'s point X lies
-  on ``b``'s ray through q in front of ``b``'s candidate ``D_b(q)``, so ``b`` claims to see
-  through X. (Merrell: another view's depth, rendered into the reference view, lies in front of
-  the reference candidate.) Each neighbour view counts at most once per pixel.
-* ``D_b(q) − z < −violation_rel_depth · z`` (X behind ``b``'s surface) is no evidence for ``a``:
-  X may simply be hidden in ``b``. It is ``b``'s free-space violation, counted when ``b`` is the
-  reference.
+* **free-space violation** (of X, counted for ``a``): ``D_near − z > violation_rel_depth · z``
+  where ``D_near`` is the nearest surface ``b`` saw within one pixel of q (3×3 neighbourhood) —
+  X lies in front of everything ``b`` observed around that ray, i.e. in space ``b`` saw as empty;
+  had X existed, ``b`` would have seen it. (Taking the 3×3 nearest surface keeps depth edges from
+  producing false violations.)
+* **occlusion** (counted for ``b``'s nearest pixel to q): the same event seen from ``b``: ``a``'s
+  point X lies on ``b``'s ray in front of ``b``'s candidate there, so ``b`` claims to see through
+  X. (Merrell: another view's depth, rendered into the reference view, lies in front of the
+  reference candidate.) Each neighbour view counts at most once per pixel.
+* X behind ``b``'s surface (``z`` beyond ``D_b(q)``) is no evidence for ``a``: X may simply be
+  hidden in ``b``. It is ``b``'s free-space violation, counted when ``b`` is the reference.
+* No evidence where q falls outside ``b``'s image, X is behind ``b``, or ``b`` has no depth there.
 
 Stability rule: a candidate is kept when ``support ≥ min_support`` and
 ``support > occlusions + free-space violations`` (support counts the *other* views that agree).
-Its fused depth is the mean of ``d`` and the supporting views' depths expressed along the
-reference ray (mean fusion), so fused points stay on the reference pixel's ray.
+Its fused depth is the mean of ``d`` and the supporting views' interpolated depths, each
+converted to a depth along the reference ray (``b``'s point on its ray through X, expressed in
+``a``'s frame), so fused points stay on the reference pixel's ray (mean fusion).
 
 De-duplication (``merge``): views are visited in index order; a view emits its kept pixels not
 yet marked as used, and marks, in every later neighbour view, the pixel its fused point lands on
 when that pixel's depth supports it (as fusibile / MVSNet's ``depthfusion`` do), so each surface
 point is emitted about once.
+
+Cost: every candidate is projected once into each neighbour (pass 1, which yields support,
+violations and the neighbours' occlusions at the same time), then each emitted point once into
+its later neighbours (pass 2). Work is float32 arithmetic on chunks of points, one neighbour at a
+time (boolean masks and ``where`` are several times slower than arithmetic on CPU).
 """
 
 from __future__ import annotations
@@ -41,6 +51,7 @@ from typing import NamedTuple
 
 import torch
 
+from rmvsnet.errors import InputError
 from rmvsnet.geometry import camera_centers
 from rmvsnet.geometry._checks import check_shape
 from rmvsnet.pipeline.filtering import check_sources
@@ -73,7 +84,7 @@ class FusionConfig:
     visibility: bool = True
     merge: bool = True
     normals: bool = False
-    chunk: int = 1 << 17
+    chunk: int = 1 << 16
 
 
 @dataclass
@@ -121,8 +132,10 @@ def _colors_at(images: torch.Tensor, v: int, idx: torch.Tensor, channels_first: 
 
 def _pixel_grid(idx: torch.Tensor, W: int, dtype: torch.dtype) -> torch.Tensor:
     """(3, N) homogeneous pixel coordinates (u, v, 1) of flat pixel indices."""
-    return torch.stack([(idx % W).to(dtype), (idx // W).to(dtype), torch.ones(idx.shape, dtype=dtype,
-                                                                               device=idx.device)])
+    f = idx.double()  # float arithmetic is much faster than integer division on CPU; exact here
+    v = (f + 0.5).div_(W).floor_()
+    u = f.sub_(v * W)
+    return torch.stack([u.to(dtype), v.to(dtype), torch.ones(idx.shape, dtype=dtype, device=idx.device)])
 
 
 def _projection_rows(K: torch.Tensor, E: torch.Tensor, a: int, nb: list[int], dtype) -> tuple[torch.Tensor,
@@ -143,35 +156,42 @@ def _probe_table(D: torch.Tensor) -> torch.Tensor:
     """Per pixel of every view: inverse depth, its x and y slopes, and the largest inverse depth
     of its 3×3 neighbourhood (the nearest surface within a pixel), with a border of zeros (= no
     depth) one pixel wide, so that clamped out-of-image coordinates read "no evidence";
-    (V, (H+2)·(W+2), 4).
+    (4, V, (H+2)·(W+2)), one contiguous plane per quantity and view (planar gathers are the
+    cheapest on CPU).
 
     Slopes are minmod-limited one-sided differences (one-sided where only one neighbour has a
     depth), so they are exact on planes (inverse depth is affine in pixel coordinates there) and
     do not reach across depth edges.
     """
     V, H, W = D.shape
-    table = torch.zeros(V, H + 2, W + 2, 4, dtype=D.dtype, device=D.device)
+    table = torch.zeros(4, V, H + 2, W + 2, dtype=D.dtype, device=D.device)
     for v in range(V):  # one view at a time bounds the temporaries
-        inv = torch.where(D[v] > 0, 1 / D[v], torch.zeros_like(D[v]))
-        ok = inv > 0
-        inner = table[v, 1:-1, 1:-1]
-        inner[..., 0] = inv
-        for k, axis in ((1, 1), (2, 0)):
-            fwd, fok = torch.zeros_like(inv), torch.zeros_like(ok)
-            bwd, bok = torch.zeros_like(inv), torch.zeros_like(ok)
-            if axis == 1:
-                fwd[:, :-1] = inv[:, 1:] - inv[:, :-1]
-                fok[:, :-1] = ok[:, 1:] & ok[:, :-1]
-                bwd[:, 1:], bok[:, 1:] = fwd[:, :-1], fok[:, :-1]
-            else:
-                fwd[:-1] = inv[1:] - inv[:-1]
-                fok[:-1] = ok[1:] & ok[:-1]
-                bwd[1:], bok[1:] = fwd[:-1], fok[:-1]
-            minmod = torch.where(fwd * bwd > 0, torch.sign(fwd) * torch.minimum(fwd.abs(), bwd.abs()),
-                                 torch.zeros_like(fwd))
-            inner[..., k] = torch.where(fok & bok, minmod, torch.where(fok, fwd, torch.where(bok, bwd, 0.0)))
-        inner[..., 3] = torch.nn.functional.max_pool2d(inv[None, None], 3, 1, 1)[0, 0]
-    return table.view(V, (H + 2) * (W + 2), 4)
+        inv = table[0, v, 1:-1, 1:-1]
+        ok = (D[v] > 0).to(D.dtype)
+        torch.reciprocal(D[v] + (1 - ok), out=inv)
+        inv.mul_(ok)  # 0 where there is no depth
+        for k, dim in ((1, 1), (2, 0)):
+            n = inv.shape[dim]
+            if n < 2:
+                continue
+            hi, lo = inv.narrow(dim, 1, n - 1), inv.narrow(dim, 0, n - 1)
+            pair = ok.narrow(dim, 1, n - 1) * ok.narrow(dim, 0, n - 1)
+            diff = (hi - lo).mul_(pair)  # difference to the next pixel, 0 where either is missing
+            fwd, bwd = torch.zeros_like(inv), torch.zeros_like(inv)
+            f_ok, b_ok = torch.zeros_like(inv), torch.zeros_like(inv)
+            fwd.narrow(dim, 0, n - 1).copy_(diff)
+            bwd.narrow(dim, 1, n - 1).copy_(diff)
+            f_ok.narrow(dim, 0, n - 1).copy_(pair)
+            b_ok.narrow(dim, 1, n - 1).copy_(pair)
+            # minmod where both sides exist, the existing side where one does, else 0
+            minmod = (fwd.sign() + bwd.sign()).mul_(0.5).mul_(torch.minimum(fwd.abs(), bwd.abs()))
+            slope = table[k, v, 1:-1, 1:-1]
+            torch.mul(minmod, f_ok * b_ok, out=slope)
+            slope.addcmul_(1 - b_ok, fwd).addcmul_(1 - f_ok, bwd)
+        padded = table[0, v]  # zero border: a 3×3 max of the inner image
+        rows = torch.maximum(torch.maximum(padded[:, :-2], padded[:, 1:-1]), padded[:, 2:])
+        table[3, v, 1:-1, 1:-1] = torch.maximum(torch.maximum(rows[:-2], rows[1:-1]), rows[2:])
+    return table.view(4, V, (H + 2) * (W + 2))
 
 
 def _unpad(flat: torch.Tensor, H: int, W: int) -> torch.Tensor:
@@ -180,38 +200,44 @@ def _unpad(flat: torch.Tensor, H: int, W: int) -> torch.Tensor:
 
 
 class _Probe(NamedTuple):
+    """Evidence of one neighbour for M points, as 0/1 floats (arithmetic is much cheaper than
+    boolean masks and ``where`` on CPU)."""
+
     sup: torch.Tensor  # (M,) the neighbour's depth agrees with X
     precise: torch.Tensor  # (M,) that depth is interpolated (lies on the neighbour's ray through X)
     front: torch.Tensor  # (M,) X lies in front of every neighbour surface within a pixel
-    ratio: torch.Tensor  # (M,) z / D_b (0 = no evidence)
-    g: torch.Tensor  # (M,) int32 nearest pixel in the neighbour's padded table
+    ratio: torch.Tensor  # (M,) z / D_b (≤ 0 = no evidence)
+    g: torch.Tensor  # (M,) int32 nearest pixel in the neighbour's padded table (border = outside)
 
 
-def _probe(table_b: torch.Tensor, P: torch.Tensor, cam: torch.Tensor, H: int, W: int, tau_s: float,
+def _indicator(x: torch.Tensor, center: float, half: float) -> torch.Tensor:
+    """1.0 where |x − center| < half, else 0.0."""
+    return (x - center).abs_().neg_().add_(half).sign_().clamp_min_(0)
+
+
+def _probe(planes: list[torch.Tensor], P: torch.Tensor, cam: torch.Tensor, H: int, W: int, tau_s: float,
            tau_v: float) -> _Probe:
     """Project camera points (3, M) of one view into a neighbour and read the neighbour's depth
     there (module docstring). ``P`` (3, 4) maps camera points to the neighbour's homogeneous
-    pixels shifted by +1 (the table's border); ``table_b`` is its padded probe table."""
+    pixels shifted by +1 (the table's border); ``planes`` are its 4 padded probe-table planes."""
     h = torch.addmm(P[:, 3:], P[:, :3], cam)  # (3, M)
     z = h[2]
-    rz = z.reciprocal()
+    # z ≤ 0 (behind or at the camera centre) → huge but finite coordinates → the border; no NaN
+    rz = z.clamp_min(1e-20).reciprocal_()  # |h| · 1e20 stays finite in float32
     u, v = h[0] * rz, h[1] * rz
     ui, vi = u.round(), v.round()
-    # fmax/fmin send NaN (a point at the camera centre) to 0, the border, like any outside point
-    zero = torch.zeros((), dtype=u.dtype, device=u.device)
-    uc = torch.fmin(torch.fmax(ui, zero), zero + (W + 1))
-    vc = torch.fmin(torch.fmax(vi, zero), zero + (H + 1))
-    g = torch.add(uc, vc, alpha=W + 2).to(torch.int32)  # exact below 2**24 pixels per view
-    s = table_b.index_select(0, g).T  # (4, M)
-    # Behind the camera z < 0 makes every ratio negative: no support, no violation.
+    g = torch.add(ui.clamp(0, W + 1), vi.clamp(0, H + 1), alpha=W + 2).to(torch.int32)  # exact below 2**24 px
+    inv, sx, sy, near = (pl.index_select(0, g) for pl in planes)
     # Taylor step from the nearest pixel centre to (u, v) in inverse depth, else the nearest value
-    w_tay = torch.addcmul(torch.addcmul(s[0], s[1], u.sub_(ui)), s[2], v.sub_(vi)).mul_(z)
-    lo, hi = 1 / (1 + tau_s), 1 / (1 - tau_s)  # |D_b − z| ≤ τ z  ⇔  lo ≤ z / D_b ≤ hi
-    precise = (w_tay >= lo).logical_and_(w_tay <= hi)
-    ratio = torch.where(precise, w_tay, s[0] * z)
-    sup = (ratio >= lo).logical_and_(ratio <= hi)
-    w_front = s[3] * z
-    front = (w_front > 0).logical_and_(w_front < 1 / (1 + tau_v))  # D_near − z > τ_v z
+    w_tay = torch.addcmul(torch.addcmul(inv, sx, u.sub_(ui)), sy, v.sub_(vi)).mul_(z)
+    w_near = inv.mul_(z)
+    # |D_b − z| ≤ τ z  ⇔  1/(1+τ) ≤ z / D_b ≤ 1/(1−τ)
+    lo, hi = 1 / (1 + tau_s), 1 / (1 - tau_s)
+    precise = _indicator(w_tay, (lo + hi) / 2, (hi - lo) / 2)
+    ratio = torch.addcmul(w_near, precise, w_tay.sub_(w_near))
+    sup = _indicator(ratio, (lo + hi) / 2, (hi - lo) / 2)
+    f_hi = 1 / (1 + tau_v)  # D_near − z > τ_v z  ⇔  0 < z / D_near < 1/(1+τ_v)
+    front = _indicator(near.mul_(z), f_hi / 2, f_hi / 2)
     return _Probe(sup, precise, front, ratio, g)
 
 
@@ -298,82 +324,91 @@ def fuse_depth_maps(
     else:
         check_shape(images, [V, 3, H, W], "images (or (V, H, W, 3))")
     nbrs = neighbour_views(check_sources(sources, V))
-    dtype = depths.dtype if depths.dtype in (torch.float32, torch.float64) else torch.float32
+    dtype = torch.float32  # ample for camera-frame depths; world coordinates are computed in float64
     D = torch.where(torch.isfinite(depths) & (depths > 0), depths, torch.zeros_like(depths)).to(dtype)
     if masks is not None:
         check_shape(masks, [V, H, W], "masks")
         D = torch.where(masks.bool(), D, torch.zeros_like(D))
     Dflat = D.reshape(-1)
-    table = _probe_table(D)  # (V, (H+2)·(W+2), 4)
-    HWp = table.shape[1]
+    table = _probe_table(D)  # (4, V, (H+2)·(W+2))
+    HWp = table.shape[2]
     dev = D.device
     Kinv = torch.linalg.inv(K.double()).to(dtype)
+    if not (torch.isfinite(Kinv).all() and torch.isfinite(E).all()):
+        raise InputError("cameras must be finite with invertible intrinsics")
     support = torch.zeros(V, HW, dtype=torch.int16, device=dev)
     free_space = torch.zeros(V, HW, dtype=torch.int16, device=dev)
     occlusion = torch.zeros(V, HW, dtype=torch.int16, device=dev)
-    num_avg = torch.zeros(V, HW, dtype=torch.int16, device=dev)
-    depth_sum = D.reshape(V, HW).clone()
+    fused = torch.zeros(V, HW, dtype=dtype, device=dev)
     tau_s, tau_v = cfg.support_rel_depth, cfg.violation_rel_depth
+
+    def camera_points(a: int, idx: torch.Tensor, depth: torch.Tensor) -> list[torch.Tensor]:
+        return [(Kinv[a] @ _pixel_grid(idx[s : s + cfg.chunk], W, dtype)) * depth[s : s + cfg.chunk]
+                for s in range(0, idx.numel(), cfg.chunk)]  # (3, M) per chunk
 
     # Pass 1: every view projects its candidates into its neighbours once; the same projection
     # gives its support and free-space violations and the neighbours' occlusions.
     for a in range(V):
         idx = (Dflat[a * HW : (a + 1) * HW] > 0).nonzero().squeeze(1)
-        if not nbrs[a] or idx.numel() == 0:
+        if idx.numel() == 0:
             continue
-        P, c = _projection_rows(K, E, a, nbrs[a], dtype)
-        N = idx.numel()
         d_all = Dflat[a * HW + idx]
-        cams = [(Kinv[a] @ _pixel_grid(idx[s : s + cfg.chunk], W, dtype)) * d_all[s : s + cfg.chunk]
-                for s in range(0, N, cfg.chunk)]  # (3, M) camera points per chunk
-        sup_a = torch.zeros(N, dtype=torch.int16, device=dev)
-        front_a = torch.zeros(N, dtype=torch.int16, device=dev)
-        avg_a = torch.zeros(N, dtype=torch.int16, device=dev)
+        N = idx.numel()
+        sup_a, front_a, avg_a = (torch.zeros(N, dtype=dtype, device=dev) for _ in range(3))
         sum_a = d_all.clone()
+        if nbrs[a]:
+            P, c = _projection_rows(K, E, a, nbrs[a], dtype)
+            cams = camera_points(a, idx, d_all)
         for k, b in enumerate(nbrs[a]):  # one neighbour at a time keeps its table in cache
-            occ = torch.zeros(HWp, dtype=torch.bool, device=dev)
+            planes = [table[q, b] for q in range(4)]
+            occ = None
+            ck = float(c[k])
             for j, cam in enumerate(cams):
                 sl = slice(j * cfg.chunk, j * cfg.chunk + cam.shape[1])
-                pr = _probe(table[b], P[3 * k : 3 * k + 3], cam, H, W, tau_s, tau_v)
+                pr = _probe(planes, P[3 * k : 3 * k + 3], cam, H, W, tau_s, tau_v)
                 sup_a[sl] += pr.sup
                 front_a[sl] += pr.front
                 # the neighbour's depth along its ray through X, as a depth along a's ray (only
                 # interpolated depths lie on that ray; a nearest pixel's lies up to 0.5 px aside)
-                avg = pr.sup.logical_and_(pr.precise)
-                conv = (d_all[sl] - c[k]).div_(pr.ratio).add_(c[k])
-                sum_a[sl] += torch.where(avg, conv, 0.0)
+                avg = pr.sup.mul_(pr.precise)
+                denom = torch.addcmul(1 - avg, pr.ratio, avg)  # the ratio where averaged, else 1
+                conv = (d_all[sl] - ck).div_(denom).add_(ck)
+                sum_a[sl].addcmul_(avg, conv)
                 avg_a[sl] += avg
-                occ[pr.g[pr.front]] = True  # each neighbour counts once per pixel
-            occlusion[b] += _unpad(occ, H, W)
-        support[a, idx] = sup_a
-        free_space[a, idx] = front_a
-        num_avg[a, idx] = avg_a
-        depth_sum[a, idx] = sum_a
+                if float(pr.front.max()) > 0:  # rare on consistent maps: skip the scatter
+                    occ = torch.zeros(HWp, dtype=dtype, device=dev) if occ is None else occ
+                    occ.scatter_add_(0, pr.g.long(), pr.front)
+            if occ is not None:
+                occlusion[b] += _unpad(occ, H, W) > 0  # each neighbour counts once per pixel
+        support[a, idx] = sup_a.to(torch.int16)
+        free_space[a, idx] = front_a.to(torch.int16)
+        fused[a, idx] = sum_a / (1 + avg_a)
 
     has = D.reshape(V, HW) > 0
     supported = has & (support >= cfg.min_support)
     kept = supported & (support > occlusion + free_space) if cfg.visibility else supported
-    fused = depth_sum / (1 + num_avg).to(dtype)
-    del depth_sum, num_avg, occlusion, free_space
+    del occlusion, free_space, support
 
     # Pass 2: emit in view order, marking what later neighbours see of each emitted point.
-    used = torch.zeros(V, HWp, dtype=torch.bool, device=dev)  # padded like the tables
+    used = torch.zeros(V, HWp, dtype=dtype, device=dev) if cfg.merge else None  # hit counts, padded
     pts, cols, nrm, vids, emitted = [], [], [], [], torch.zeros(V, dtype=torch.long)
     E64 = E.double()
     for a in range(V):
-        sel = kept[a] & ~_unpad(used[a], H, W) if cfg.merge else kept[a]
+        sel = kept[a] & ~(_unpad(used[a], H, W) > 0) if cfg.merge else kept[a]
         idx = sel.nonzero().squeeze(1)
         if idx.numel() == 0:
             continue
         d = fused[a, idx]
-        cam = (Kinv[a] @ _pixel_grid(idx, W, dtype)) * d  # (3, N)
         later = [b for b in nbrs[a] if b > a]
         if cfg.merge and later:
             P, _ = _projection_rows(K, E, a, later, dtype)
+            cams = camera_points(a, idx, d)
             for k, b in enumerate(later):
-                for s in range(0, idx.numel(), cfg.chunk):
-                    pr = _probe(table[b], P[3 * k : 3 * k + 3], cam[:, s : s + cfg.chunk], H, W, tau_s, tau_v)
-                    used[b, pr.g[pr.sup]] = True
+                planes = [table[q, b] for q in range(4)]
+                for cam in cams:
+                    pr = _probe(planes, P[3 * k : 3 * k + 3], cam, H, W, tau_s, tau_v)
+                    used[b].scatter_add_(0, pr.g.long(), pr.sup)
+        cam = (Kinv[a] @ _pixel_grid(idx, W, dtype)) * d  # (3, N)
         R_inv = E64[a, :3, :3].T
         world = ((cam.double().T - E64[a, :3, 3]) @ R_inv.T).to(torch.float32)
         pts.append(world)

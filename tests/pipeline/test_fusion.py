@@ -174,3 +174,21 @@ def test_outlier_view_rejected_and_float64_matches_float32(sphere):
     c32 = fuse_depth_maps(D.float(), img, K.float(), E.float(), None)
     c64 = fuse_depth_maps(D, img, K, E, None)
     assert abs(len(c32) - len(c64)) <= 0.01 * len(c64)
+
+
+def test_points_behind_a_neighbour_are_no_evidence():
+    """A third camera at view 0's centre looking away: projections behind it must read nothing
+    (no support, no violation, no NaN), so views 0 and 2 keep exactly what they keep alone."""
+    E0, E2 = look_at((0.0, -1.0, -3.0)), look_at((0.4, -1.0, -3.0))
+    away = look_at((0.0, -1.0, -3.0), (0.0, -2.0, -6.0))
+    pair = torch.stack([E0, E2])
+    trio = torch.stack([E0, E2, away])
+    D2 = torch.stack([sphere_depth(E) for E in pair])
+    D3 = torch.cat([D2, torch.full((1, H, W), 2.0, dtype=torch.float64)])
+    img = torch.rand(3, 3, H, W)
+    alone = fuse_depth_maps(D2, img[:2], K1.expand(2, 3, 3), pair, None, config=FusionConfig(merge=False))
+    with_away = fuse_depth_maps(D3, img, K1.expand(3, 3, 3), trio, None, config=FusionConfig(merge=False))
+    assert int(alone.stats["kept"][0]) > 0.9 * int((D2[0] > 0).sum())
+    assert with_away.stats["kept"][:2].tolist() == alone.stats["kept"].tolist()
+    assert int(with_away.stats["kept"][2]) == 0
+    assert torch.isfinite(with_away.points).all()
