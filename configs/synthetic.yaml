@@ -50,288 +50,224 @@ data:
     size:
     - 160
     - 128
+    gt_points: 5000
   - seed: 1001
     kind: walk
     views: 8
     size:
     - 160
     - 128
+    gt_points: 5000
   - seed: 1002
     kind: ring
     views: 8
     size:
     - 160
     - 128
+    gt_points: 5000
   - seed: 1003
     kind: stereo
     views: 4
     size:
     - 160
     - 128
+    gt_points: 5000
   - seed: 1004
     kind: ring
     views: 8
     size:
     - 160
     - 128
+    gt_points: 5000
   - seed: 1005
     kind: walk
     views: 8
     size:
     - 160
     - 128
+    gt_points: 5000
   - seed: 1006
     kind: ring
     views: 8
     size:
     - 160
     - 128
+    gt_points: 5000
   - seed: 1007
     kind: stereo
     views: 4
     size:
     - 160
     - 128
+    gt_points: 5000
   - seed: 1008
     kind: ring
     views: 8
     size:
     - 160
     - 128
+    gt_points: 5000
   - seed: 1009
     kind: walk
     views: 8
     size:
     - 160
     - 128
+    gt_points: 5000
   - seed: 1010
     kind: ring
     views: 8
     size:
     - 160
     - 128
+    gt_points: 5000
   - seed: 1011
     kind: stereo
     views: 4
     size:
     - 160
     - 128
+    gt_points: 5000
   - seed: 1012
     kind: ring
     views: 8
     size:
     - 160
     - 128
+    gt_points: 5000
   - seed: 1013
     kind: walk
     views: 8
     size:
     - 160
     - 128
+    gt_points: 5000
   - seed: 1014
     kind: ring
     views: 8
     size:
     - 160
     - 128
+    gt_points: 5000
   - seed: 1015
     kind: stereo
     views: 4
     size:
     - 160
     - 128
+    gt_points: 5000
   - seed: 1016
     kind: ring
     views: 8
     size:
     - 160
     - 128
+    gt_points: 5000
   - seed: 1017
     kind: walk
     views: 8
     size:
     - 160
     - 128
+    gt_points: 5000
   - seed: 1018
     kind: ring
     views: 8
     size:
     - 160
     - 128
+    gt_points: 5000
   - seed: 1019
     kind: stereo
     views: 4
     size:
     - 160
     - 128
+    gt_points: 5000
   - seed: 1020
     kind: ring
     views: 8
     size:
     - 160
     - 128
+    gt_points: 5000
   - seed: 1021
     kind: walk
     views: 8
     size:
     - 160
     - 128
+    gt_points: 5000
   - seed: 1022
     kind: ring
     views: 8
     size:
     - 160
     - 128
+    gt_points: 5000
   - seed: 1023
     kind: stereo
     views: 4
     size:
     - 160
     - 128
+    gt_points: 5000
   - seed: 1024
     kind: ring
     views: 8
     size:
     - 160
     - 128
+    gt_points: 5000
   - seed: 1025
     kind: walk
     views: 8
     size:
     - 160
     - 128
+    gt_points: 5000
   - seed: 1026
     kind: ring
     views: 8
     size:
     - 160
     - 128
+    gt_points: 5000
   - seed: 1027
     kind: stereo
     views: 4
     size:
     - 160
     - 128
+    gt_points: 5000
   - seed: 1028
     kind: ring
     views: 8
     size:
     - 160
     - 128
+    gt_points: 5000
   - seed: 1029
     kind: walk
     views: 8
     size:
     - 160
     - 128
+    gt_points: 5000
   - seed: 1030
     kind: ring
     views: 8
     size:
     - 160
     - 128
+    gt_points: 5000
   - seed: 1031
     kind: stereo
     views: 4
     size:
     - 160
     - 128
-  - seed: 1032
-    kind: ring
-    views: 8
-    size:
-    - 160
-    - 128
-  - seed: 1033
-    kind: walk
-    views: 8
-    size:
-    - 160
-    - 128
-  - seed: 1034
-    kind: ring
-    views: 8
-    size:
-    - 160
-    - 128
-  - seed: 1035
-    kind: stereo
-    views: 4
-    size:
-    - 160
-    - 128
-  - seed: 1036
-    kind: ring
-    views: 8
-    size:
-    - 160
-    - 128
-  - seed: 1037
-    kind: walk
-    views: 8
-    size:
-    - 160
-    - 128
-  - seed: 1038
-    kind: ring
-    views: 8
-    size:
-    - 160
-    - 128
-  - seed: 1039
-    kind: stereo
-    views: 4
-    size:
-    - 160
-    - 128
-  - seed: 1040
-    kind: ring
-    views: 8
-    size:
-    - 160
-    - 128
-  - seed: 1041
-    kind: walk
-    views: 8
-    size:
-    - 160
-    - 128
-  - seed: 1042
-    kind: ring
-    views: 8
-    size:
-    - 160
-    - 128
-  - seed: 1043
-    kind: stereo
-    views: 4
-    size:
-    - 160
-    - 128
-  - seed: 1044
-    kind: ring
-    views: 8
-    size:
-    - 160
-    - 128
-  - seed: 1045
-    kind: walk
-    views: 8
-    size:
-    - 160
-    - 128
-  - seed: 1046
-    kind: ring
-    views: 8
-    size:
-    - 160
-    - 128
-  - seed: 1047
-    kind: stereo
-    views: 4
-    size:
-    - 160
-    - 128
+    gt_points: 5000
   synthetic_val: &id001
   - seed: 9000
     kind: ring
@@ -339,24 +275,28 @@ data:
     size:
     - 160
     - 128
+    gt_points: 5000
   - seed: 9001
     kind: walk
     views: 6
     size:
     - 160
     - 128
+    gt_points: 5000
   - seed: 9002
     kind: ring
     views: 6
     size:
     - 160
     - 128
+    gt_points: 5000
   - seed: 9003
     kind: walk
     views: 6
     size:
     - 160
     - 128
+    gt_points: 5000
   synthetic_test: *id001
   num_views: 3
   test_num_views: 5

@@ -14,7 +14,9 @@ def add_parser(sub) -> None:
     p.add_argument("scene", help="scene folder")
     p.add_argument("-o", "--out", required=True, help="output folder")
     add_depth_arguments(p)
-    p.add_argument("--prob-thresh", type=float, default=0.3, help="photometric filter: min probability (0.3)")
+    p.add_argument("--prob-thresh", type=float,
+                   help="photometric filter: min probability (default per model: gru/spatial/wta 0.3 as in the "
+                   "paper, cnn3d 0.8 as MVSNet, zncc 0.1)")
     p.add_argument("--min-consistent", type=positive_int, default=3, help="geometric filter: min consistent views (3)")
     p.add_argument("--reproj-px", type=float, default=1.0, help="geometric filter: max reprojection error px (1)")
     p.add_argument("--rel-depth", type=float, default=0.01, help="geometric filter: max relative depth diff (0.01)")
@@ -25,10 +27,11 @@ def add_parser(sub) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from rmvsnet.data.scene import Scene
-    from rmvsnet.pipeline.reconstruct import ReconstructOptions, reconstruct
+    from rmvsnet.pipeline.reconstruct import PROB_THRESHOLDS, ReconstructOptions, reconstruct
 
     opts = ReconstructOptions(
-        depth=depth_options(args), prob_thresh=args.prob_thresh, min_consistent=args.min_consistent,
+        depth=depth_options(args),
+        prob_thresh=args.prob_thresh if args.prob_thresh is not None else PROB_THRESHOLDS[args.regularizer], min_consistent=args.min_consistent,
         reproj_px=args.reproj_px, rel_depth=args.rel_depth, photometric_filter=not args.no_photometric,
         geometric_filter=not args.no_geometric, visibility_fusion=not args.no_visibility,
     )

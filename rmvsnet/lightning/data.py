@@ -143,7 +143,8 @@ class MVSDataModule(pl.LightningDataModule):
         train_scenes, val_scenes, test_scenes: scene folders (plain/BlendedMVS) or DTU specs.
         synthetic_dir: where generated scenes go (created in ``prepare_data``); with
         synthetic_train / synthetic_val / synthetic_test: lists of ``{"seed", "kind", "views", "size"}``
-        dicts describing scenes to generate (seeds of val/test must differ from train).
+        dicts describing scenes to generate (seeds of val/test must differ from train); other keys are
+        passed to :func:`rmvsnet.data.synthetic.generate_scene` as options (e.g. ``gt_points``).
         num_views / test_num_views: N in training (3) and at validation/test (5).
         num_depth, inverse_depth, scale, crop: see :class:`MVSDataset`.
     """
@@ -191,9 +192,10 @@ class MVSDataModule(pl.LightningDataModule):
             specs = getattr(self.hparams, group) or []
             for s, root in zip(specs, self._synthetic_roots(specs), strict=True):
                 if not (Path(root) / "pair.txt").exists():
+                    extra = {k: v for k, v in s.items() if k not in ("seed", "views", "size", "kind", "num_depth")}
                     generate_scene(root, seed=int(s["seed"]), num_views=int(s.get("views", 8)),
                                    size=tuple(s.get("size", (160, 128))), kind=s.get("kind", "ring"),
-                                   num_depth=int(s.get("num_depth", 128)))
+                                   num_depth=int(s.get("num_depth", 128)), **extra)
 
     def _specs(self, stage: str) -> list:
         h = self.hparams

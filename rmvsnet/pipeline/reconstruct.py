@@ -8,6 +8,7 @@ run re-run produces the same point cloud as an uninterrupted one.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -23,7 +24,11 @@ from rmvsnet.pipeline.fusion import FusedCloud, FusionConfig, fuse_depth_maps
 from rmvsnet.pipeline.pictures import render_point_cloud, save_png
 from rmvsnet.pipeline.pointcloud import write_ply
 
-__all__ = ["ReconstructOptions", "ReconstructResult", "reconstruct", "fuse_scene"]
+#: Default photometric thresholds per model: 0.3 for the GRU (paper), 0.8 for MVSNet's 3D CNN; the ZNCC
+#: sweep's softmax confidences are flatter (median ≈ 0.1 on synthetic ring scenes), so 0.1.
+PROB_THRESHOLDS = {"gru": 0.3, "spatial": 0.3, "wta": 0.3, "cnn3d": 0.8, "zncc": 0.1}
+
+__all__ = ["PROB_THRESHOLDS", "ReconstructOptions", "ReconstructResult", "reconstruct", "fuse_scene"]
 
 
 @dataclass
@@ -94,6 +99,14 @@ def fuse_scene(scene: Scene, out: str | Path, views: list[int], opts: Reconstruc
     return fuse_depth_maps(fused_depth, colours, K, E, sources, mask, cfg)
 
 
+def _write_empty_ply(path: Path) -> None:
+    """A valid PLY with no vertex (Open3D refuses to write empty clouds)."""
+    from rmvsnet.data.io import write_text
+
+    write_text(path, "ply\nformat ascii 1.0\nelement vertex 0\nproperty float x\nproperty float y\n"
+               "property float z\nproperty uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n")
+
+
 def reconstruct(scene: Scene, out: str | Path, model: torch.nn.Module, opts: ReconstructOptions | None = None,
                 progress: bool = True) -> ReconstructResult:
     """Depth maps for every view, then filtering and fusion into ``out/fused.ply``."""
@@ -102,7 +115,12 @@ def reconstruct(scene: Scene, out: str | Path, model: torch.nn.Module, opts: Rec
     views = run_depth(scene, out, None, model, opts.depth, progress=progress)
     cloud = fuse_scene(scene, out, views, opts)
     ply = out / "fused.ply"
-    write_ply(ply, cloud.points, cloud.colors)
+    if len(cloud.points) == 0:
+        warnings.warn("fusion kept no point: every pixel was filtered out (lower --prob-thresh or "
+                      "--min-consistent, or check the depth range); writing an empty fused.ply", stacklevel=2)
+        _write_empty_ply(ply)
+    else:
+        write_ply(ply, cloud.points, cloud.colors)
     # picture of the cloud from the first view's camera, at the image resolution
     v0 = scene.load_view(views[0], scale=opts.depth.scale, with_depth=False)
     H, W = v0.image.shape[:2]
