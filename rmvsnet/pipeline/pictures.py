@@ -140,22 +140,25 @@ def render_point_cloud(
     front = z > 0
     cam, z, col = cam[front], z[front], col[front]
     pix = cam @ K.T
-    u = torch.round(pix[:, 0] / z).long()
-    v = torch.round(pix[:, 1] / z).long()
+    u0 = torch.round(pix[:, 0] / z).long()
+    v0 = torch.round(pix[:, 1] / z).long()
     lo = -((point_size - 1) // 2)
-    offs = torch.arange(lo, lo + point_size)
-    du, dv = torch.meshgrid(offs, offs, indexing="xy")
-    u = (u[:, None] + du.reshape(1, -1)).reshape(-1)
-    v = (v[:, None] + dv.reshape(1, -1)).reshape(-1)
-    rep = point_size * point_size
-    z = z.repeat_interleave(rep)
-    src = torch.arange(cam.shape[0]).repeat_interleave(rep)
-    inside = (u >= 0) & (u < width) & (v >= 0) & (v < height)
-    key, z, src = (v * width + u)[inside], z[inside], src[inside]
+    offsets = [(du, dv) for dv in range(lo, lo + point_size) for du in range(lo, lo + point_size)]
+
+    def splat(du: int, dv: int) -> tuple[torch.Tensor, torch.Tensor]:
+        u, v = u0 + du, v0 + dv
+        inside = (u >= 0) & (u < width) & (v >= 0) & (v < height)
+        return inside.nonzero().squeeze(1), (v * width + u)[inside]
+
     zbuf = torch.full((height * width,), float("inf"), dtype=torch.float64)
-    zbuf.scatter_reduce_(0, key, z, reduce="amin")
-    win = z == zbuf[key]  # ties: any of the nearest
-    img.view(-1, 3)[key[win]] = col[src[win]]
+    for du, dv in offsets:  # one offset at a time keeps memory O(N)
+        i, key = splat(du, dv)
+        zbuf.scatter_reduce_(0, key, z[i], reduce="amin")
+    flat = img.view(-1, 3)
+    for du, dv in offsets:
+        i, key = splat(du, dv)
+        win = z[i] == zbuf[key]  # ties: any of the nearest
+        flat[key[win]] = col[i[win]]
     return img.numpy()
 
 
