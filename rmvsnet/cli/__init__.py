@@ -1,18 +1,26 @@
 """The ``rmvsnet`` command. It only parses and calls: each subcommand lives in its own module
 (``rmvsnet/cli/<name>.py``) exposing ``add_parser(subparsers)`` and ``run(args) -> int``.
 
-User errors (:class:`rmvsnet.errors.InputError`, missing files) become one line on stderr,
-``rmvsnet: error: <file>: <what is wrong; what was expected>``, and exit code 2; ``--debug``
-shows the traceback. Internal bugs keep their traceback.
+User errors become one line on stderr, ``rmvsnet: error: <file>: <what is wrong; what was
+expected>``, and exit code 2; ``--debug`` (anywhere on the command line) shows the traceback instead.
+User errors are: :class:`rmvsnet.errors.InputError`; files that are missing, not readable or
+writable, or directories (``FileNotFoundError``, ``PermissionError``, ``IsADirectoryError``,
+``NotADirectoryError``); a full disk or read-only file system; running out of memory (the message
+names the options that shrink the run: ``--scale``, ``--chunk``, ``--views``); argparse and
+jsonargparse/LightningCLI usage errors. Everything else is an internal bug and keeps its traceback.
+Ctrl-C exits with 130 after one line (completed outputs are kept; a re-run resumes).
 """
 
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
+import os
 import sys
+from collections.abc import Callable
 
-from rmvsnet.errors import InputError
+from rmvsnet.errors import InputError, is_out_of_memory, memory_error_message
 
 # subcommand -> module; the Lightning subcommands are handed to LightningCLI untouched.
 COMMANDS = {
@@ -26,11 +34,26 @@ COMMANDS = {
     "export-colmap": "rmvsnet.cli.export_colmap",
 }
 LIGHTNING_COMMANDS = ("fit", "validate", "test", "predict")
+EXIT_USER_ERROR = 2
+EXIT_INTERRUPTED = 130  # 128 + SIGINT, the shell convention
+
+# errno values that mean "the environment refused", not "the program is wrong"
+_ENVIRONMENT_ERRNOS = {
+    errno.ENOSPC: "no space left on device",
+    errno.EROFS: "read-only file system",
+    errno.EDQUOT: "disk quota exceeded",
+    errno.EACCES: "permission denied",
+    errno.EPERM: "operation not permitted",
+    errno.EMFILE: "too many open files",
+    errno.ENAMETOOLONG: "file name too long",
+    errno.ELOOP: "too many levels of symbolic links",
+}
 
 
-def _error(msg: str) -> int:
-    print(f"rmvsnet: error: {msg}", file=sys.stderr)
-    return 2
+def _error(msg: str, code: int = EXIT_USER_ERROR) -> int:
+    line = " ".join(str(msg).split())  # one line, whatever the message held
+    print(f"rmvsnet: error: {line}", file=sys.stderr)
+    return code
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -59,27 +82,80 @@ def main(argv: list[str] | None = None) -> int:
         mod.add_parser(sub)
     for name in LIGHTNING_COMMANDS:
         sub.add_parser(name, help=f"LightningCLI {name} (see rmvsnet {name} --help)", add_help=False)
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as e:  # usage error (argparse printed it) or --help: return, do not exit
+        return _exit_code(e)
     if args.command is None:
         parser.print_help()
-        return 2
+        return EXIT_USER_ERROR
     return _guard(lambda: modules[args.command].run(args), debug)
 
 
-def _guard(fn, debug: bool) -> int:
+def _exit_code(e: SystemExit) -> int:
+    if e.code is None:
+        return 0
+    if isinstance(e.code, int):
+        return e.code
+    print(e.code, file=sys.stderr)
+    return EXIT_USER_ERROR
+
+
+def user_error_message(exc: BaseException) -> str | None:
+    """The one-line message for a user error, or None when ``exc`` is an internal bug.
+
+    Example:
+        >>> user_error_message(InputError("empty file; expected N", path="s/pair.txt"))
+        's/pair.txt: empty file; expected N'
+        >>> user_error_message(FileNotFoundError(2, "No such file or directory", "s/a.ply"))
+        's/a.ply: file not found'
+        >>> user_error_message(ZeroDivisionError("division by zero")) is None
+        True
+    """
+    if isinstance(exc, InputError):
+        return str(exc)
+    if isinstance(exc, argparse.ArgumentError):  # jsonargparse with exit_on_error=False
+        return f"{exc}; see --help"
+    if is_out_of_memory(exc):
+        return memory_error_message(exc)
+    if isinstance(exc, OSError):
+        name = exc.filename if exc.filename is not None else None
+        prefix = f"{os.fspath(name)}: " if name is not None else ""
+        if isinstance(exc, FileNotFoundError):
+            return f"{prefix}file not found"
+        if isinstance(exc, IsADirectoryError):
+            return f"{prefix}is a directory; expected a file"
+        if isinstance(exc, NotADirectoryError):
+            return f"{prefix}a part of this path is not a directory; expected a folder"
+        if isinstance(exc, PermissionError):
+            return f"{prefix}permission denied; expected a readable input / writable output"
+        if exc.errno in _ENVIRONMENT_ERRNOS:
+            return f"{prefix}{_ENVIRONMENT_ERRNOS[exc.errno]}"
+    return None
+
+
+def _guard(fn: Callable[[], int | None], debug: bool) -> int:
+    """Run a command; user errors become one line on stderr and exit code 2 (module docstring)."""
     try:
         rc = fn()
         return 0 if rc is None else int(rc)
-    except InputError as e:
-        if debug:
-            raise
-        return _error(str(e))
-    except FileNotFoundError as e:
-        if debug:
-            raise
-        return _error(f"{e.filename}: file not found")
     except KeyboardInterrupt:
-        return _error("interrupted; completed outputs are kept and a re-run resumes")
+        if debug:
+            raise
+        return _error("interrupted; completed outputs are kept and a re-run resumes", EXIT_INTERRUPTED)
+    except BrokenPipeError:  # `rmvsnet ... | head`: the reader left; nothing to report
+        try:
+            sys.stdout = open(os.devnull, "w")  # noqa: SIM115 - keep interpreter shutdown quiet
+        except OSError:
+            pass
+        return 1
+    except SystemExit as e:  # LightningCLI/jsonargparse usage errors print their own usage, then exit
+        return _exit_code(e)
+    except Exception as e:
+        msg = user_error_message(e)
+        if msg is None or debug:
+            raise
+        return _error(msg)
 
 
 def _lightning(argv: list[str]) -> int:

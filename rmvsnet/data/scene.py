@@ -15,6 +15,7 @@ unchanged, after an optional resize by ``scale`` (K scaled with the integer pixe
 from __future__ import annotations
 
 import os
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -22,7 +23,16 @@ import numpy as np
 import torch
 from PIL import Image
 
-from rmvsnet.data.io import CamFile, read_cam, read_image, read_pair, read_pfm, validate_cam
+from rmvsnet.data.io import (
+    CamFile,
+    image_size,
+    read_cam,
+    read_image,
+    read_pair,
+    read_pfm,
+    read_pfm_shape,
+    validate_cam,
+)
 from rmvsnet.errors import InputError
 from rmvsnet.geometry import intrinsics_scale
 
@@ -59,14 +69,8 @@ class LoadedView:
     depth: np.ndarray | None = None
 
 
-def _image_size(path: Path) -> tuple[int, int]:
-    try:
-        with Image.open(path) as im:
-            return im.size  # (W, H)
-    except FileNotFoundError:
-        raise InputError("file not found; expected an image", path) from None
-    except Exception as e:  # PIL raises many types for broken files
-        raise InputError(f"unreadable image ({e.__class__.__name__}); expected PNG/JPEG", path) from None
+def _ids_text(ids: list[int], limit: int = 10) -> str:
+    return " ".join(map(str, ids[:limit])) + (f" ... ({len(ids)} in all)" if len(ids) > limit else "")
 
 
 def _find_image(folder: Path, stem: str) -> Path | None:
@@ -81,10 +85,12 @@ class Scene:
     """A set of calibrated views. Build with :meth:`from_folder` (auto-detects the layout),
     :meth:`plain`, :meth:`dtu_train` or :meth:`blendedmvs`."""
 
-    def __init__(self, root: str | os.PathLike, views: dict[int, View], name: str | None = None):
+    def __init__(self, root: str | os.PathLike, views: dict[int, View], name: str | None = None,
+                 pair_path: str | os.PathLike | None = None):
         self.root = Path(root)
         self.views = views
         self.name = name or self.root.name
+        self.pair_path = Path(pair_path) if pair_path is not None else self.root / "pair.txt"
 
     def __repr__(self) -> str:
         return f"Scene({str(self.root)!r}, {len(self.views)} views)"
@@ -101,6 +107,8 @@ class Scene:
     def from_folder(cls, root: str | os.PathLike, **kw) -> Scene:
         """Detect the layout of ``root`` and read it."""
         root = Path(root)
+        if root.exists() and not root.is_dir():
+            raise InputError("is a file; expected a scene folder with images/, cams/ and pair.txt", root)
         if not root.is_dir():
             raise InputError("scene folder not found; expected a folder with images/, cams/ and pair.txt", root)
         if (root / "blended_images").is_dir():
@@ -126,7 +134,7 @@ class Scene:
             mp = root / "masks" / f"{stem}.png"
             views[vid] = View(vid, img, cam_path, read_cam(cam_path), srcs,
                               dp if dp.exists() else None, mp if mp.exists() else None)
-        scene = cls(root, views)
+        scene = cls(root, views, pair_path=pair_path)
         if validate:
             scene.validate(pair_path)
         return scene
@@ -146,7 +154,7 @@ class Scene:
             mp = root / "Depths" / f"{scan}_train" / f"depth_visual_{vid:04d}.png"
             views[vid] = View(vid, img, cam_path, read_cam(cam_path), srcs,
                               dp if dp.exists() else None, mp if mp.exists() else None, intrinsic_scale=4.0)
-        scene = cls(root, views, name=f"dtu_{scan}_l{light}")
+        scene = cls(root, views, name=f"dtu_{scan}_l{light}", pair_path=pair_path)
         if validate:
             scene.validate(pair_path)
         return scene
@@ -162,44 +170,73 @@ class Scene:
             cam_path = root / "cams" / f"{vid:08d}_cam.txt"
             dp = root / "rendered_depth_maps" / f"{vid:08d}.pfm"
             views[vid] = View(vid, img, cam_path, read_cam(cam_path), srcs, dp if dp.exists() else None)
-        scene = cls(root, views)
+        scene = cls(root, views, pair_path=pair_path)
         if validate:
             scene.validate(pair_path)
         return scene
 
     # ------------------------------------------------------------------ checks
     def validate(self, pair_path: Path | None = None) -> None:
-        """Check the whole scene before any compute: every source id exists, every camera has a
-        depth range, every image is readable and consistent with its camera."""
-        pair_path = pair_path or self.root / "pair.txt"
+        """Check the whole scene before any compute, so that a bad file late in the list fails at once.
+
+        Checks, in this order: every source id in pair.txt names a view of the scene; every camera
+        is valid (:func:`rmvsnet.data.io.validate_cam`) and has a depth range; every image decodes
+        completely (a truncated file fails here, not after hours of compute) and its principal point
+        lies inside it; a view and its sources share one image size (the views of a sample are
+        stacked), the odd one out being named; ground-truth depth PFMs have a complete header and
+        data, one channel and the image's size. Non-finite GT depths are allowed: they mean "no
+        ground truth" (as 0 does) wherever GT is read.
+
+        Raises:
+            InputError: naming the offending file.
+        """
+        pair_path = pair_path or self.pair_path
         for vid, v in self.views.items():
             for s, _ in v.sources:
                 if s not in self.views:
-                    raise InputError(f"view {vid} lists source view {s}, which is not in the scene", pair_path)
+                    raise InputError(f"view {vid} lists source view {s}, which is not in the scene "
+                                     f"(views: {_ids_text(self.ids)})", pair_path)
+        for v in self.views.values():
             validate_cam(v.cam, v.cam_path, need_depth=True)
-            W, H = _image_size(v.image_path)
+        sizes: dict[int, tuple[int, int]] = {}
+        for vid, v in self.views.items():
+            W, H = sizes[vid] = image_size(v.image_path, decode=True)
             K = v.cam.intrinsic * np.array([[v.intrinsic_scale] * 3] * 2 + [[1, 1, 1]])
             if not (0 < K[0, 2] < W and 0 < K[1, 2] < H):
                 raise InputError(
                     f"principal point ({K[0, 2]:.1f}, {K[1, 2]:.1f}) lies outside the {W}x{H} image "
                     f"{v.image_path.name}; the camera does not match the image size", v.cam_path)
+        common = Counter(sizes.values())
+        for vid, v in self.views.items():
+            for s, _ in v.sources:
+                if sizes[s] != sizes[vid]:
+                    odd = s if common[sizes[s]] <= common[sizes[vid]] else vid
+                    other = vid if odd == s else s
+                    (w, h), (W, H) = sizes[odd], sizes[other]
+                    raise InputError(
+                        f"image is {w}x{h} but view {other} ({self.views[other].image_path.name}), which it is paired "
+                        f"with, is {W}x{H}; views used together must share one image size (resize the image and "
+                        "scale its cam's K)", self.views[odd].image_path)
+        for vid, v in self.views.items():
             if v.depth_path is not None:
-                with open(v.depth_path, "rb") as f:
-                    f.readline()
-                    dims = f.readline().split()
-                if len(dims) == 2 and dims[0].isdigit() and (int(dims[0]), int(dims[1])) != (W, H) \
-                        and v.intrinsic_scale == 1.0:
-                    raise InputError(f"depth map is {int(dims[0])}x{int(dims[1])} but the image is {W}x{H}",
+                W, H = sizes[vid]
+                h, w, c = read_pfm_shape(v.depth_path)
+                if c != 1:
+                    raise InputError("ground-truth depth is a 3-channel PFM (PF); expected 1 channel (Pf)",
                                      v.depth_path)
+                if (w, h) != (W, H) and v.intrinsic_scale == 1.0:
+                    raise InputError(f"depth map is {w}x{h} but the image {v.image_path.name} is {W}x{H}; expected "
+                                     "the same size", v.depth_path)
 
     def source_ids(self, ref: int, num_views: int) -> list[int]:
         """The ``num_views − 1`` best source views of ``ref`` (pair.txt order)."""
         if ref not in self.views:
-            raise InputError(f"reference view {ref} is not in the scene (views: {self.ids[:10]}...)",
-                             self.root / "pair.txt")
+            raise InputError(f"reference view {ref} is not in the scene (views: {_ids_text(self.ids)})",
+                             self.pair_path)
         srcs = [s for s, _ in self.views[ref].sources if s in self.views][: num_views - 1]
         if not srcs:
-            raise InputError(f"reference view {ref} has no usable source view", self.root / "pair.txt")
+            raise InputError(f"reference view {ref} has no usable source view; expected at least one source id "
+                             "after its count", self.pair_path)
         return srcs
 
     # ------------------------------------------------------------------ loading
