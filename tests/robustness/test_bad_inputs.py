@@ -297,7 +297,16 @@ def test_depth_planes_beyond_the_budget(scene, tmp_path, capsys):
     out = tmp_path / "out"
     rc, _, err = run_cli(capsys, ["depth", scene, "-o", out, "--regularizer", "zncc", "--no-refine",
                                   "--num-depth", "100000"])
-    assert_user_error(rc, err, cam_path(scene, 0), out, match="D=100000")
+    line = assert_user_error(rc, err, None, out, match="100000")
+    assert "--num-depth" in line
+
+
+def test_depth_interval_without_count_needs_num_depth(scene, tmp_path, capsys):
+    """``DEPTH_MIN DEPTH_INTERVAL`` alone leaves D open: without --num-depth that is an error naming the cam."""
+    bad = edit_cam(_depth_line("1.5 0.1"))(scene)
+    out = tmp_path / "out"
+    rc, _, err = run_cli(capsys, ["depth", scene, "-o", out, "--regularizer", "zncc", "--no-refine"])
+    assert_user_error(rc, err, bad, out, match="--num-depth")
 
 
 def test_argparse_usage_error_returns_2(scene, tmp_path, capsys):
