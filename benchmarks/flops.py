@@ -1,0 +1,322 @@
+"""FLOPs of R-MVSNet's streaming inference, this machine's conv throughput, and achieved / floor.
+
+1. FLOPs, analytically from the layer shapes (2 FLOPs per multiply-accumulate, the convention of
+   ``torch.utils.flop_counter``): the feature net once per view, and per depth plane the variance
+   cost (bilinear warps of N − 1 sources, sums) and the ConvGRU regularizer's convolutions; the
+   conv counts are cross-checked against :class:`torch.utils.flop_counter.FlopCounterMode` on the
+   real modules (which counts convolutions only).
+2. Sustained conv throughput: a loop of 3×3 convolutions at several channel widths, 1 and 2
+   threads; the best 1-thread rate is the "floor" rate, and the per-layer rates of the GRU's own
+   conv shapes show how far each layer is from it.
+3. The streaming step at ``--size`` (default 1600×1200), ``--planes`` planes after a warm-up,
+   extrapolated linearly to D: ``RMVSNet.infer``'s per-plane path (variance_cost with the sources
+   replicated per plane) and the tiled sweep's fused cost (:mod:`rmvsnet.pipeline.tiling`), with
+   and without ``channels_last``. Time per view = features + D × per-plane time; floor = FLOPs /
+   floor rate. Throughput and the model are measured in the same run (the CPU is shared) and the
+   load average is printed before and after.
+4. ``--profile``: where the time of one chunk goes (torch.profiler, top operators).
+
+Usage::
+
+    python benchmarks/flops.py --threads 1                       # 1600x1200, D=256, N=5
+    python benchmarks/flops.py --size 640x512 --planes 8 --profile
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from memory import synthetic_rig  # noqa: E402
+
+from rmvsnet.geometry import depth_hypotheses, intrinsics_scale  # noqa: E402
+from rmvsnet.models import RMVSNet  # noqa: E402
+from rmvsnet.models.cost import variance_cost  # noqa: E402
+from rmvsnet.pipeline.tiling import _tile_cost, tiled_features  # noqa: E402
+
+#: FLOPs of one bilinear sample per channel (4 products and 3 sums of the taps) and of the variance
+#: accumulation per warped value (mask product, sum, square, sum).
+BILINEAR_FLOPS = 7
+VARIANCE_FLOPS_PER_SOURCE = 4
+#: per output value of the ConvGRU cell besides its convolutions: sigmoid (counted 1), r·h, tanh (1),
+#: u·h, 1 − u, (1 − u)·c, sum
+GRU_ELEMENTWISE_FLOPS = 7
+
+
+def conv_flops(conv: nn.Conv2d, out_h: int, out_w: int) -> int:
+    """2 · C_in/groups · C_out · k_h · k_w per output pixel (bias not counted, as FlopCounterMode)."""
+    kh, kw = conv.kernel_size
+    return 2 * conv.in_channels // conv.groups * conv.out_channels * kh * kw * out_h * out_w
+
+
+def feature_flops(model: RMVSNet, H: int, W: int) -> int:
+    """Convolution FLOPs of the feature net on one H×W image."""
+    total, h, w = 0, H, W
+    for m in model.feature_net.modules():
+        if isinstance(m, nn.Conv2d):
+            h, w = h // m.stride[0], w // m.stride[1]
+            total += conv_flops(m, h, w)
+    return total
+
+
+def regularizer_flops(model: RMVSNet, h: int, w: int) -> tuple[int, int]:
+    """(conv FLOPs, elementwise FLOPs) of one plane of the regularizer at h×w feature pixels."""
+    reg = model.regularizer
+    convs = sum(conv_flops(m, h, w) for m in reg.modules() if isinstance(m, nn.Conv2d))
+    hidden = sum(getattr(c, "hidden_channels", 0) for c in getattr(reg, "cells", []))
+    return convs, GRU_ELEMENTWISE_FLOPS * hidden * h * w
+
+
+def cost_flops(model: RMVSNet, h: int, w: int, N: int) -> int:
+    """Warp + variance FLOPs of one plane (memory-bound work, counted for completeness)."""
+    C = model.feature_net.out_channels
+    return (N - 1) * C * h * w * (BILINEAR_FLOPS + VARIANCE_FLOPS_PER_SOURCE) + 3 * C * h * w
+
+
+def counted_conv_flops(model: RMVSNet, H: int, W: int) -> tuple[int, int]:
+    """FlopCounterMode's counts of the feature net (one image) and one regularizer step (H/4×W/4)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with torch.no_grad():
+        with FlopCounterMode(display=False) as fc:
+            model.feature_net(torch.rand(1, 3, H, W))
+        feats = fc.get_total_flops()
+        cost = torch.rand(1, model.feature_net.out_channels, H // 4, W // 4)
+        state = model.regularizer.initial_state(cost)
+        with FlopCounterMode(display=False) as fc:
+            model.regularizer.step(cost, state)
+        return feats, fc.get_total_flops()
+
+
+class Clock:
+    """Wall and process-CPU seconds since construction (CPU time is the fair measure on a shared machine:
+    it counts only the time this process actually ran; with several threads it sums them)."""
+
+    def __init__(self) -> None:
+        self.wall, self.cpu = time.perf_counter(), time.process_time()
+
+    def read(self) -> tuple[float, float]:
+        return time.perf_counter() - self.wall, time.process_time() - self.cpu
+
+
+def conv_throughput(threads: int, cpu_seconds: float = 1.0) -> dict[str, tuple[float, float]]:
+    """(GFLOP per wall second, GFLOP per CPU second) of a loop of 3×3 convolutions (batch 1, 256×256)
+    at several widths with ``threads`` threads, each run for about ``cpu_seconds`` of CPU time."""
+    torch.set_num_threads(threads)
+    rates = {}
+    with torch.no_grad():
+        for c_in, c_out in ((32, 32), (64, 64), (128, 128)):
+            conv = nn.Conv2d(c_in, c_out, 3, padding=1)
+            x = torch.randn(1, c_in, 256, 256)
+            conv(x)
+            n, clock = 0, Clock()
+            while clock.read()[1] < cpu_seconds:
+                conv(x)
+                n += 1
+            wall, cpu = clock.read()
+            fl = n * conv_flops(conv, 256, 256) / 1e9
+            rates[f"{c_in}->{c_out}"] = (fl / wall, fl / cpu)
+    return rates
+
+
+def layer_rates(model: RMVSNet, h: int, w: int, repeats: int = 2) -> list[tuple[str, float, float]]:
+    """(layer, GFLOP, GFLOP per CPU second) of each regularizer convolution at its own input shape."""
+    rows = []
+    with torch.no_grad():
+        for name, m in model.regularizer.named_modules():
+            if isinstance(m, nn.Conv2d):
+                x = torch.randn(1, m.in_channels, h, w)
+                m(x)
+                clock = Clock()
+                for _ in range(repeats):
+                    m(x)
+                cpu = clock.read()[1] / repeats
+                fl = conv_flops(m, h, w)
+                rows.append((name, fl / 1e9, fl / cpu / 1e9))
+    return rows
+
+
+def time_planes(step, planes: int, chunk: int) -> tuple[float, float]:
+    """(wall, CPU) seconds per plane of ``step(first_plane, count)`` over ``planes`` planes after one warm-up."""
+    step(0, chunk)
+    clock = Clock()
+    for s in range(0, planes, chunk):
+        step(s, min(chunk, planes - s))
+    wall, cpu = clock.read()
+    return wall / planes, cpu / planes
+
+
+def fast_step_chunk(reg, cost: torch.Tensor, state: list[torch.Tensor], channels_last: bool = True):
+    """Prototype of a faster ``GRURegularizer.step_chunk`` (same equations, proposed as a diff to
+    rmvsnet/models/gru.py): the input conv does not depend on the state, so it runs on all planes of the
+    chunk at once, with the negation folded into its weights (no negated copy of the cost); the convs
+    run in channels_last (oneDNN's native layout: no reorders around each call)."""
+    B, C, c, h, w = cost.shape
+    fmt = torch.channels_last if channels_last else torch.contiguous_format
+    planes = cost.transpose(1, 2).reshape(B * c, C, h, w).contiguous(memory_format=fmt)
+    x_all = F.conv2d(planes, -reg.reduce.weight, reg.reduce.bias, padding=reg.reduce.padding)
+    x_all = x_all.reshape(B, c, -1, h, w)
+    state = [s.contiguous(memory_format=fmt) for s in state]
+    scores = []
+    for j in range(c):
+        x = x_all[:, j]
+        new_state = []
+        for cell, hidden in zip(reg.cells, state, strict=True):
+            x = cell(x, hidden)
+            new_state.append(x)
+        state = new_state
+        scores.append(reg.score(x)[:, 0])
+    return torch.stack(scores, 1), state
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--size", default="1600x1200", help="WxH")
+    ap.add_argument("--depth", type=int, default=256)
+    ap.add_argument("--views", type=int, default=5)
+    ap.add_argument("--planes", type=int, default=8, help="planes timed per variant (then extrapolated to D)")
+    ap.add_argument("--chunk", type=int, default=4)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--profile", action="store_true")
+    ap.add_argument("--skip-infer", action="store_true", help="skip RMVSNet.infer's per-plane path")
+    args = ap.parse_args(argv)
+    W, H = (int(x) for x in args.size.lower().split("x"))
+    h, w, N, D = H // 4, W // 4, args.views, args.depth
+    load0 = os.getloadavg()
+    torch.manual_seed(0)
+    model = RMVSNet().eval()
+
+    # ---------------------------------------------------------------- 1. FLOPs
+    f_feat = feature_flops(model, H, W)
+    f_reg, f_elem = regularizer_flops(model, h, w)
+    f_cost = cost_flops(model, h, w, N)
+    c_feat, c_reg = counted_conv_flops(model, 64, 80)
+    a_feat, (a_reg, _) = feature_flops(model, 64, 80), regularizer_flops(model, 16, 20)
+    print(f"# FLOPs at {W}x{H}, N={N}, D={D} (GFLOP; 2 per MAC)")
+    print("| part | GFLOP | per | cross-check (FlopCounterMode at 80x64) |")
+    print("|---|---:|---|---|")
+    print(f"| feature net convs | {f_feat / 1e9:.2f} | view | {c_feat} counted vs {a_feat} analytic |")
+    print(f"| regularizer convs | {f_reg / 1e9:.2f} | plane | {c_reg} counted vs {a_reg} analytic |")
+    print(f"| GRU elementwise | {f_elem / 1e9:.3f} | plane | - |")
+    print(f"| warp + variance | {f_cost / 1e9:.3f} | plane | - |")
+    total = N * f_feat + D * (f_reg + f_elem + f_cost)
+    conv_total = N * f_feat + D * f_reg
+    print(f"| **per view** | {total / 1e9:.0f} (convs {conv_total / 1e9:.0f}) | view | - |")
+    print()
+
+    # ---------------------------------------------------------------- 2. throughput
+    rates = {t: conv_throughput(t) for t in (1, 2)}
+    torch.set_num_threads(args.threads)
+    floor_rate = max(cpu for _, cpu in rates[args.threads].values())
+    print("# Sustained 3x3 conv throughput (batch 1, 256x256): GFLOP per CPU second (per wall second)")
+    print("| threads | " + " | ".join(rates[1]) + " |")
+    print("|---|" + "---:|" * len(rates[1]))
+    for t, r in rates.items():
+        print(f"| {t} | " + " | ".join(f"{cpu:.1f} ({wall:.1f})" for wall, cpu in r.values()) + " |")
+    print()
+    print(f"# Regularizer convs at their own shapes ({w}x{h}, {args.threads} thread(s))")
+    print("| layer | GFLOP | GFLOP / CPU s | of floor rate |")
+    print("|---|---:|---:|---:|")
+    for name, g, r in layer_rates(model, h, w):
+        print(f"| {name} | {g:.2f} | {r:.1f} | {r / floor_rate:.0%} |")
+    print()
+
+    # ---------------------------------------------------------------- 3. the streaming step
+    images, K, E = synthetic_rig(N, W, H)
+    depths = depth_hypotheses(425.0, 935.0, D).float()
+    with torch.no_grad():
+        clock = Clock()
+        feats = tiled_features(model, images, feature_tile=None)[0]
+        t_feat = clock.read()[1]
+    K_feat = intrinsics_scale(K[0], 0.25)
+    reg = model.regularizer
+    srcs = dict(sources=[feats[v] for v in range(1, N)], K_srcs=[K_feat[v] for v in range(1, N)],
+                E_srcs=[E[0, v] for v in range(1, N)])
+
+    def fused_cost(s: int, c: int) -> torch.Tensor:
+        return _tile_cost(feats[0], K_ref=K_feat[0], E_ref=E[0, 0], depths=depths[0, s : s + c], **srcs)
+
+    def infer_cost(s: int, c: int) -> torch.Tensor:
+        return variance_cost(feats[None], K_feat[None], E, depths[:, s : s + c])
+
+    def make_step(cost_fn, step_fn):
+        box = {"state": None}
+
+        def step(s: int, c: int) -> None:
+            cost = cost_fn(s, c)
+            state = box["state"] or reg.initial_state(cost[:, :, 0])
+            _, box["state"] = step_fn(reg, cost, state)
+
+        return step
+
+    plain = type(reg).step_chunk
+    variants = {}
+    with torch.no_grad():
+        # the prototype computes the same scores as the model's own step
+        cost = fused_cost(0, 2)
+        s0 = reg.initial_state(cost[:, :, 0])
+        ref_scores, _ = reg.step_chunk(cost, s0)
+        new_scores, _ = fast_step_chunk(reg, cost, s0)
+        assert torch.allclose(ref_scores, new_scores, atol=1e-4), (ref_scores - new_scores).abs().max()
+        del cost, s0, ref_scores, new_scores
+        if not args.skip_infer:
+            variants["infer: variance_cost + GRU step_chunk"] = time_planes(make_step(infer_cost, plain), args.planes,
+                                                                           args.chunk)
+        variants["tiled: fused cost + GRU step_chunk"] = time_planes(make_step(fused_cost, plain), args.planes,
+                                                                    args.chunk)
+        variants["tiled: fused cost + batched reduce, channels_last"] = time_planes(
+            make_step(fused_cost, fast_step_chunk), args.planes, args.chunk)
+        variants["  warp + variance alone (fused cost)"] = time_planes(fused_cost, args.planes, args.chunk)
+        if not args.skip_infer:
+            variants["  warp + variance alone (variance_cost)"] = time_planes(infer_cost, args.planes, args.chunk)
+    rates_after = conv_throughput(args.threads)
+    torch.set_num_threads(args.threads)
+    floor_rate_after = max(cpu for _, cpu in rates_after.values())
+    load1 = os.getloadavg()
+    rate = (floor_rate + floor_rate_after) / 2
+    floor_plane = f_reg / (rate * 1e9)
+    floor_view = conv_total / (rate * 1e9)
+    print(f"# Streaming inference at {W}x{H}, N={N}, D={D}, chunk {args.chunk}, {args.threads} thread(s); "
+          f"{args.planes} planes timed after a warm-up chunk, extrapolated to D")
+    print(f"floor rate {floor_rate:.1f} GFLOP/CPU-s before, {floor_rate_after:.1f} after (mean {rate:.1f}); "
+          f"features of {N} views {t_feat:.1f} CPU s ({N * f_feat / t_feat / 1e9:.1f} GFLOP/CPU-s, floor "
+          f"{N * f_feat / rate / 1e9:.1f} s)")
+    print("| path | CPU s / plane (wall) | GFLOP / CPU s (convs) | CPU s / view (features + D planes) "
+          "| floor s / view | achieved / floor |")
+    print("|---|---:|---:|---:|---:|---:|")
+    for name, (wall, cpu) in variants.items():
+        if name.startswith("  "):
+            print(f"| {name.strip()} | {cpu:.3f} ({wall:.2f}) | - | {D * cpu:.0f} (planes only) | - | - |")
+            continue
+        view = t_feat + D * cpu
+        print(f"| {name} | {cpu:.3f} ({wall:.2f}) | {f_reg / cpu / 1e9:.1f} | {view:.0f} | {floor_view:.0f} | "
+              f"{view / floor_view:.2f} |")
+    print(f"(floor per plane {floor_plane:.3f} CPU s)")
+    print(f"\nload average before {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f}, "
+          f"after {load1[0]:.2f} {load1[1]:.2f} {load1[2]:.2f} (2 cores; other jobs share them)")
+
+    # ---------------------------------------------------------------- 4. profile
+    if args.profile:
+        from torch.profiler import ProfilerActivity, profile
+
+        for name, fn in (("GRU step_chunk", plain), ("prototype", fast_step_chunk)):
+            step = make_step(fused_cost, fn)
+            with torch.no_grad():
+                step(0, args.chunk)
+                with profile(activities=[ProfilerActivity.CPU]) as prof:
+                    step(0, args.chunk)
+            print(f"\n# Profile of one chunk ({args.chunk} planes), fused cost + {name}")
+            print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=14))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

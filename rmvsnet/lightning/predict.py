@@ -1,0 +1,288 @@
+"""Depth prediction over reference views with Lightning, sharded across processes (DDP).
+
+* :class:`ViewPredictionDataset`: one item per reference view of a scene folder, with its best
+  source views (pair.txt order) and its depth hypotheses, chosen as ``rmvsnet depth`` chooses them
+  (:func:`rmvsnet.pipeline.depth.choose_num_depth`).
+* :class:`ViewShardSampler`: rank ``r`` of ``W`` takes items ``r, r + W, r + 2W, …``: every view
+  exactly once, no padding. Lightning's default :class:`~torch.utils.data.DistributedSampler` pads
+  the last round with duplicates (5 views on 2 ranks → 6 items), so run the Trainer with
+  ``use_distributed_sampler=False``; :class:`DepthPredictionWriter` refuses to start otherwise.
+* :func:`predict_views`: what a LightningModule's ``predict_step`` calls: the model's streaming
+  inference (or :func:`rmvsnet.pipeline.tiling.tiled_infer` with a tile size or memory budget) →
+  one :class:`~rmvsnet.pipeline.depth.ViewDepth` per batch item.
+* :class:`DepthPredictionWriter`: writes each view's outputs with
+  :func:`rmvsnet.pipeline.depth.write_view_depth` (every file atomic, the cam file last) as soon as
+  its batch ends, and keeps a per-rank log ``OUT/logs/predict_rank{r}.txt`` (one ``rank view`` line
+  per written view, rewritten atomically).
+
+Usage::
+
+    trainer = pl.Trainer(accelerator="cpu", strategy="ddp", devices=2, use_distributed_sampler=False,
+                         callbacks=[DepthPredictionWriter("out")], logger=False)
+    trainer.predict(module, datamodule=ViewPredictionDataModule("scene", num_views=5),
+                    return_predictions=False)
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytorch_lightning as pl
+import torch
+from pytorch_lightning.callbacks import BasePredictionWriter
+from torch.utils.data import DataLoader, Dataset, Sampler
+
+from rmvsnet.data.io import write_text
+from rmvsnet.data.scene import Scene
+from rmvsnet.errors import InputError
+from rmvsnet.geometry import depth_hypotheses, intrinsics_scale
+from rmvsnet.pipeline.depth import DepthOptions, ViewDepth, choose_num_depth, view_outputs, write_view_depth
+
+__all__ = [
+    "DepthPredictionWriter",
+    "ViewPredictionDataModule",
+    "ViewPredictionDataset",
+    "ViewShardSampler",
+    "predict_views",
+    "view_prediction_dataloader",
+]
+
+
+class ViewPredictionDataset(Dataset):
+    """One item per reference view: the view and its ``num_views − 1`` best sources.
+
+    Args:
+        scene_dir: a scene folder (plain or BlendedMVS layout; :meth:`Scene.from_folder`).
+        num_views: N, reference included.
+        num_depth: D; None takes DEPTH_NUM from each cam file, else the resolution formula.
+        views: reference view ids (default: every view with a source).
+        inverse_depth: inverse-depth hypotheses (the test-time default) or uniform.
+        auto_depth: always use the resolution formula for D.
+        scale: resize factor of the images (K follows).
+        skip_complete: an output folder; views whose outputs are all there are left out (resume).
+
+    Items: ``images`` (N, 3, H, W) float32 in [0, 1]; ``K`` (N, 3, 3) and ``E`` (N, 4, 4) float64;
+    ``depths`` (D,) float64 ascending; ``view`` (), ``depth_min`` (), ``depth_max`` () tensors.
+    """
+
+    def __init__(
+        self,
+        scene_dir: str | os.PathLike,
+        num_views: int = 5,
+        num_depth: int | None = None,
+        views: Sequence[int] | None = None,
+        inverse_depth: bool = True,
+        auto_depth: bool = False,
+        scale: float = 1.0,
+        skip_complete: str | os.PathLike | None = None,
+    ):
+        if num_views < 2:
+            raise InputError(f"num_views must be at least 2, got {num_views}")
+        self.scene = Scene.from_folder(scene_dir)
+        self.opts = DepthOptions(num_views=num_views, num_depth=num_depth, auto_depth=auto_depth,
+                                 inverse_depth=inverse_depth, scale=scale)
+        ids = list(views) if views else [v for v in self.scene.ids if self.scene.views[v].sources]
+        for v in ids:  # validate every view before computing any
+            self.scene.source_ids(v, num_views)
+        if skip_complete is not None:
+            ids = [v for v in ids if not all(p.exists() for p in view_outputs(Path(skip_complete), v, False))]
+        self.views = ids
+
+    def __len__(self) -> int:
+        return len(self.views)
+
+    def __getitem__(self, idx: int) -> dict[str, torch.Tensor]:
+        ref = self.views[idx]
+        ids = [ref] + self.scene.source_ids(ref, self.opts.num_views)
+        loaded = [self.scene.load_view(v, scale=self.opts.scale, with_depth=False, num_depth=self.opts.num_depth)
+                  for v in ids]
+        H, W = loaded[0].image.shape[:2]
+        for v in loaded[1:]:
+            if v.image.shape[:2] != (H, W):
+                raise InputError(f"image is {v.image.shape[1]}x{v.image.shape[0]} but reference view {ref} is "
+                                 f"{W}x{H}; all views of a sample must share one size",
+                                 self.scene.views[v.id].image_path)
+        D = choose_num_depth(self.scene, loaded[0], self.opts)
+        v0 = loaded[0]
+        return {
+            "images": torch.from_numpy(np.stack([v.image for v in loaded])).permute(0, 3, 1, 2).float(),
+            "K": torch.from_numpy(np.stack([v.K for v in loaded])).double(),
+            "E": torch.from_numpy(np.stack([v.E for v in loaded])).double(),
+            "depths": depth_hypotheses(v0.depth_min, v0.depth_max, D, inverse=self.opts.inverse_depth)[0].double(),
+            "view": torch.tensor(ref),
+            "depth_min": torch.tensor(v0.depth_min, dtype=torch.float64),
+            "depth_max": torch.tensor(v0.depth_max, dtype=torch.float64),
+        }
+
+
+class ViewShardSampler(Sampler[int]):
+    """Indices ``rank, rank + world, …`` of ``range(length)``: a partition without padding.
+
+    ``num_replicas`` and ``rank`` default to those of the initialised process group (read when
+    iterating, so the sampler can be built before the group exists), else 1 and 0.
+
+    Example:
+        >>> [list(ViewShardSampler(5, num_replicas=2, rank=r)) for r in (0, 1)]
+        [[0, 2, 4], [1, 3]]
+    """
+
+    def __init__(self, length: int, num_replicas: int | None = None, rank: int | None = None):
+        self.length = length
+        self._replicas, self._rank = num_replicas, rank
+
+    def _layout(self) -> tuple[int, int]:
+        dist = torch.distributed
+        ready = dist.is_available() and dist.is_initialized()
+        replicas = self._replicas if self._replicas is not None else (dist.get_world_size() if ready else 1)
+        rank = self._rank if self._rank is not None else (dist.get_rank() if ready else 0)
+        if not 0 <= rank < replicas:
+            raise InputError(f"rank {rank} outside 0..{replicas - 1}")
+        return replicas, rank
+
+    def __iter__(self) -> Iterator[int]:
+        replicas, rank = self._layout()
+        return iter(range(rank, self.length, replicas))
+
+    def __len__(self) -> int:
+        replicas, rank = self._layout()
+        return len(range(rank, self.length, replicas))
+
+
+def view_prediction_dataloader(dataset: ViewPredictionDataset, num_workers: int = 0) -> DataLoader:
+    """Batch size 1 (views may differ in D and size), sharded with :class:`ViewShardSampler`."""
+    return DataLoader(dataset, batch_size=1, sampler=ViewShardSampler(len(dataset)), num_workers=num_workers)
+
+
+class ViewPredictionDataModule(pl.LightningDataModule):
+    """``predict_dataloader`` over a scene's reference views (arguments as :class:`ViewPredictionDataset`)."""
+
+    def __init__(
+        self,
+        scene_dir: str,
+        num_views: int = 5,
+        num_depth: int | None = None,
+        views: list[int] | None = None,
+        inverse_depth: bool = True,
+        auto_depth: bool = False,
+        scale: float = 1.0,
+        skip_complete: str | None = None,
+        num_workers: int = 0,
+    ):
+        super().__init__()
+        self.save_hyperparameters()
+        self.dataset: ViewPredictionDataset | None = None
+
+    def setup(self, stage: str | None = None) -> None:
+        h = self.hparams
+        self.dataset = ViewPredictionDataset(h.scene_dir, h.num_views, h.num_depth, h.views, h.inverse_depth,
+                                             h.auto_depth, h.scale, h.skip_complete)
+
+    def predict_dataloader(self) -> DataLoader:
+        if self.dataset is None:
+            self.setup("predict")
+        assert self.dataset is not None
+        return view_prediction_dataloader(self.dataset, self.hparams.num_workers)
+
+
+def predict_views(
+    model: torch.nn.Module,
+    batch: dict[str, torch.Tensor],
+    chunk: int = 4,
+    direction: str = "forward",
+    tile: int | None = None,
+    overlap: int | None = None,
+    max_memory_gb: float | None = None,
+) -> list[ViewDepth]:
+    """Depth and probability of each reference view in a batch (what ``predict_step`` returns).
+
+    Args:
+        model: an inference model (``RMVSNet``, ``ZNCCSweep``), already in eval mode, on the batch's device.
+        batch: a collated :class:`ViewPredictionDataset` batch (``images`` (B, N, 3, H, W), ``K``, ``E``,
+            ``depths`` (B, D), ``view``, ``depth_min``, ``depth_max``).
+        chunk, direction: streaming options of ``infer``.
+        tile, overlap, max_memory_gb: when ``tile`` or ``max_memory_gb`` is given, run
+            :func:`rmvsnet.pipeline.tiling.tiled_infer` (an ``RMVSNet`` only).
+
+    Returns:
+        one :class:`ViewDepth` per batch item (numpy, float32 depth/prob at 1/4 resolution, K at that
+        resolution, non-finite values zeroed, probability clipped to [0, 1]), as ``estimate_view_depth``.
+    """
+    param = next(iter(model.parameters()), None)
+    dtype = param.dtype if param is not None else torch.float32
+    images = batch["images"].to(dtype)
+    K, E, depths = batch["K"], batch["E"], batch["depths"]
+    with torch.no_grad():
+        if tile is not None or max_memory_gb is not None:
+            from rmvsnet.pipeline.tiling import tiled_infer
+
+            res = tiled_infer(model, images, K.to(dtype), E.to(dtype), depths.to(dtype), tile=tile, overlap=overlap,
+                              max_memory_gb=max_memory_gb, chunk=chunk, direction=direction)
+        else:
+            res = model.infer(images, K.to(dtype), E.to(dtype), depths.to(dtype), direction=direction, chunk=chunk)
+    H, W = images.shape[-2:]
+    h, w = res["depth"].shape[-2:]
+
+    def clean(t: torch.Tensor) -> np.ndarray:
+        return torch.nan_to_num(t.float(), nan=0.0, posinf=0.0, neginf=0.0).cpu().numpy()
+
+    out = []
+    for b in range(images.shape[0]):
+        Kd = intrinsics_scale(K[b, 0].double().cpu(), w / W, h / H)
+        out.append(ViewDepth(
+            view=int(batch["view"][b]), depth=clean(res["depth"][b]), prob=clean(res["prob"][b]).clip(0, 1),
+            K=Kd.numpy(), E=E[b, 0].double().cpu().numpy(), depth_min=float(batch["depth_min"][b]),
+            depth_max=float(batch["depth_max"][b]), num_depth=int(depths.shape[1]),
+        ))
+    return out
+
+
+class DepthPredictionWriter(BasePredictionWriter):
+    """Writes every predicted view as its batch ends, and logs ``rank view`` lines per rank.
+
+    Args:
+        output_dir: the depth run's output folder (``depths/``, ``cams/``, ``logs/`` inside).
+        write_interval: ``"batch"`` (default: a crash loses at most the current view).
+    """
+
+    def __init__(self, output_dir: str | os.PathLike, write_interval: str = "batch"):
+        super().__init__(write_interval)
+        self.output_dir = Path(output_dir)
+        self.written: list[int] = []
+
+    def log_path(self, rank: int) -> Path:
+        return self.output_dir / "logs" / f"predict_rank{rank}.txt"
+
+    def on_predict_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        loaders = trainer.predict_dataloaders
+        loaders = loaders if isinstance(loaders, list | tuple) else [loaders]
+        for dl in loaders:
+            sampler = getattr(dl, "sampler", None)
+            inner = getattr(getattr(dl, "batch_sampler", None), "sampler", None)
+            if trainer.world_size > 1 and not (isinstance(sampler, ViewShardSampler)
+                                               or isinstance(inner, ViewShardSampler)):
+                raise InputError(
+                    f"predicting over {trainer.world_size} processes needs a non-padding sampler "
+                    f"(got {type(sampler).__name__}): build the Trainer with use_distributed_sampler=False "
+                    "and load views with view_prediction_dataloader / ViewPredictionDataModule")
+        self.written = []
+
+    def write_on_batch_end(
+        self, trainer: pl.Trainer, pl_module: pl.LightningModule, prediction: Any,
+        batch_indices: Sequence[int] | None, batch: Any, batch_idx: int, dataloader_idx: int = 0,
+    ) -> None:
+        for vd in prediction:
+            if vd.view in self.written:  # never twice from this process
+                continue
+            write_view_depth(self.output_dir, vd)
+            self.written.append(vd.view)
+        rank = trainer.global_rank
+        write_text(self.log_path(rank), "".join(f"{rank} {v}\n" for v in self.written))
+
+    def write_on_epoch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule, predictions: Sequence[Any],
+                           batch_indices: Sequence[Any]) -> None:
+        for batch_preds in predictions:
+            self.write_on_batch_end(trainer, pl_module, batch_preds, None, None, 0)
