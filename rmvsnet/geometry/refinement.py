@@ -60,7 +60,7 @@ import torch.nn.functional as F
 from rmvsnet.errors import InputError
 from rmvsnet.geometry._checks import check_shape
 from rmvsnet.geometry.cameras import intrinsics_scale
-from rmvsnet.geometry.photometric import window_mean, zncc
+from rmvsnet.geometry.photometric import window_mean
 from rmvsnet.geometry.reprojection import reproject_depth, sample_map
 
 __all__ = [
@@ -294,12 +294,32 @@ def photometric_cost(
     C, H, W = ref_image.shape[1:]
     ref = ref_image[:, None].expand(B, S, C, H, W).reshape(B * S, C, H, W).to(warped.dtype)
     m = mask.reshape(B * S, 1, H, W).to(warped.dtype)
-    corr = zncc(ref, warped.reshape(B * S, C, H, W), window=window, mask=m, eps=zncc_eps).reshape(B, S, H, W)
+    corr, seen_fraction = _masked_zncc(ref, warped.reshape(B * S, C, H, W), m, window, zncc_eps)
+    corr, seen_fraction = corr.reshape(B, S, H, W), seen_fraction.reshape(B, S, H, W)
     # a correlation over a few seen pixels of the window is noise, with large gradients
-    seen_fraction = window_mean(m, window).reshape(B, S, H, W)  # of the window's pixels inside the image
     mask = mask & (seen_fraction >= min_window_fraction)
     cost = torch.where(mask, 1 - corr, torch.zeros_like(corr))
     return cost, mask
+
+
+def _masked_zncc(
+    a: torch.Tensor, b: torch.Tensor, weight: torch.Tensor, window: int, eps: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`rmvsnet.geometry.zncc` ``(a, b, window, mask=weight, eps=eps)`` with all window sums in
+    one box filter (the refinement evaluates it 20 times per view), plus the weighted fraction of
+    each window's in-image pixels, i.e. ``window_mean(weight, window)``. Shapes: (N, C, H, W) images,
+    (N, 1, H, W) weight → (N, H, W), (N, H, W)."""
+    C = a.shape[1]
+    aw, bw = a * weight, b * weight
+    stats = window_mean(torch.cat([aw, bw, aw * a, bw * b, aw * b, weight], dim=1), window)
+    ma, mb, maa, mbb, mab, mw = stats.split([C, C, C, C, C, 1], dim=1)
+    mw = mw.clamp_min(1e-12)  # window_mean's weighted mean is Σwx / Σw: divide the plain means by mean(w)
+    ma, mb, maa, mbb, mab = ma / mw, mb / mw, maa / mw, mbb / mw, mab / mw
+    cov = mab - ma * mb
+    va = (maa - ma * ma).clamp_min(0)
+    vb = (mbb - mb * mb).clamp_min(0)
+    corr = cov.sum(1) / torch.sqrt(va.sum(1) * vb.sum(1) + eps**2)
+    return corr.clamp(-1, 1), stats[:, -1]
 
 
 def photometric_energy(
@@ -539,8 +559,9 @@ def refine_depth(
     """Refine a depth map by gradient descent on :func:`refinement_energy` (paper §4.2).
 
     Each step re-warps the sources through the current depth, takes ``∂E/∂x`` by autograd
-    (``x`` = offset in depth intervals, see the module Convention), moves ``x ← x − λ(t)·∂E/∂x``,
-    clamps ``x`` to ``±max_offset`` and decays ``λ(t+1) = decay·λ(t)``.
+    (``x`` = normalised offset in inverse depth, see the module Convention), moves
+    ``x ← x − λ(t)·∂E/∂x``, clamps it so the depth stays within ±max_offset plane steps and decays
+    ``λ(t+1) = decay·λ(t)``.
 
     Args:
         depth: (B, h, w) initial z-depths (e.g. winner-take-all at 1/4 resolution); 0 = none.
@@ -549,7 +570,7 @@ def refine_depth(
         K_src: (B, S, 3, 3) for (Hs, Ws). E_src: (B, S, 4, 4).
         depth_interval: (B,) or (B, h, w) size of one depth-plane step at each pixel (for inverse-depth
             planes ``ι ≈ d²·(1/d_min − 1/d_max)/(D − 1)``); sets the units of the step and the clamp.
-        valid: optional (B, h, w) bool; pixels outside it are left unchanged (and 0 stays 0).
+        valid: optional (B, h, w) bool; pixels outside it (and pixels with depth 0) come back as 0.
         config: :class:`RefinementConfig` (paper defaults).
         create_graph: keep the graph of every step so the result is differentiable end to end
             w.r.t. depth, images and cameras (for use inside training). Without it the steps are
@@ -657,7 +678,7 @@ def _pixel_rate(
     src_hw: tuple[int, int],
     create_graph: bool,
 ) -> torch.Tensor:
-    """RMS over the sources that see the pixel of ``|∂u_i/∂D|``: pixels of epipolar motion per unit of depth, (B, H, W).
+    """RMS over the sources that see each pixel of ``|∂u_i/∂D|``: px of motion per unit depth (B, H, W).
 
     Each pixel's projection depends on its own depth only, so the gradient of the summed
     coordinates w.r.t. a zero probe added to the depth is the per-pixel derivative (autograd).
