@@ -31,5 +31,5 @@ def run(args: argparse.Namespace) -> int:
           f"overall {c['overall']:.4f}  (scene units)")
     print(f"                 precision {c['precision']:.3f}  recall {c['recall']:.3f}  F-score {c['fscore']:.3f}"
           f"  at tau={r['tau']:.4f}")
-    print("  depth vs GT  : " + "  ".join(f"{k} {v:.4f}" for k, v in d.items()))
+    print("  depth vs GT  : " + "  ".join(f"{k} {v:.4f}" for k, v in d.items() if not k.startswith("n_")))
     return 0
