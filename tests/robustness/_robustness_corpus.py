@@ -8,6 +8,7 @@ Not a conftest.py on purpose: several test folders have one and share the module
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -20,6 +21,7 @@ from rmvsnet.cli import main
 REPO = Path(__file__).resolve().parents[2]
 RMVSNET = REPO / ".venv" / "bin" / "rmvsnet"
 SCENE_ARGS = {"seed": 0, "num_views": 4, "size": (64, 48), "kind": "ring", "num_depth": 16}
+PROGRESS_BAR = re.compile(r"^[\w -]+:\s+\d+%\|")  # tqdm: "depth:   0%|          | 0/4 [...]"
 #: the fast depth run every case uses (no weights needed)
 FAST = ["--regularizer", "zncc", "--no-refine", "--num-depth", "8"]
 
@@ -66,18 +68,20 @@ def output_pfms(out: Path) -> list[Path]:
 def assert_user_error(rc: int, err: str, names: str | Path | None, out: Path | None = None,
                       match: str | None = None) -> str:
     """The contract for a bad input: exit code 2, exactly one stderr line
-    ``rmvsnet: error: <file>: <message>`` that names the file, no traceback, no output PFM.
+    ``rmvsnet: error: <file>: <message>`` that names the file (nothing else on stderr but progress
+    bars drawn before the failure), no traceback, no output PFM.
 
     Returns:
         the error line.
     """
-    lines = [ln for ln in err.splitlines() if ln.strip()]
-    # tqdm may have drawn an empty bar before the failure; only the error line counts
-    errors = [ln for ln in lines if ln.startswith("rmvsnet: error: ")]
+    lines = [ln for ln in err.replace("\r", "\n").splitlines() if ln.strip()]
+    # a failure during the per-view loop comes after tqdm drew its bar: bars may precede the line
+    other = [ln for ln in lines if not PROGRESS_BAR.match(ln)]
     assert rc == 2, f"exit code {rc}, stderr: {err[-2000:]}"
     assert "Traceback" not in err, err
-    assert len(errors) == 1, f"expected one error line, got: {lines}"
-    line = errors[0]
+    assert len(other) == 1 and other[0].startswith("rmvsnet: error: "), \
+        f"expected one error line and nothing else but progress bars, got: {lines}"
+    line = other[0]
     if names is not None:
         assert str(names) in line, f"{names!s} not named in {line!r}"
     if match is not None:

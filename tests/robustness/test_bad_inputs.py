@@ -8,7 +8,10 @@ is validated before anything is computed.
 
 from __future__ import annotations
 
+import os
 import shutil
+import subprocess
+import sys
 from collections.abc import Callable
 from pathlib import Path
 
@@ -343,8 +346,7 @@ def test_output_file_is_a_directory(scene, tmp_path, capsys):
     assert [p.name for p in (out / "depths").iterdir()] == ["00000000_init.pfm"]  # no temp file left
 
 
-@pytest.mark.skipif(not hasattr(__import__("os"), "geteuid") or __import__("os").geteuid() == 0,
-                    reason="root ignores file permissions")
+@pytest.mark.skipif(not hasattr(os, "geteuid") or os.geteuid() == 0, reason="root ignores file permissions")
 def test_output_folder_not_writable(scene, tmp_path, capsys):
     out = tmp_path / "out"
     out.mkdir()
@@ -496,6 +498,7 @@ def test_subprocess_empty_pair_and_missing_ply(scene, tmp_path):
     assert_user_error(r.returncode, r.stderr, missing, match="not found")
 
 
+@pytest.mark.skipif(sys.platform != "linux", reason="RLIMIT_AS and /proc/self/statm are Linux's")
 def test_subprocess_out_of_memory(scene, tmp_path):
     """A run that cannot get its memory: one line naming the options that shrink it. The address space
     is capped after start-up so that the first big allocation of the run fails, as it would on a small
@@ -508,12 +511,9 @@ def test_subprocess_out_of_memory(scene, tmp_path):
         "resource.setrlimit(resource.RLIMIT_AS, (used + 300 * 2**20, hard));"
         "sys.exit(rmvsnet.cli.main(sys.argv[1:]))"
     )
-    import subprocess
-    import sys
-
     r = subprocess.run([sys.executable, "-c", code, "depth", str(scene), "-o", str(out), "--regularizer", "zncc",
                         "--no-refine", "--num-depth", "8", "--ref", "0", "--scale", "24", "--chunk", "8"],
-                       capture_output=True, text=True, timeout=300)
+                       capture_output=True, text=True, timeout=300, env=dict(os.environ, OMP_NUM_THREADS="1"))
     line = assert_user_error(r.returncode, r.stderr, None, out, match="out of memory")
     assert "--scale" in line and "--chunk" in line
 
