@@ -10,10 +10,12 @@
    conv shapes show how far each layer is from it.
 3. The streaming step at ``--size`` (default 1600×1200), ``--planes`` planes after a warm-up,
    extrapolated linearly to D: ``RMVSNet.infer``'s per-plane path (variance_cost with the sources
-   replicated per plane) and the tiled sweep's fused cost (:mod:`rmvsnet.pipeline.tiling`), with
-   and without ``channels_last``. Time per view = features + D × per-plane time; floor = FLOPs /
-   floor rate. Throughput and the model are measured in the same run (the CPU is shared) and the
-   load average is printed before and after.
+   replicated per plane), the tiled sweep's fused cost (:mod:`rmvsnet.pipeline.tiling`) with the
+   model's GRU step, with a prototype step (reduce conv batched over the chunk, negation folded into
+   its weights, channels_last) and with the step compiled by ``torch.compile``. Time per view =
+   features + D × per-plane time; floor = conv FLOPs / the best sustained conv rate. Times are
+   process CPU seconds (fair on a shared machine; wall in brackets); throughput and the model are
+   measured in the same run and the load average is printed before and after.
 4. ``--profile``: where the time of one chunk goes (torch.profiler, top operators).
 
 Usage::
@@ -40,7 +42,7 @@ from memory import synthetic_rig  # noqa: E402
 from rmvsnet.geometry import depth_hypotheses, intrinsics_scale  # noqa: E402
 from rmvsnet.models import RMVSNet  # noqa: E402
 from rmvsnet.models.cost import variance_cost  # noqa: E402
-from rmvsnet.pipeline.tiling import _tile_cost, tiled_features  # noqa: E402
+from rmvsnet.pipeline.tiling import _tile_cost, compiled_plane_step, tiled_features  # noqa: E402
 
 #: FLOPs of one bilinear sample per channel (4 products and 3 sums of the taps) and of the variance
 #: accumulation per warped value (mask product, sum, square, sum).
@@ -258,6 +260,15 @@ def main(argv: list[str] | None = None) -> int:
         return step
 
     plain = type(reg).step_chunk
+
+    def compiled(reg_, cost: torch.Tensor, state: list[torch.Tensor]):
+        step = compiled_plane_step(reg_)
+        scores = []
+        for j in range(cost.shape[2]):
+            score, state = step(cost[:, :, j], state)
+            scores.append(score)
+        return torch.stack(scores, 1), state
+
     variants = {}
     with torch.no_grad():
         # the prototype computes the same scores as the model's own step
@@ -274,6 +285,11 @@ def main(argv: list[str] | None = None) -> int:
                                                                     args.chunk)
         variants["tiled: fused cost + batched reduce, channels_last"] = time_planes(
             make_step(fused_cost, fast_step_chunk), args.planes, args.chunk)
+        clock = Clock()
+        compiled(reg, fused_cost(0, 1), reg.initial_state(feats[:1]))  # compile once, outside the timing
+        t_compile = clock.read()
+        variants["tiled: fused cost + torch.compile GRU step"] = time_planes(make_step(fused_cost, compiled),
+                                                                          args.planes, args.chunk)
         variants["  warp + variance alone (fused cost)"] = time_planes(fused_cost, args.planes, args.chunk)
         if not args.skip_infer:
             variants["  warp + variance alone (variance_cost)"] = time_planes(infer_cost, args.planes, args.chunk)
@@ -299,7 +315,8 @@ def main(argv: list[str] | None = None) -> int:
         view = t_feat + D * cpu
         print(f"| {name} | {cpu:.3f} ({wall:.2f}) | {f_reg / cpu / 1e9:.1f} | {view:.0f} | {floor_view:.0f} | "
               f"{view / floor_view:.2f} |")
-    print(f"(floor per plane {floor_plane:.3f} CPU s)")
+    print(f"(floor per plane {floor_plane:.3f} CPU s; torch.compile took {t_compile[1]:.1f} CPU s "
+          f"({t_compile[0]:.0f} s wall) once)")
     print(f"\nload average before {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f}, "
           f"after {load1[0]:.2f} {load1[1]:.2f} {load1[2]:.2f} (2 cores; other jobs share them)")
 
@@ -307,7 +324,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.profile:
         from torch.profiler import ProfilerActivity, profile
 
-        for name, fn in (("GRU step_chunk", plain), ("prototype", fast_step_chunk)):
+        for name, fn in (("GRU step_chunk", plain), ("prototype", fast_step_chunk), ("torch.compile", compiled)):
             step = make_step(fused_cost, fn)
             with torch.no_grad():
                 step(0, args.chunk)

@@ -43,7 +43,9 @@ statistics would differ per tile).
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
+import warnings
+import weakref
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import torch
@@ -63,6 +65,7 @@ __all__ = [
     "MemoryModel",
     "Tile",
     "choose_tile",
+    "compiled_plane_step",
     "estimate_memory_bytes",
     "exact_overlap",
     "feature_receptive_field",
@@ -336,6 +339,46 @@ def _tile_cost(
     return total_sq[None]
 
 
+_COMPILED_STEPS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+PlaneStep = Callable[[torch.Tensor, list[torch.Tensor]], tuple[torch.Tensor, list[torch.Tensor]]]
+
+
+def compiled_plane_step(reg: GRURegularizer) -> PlaneStep:
+    """``reg.step`` (cost (B, C, h, w), state → score, state) compiled with ``torch.compile`` (inductor).
+
+    The ConvGRU's many small element-wise ops (concatenations, gates, products) are fused into a few
+    loops around the oneDNN convolutions: ~1.7× faster per plane on this CPU (``benchmarks/flops.py``).
+    The same equations as the eager step (the compiled function calls it). Compiled once per
+    regularizer; shapes become dynamic after the first tile of another size. Falls back to the eager
+    step, with a warning, where compilation fails (e.g. no C++ compiler).
+    """
+    fn = _COMPILED_STEPS.get(reg)
+    if fn is not None:
+        return fn
+
+    def flat_step(cost: torch.Tensor, *state: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        score, new_state = reg.step(cost, list(state))
+        return (score, *new_state)
+
+    compiled = torch.compile(flat_step)
+    broken = []
+
+    def step(cost: torch.Tensor, state: list[torch.Tensor]) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        if not broken:
+            try:
+                out = compiled(cost, *state)
+                return out[0], list(out[1:])
+            except Exception as e:  # noqa: BLE001 - any backend failure: run eagerly instead
+                warnings.warn(f"torch.compile of the GRU step failed ({e.__class__.__name__}); running eagerly",
+                              stacklevel=2)
+                broken.append(e)
+        return reg.step(cost, state)
+
+    _COMPILED_STEPS[reg] = step
+    return step
+
+
 def sweep_features(
     model: RMVSNet,
     feats: torch.Tensor,
@@ -346,6 +389,7 @@ def sweep_features(
     chunk: int = 4,
     crop: tuple[int, int, int, int] | None = None,
     max_planes: int | None = None,
+    compile_step: bool = False,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Streaming sweep of one sample on precomputed features (an ``infer`` on features).
 
@@ -358,6 +402,7 @@ def sweep_features(
         crop: (y0, y1, x0, x1) reference feature pixels to sweep (default all); each source
             contributes only its :func:`source_window`.
         max_planes: stop after this many planes (benchmarks: time per plane); default all D.
+        compile_step: run the ConvGRU step through :func:`compiled_plane_step` (GRU only).
 
     Returns:
         (best score, best index (long), log-sum-exp), each (h_crop, w_crop).
@@ -383,6 +428,7 @@ def sweep_features(
     if max_planes is not None:
         order = order[:max_planes]
     reg = model.regularizer
+    plane_step = compiled_plane_step(reg) if compile_step and isinstance(reg, GRURegularizer) else None
     acc = StreamingWinnerTakeAll()
     state = None
     for s in range(0, order.shape[0], chunk):
@@ -390,7 +436,14 @@ def sweep_features(
         cost = _tile_cost(ref, sources, K_ref, E[0], K_srcs, E_srcs, depths[idx])  # (1, C, c, h, w)
         if state is None:
             state = reg.initial_state(cost[:, :, 0])
-        scores, state = reg.step_chunk(cost, state)
+        if plane_step is None:
+            scores, state = reg.step_chunk(cost, state)
+        else:
+            per_plane = []
+            for j in range(cost.shape[2]):
+                score, state = plane_step(cost[:, :, j], state)
+                per_plane.append(score)
+            scores = torch.stack(per_plane, 1)
         del cost
         acc.update(scores, idx)
     best, index, lse = acc.result()
@@ -525,6 +578,7 @@ def tiled_infer(
     direction: str = "forward",
     feature_tile: int | None = None,
     max_planes: int | None = None,
+    compile_step: bool = False,
 ) -> dict[str, torch.Tensor]:
     """Winner-take-all depth and probability, computed tile by tile (same outputs as :meth:`RMVSNet.infer`).
 
@@ -542,6 +596,8 @@ def tiled_infer(
             stage never needs more memory than the sweep).
         max_planes: sweep only the first P planes of the sweep order (benchmarking; the outputs then
             cover those planes only).
+        compile_step: compile the ConvGRU step with ``torch.compile`` (:func:`compiled_plane_step`;
+            ~1.7× faster per plane here, a few seconds of compilation first).
 
     Returns:
         dict with ``depth`` (B, h, w), ``prob`` (B, h, w) and ``index`` (B, h, w) int64, h = H/4, w = W/4.
@@ -594,7 +650,7 @@ def tiled_infer(
         for b in range(B):
             for tl in tile_grid(h, w, t, o):
                 best, idx, lse = sweep_features(model, feats[b], K_feat[b], E[b], depths[b], direction, chunk,
-                                                (tl.cy0, tl.cy1, tl.cx0, tl.cx1), max_planes)
+                                                (tl.cy0, tl.cy1, tl.cx0, tl.cx1), max_planes, compile_step)
                 keep = (slice(tl.y0 - tl.cy0, tl.y1 - tl.cy0), slice(tl.x0 - tl.cx0, tl.x1 - tl.cx0))
                 index[b, tl.y0 : tl.y1, tl.x0 : tl.x1] = idx[keep]
                 prob[b, tl.y0 : tl.y1, tl.x0 : tl.x1] = torch.exp(best[keep] - lse[keep])

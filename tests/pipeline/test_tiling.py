@@ -237,3 +237,17 @@ def test_auto_tile_respects_budget(budget):
     assert estimate_memory_bytes(H, W, N, D, chunk, tile + 4) > budget * 1e9  # the largest that fits
     assert choose_tile(120, 160, 3, 64, 4, budget) is None  # a small image fits as one tile
     assert choose_tile(H, W, N, D, chunk, 12.0) is None  # with 12 GB, 6000x4000 fits untiled (by the model)
+
+
+@pytest.mark.slow
+def test_compiled_step_matches_eager():
+    """torch.compile of the model's own GRU step: the same winners and probabilities (float32)."""
+    torch.manual_seed(0)
+    model = RMVSNet().eval()
+    images, K, E = ring_rig(2, 64, 48)
+    images, K, E = images.float(), K.float(), E.float()
+    depths = depth_hypotheses(0.8, 3.0, 6).float()
+    eager = tiled_infer(model, images, K, E, depths)
+    compiled = tiled_infer(model, images, K, E, depths, compile_step=True)
+    assert (compiled["index"] == eager["index"]).double().mean() >= 0.99
+    assert torch.allclose(compiled["prob"], eager["prob"], atol=1e-5)
