@@ -28,5 +28,7 @@ def _run(argv: list[str]) -> None:
         MVSDataModule,
         args=argv,
         save_config_kwargs={"overwrite": True},
-        parser_kwargs={"prog": "rmvsnet"},
+        # usage errors raise (argparse.ArgumentError) instead of printing the whole usage and exiting:
+        # rmvsnet.cli turns them into one line and exit code 2
+        parser_kwargs={"prog": "rmvsnet", "exit_on_error": False},
     )

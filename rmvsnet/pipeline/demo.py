@@ -38,11 +38,11 @@ def run_demo(out: str | Path, cfg: DemoConfig | None = None, weights: str | None
     cfg = cfg or DemoConfig()
     out = Path(out)
     scene_dir = out / "scene"
+    model = load_pretrained(cfg.regularizer, weights)  # a bad weights file fails before any compute
     if not (scene_dir / "pair.txt").exists():
         generate_scene(scene_dir, seed=cfg.seed, num_views=cfg.views, size=cfg.size, kind=cfg.kind,
                        num_depth=cfg.num_depth)
     scene = Scene.from_folder(scene_dir)
-    model = load_pretrained(cfg.regularizer, weights)
     opts = ReconstructOptions(depth=DepthOptions(num_views=5, num_depth=cfg.num_depth, refine=cfg.refine))
     rec_dir = out / "reconstruction"
     res = reconstruct(scene, rec_dir, model, opts, progress=progress)

@@ -76,10 +76,12 @@ def choose_num_depth(scene: Scene, view: LoadedView, opts: DepthOptions) -> int:
         d = int(num_depth_from_resolution(K, torch.from_numpy(view.E)[None],
                                           torch.tensor([view.depth_min], dtype=torch.float64),
                                           torch.tensor([view.depth_max], dtype=torch.float64))[0])
+    where = None if opts.num_depth is not None and not opts.auto_depth else scene.views[view.id].cam_path
     if d < 2:
-        raise InputError(f"number of depth planes must be >= 2, got {d}", scene.views[view.id].cam_path)
+        raise InputError(f"number of depth planes must be >= 2, got {d}", where)
     if d > opts.max_num_depth:
-        raise InputError(f"D={d} exceeds --max-num-depth {opts.max_num_depth}; pass --num-depth", scene.views[view.id].cam_path)
+        raise InputError(f"D={d} depth planes exceed the limit of {opts.max_num_depth} (time grows with D; memory "
+                         "does not); pass a smaller --num-depth", where)
     return d
 
 
@@ -178,10 +180,20 @@ def run_depth(scene: Scene, out: str | Path, refs: list[int] | None, model: torc
     """
     from tqdm import tqdm
 
+    from rmvsnet.data.io import prepare_output_folder
+
     out = Path(out)
     refs = scene.ids if not refs else refs
+    if opts.num_depth is not None and not opts.auto_depth and not 2 <= opts.num_depth <= opts.max_num_depth:
+        raise InputError(f"--num-depth {opts.num_depth} is outside 2..{opts.max_num_depth}")
     for r in refs:  # validate everything before computing anything
-        scene.source_ids(r, opts.num_views)
+        for v in [r, *scene.source_ids(r, opts.num_views)]:
+            try:
+                scene.views[v].cam.depth_range(opts.num_depth)
+            except InputError as e:
+                raise InputError(e.message, scene.views[v].cam_path) from None
+    for sub in ("depths", "cams"):  # an unwritable output fails now, not after the first view
+        prepare_output_folder(out / sub)
     done = []
     for r in tqdm(refs, desc="depth", unit="view", disable=not progress):
         if all(p.exists() for p in view_outputs(out, r, opts.refine)):
