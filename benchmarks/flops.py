@@ -10,9 +10,11 @@
    conv shapes show how far each layer is from it.
 3. The streaming step at ``--size`` (default 1600×1200), ``--planes`` planes after a warm-up,
    extrapolated linearly to D: ``RMVSNet.infer``'s per-plane path (variance_cost with the sources
-   replicated per plane), the tiled sweep's fused cost (:mod:`rmvsnet.pipeline.tiling`) with the
-   model's GRU step, with a prototype step (reduce conv batched over the chunk, negation folded into
-   its weights, channels_last) and with the step compiled by ``torch.compile``. Time per view =
+   replicated per plane, planar features), the tiled sweep's fused cost (:mod:`rmvsnet.pipeline.tiling`:
+   each source sampled once for all planes of a chunk) on planar and on channels-last features, with
+   the model's GRU step, with :func:`rmvsnet.pipeline.tiling.gru_step_chunk` (reduce conv batched over
+   the chunk, negation folded into its weights, channels_last; the tiled default) and with its cells
+   compiled by ``torch.compile``. Time per view =
    features + D × per-plane time; floor = conv FLOPs / the best sustained conv rate. Times are
    process CPU seconds (fair on a shared machine; wall in brackets); throughput and the model are
    measured in the same run and the load average is printed before and after.
@@ -33,7 +35,6 @@ import time
 from pathlib import Path
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -42,7 +43,12 @@ from memory import synthetic_rig  # noqa: E402
 from rmvsnet.geometry import depth_hypotheses, intrinsics_scale  # noqa: E402
 from rmvsnet.models import RMVSNet  # noqa: E402
 from rmvsnet.models.cost import variance_cost  # noqa: E402
-from rmvsnet.pipeline.tiling import _tile_cost, compiled_plane_step, tiled_features  # noqa: E402
+from rmvsnet.pipeline.tiling import (  # noqa: E402
+    _tile_cost,
+    compiled_cells_step,
+    gru_step_chunk,
+    tiled_features,
+)
 
 #: FLOPs of one bilinear sample per channel (4 products and 3 sums of the taps) and of the variance
 #: accumulation per warped value (mask product, sum, square, sum).
@@ -156,29 +162,6 @@ def time_planes(step, planes: int, chunk: int) -> tuple[float, float]:
     return wall / planes, cpu / planes
 
 
-def fast_step_chunk(reg, cost: torch.Tensor, state: list[torch.Tensor], channels_last: bool = True):
-    """Prototype of a faster ``GRURegularizer.step_chunk`` (same equations, proposed as a diff to
-    rmvsnet/models/gru.py): the input conv does not depend on the state, so it runs on all planes of the
-    chunk at once, with the negation folded into its weights (no negated copy of the cost); the convs
-    run in channels_last (oneDNN's native layout: no reorders around each call)."""
-    B, C, c, h, w = cost.shape
-    fmt = torch.channels_last if channels_last else torch.contiguous_format
-    planes = cost.transpose(1, 2).reshape(B * c, C, h, w).contiguous(memory_format=fmt)
-    x_all = F.conv2d(planes, -reg.reduce.weight, reg.reduce.bias, padding=reg.reduce.padding)
-    x_all = x_all.reshape(B, c, -1, h, w)
-    state = [s.contiguous(memory_format=fmt) for s in state]
-    scores = []
-    for j in range(c):
-        x = x_all[:, j]
-        new_state = []
-        for cell, hidden in zip(reg.cells, state, strict=True):
-            x = cell(x, hidden)
-            new_state.append(x)
-        state = new_state
-        scores.append(reg.score(x)[:, 0])
-    return torch.stack(scores, 1), state
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--size", default="1600x1200", help="WxH")
@@ -236,15 +219,18 @@ def main(argv: list[str] | None = None) -> int:
     depths = depth_hypotheses(425.0, 935.0, D).float()
     with torch.no_grad():
         clock = Clock()
-        feats = tiled_features(model, images, feature_tile=None)[0]
+        feats_cl = tiled_features(model, images, feature_tile=None)[0]  # channels-last strides
         t_feat = clock.read()[1]
+        feats = feats_cl.contiguous()  # planar, as RMVSNet.infer holds them
     K_feat = intrinsics_scale(K[0], 0.25)
     reg = model.regularizer
-    srcs = dict(sources=[feats[v] for v in range(1, N)], K_srcs=[K_feat[v] for v in range(1, N)],
-                E_srcs=[E[0, v] for v in range(1, N)])
 
-    def fused_cost(s: int, c: int) -> torch.Tensor:
-        return _tile_cost(feats[0], K_ref=K_feat[0], E_ref=E[0, 0], depths=depths[0, s : s + c], **srcs)
+    def fused_cost(f: torch.Tensor):
+        def cost(s: int, c: int) -> torch.Tensor:
+            return _tile_cost(f[0], [f[v] for v in range(1, N)], K_feat[0], E[0, 0], [K_feat[v] for v in range(1, N)],
+                              [E[0, v] for v in range(1, N)], depths[0, s : s + c])
+
+        return cost
 
     def infer_cost(s: int, c: int) -> torch.Tensor:
         return variance_cost(feats[None], K_feat[None], E, depths[:, s : s + c])
@@ -255,44 +241,43 @@ def main(argv: list[str] | None = None) -> int:
         def step(s: int, c: int) -> None:
             cost = cost_fn(s, c)
             state = box["state"] or reg.initial_state(cost[:, :, 0])
-            _, box["state"] = step_fn(reg, cost, state)
+            _, box["state"] = step_fn(cost, state)
 
         return step
 
-    plain = type(reg).step_chunk
+    def model_step(cost, state):
+        return reg.step_chunk(cost, state)
 
-    def compiled(reg_, cost: torch.Tensor, state: list[torch.Tensor]):
-        step = compiled_plane_step(reg_)
-        scores = []
-        for j in range(cost.shape[2]):
-            score, state = step(cost[:, :, j], state)
-            scores.append(score)
-        return torch.stack(scores, 1), state
+    def fast_step(cost, state):
+        return gru_step_chunk(reg, cost, state)
+
+    def compiled_step(cost, state):
+        return gru_step_chunk(reg, cost, state, compiled_cells_step(reg))
 
     variants = {}
     with torch.no_grad():
-        # the prototype computes the same scores as the model's own step
-        cost = fused_cost(0, 2)
+        cost = fused_cost(feats_cl)(0, 2)  # the reorganised step computes the model's scores
         s0 = reg.initial_state(cost[:, :, 0])
         ref_scores, _ = reg.step_chunk(cost, s0)
-        new_scores, _ = fast_step_chunk(reg, cost, s0)
-        assert torch.allclose(ref_scores, new_scores, atol=1e-4), (ref_scores - new_scores).abs().max()
-        del cost, s0, ref_scores, new_scores
-        if not args.skip_infer:
-            variants["infer: variance_cost + GRU step_chunk"] = time_planes(make_step(infer_cost, plain), args.planes,
-                                                                           args.chunk)
-        variants["tiled: fused cost + GRU step_chunk"] = time_planes(make_step(fused_cost, plain), args.planes,
-                                                                    args.chunk)
-        variants["tiled: fused cost + batched reduce, channels_last"] = time_planes(
-            make_step(fused_cost, fast_step_chunk), args.planes, args.chunk)
+        assert torch.allclose(ref_scores, fast_step(cost, s0)[0], atol=1e-4)
         clock = Clock()
-        compiled(reg, fused_cost(0, 1), reg.initial_state(feats[:1]))  # compile once, outside the timing
+        assert torch.allclose(ref_scores, compiled_step(cost, s0)[0], atol=1e-4)  # compiles
         t_compile = clock.read()
-        variants["tiled: fused cost + torch.compile GRU step"] = time_planes(make_step(fused_cost, compiled),
-                                                                          args.planes, args.chunk)
-        variants["  warp + variance alone (fused cost)"] = time_planes(fused_cost, args.planes, args.chunk)
+        del cost, s0, ref_scores
+        steps = [("infer: variance_cost + model step", infer_cost, model_step)] if not args.skip_infer else []
+        steps += [
+            ("tiled: fused cost (planar features) + model step", fused_cost(feats), model_step),
+            ("tiled: fused cost (channels-last features) + model step", fused_cost(feats_cl), model_step),
+            ("tiled: fused cost (channels-last) + gru_step_chunk [default]", fused_cost(feats_cl), fast_step),
+            ("tiled: as default + torch.compile cells", fused_cost(feats_cl), compiled_step),
+        ]
+        for name, cost_fn, step_fn in steps:
+            variants[name] = time_planes(make_step(cost_fn, step_fn), args.planes, args.chunk)
+        variants["  warp + variance alone, fused, channels-last"] = time_planes(fused_cost(feats_cl), args.planes,
+                                                                              args.chunk)
+        variants["  warp + variance alone, fused, planar"] = time_planes(fused_cost(feats), args.planes, args.chunk)
         if not args.skip_infer:
-            variants["  warp + variance alone (variance_cost)"] = time_planes(infer_cost, args.planes, args.chunk)
+            variants["  warp + variance alone, variance_cost"] = time_planes(infer_cost, args.planes, args.chunk)
     rates_after = conv_throughput(args.threads)
     torch.set_num_threads(args.threads)
     floor_rate_after = max(cpu for _, cpu in rates_after.values())
@@ -324,13 +309,14 @@ def main(argv: list[str] | None = None) -> int:
     if args.profile:
         from torch.profiler import ProfilerActivity, profile
 
-        for name, fn in (("GRU step_chunk", plain), ("prototype", fast_step_chunk), ("torch.compile", compiled)):
-            step = make_step(fused_cost, fn)
+        for name, step_fn in (("model step", model_step), ("gru_step_chunk", fast_step),
+                              ("gru_step_chunk + torch.compile", compiled_step)):
+            step = make_step(fused_cost(feats_cl), step_fn)
             with torch.no_grad():
                 step(0, args.chunk)
                 with profile(activities=[ProfilerActivity.CPU]) as prof:
                     step(0, args.chunk)
-            print(f"\n# Profile of one chunk ({args.chunk} planes), fused cost + {name}")
+            print(f"\n# Profile of one chunk ({args.chunk} planes): fused cost (channels-last) + {name}")
             print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=14))
     return 0
 

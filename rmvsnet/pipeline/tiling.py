@@ -65,7 +65,9 @@ __all__ = [
     "MemoryModel",
     "Tile",
     "choose_tile",
-    "compiled_plane_step",
+    "compiled_cells_step",
+    "gru_cells_step",
+    "gru_step_chunk",
     "estimate_memory_bytes",
     "exact_overlap",
     "feature_receptive_field",
@@ -219,7 +221,7 @@ def tiled_features(model: RMVSNet, images: torch.Tensor, feature_tile: int | Non
             None = the whole image); each tile is extended by the feature net's receptive radius.
 
     Returns:
-        (B, N, C, H/4, W/4).
+        (B, N, C, H/4, W/4), channels-last strides (each view's (C, h, w) has stride 1 along C).
 
     Example:
         >>> net = RMVSNet().eval()
@@ -237,7 +239,9 @@ def tiled_features(model: RMVSNet, images: torch.Tensor, feature_tile: int | Non
     tile = max(H, W) if feature_tile is None else _round_up(max(1, feature_tile), stride)
     margin = _round_up(radius, stride)  # crops start on the stride grid so features align exactly
     h, w = H // stride, W // stride
-    out = images.new_empty(B, N, fnet.out_channels, h, w)
+    # stored channels-last (C fastest): grid_sample gathers all channels of a tap from one cache line,
+    # ~2x faster warps than planar features (benchmarks/flops.py)
+    out = images.new_empty(B, N, h, w, fnet.out_channels).permute(0, 1, 4, 2, 3)
     eps = 1e-5  # standardize_images' default
     for b in range(B):
         for v in range(N):
@@ -339,44 +343,75 @@ def _tile_cost(
     return total_sq[None]
 
 
-_COMPILED_STEPS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+CellsStep = Callable[[torch.Tensor, list[torch.Tensor]], tuple[torch.Tensor, list[torch.Tensor]]]
+_COMPILED_CELLS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
-PlaneStep = Callable[[torch.Tensor, list[torch.Tensor]], tuple[torch.Tensor, list[torch.Tensor]]]
+
+def gru_cells_step(reg: GRURegularizer, x: torch.Tensor, state: list[torch.Tensor]):
+    """The recurrent part of one ConvGRU plane: the reduced cost ``x`` (B, C_in, h, w) through the cells
+    (the model's own modules) and the score conv → score (B, h, w) and the new state."""
+    new_state = []
+    for cell, hidden in zip(reg.cells, state, strict=True):
+        x = cell(x, hidden)
+        new_state.append(x)
+    return reg.score(x)[:, 0], new_state
 
 
-def compiled_plane_step(reg: GRURegularizer) -> PlaneStep:
-    """``reg.step`` (cost (B, C, h, w), state → score, state) compiled with ``torch.compile`` (inductor).
-
-    The ConvGRU's many small element-wise ops (concatenations, gates, products) are fused into a few
-    loops around the oneDNN convolutions: ~1.7× faster per plane on this CPU (``benchmarks/flops.py``).
-    The same equations as the eager step (the compiled function calls it). Compiled once per
+def compiled_cells_step(reg: GRURegularizer) -> CellsStep:
+    """:func:`gru_cells_step` compiled with ``torch.compile`` (inductor): the cells' many small element-wise
+    ops (concatenations, gates, products) fused around the oneDNN convolutions. Compiled once per
     regularizer; shapes become dynamic after the first tile of another size. Falls back to the eager
     step, with a warning, where compilation fails (e.g. no C++ compiler).
     """
-    fn = _COMPILED_STEPS.get(reg)
+    fn = _COMPILED_CELLS.get(reg)
     if fn is not None:
         return fn
 
-    def flat_step(cost: torch.Tensor, *state: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        score, new_state = reg.step(cost, list(state))
+    def flat(x: torch.Tensor, *state: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        score, new_state = gru_cells_step(reg, x, list(state))
         return (score, *new_state)
 
-    compiled = torch.compile(flat_step)
-    broken = []
+    compiled = torch.compile(flat)
+    broken: list[Exception] = []
 
-    def step(cost: torch.Tensor, state: list[torch.Tensor]) -> tuple[torch.Tensor, list[torch.Tensor]]:
+    def step(x: torch.Tensor, state: list[torch.Tensor]) -> tuple[torch.Tensor, list[torch.Tensor]]:
         if not broken:
             try:
-                out = compiled(cost, *state)
+                out = compiled(x, *state)
                 return out[0], list(out[1:])
             except Exception as e:  # noqa: BLE001 - any backend failure: run eagerly instead
                 warnings.warn(f"torch.compile of the GRU step failed ({e.__class__.__name__}); running eagerly",
                               stacklevel=2)
                 broken.append(e)
-        return reg.step(cost, state)
+        return gru_cells_step(reg, x, state)
 
-    _COMPILED_STEPS[reg] = step
+    _COMPILED_CELLS[reg] = step
     return step
+
+
+def gru_step_chunk(
+    reg: GRURegularizer, cost: torch.Tensor, state: list[torch.Tensor], cells_step: CellsStep | None = None
+) -> tuple[torch.Tensor, list[torch.Tensor]]:
+    """``reg.step_chunk`` reorganised for speed, same equations: cost (B, C, c, h, w) → scores (B, c, h, w).
+
+    The reduce conv does not depend on the state, so it runs once on all c planes, with the cost's
+    negation folded into its weights (``conv(−x, W) + b = conv(x, −W) + b``: no negated copy); all
+    convolutions run in channels_last, oneDNN's native layout (no reorders around each call). Measured
+    in ``benchmarks/flops.py``; checked against ``reg.step_chunk`` in the tests.
+    """
+    B, C, c, h, w = cost.shape
+    planes = cost.transpose(1, 2).reshape(B * c, C, h, w).contiguous(memory_format=torch.channels_last)
+    red = reg.reduce
+    x_all = F.conv2d(planes, -red.weight, red.bias, red.stride, red.padding, red.dilation, red.groups)
+    x_all = x_all.reshape(B, c, *x_all.shape[1:])  # (B, c, C_in, h, w), a view
+    del planes
+    state = [s.contiguous(memory_format=torch.channels_last) for s in state]
+    step = cells_step or (lambda x, st: gru_cells_step(reg, x, st))
+    scores = []
+    for j in range(c):
+        score, state = step(x_all[:, j], state)
+        scores.append(score)
+    return torch.stack(scores, 1), state
 
 
 def sweep_features(
@@ -402,7 +437,7 @@ def sweep_features(
         crop: (y0, y1, x0, x1) reference feature pixels to sweep (default all); each source
             contributes only its :func:`source_window`.
         max_planes: stop after this many planes (benchmarks: time per plane); default all D.
-        compile_step: run the ConvGRU step through :func:`compiled_plane_step` (GRU only).
+        compile_step: run the ConvGRU cells through :func:`compiled_cells_step` (GRU only).
 
     Returns:
         (best score, best index (long), log-sum-exp), each (h_crop, w_crop).
@@ -428,7 +463,8 @@ def sweep_features(
     if max_planes is not None:
         order = order[:max_planes]
     reg = model.regularizer
-    plane_step = compiled_plane_step(reg) if compile_step and isinstance(reg, GRURegularizer) else None
+    gru = isinstance(reg, GRURegularizer)
+    cells_step = compiled_cells_step(reg) if compile_step and gru else None
     acc = StreamingWinnerTakeAll()
     state = None
     for s in range(0, order.shape[0], chunk):
@@ -436,14 +472,10 @@ def sweep_features(
         cost = _tile_cost(ref, sources, K_ref, E[0], K_srcs, E_srcs, depths[idx])  # (1, C, c, h, w)
         if state is None:
             state = reg.initial_state(cost[:, :, 0])
-        if plane_step is None:
-            scores, state = reg.step_chunk(cost, state)
+        if gru:
+            scores, state = gru_step_chunk(reg, cost, state, cells_step)
         else:
-            per_plane = []
-            for j in range(cost.shape[2]):
-                score, state = plane_step(cost[:, :, j], state)
-                per_plane.append(score)
-            scores = torch.stack(per_plane, 1)
+            scores, state = reg.step_chunk(cost, state)
         del cost
         acc.update(scores, idx)
     best, index, lse = acc.result()
@@ -596,8 +628,8 @@ def tiled_infer(
             stage never needs more memory than the sweep).
         max_planes: sweep only the first P planes of the sweep order (benchmarking; the outputs then
             cover those planes only).
-        compile_step: compile the ConvGRU step with ``torch.compile`` (:func:`compiled_plane_step`;
-            ~1.7× faster per plane here, a few seconds of compilation first).
+        compile_step: compile the ConvGRU cells with ``torch.compile`` (:func:`compiled_cells_step`;
+            a few seconds of compilation first; see ``benchmarks/flops.py`` for whether it pays).
 
     Returns:
         dict with ``depth`` (B, h, w), ``prob`` (B, h, w) and ``index`` (B, h, w) int64, h = H/4, w = W/4.

@@ -16,6 +16,7 @@ from rmvsnet.pipeline.tiling import (
     estimate_memory_bytes,
     exact_overlap,
     feature_receptive_field,
+    gru_step_chunk,
     regularizer_receptive_radius,
     source_window,
     tile_grid,
@@ -100,6 +101,21 @@ def test_regularizer_receptive_radius_is_tight(num_depth):
             ys, xs = torch.nonzero(changed, as_tuple=True)
             reach = max(reach, int(torch.maximum((ys - c).abs(), (xs - c).abs()).max()))
     assert reach == R
+
+
+def test_reorganised_gru_step_equals_model_step():
+    """Batched reduce conv with the negation folded in, channels_last: the model's own step_chunk, twice
+    in a row (the state carries over)."""
+    torch.manual_seed(2)
+    reg = GRURegularizer().double().eval()
+    cost = torch.rand(1, 32, 3, 9, 11, dtype=torch.float64)
+    with torch.no_grad():
+        state = reg.initial_state(cost[:, :, 0])
+        want1, s1 = reg.step_chunk(cost, state)
+        want2, _ = reg.step_chunk(cost.flip(2), s1)
+        got1, t1 = gru_step_chunk(reg, cost, state)
+        got2, _ = gru_step_chunk(reg, cost.flip(2), t1)
+    assert torch.allclose(got1, want1, rtol=0, atol=1e-12) and torch.allclose(got2, want2, rtol=0, atol=1e-12)
 
 
 # ------------------------------------------------------------------------------------ features and windows
