@@ -221,7 +221,7 @@ def tiled_features(model: RMVSNet, images: torch.Tensor, feature_tile: int | Non
             None = the whole image); each tile is extended by the feature net's receptive radius.
 
     Returns:
-        (B, N, C, H/4, W/4), channels-last strides (each view's (C, h, w) has stride 1 along C).
+        (B, N, C, H/4, W/4).
 
     Example:
         >>> net = RMVSNet().eval()
@@ -239,9 +239,9 @@ def tiled_features(model: RMVSNet, images: torch.Tensor, feature_tile: int | Non
     tile = max(H, W) if feature_tile is None else _round_up(max(1, feature_tile), stride)
     margin = _round_up(radius, stride)  # crops start on the stride grid so features align exactly
     h, w = H // stride, W // stride
-    # stored channels-last (C fastest): grid_sample gathers all channels of a tap from one cache line,
-    # ~2x faster warps than planar features (benchmarks/flops.py)
-    out = images.new_empty(B, N, h, w, fnet.out_channels).permute(0, 1, 4, 2, 3)
+    # planar (NCHW) storage: with smooth plane-sweep grids it warps as fast as channels-last, which only
+    # wins for random sampling patterns (benchmarks/flops.py)
+    out = images.new_empty(B, N, fnet.out_channels, h, w)
     eps = 1e-5  # standardize_images' default
     for b in range(B):
         for v in range(N):
@@ -304,6 +304,10 @@ def source_window(
 
 
 # ---------------------------------------------------------------------------------------------- sweep
+#: Normalised grid coordinate of masked samples: all four bilinear taps fall outside the map.
+OUTSIDE = -4.0
+
+
 def _normalized_grid(coords: torch.Tensor, height: int, width: int) -> torch.Tensor:
     """Pixel (u, v) → grid_sample's [-1, 1] with ``align_corners=True``."""
     scale = coords.new_tensor([2.0 / max(width - 1, 1), 2.0 / max(height - 1, 1)])
@@ -319,25 +323,29 @@ def _tile_cost(
 
     Same arithmetic as :func:`rmvsnet.models.cost.variance_cost` (zero for samples outside a source or
     behind it), but each source is sampled ONCE for all c planes (its planes stacked along the grid's
-    height) instead of being replicated c times, and the sums are accumulated in place.
+    height) instead of being replicated c times, invalid samples are zeroed through the grid (no
+    C-channel mask product) and the sums are accumulated in place.
     """
     C, h, w = ref.shape
     c = depths.shape[0]
     n = 1 + len(sources)
     total = ref[:, None].expand(C, c, h, w).contiguous()  # (C, c, h, w)
-    total_sq = total * total
+    total_sq = (ref * ref)[:, None].expand(C, c, h, w).contiguous()
     for src, K_src, E_src in zip(sources, K_srcs, E_srcs, strict=True):
         hs, ws = src.shape[-2:]
         H = plane_sweep_homographies(K_ref[None], E_ref[None], K_src[None], E_src[None], depths[None])
         coords, z = homography_source_coords(H, h, w)  # (1, c, h, w, 2), (1, c, h, w)
         u, v = coords[..., 0], coords[..., 1]
-        mask = (z > BEHIND_CAMERA_EPS) & (u >= 0) & (u <= ws - 1) & (v >= 0) & (v <= hs - 1)
-        grid = _normalized_grid(coords, hs, ws).reshape(1, c * h, w, 2).to(src.dtype)
+        valid = (z > BEHIND_CAMERA_EPS) & (u >= 0) & (u <= ws - 1) & (v >= 0) & (v <= hs - 1)
+        grid = _normalized_grid(coords, hs, ws)
+        # invalid samples go far outside the map, where zero padding makes them exactly 0: the mask is
+        # applied to the 2-channel grid instead of the C-channel warp
+        grid = grid.masked_fill_(~valid[..., None], OUTSIDE).reshape(1, c * h, w, 2).to(src.dtype)
         warped = F.grid_sample(src[None], grid, mode="bilinear", padding_mode="zeros", align_corners=True)
-        warped = warped.view(C, c, h, w).mul_(mask.view(1, c, h, w))
+        warped = warped.view(C, c, h, w)
         total.add_(warped)
         total_sq.addcmul_(warped, warped)
-        del warped, grid, coords, z, mask
+        del warped, grid, coords, z, valid
     total.div_(n)
     total_sq.div_(n).addcmul_(total, total, value=-1.0)  # E[x²] − E[x]²
     return total_sq[None]
