@@ -2,7 +2,8 @@
 
 A reference view and 4 source views of a textured slanted plane (rendered analytically at the
 depth-map size), a depth map half a plane step off, 20 iterations, float32, all torch threads (or
-``--threads``). Prints a Markdown table; the first run of each size is a warm-up and not timed.
+``--threads``). Prints a Markdown table of wall-clock and process CPU seconds (on a shared machine
+the wall time includes waiting for the cores); a one-iteration warm-up per size is not timed.
 
     .venv/bin/python benchmarks/refinement.py [--sizes 160x128 320x256 800x600] [--repeats 2]
 """
@@ -70,7 +71,8 @@ def make_views(width: int, height: int, num_sources: int = 4, seed: int = 0) -> 
                 Es=torch.stack([T(E) for E in Es[1:]])[None])
 
 
-def time_refinement(width: int, height: int, repeats: int, iterations: int = 20) -> float:
+def time_refinement(width: int, height: int, repeats: int, iterations: int = 20) -> tuple[float, float]:
+    """(wall seconds, process CPU seconds over all threads) of the fastest of ``repeats`` runs."""
     v = make_views(width, height)
     step = 0.02  # relative depth of one plane step
     init = v["depth"] * (1 + 0.5 * step)
@@ -79,9 +81,9 @@ def time_refinement(width: int, height: int, repeats: int, iterations: int = 20)
     refine_depth(*args, config=RefinementConfig(iterations=1))  # warm-up
     times = []
     for _ in range(repeats):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         refine_depth(*args, config=cfg)
-        times.append(time.perf_counter() - t)
+        times.append((time.perf_counter() - t, time.process_time() - c))
     return min(times)
 
 
@@ -96,11 +98,12 @@ def main(argv: list[str] | None = None) -> int:
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {os.cpu_count()} cores, "
           f"load average {load:.1f} at start; 4 source views, 20 iterations, float32")
     print()
-    print("| depth map | s / view |")
-    print("|---|---|")
+    print("| depth map | s / view (wall) | CPU s / view (all threads) |")
+    print("|---|---|---|")
     for size in a.sizes:
         w, h = (int(x) for x in size.lower().split("x"))
-        print(f"| {w}×{h} | {time_refinement(w, h, a.repeats):.2f} |", flush=True)
+        wall, cpu = time_refinement(w, h, a.repeats)
+        print(f"| {w}×{h} | {wall:.2f} | {cpu:.2f} |", flush=True)
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"\nload average {load:.1f} at the end (paper: 6.2 s/view on a GTX 1080 Ti)")
     return 0
