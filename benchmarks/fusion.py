@@ -12,6 +12,17 @@ Usage:
 
 Prints a table: size, candidates, kept, emitted points, wall and CPU seconds (the CPU figure is
 less disturbed by other processes on a shared machine), and the 1-minute load average at start.
+
+Measured on the 2-core development VM (shared with other jobs; torch 2.13 CPU):
+
+    size       threads  load  fusion wall s  fusion CPU s  geometric_filter wall s
+    400x300    2        1.9   2.3            4.6           10.4
+    400x300    1        2.0   2.3            2.3
+    1600x1200  2        2.9   42.8           55.2          (not run: ~16x the 400x300 figure)
+    1600x1200  1        ~6    319.8          67.5
+
+Under heavy contention (load ≫ cores) OpenMP's default spin-waiting makes 2 threads many times
+slower than 1 (400x300: 188 s wall instead of 6 s); ``OMP_WAIT_POLICY=PASSIVE`` avoids that.
 """
 
 from __future__ import annotations
@@ -93,7 +104,7 @@ def main() -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {os.cpu_count()} CPUs, "
-          f"load average {os.getloadavg()[0]:.1f}")
+          f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', 'default')}, load average {os.getloadavg()[0]:.1f}")
     print(f"{'size':>10} {'views':>5} {'candidates':>11} {'kept':>11} {'emitted':>10} {'wall s':>8} {'cpu s':>8}"
           f" {'filter wall s':>13}")
     for size in args.sizes:

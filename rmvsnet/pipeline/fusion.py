@@ -84,7 +84,7 @@ class FusionConfig:
     visibility: bool = True
     merge: bool = True
     normals: bool = False
-    chunk: int = 1 << 16
+    chunk: int = 1 << 17
 
 
 @dataclass
