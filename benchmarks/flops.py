@@ -10,11 +10,12 @@
    conv shapes show how far each layer is from it.
 3. The streaming step at ``--size`` (default 1600×1200), ``--planes`` planes after a warm-up,
    extrapolated linearly to D: ``RMVSNet.infer``'s per-plane path (variance_cost with the sources
-   replicated per plane, planar features), the tiled sweep's fused cost (:mod:`rmvsnet.pipeline.tiling`:
-   each source sampled once for all planes of a chunk) on planar and on channels-last features, with
-   the model's GRU step, with :func:`rmvsnet.pipeline.tiling.gru_step_chunk` (reduce conv batched over
-   the chunk, negation folded into its weights, channels_last; the tiled default) and with its cells
-   compiled by ``torch.compile``. Time per view =
+   replicated per plane), the same with the proposed ``variance_cost`` (:func:`variance_cost_proposed`),
+   the tiled sweep's fused cost (:mod:`rmvsnet.pipeline.tiling`: each source sampled once for all planes
+   of a chunk, mask through the grid, sums in place) with the model's GRU step, with
+   :func:`rmvsnet.pipeline.tiling.gru_step_chunk` (reduce conv batched over the chunk, negation folded
+   into its weights, channels_last; the tiled default), with its cells compiled by ``torch.compile``,
+   and on channels-last features. Time per view =
    features + D × per-plane time; floor = conv FLOPs / the best sustained conv rate. Times are
    process CPU seconds (fair on a shared machine; wall in brackets); throughput and the model are
    measured in the same run and the load average is printed before and after.
@@ -35,12 +36,19 @@ import time
 from pathlib import Path
 
 import torch
+import torch.nn.functional as F
+from kornia.geometry.conversions import normalize_pixel_coordinates
 from torch import nn
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from memory import synthetic_rig  # noqa: E402
 
-from rmvsnet.geometry import depth_hypotheses, intrinsics_scale  # noqa: E402
+from rmvsnet.geometry import (  # noqa: E402
+    depth_hypotheses,
+    homography_source_coords,
+    intrinsics_scale,
+    plane_sweep_homographies,
+)
 from rmvsnet.models import RMVSNet  # noqa: E402
 from rmvsnet.models.cost import variance_cost  # noqa: E402
 from rmvsnet.pipeline.tiling import (  # noqa: E402
@@ -162,6 +170,34 @@ def time_planes(step, planes: int, chunk: int) -> tuple[float, float]:
     return wall / planes, cpu / planes
 
 
+def variance_cost_proposed(features: torch.Tensor, K_feat: torch.Tensor, E: torch.Tensor, depths: torch.Tensor):
+    """Prototype of the proposed rmvsnet/models/cost.py ``variance_cost`` (same values and gradients):
+    each source sampled once for all planes (planes stacked along the grid's height, no D-fold copy of
+    the source), invalid samples zeroed through the grid, sums accumulated in place when no gradient
+    is recorded (a fresh volume-sized tensor per view costs its allocation and page faults)."""
+    B, N, C, h, w = features.shape
+    D = depths.shape[1]
+    ref = features[:, 0, :, None]  # (B, C, 1, h, w)
+    total = ref.expand(B, C, D, h, w).contiguous()
+    total_sq = (ref * ref).expand(B, C, D, h, w).contiguous()
+    for v in range(1, N):
+        H = plane_sweep_homographies(K_feat[:, 0], E[:, 0], K_feat[:, v], E[:, v], depths)
+        coords, z = homography_source_coords(H, h, w)  # (B, D, h, w, 2), (B, D, h, w)
+        u, y = coords[..., 0], coords[..., 1]
+        valid = (z > 1e-6) & (u >= 0) & (u <= w - 1) & (y >= 0) & (y <= h - 1)
+        grid = normalize_pixel_coordinates(coords, h, w).masked_fill(~valid[..., None], -4.0)
+        warped = F.grid_sample(features[:, v], grid.reshape(B, D * h, w, 2).to(features.dtype), mode="bilinear",
+                               padding_mode="zeros", align_corners=True).view(B, C, D, h, w)
+        if torch.is_grad_enabled():
+            total = total + warped
+            total_sq = total_sq + warped * warped
+        else:
+            total.add_(warped)
+            total_sq.addcmul_(warped, warped)
+    mean = total / N
+    return total_sq / N - mean * mean
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--size", default="1600x1200", help="WxH")
@@ -219,9 +255,9 @@ def main(argv: list[str] | None = None) -> int:
     depths = depth_hypotheses(425.0, 935.0, D).float()
     with torch.no_grad():
         clock = Clock()
-        feats_cl = tiled_features(model, images, feature_tile=None)[0]  # channels-last strides
+        feats = tiled_features(model, images, feature_tile=None)[0]  # planar (N, C, h, w)
         t_feat = clock.read()[1]
-        feats = feats_cl.contiguous()  # planar, as RMVSNet.infer holds them
+        feats_cl = feats.permute(0, 2, 3, 1).contiguous().permute(0, 3, 1, 2)  # channels-last strides
     K_feat = intrinsics_scale(K[0], 0.25)
     reg = model.regularizer
 
@@ -234,6 +270,9 @@ def main(argv: list[str] | None = None) -> int:
 
     def infer_cost(s: int, c: int) -> torch.Tensor:
         return variance_cost(feats[None], K_feat[None], E, depths[:, s : s + c])
+
+    def proposed_cost(s: int, c: int) -> torch.Tensor:
+        return variance_cost_proposed(feats[None], K_feat[None], E, depths[:, s : s + c])
 
     def make_step(cost_fn, step_fn):
         box = {"state": None}
@@ -256,7 +295,7 @@ def main(argv: list[str] | None = None) -> int:
 
     variants = {}
     with torch.no_grad():
-        cost = fused_cost(feats_cl)(0, 2)  # the reorganised step computes the model's scores
+        cost = fused_cost(feats)(0, 2)  # the reorganised step computes the model's scores
         s0 = reg.initial_state(cost[:, :, 0])
         ref_scores, _ = reg.step_chunk(cost, s0)
         assert torch.allclose(ref_scores, fast_step(cost, s0)[0], atol=1e-4)
@@ -264,20 +303,24 @@ def main(argv: list[str] | None = None) -> int:
         assert torch.allclose(ref_scores, compiled_step(cost, s0)[0], atol=1e-4)  # compiles
         t_compile = clock.read()
         del cost, s0, ref_scores
-        steps = [("infer: variance_cost + model step", infer_cost, model_step)] if not args.skip_infer else []
+        assert torch.allclose(infer_cost(0, 2), proposed_cost(0, 2), atol=1e-5)
+        steps = [("infer: variance_cost + model step", infer_cost, model_step),
+                 ("infer with the proposed variance_cost", proposed_cost, model_step)] if not args.skip_infer else []
         steps += [
-            ("tiled: fused cost (planar features) + model step", fused_cost(feats), model_step),
-            ("tiled: fused cost (channels-last features) + model step", fused_cost(feats_cl), model_step),
-            ("tiled: fused cost (channels-last) + gru_step_chunk [default]", fused_cost(feats_cl), fast_step),
-            ("tiled: as default + torch.compile cells", fused_cost(feats_cl), compiled_step),
+            ("tiled: fused cost + model step", fused_cost(feats), model_step),
+            ("tiled: fused cost + gru_step_chunk [default]", fused_cost(feats), fast_step),
+            ("tiled: default + torch.compile cells", fused_cost(feats), compiled_step),
+            ("tiled: default on channels-last features", fused_cost(feats_cl), fast_step),
         ]
         for name, cost_fn, step_fn in steps:
             variants[name] = time_planes(make_step(cost_fn, step_fn), args.planes, args.chunk)
+        variants["  warp + variance alone, fused"] = time_planes(fused_cost(feats), args.planes, args.chunk)
         variants["  warp + variance alone, fused, channels-last"] = time_planes(fused_cost(feats_cl), args.planes,
                                                                               args.chunk)
-        variants["  warp + variance alone, fused, planar"] = time_planes(fused_cost(feats), args.planes, args.chunk)
         if not args.skip_infer:
             variants["  warp + variance alone, variance_cost"] = time_planes(infer_cost, args.planes, args.chunk)
+            variants["  warp + variance alone, proposed variance_cost"] = time_planes(proposed_cost, args.planes,
+                                                                                     args.chunk)
     rates_after = conv_throughput(args.threads)
     torch.set_num_threads(args.threads)
     floor_rate_after = max(cpu for _, cpu in rates_after.values())
@@ -311,12 +354,12 @@ def main(argv: list[str] | None = None) -> int:
 
         for name, step_fn in (("model step", model_step), ("gru_step_chunk", fast_step),
                               ("gru_step_chunk + torch.compile", compiled_step)):
-            step = make_step(fused_cost(feats_cl), step_fn)
+            step = make_step(fused_cost(feats), step_fn)
             with torch.no_grad():
                 step(0, args.chunk)
                 with profile(activities=[ProfilerActivity.CPU]) as prof:
                     step(0, args.chunk)
-            print(f"\n# Profile of one chunk ({args.chunk} planes): fused cost (channels-last) + {name}")
+            print(f"\n# Profile of one chunk ({args.chunk} planes): fused cost + {name}")
             print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=14))
     return 0
 

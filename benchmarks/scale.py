@@ -6,9 +6,9 @@ its peak resident set size (``VmHWM``), the RSS of the interpreter + torch + mod
 exist ("base"), the tile the memory budget chose, the memory model's estimate
 (:func:`rmvsnet.pipeline.tiling.estimate_memory_bytes`; compare it with peak − base) and the wall and
 CPU seconds. A run that would take too long on this CPU is cut after ``P`` planes of the sweep
-(``--max-planes P1,P2``): the time per view is then extrapolated linearly in D from the two runs,
-``t(D) = t(P1) + (t(P2) − t(P1)) · (D − P1) / (P2 − P1)`` (features and tiling overhead are in the
-intercept), and the two peaks show that memory does not depend on the number of planes swept.
+(``--max-planes P1,P2``): the time per view is then extrapolated linearly in D, ``t(D) = t_features +
+D · t_sweep(P) / P`` (the stages are timed separately, in process CPU seconds, which a shared machine
+does not inflate), and the peaks of the two runs show that memory does not depend on the planes swept.
 ``--estimate`` first prints the predicted CPU time per view from the FLOP count and this machine's
 conv throughput (``benchmarks/flops.py``).
 
@@ -66,12 +66,14 @@ def child(cfg: dict) -> dict:
     if tile is None and cfg.get("budget_gb") is not None:
         tile = choose_tile(H, W, N, D, cfg["chunk"], cfg["budget_gb"])
     t0, c0 = time.perf_counter(), time.process_time()
-    out = tiled_infer(model, images, K, E, depths, tile=tile, chunk=cfg["chunk"], max_planes=cfg.get("max_planes"))
+    timings: dict[str, float] = {}
+    out = tiled_infer(model, images, K, E, depths, tile=tile, chunk=cfg["chunk"], max_planes=cfg.get("max_planes"),
+                      timings=timings)
     seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
     return {
         "peak_mb": peak_rss_mb(), "base_mb": base, "seconds": seconds, "cpu_seconds": cpu, "tile": tile,
         "estimate_mb": estimate_memory_bytes(H, W, N, D, cfg["chunk"], tile) / 2**20,
-        "mean_prob": float(out["prob"].mean()), "load": os.getloadavg()[0],
+        "mean_prob": float(out["prob"].mean()), "load": os.getloadavg()[0], **timings,
     }
 
 
@@ -96,10 +98,10 @@ def estimate_rows(rows: list[tuple[int, int, int]], views: int, threads: int) ->
     from rmvsnet.models import RMVSNet
 
     model = RMVSNet().eval()
-    rate = max(conv_throughput(threads).values())
+    rate = max(cpu for _, cpu in conv_throughput(threads).values())
     torch.set_num_threads(threads)
-    print(f"# Floor estimate: conv FLOPs / {rate:.1f} GFLOP/s (best 3x3 conv rate, {threads} thread(s), "
-          f"load {os.getloadavg()[0]:.2f})")
+    print(f"# Floor estimate: conv FLOPs / {rate:.1f} GFLOP per CPU second (best 3x3 conv rate, {threads} "
+          f"thread(s), load {os.getloadavg()[0]:.2f}); CPU seconds")
     print("| size | D | features GFLOP (N views) | GFLOP / plane | floor s / plane | floor s / view |")
     print("|---|---:|---:|---:|---:|---:|")
     for W, H, D in rows:
@@ -115,9 +117,9 @@ def measure_rows(args: argparse.Namespace, rows: list[tuple[int, int, int]]) -> 
     tiles = [int(t) for t in args.tiles.split(",")] if args.tiles else [None]
     print(f"# Tiled streaming inference: N={args.views}, chunk {args.chunk}, {args.threads} thread(s), budget "
           f"{args.budget_gb} GB (when no tile is given), fresh process per row, random weights")
-    print("| size | D | planes swept | tile (px) | peak MB | base MB | peak - base MB | model MB | wall s | CPU s "
-          "| load |")
-    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print("| size | D | planes swept | tile (px) | tiles | peak MB | base MB | peak - base MB | model MB | wall s "
+          "| CPU s | features CPU s | sweep CPU s / plane | CPU s / view at D (extrapolated) | load |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     results = []
     for W, H, D in rows:
         for tile in tiles:
@@ -125,25 +127,27 @@ def measure_rows(args: argparse.Namespace, rows: list[tuple[int, int, int]]) -> 
             for p in planes:
                 cfg = dict(width=W, height=H, depth=D, views=args.views, chunk=args.chunk, threads=args.threads,
                            budget_gb=args.budget_gb, tile=tile, max_planes=p)
-                r = run_child(cfg, args.timeout)
-                r.update(cfg)
+                r = {**cfg, **run_child(cfg, args.timeout)}  # the child's tile (budget's choice) wins
                 results.append(r)
                 if "error" in r:
                     print(f"| {W}x{H} | {D} | {p or D} | {tile or '-'} | {r['error']} |", flush=True)
                     continue
                 measured.append(r)
-                print(f"| {W}x{H} | {D} | {p or D} | {r['tile'] or 'one'} | {r['peak_mb']:.0f} | {r['base_mb']:.0f} | "
-                      f"{r['peak_mb'] - r['base_mb']:.0f} | {r['estimate_mb']:.0f} | {r['seconds']:.0f} | "
-                      f"{r['cpu_seconds']:.0f} | {r['load']:.1f} |", flush=True)
+                swept = p or D
+                per_plane = r["sweep_cpu_s"] / swept
+                print(f"| {W}x{H} | {D} | {swept} | {r['tile'] or 'one'} | {r['tiles']} | {r['peak_mb']:.0f} | "
+                      f"{r['base_mb']:.0f} | {r['peak_mb'] - r['base_mb']:.0f} | {r['estimate_mb']:.0f} | "
+                      f"{r['seconds']:.0f} | {r['cpu_seconds']:.0f} | {r['features_cpu_s']:.0f} | {per_plane:.2f} | "
+                      f"{r['features_cpu_s'] + D * per_plane:.0f}{'' if swept == D else ' (extrap.)'} | "
+                      f"{r['load']:.1f} |", flush=True)
             if len(measured) == 2 and measured[0]["max_planes"] and measured[1]["max_planes"]:
                 a, b = measured
-                for key in ("seconds", "cpu_seconds"):
-                    slope = (b[key] - a[key]) / (b["max_planes"] - a["max_planes"])
-                    full = a[key] + slope * (D - a["max_planes"])
-                    print(f"  {W}x{H} tile {a['tile'] or 'one'}: {key} extrapolated to D={D}: {full:.0f} "
-                          f"({slope:.2f} per plane, intercept {a[key] - slope * a['max_planes']:.0f}); peak "
-                          f"{a['peak_mb']:.0f} MB at P={a['max_planes']} vs {b['peak_mb']:.0f} MB at "
-                          f"P={b['max_planes']}", flush=True)
+                slope = (b["sweep_cpu_s"] - a["sweep_cpu_s"]) / (b["max_planes"] - a["max_planes"])
+                full = b["features_cpu_s"] + b["sweep_cpu_s"] + slope * (D - b["max_planes"])
+                print(f"  {W}x{H} tile {a['tile'] or 'one'}: sweep CPU s from P={a['max_planes']} to "
+                      f"P={b['max_planes']}: {slope:.2f} per plane -> {full:.0f} CPU s per view at D={D}; peak "
+                      f"{a['peak_mb']:.0f} MB at P={a['max_planes']} vs {b['peak_mb']:.0f} MB at "
+                      f"P={b['max_planes']} (memory does not grow with the planes swept)", flush=True)
     if args.json:
         with open(args.json + ".tmp", "w") as f:
             json.dump(results, f, indent=1)

@@ -43,6 +43,7 @@ statistics would differ per tile).
 from __future__ import annotations
 
 import math
+import time
 import warnings
 import weakref
 from collections.abc import Callable, Iterator
@@ -493,21 +494,29 @@ def sweep_features(
 # ---------------------------------------------------------------------------------------------- memory model
 @dataclass(frozen=True)
 class MemoryModel:
-    """Tensors alive at the peaks, in elements per pixel (see :func:`estimate_memory_bytes`).
+    """What is alive at the peaks, per pixel, in elements (see :func:`estimate_memory_bytes`).
 
-    feature_stage: per input pixel of a feature tile: the crop, its standardised copy, a conv output and
-    its BatchNorm output at full resolution (3 + 3 + 8 + 8), plus one more 8-channel map of oneDNN
-    scratch. sweep_per_plane: per crop pixel and plane of a chunk: cost sum and sum of squares and one
-    warped source (3 C), grid temporaries (homogeneous points 3, coords 2, scale 1, normalised grid 2,
-    mask 1) and the winner-take-all's sorted scores and exponentials (2). sweep_fixed: per crop pixel:
-    the GRU states (Σ hidden), the widest cell's temporaries (concatenations, gates, activations, gated
-    state, candidate: 9 maps of the first cell's width, as counted in ``ConvGRUCell.forward``), the negated
-    plane and the reduce conv's input copy (2 C), the accumulators (best, index, m, s: 5) and the pixel grid (5).
+    feature_stage: per input pixel of a feature tile: the standardised crop (3), a conv output and its
+    BatchNorm output at full resolution (8 + 8), oneDNN's blocked copies of input and output (3 + 8).
+    The sweep, per pixel of the swept crop, is the larger of two stages plus what lives throughout:
+    the cost stage, per plane of a chunk: the cost sum, its sum of squares and one source's warp (3 C)
+    and that source's grid temporaries (``grid_per_plane``: homogeneous points 3, pixel coordinates 2,
+    normalised grid 2, masks 1, clamped scale 1, padding 2); the regularizer stage: the cost and its
+    channels-last copy per plane (2 C), the reduced planes (C_in per plane) and the first cell's
+    temporaries (``cell_maps`` maps of its hidden width: concatenations, gates, gated state,
+    candidate, blend); throughout: the GRU states (Σ hidden) and ``fixed_per_pixel`` (the pixel grid 5,
+    the winner-take-all's best, index, max and sum 5). ``margin`` covers what the count misses (the
+    6000×4000 sweep measured 6 % above it); ``allocator_slack_bytes`` the heap the allocator keeps
+    after the feature stage (~100–130 MiB measured at every size). Validated against the peak RSS in
+    ``benchmarks/scale.py``.
     """
 
     feature_stage: float = 30.0
-    sweep_grid_per_plane: float = 11.0
-    sweep_fixed_extra: float = 10.0
+    grid_per_plane: float = 11.0
+    cell_maps: float = 11.0
+    fixed_per_pixel: float = 10.0
+    margin: float = 1.1
+    allocator_slack_bytes: int = 128 * 2**20
 
 
 MEMORY_MODEL = MemoryModel()
@@ -528,7 +537,7 @@ def estimate_memory_bytes(
     element_size: int = 4,
     include_inputs: bool = True,
 ) -> int:
-    """Peak bytes of :func:`tiled_infer` beyond the interpreter and torch themselves.
+    """Peak bytes of :func:`tiled_infer` beyond the interpreter, torch and the model themselves.
 
     Args:
         H, W: image size (full resolution). N: views. D: planes (streaming: memory does not grow with D;
@@ -540,7 +549,8 @@ def estimate_memory_bytes(
         element_size: bytes per element (4 for float32). include_inputs: count the (B=1) image tensor.
 
     Returns:
-        estimated peak bytes: inputs + features + outputs + max(feature tile, sweep tile).
+        estimated peak bytes: inputs + features + outputs + allocator slack
+        + margin · max(feature tile, sweep crop) (:class:`MemoryModel`).
 
     Example:
         >>> small = estimate_memory_bytes(1200, 1600, 5, 256, tile=256)
@@ -561,12 +571,12 @@ def estimate_memory_bytes(
     ft = s * max(ch, cw) if feature_tile is None else _round_up(feature_tile, s)
     ft += 2 * _round_up(FEATURE_RADIUS, s)
     feature_stage = min(ft, H) * min(ft, W) * mm.feature_stage * element_size
-    widest = max(input_channels + hidden_channels[0], *(hidden_channels[i] + hidden_channels[i + 1]
-                                                      for i in range(len(hidden_channels) - 1)))
-    per_pixel = (chunk * (3 * channels + mm.sweep_grid_per_plane)  # cost chunk, warp and grid temporaries
-                 + sum(hidden_channels) + 9 * widest // 2 * 2 + 2 * channels + mm.sweep_fixed_extra)
+    cost_stage = chunk * (3 * channels + mm.grid_per_plane)
+    regularizer_stage = chunk * (2 * channels + input_channels) + mm.cell_maps * hidden_channels[0]
+    per_pixel = max(cost_stage, regularizer_stage) + sum(hidden_channels) + mm.fixed_per_pixel
     sweep = ch * cw * per_pixel * element_size + D * 9 * 8
-    return int(inputs + features + outputs + max(feature_stage, sweep))
+    working = mm.margin * max(feature_stage, sweep)
+    return int(inputs + features + outputs + mm.allocator_slack_bytes + working)
 
 
 def choose_tile(
@@ -619,6 +629,7 @@ def tiled_infer(
     feature_tile: int | None = None,
     max_planes: int | None = None,
     compile_step: bool = False,
+    timings: dict[str, float] | None = None,
 ) -> dict[str, torch.Tensor]:
     """Winner-take-all depth and probability, computed tile by tile (same outputs as :meth:`RMVSNet.infer`).
 
@@ -638,6 +649,9 @@ def tiled_infer(
             cover those planes only).
         compile_step: compile the ConvGRU cells with ``torch.compile`` (:func:`compiled_cells_step`;
             a few seconds of compilation first; see ``benchmarks/flops.py`` for whether it pays).
+        timings: if given, receives the process CPU seconds of the stages (``features_cpu_s``,
+            ``sweep_cpu_s``), their wall seconds (``features_s``, ``sweep_s``), the tile (``tile_px``,
+            0 = one tile) and the number of tiles (``tiles``).
 
     Returns:
         dict with ``depth`` (B, h, w), ``prob`` (B, h, w) and ``index`` (B, h, w) int64, h = H/4, w = W/4.
@@ -682,8 +696,11 @@ def tiled_infer(
     K_feat = intrinsics_scale(K, 1.0 / FEATURE_STRIDE)
     if feature_tile is None:
         feature_tile = FEATURE_STRIDE * min(max(h, w), t + 2 * o)
+    clock = (time.perf_counter(), time.process_time())
     with torch.no_grad():
         feats = tiled_features(model, images, feature_tile)  # (B, N, C, h, w)
+        after_features = (time.perf_counter(), time.process_time())
+        num_tiles = 0
         depth = images.new_empty(B, h, w)
         prob = images.new_empty(B, h, w)
         index = torch.empty(B, h, w, dtype=torch.long, device=images.device)
@@ -696,4 +713,10 @@ def tiled_infer(
                 prob[b, tl.y0 : tl.y1, tl.x0 : tl.x1] = torch.exp(best[keep] - lse[keep])
                 depth[b, tl.y0 : tl.y1, tl.x0 : tl.x1] = depths[b][idx[keep]]
                 del best, idx, lse
+                num_tiles += 1
+    if timings is not None:
+        end = (time.perf_counter(), time.process_time())
+        timings.update(features_s=after_features[0] - clock[0], features_cpu_s=after_features[1] - clock[1],
+                       sweep_s=end[0] - after_features[0], sweep_cpu_s=end[1] - after_features[1],
+                       tile_px=0 if tile is None else FEATURE_STRIDE * t, tiles=num_tiles)
     return {"depth": depth, "prob": prob, "index": index}
