@@ -63,6 +63,7 @@ from rmvsnet.models.streaming import StreamingWinnerTakeAll
 
 __all__ = [
     "DEFAULT_OVERLAP",
+    "MAX_FEATURE_TILE",
     "MemoryModel",
     "Tile",
     "choose_tile",
@@ -86,6 +87,9 @@ DEFAULT_OVERLAP = 128
 #: Homogeneous scale below which a plane point counts as behind the source camera (as in
 #: :func:`rmvsnet.geometry.warp_to_planes`).
 BEHIND_CAMERA_EPS = 1e-6
+#: Largest input tile of the feature stage (full-resolution pixels): exact at any size, and it keeps the
+#: feature stage's working set (~54 floats per input pixel, measured) below the sweep's.
+MAX_FEATURE_TILE = 2048
 #: Receptive radius of the paper's feature net (input pixels), for the memory model; the inference
 #: itself computes it from the layers (:func:`feature_receptive_field`).
 FEATURE_RADIUS = 20
@@ -496,8 +500,9 @@ def sweep_features(
 class MemoryModel:
     """What is alive at the peaks, per pixel, in elements (see :func:`estimate_memory_bytes`).
 
-    feature_stage: per input pixel of a feature tile: the standardised crop (3), a conv output and its
-    BatchNorm output at full resolution (8 + 8), oneDNN's blocked copies of input and output (3 + 8).
+    feature_stage: per input pixel of a feature tile, measured (peak RSS of the feature stage alone at
+    1600×1200): 54; the count of the standardised crop (3 + 3), a conv output and its BatchNorm output
+    at full resolution (8 + 8) and oneDNN's blocked copies of input and output (16 + 8) gives 46.
     The sweep, per pixel of the swept crop, is the larger of two stages plus what lives throughout:
     the cost stage, per plane of a chunk: the cost sum, its sum of squares and one source's warp (3 C)
     and that source's grid temporaries (``grid_per_plane``: homogeneous points 3, pixel coordinates 2,
@@ -507,11 +512,11 @@ class MemoryModel:
     candidate, blend); throughout: the GRU states (Σ hidden) and ``fixed_per_pixel`` (the pixel grid 5,
     the winner-take-all's best, index, max and sum 5). ``margin`` covers what the count misses (the
     6000×4000 sweep measured 6 % above it); ``allocator_slack_bytes`` the heap the allocator keeps
-    after the feature stage (~100–130 MiB measured at every size). Validated against the peak RSS in
+    after the feature stage, under the sweep (32–130 MiB measured). Validated against the peak RSS in
     ``benchmarks/scale.py``.
     """
 
-    feature_stage: float = 30.0
+    feature_stage: float = 54.0
     grid_per_plane: float = 11.0
     cell_maps: float = 11.0
     fixed_per_pixel: float = 10.0
@@ -543,14 +548,15 @@ def estimate_memory_bytes(
         H, W: image size (full resolution). N: views. D: planes (streaming: memory does not grow with D;
             only the D homographies count). chunk: planes per streaming step.
         tile, overlap: tile centre and overlap in full-resolution pixels (None = one tile).
-        feature_tile: input tile side of the feature stage (None: the sweep crop, ``tile + 2·overlap``).
+        feature_tile: input tile side of the feature stage (None: the sweep crop's side, ``tile +
+            2·overlap``, at most :data:`MAX_FEATURE_TILE`).
         channels: feature channels C.
         input_channels, hidden_channels: the ConvGRU regularizer's widths.
         element_size: bytes per element (4 for float32). include_inputs: count the (B=1) image tensor.
 
     Returns:
-        estimated peak bytes: inputs + features + outputs + allocator slack
-        + margin · max(feature tile, sweep crop) (:class:`MemoryModel`).
+        estimated peak bytes: inputs + features + outputs + max(margin · feature tile,
+        allocator slack + margin · sweep crop) (:class:`MemoryModel`).
 
     Example:
         >>> small = estimate_memory_bytes(1200, 1600, 5, 256, tile=256)
@@ -568,15 +574,15 @@ def estimate_memory_bytes(
     else:
         t, o = _round_up(tile, s) // s, _round_up(overlap, s) // s
         ch, cw = min(h, t + 2 * o), min(w, t + 2 * o)
-    ft = s * max(ch, cw) if feature_tile is None else _round_up(feature_tile, s)
+    ft = min(MAX_FEATURE_TILE, s * max(ch, cw)) if feature_tile is None else _round_up(feature_tile, s)
     ft += 2 * _round_up(FEATURE_RADIUS, s)
     feature_stage = min(ft, H) * min(ft, W) * mm.feature_stage * element_size
     cost_stage = chunk * (3 * channels + mm.grid_per_plane)
     regularizer_stage = chunk * (2 * channels + input_channels) + mm.cell_maps * hidden_channels[0]
     per_pixel = max(cost_stage, regularizer_stage) + sum(hidden_channels) + mm.fixed_per_pixel
     sweep = ch * cw * per_pixel * element_size + D * 9 * 8
-    working = mm.margin * max(feature_stage, sweep)
-    return int(inputs + features + outputs + mm.allocator_slack_bytes + working)
+    working = max(mm.margin * feature_stage, mm.allocator_slack_bytes + mm.margin * sweep)
+    return int(inputs + features + outputs + working)
 
 
 def choose_tile(
@@ -643,8 +649,8 @@ def tiled_infer(
             non-recurrent regularizer).
         max_memory_gb: memory budget for :func:`choose_tile` (ignored when ``tile`` is given).
         chunk: planes warped per streaming step. direction: sweep direction.
-        feature_tile: input tile side of the feature stage (None: the sweep crop's side, so the feature
-            stage never needs more memory than the sweep).
+        feature_tile: input tile side of the feature stage (None: the sweep crop's side, at most
+            :data:`MAX_FEATURE_TILE`, so the feature stage needs no more memory than the sweep).
         max_planes: sweep only the first P planes of the sweep order (benchmarking; the outputs then
             cover those planes only).
         compile_step: compile the ConvGRU cells with ``torch.compile`` (:func:`compiled_cells_step`;
@@ -695,7 +701,7 @@ def tiled_infer(
     o = _round_up(overlap, FEATURE_STRIDE) // FEATURE_STRIDE
     K_feat = intrinsics_scale(K, 1.0 / FEATURE_STRIDE)
     if feature_tile is None:
-        feature_tile = FEATURE_STRIDE * min(max(h, w), t + 2 * o)
+        feature_tile = min(MAX_FEATURE_TILE, FEATURE_STRIDE * min(max(h, w), t + 2 * o))
     clock = (time.perf_counter(), time.process_time())
     with torch.no_grad():
         feats = tiled_features(model, images, feature_tile)  # (B, N, C, h, w)

@@ -206,7 +206,11 @@ def test_one_tile_and_budget_paths_match_infer():
     images, K, E = ring_rig(2, 64, 48)
     depths = depth_hypotheses(0.8, 3.0, 5)
     ref = model.infer(images, K, E, depths)
-    for kw in ({}, {"max_memory_gb": 1e-3}, {"tile": 16}):
+    # a budget between the estimates of 16-px tiles and of one tile (float64, the spatial model's overlap)
+    est = [estimate_memory_bytes(48, 64, 2, 5, 4, t, exact_overlap(model, 5), element_size=8) for t in (16, None)]
+    budget = (est[0] + est[1]) / 2e9
+    assert choose_tile(48, 64, 2, 5, 4, budget, exact_overlap(model, 5), element_size=8) < 64
+    for kw in ({}, {"max_memory_gb": budget}, {"tile": 16}):
         out = tiled_infer(model, images, K, E, depths, **kw)  # default overlap = exact for spatial (3 convs)
         assert torch.equal(out["index"], ref["index"])
         assert torch.allclose(out["prob"], ref["prob"], rtol=0, atol=1e-12)
@@ -232,8 +236,10 @@ def test_memory_estimate_is_monotonic():
     H, W, N = 4000, 6000, 5
     by_tile = [estimate_memory_bytes(H, W, N, 256, 4, t) for t in (64, 128, 256, 512, 1024, 2048)]
     assert all(a < b for a, b in zip(by_tile, by_tile[1:], strict=False))
-    by_chunk = [estimate_memory_bytes(H, W, N, 256, c, 512) for c in (1, 2, 4, 8)]
+    by_chunk = [estimate_memory_bytes(H, W, N, 256, c, 4096, feature_tile=256) for c in (1, 2, 4, 8)]  # sweep-bound
     assert all(a < b for a, b in zip(by_chunk, by_chunk[1:], strict=False))
+    tiled = [estimate_memory_bytes(H, W, N, 256, c, 512) for c in (1, 2, 4, 8)]  # the feature tile may dominate
+    assert all(a <= b for a, b in zip(tiled, tiled[1:], strict=False))
     by_views = [estimate_memory_bytes(H, W, n, 256, 4, 512) for n in (2, 3, 5, 10)]
     assert all(a < b for a, b in zip(by_views, by_views[1:], strict=False))
     by_size = [estimate_memory_bytes(h, w, N, 256, 4, 512) for h, w in ((600, 800), (1200, 1600), (4000, 6000))]
