@@ -16,6 +16,11 @@ after the other and stitched, so the working set is proportional to one tile:
    homogeneous scale is positive on the rectangle, the image of the rectangle is the quadrilateral of
    the mapped corners). The source windows are views, not copies.
 3. Per tile the streaming winner-take-all and online log-sum-exp are exactly those of ``infer``.
+   The sweep is reorganised for speed, same equations: each source is sampled once for all planes of
+   a chunk (no per-plane copies), invalid samples are zeroed through the grid, the variance sums are
+   accumulated in place (:func:`_tile_cost`, ~2× faster than :func:`rmvsnet.models.cost.variance_cost`),
+   and the ConvGRU's reduce conv runs once per chunk with the cost's negation folded into its weights,
+   in channels_last (:func:`gru_step_chunk`); ``compile_step`` compiles the cells with torch.compile.
 
 Receptive field and overlap. Features do not limit tiling (step 1 is exact). The regularizer does:
 its score at plane j depends on the cost within about ``r_step + j · r_rec`` (feature pixels), where
@@ -26,12 +31,19 @@ step (2 per 3×3 ConvGRU cell: the gates' conv, then the candidate's conv of ``r
 = 2068 image px at D = 256): an overlap that large makes tiling exact (:func:`exact_overlap`, tested at
 small sizes) but defeats it at scale. The influence of a distant cost decays quickly in practice, so the default
 ``overlap`` (:data:`DEFAULT_OVERLAP`) is the measured distance beyond which results agree with the
-untiled run to the stated tolerance (``benchmarks/scale.py --decay`` measures it).
+untiled run to the stated tolerance (``benchmarks/scale.py --decay`` measures it): on a 640×512 ring
+scene at D = 256 with PyTorch's random initialisation, tile centres are bitwise identical from 8
+feature px of overlap on; with the regularizer's weights scaled ×4 (a much stronger recurrence, the
+stress test) the influence of a cost falls ~5× per 4 px, and 16 feature px already give identical
+argmax and |Δprob| < 1e-6. The default, 32 feature px = 128 image px, doubles that; check trained
+weights with ``--decay --weights``.
 
 Memory model (:func:`estimate_memory_bytes`): bytes = inputs (N·3·H·W) + features (N·C·h·w) + outputs
-(depth, prob, index) + max(feature-tile working set, sweep-tile working set), each an explicit count of
-the tensors alive at the peak times the element size. ``max_memory_gb`` picks the largest tile whose
-estimate fits. ``benchmarks/scale.py`` validates the model against the measured peak RSS.
+(depth, prob, index) + max(feature-tile working set, sweep-tile working set), the sweep's an explicit count
+of the tensors alive at its peak times the element size, the feature stage's measured per input pixel,
+both with a 10 % margin, plus the heap the allocator keeps (:class:`MemoryModel`). ``max_memory_gb``
+picks the largest tile whose estimate fits. ``benchmarks/scale.py`` validates the model against the
+measured peak RSS (within −5…+20 % at 1600×1200 and 6000×4000, tiled and untiled).
 
 Convention: images (B, N, 3, H, W) in [0, 1], view 0 the reference, H and W multiples of 4; K (B, N, 3, 3)
 at full resolution, E (B, N, 4, 4) world→camera, depths (B, D) ascending; ``tile`` and ``overlap`` in
@@ -81,8 +93,8 @@ __all__ = [
     "tiled_infer",
 ]
 
-#: Default overlap in full-resolution pixels (32 feature pixels), chosen from the influence-decay
-#: measurement of ``benchmarks/scale.py --decay`` (see the module docstring).
+#: Default overlap in full-resolution pixels (32 feature pixels): twice the overlap at which the ×4
+#: stress test of ``benchmarks/scale.py --decay`` agrees with the untiled run (module docstring).
 DEFAULT_OVERLAP = 128
 #: Homogeneous scale below which a plane point counts as behind the source camera (as in
 #: :func:`rmvsnet.geometry.warp_to_planes`).
