@@ -2,12 +2,18 @@
 visibility fusion switched off one at a time, on held-out synthetic scenes, with the shipped weights.
 
     python benchmarks/postprocess.py --seeds 9200 --kinds ring --size 320x256
+    python benchmarks/postprocess.py --seeds 9200,9201 --upsample 2 --min-consistent 2   # other settings
+
+``--tune`` instead sweeps the full pipeline's settings over comma lists (``--prob-thresh 0.1,0.3
+--min-consistent 2,3 --upsample 1,2``) on tuning scenes (use seeds other than the test seeds, e.g.
+9300+) and prints one row per combination, best overall first.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import itertools
 import os
 import tempfile
 
@@ -15,6 +21,7 @@ import numpy as np
 
 from rmvsnet.data.scene import Scene
 from rmvsnet.data.synthetic import generate_scene
+from rmvsnet.geometry.refinement import RefinementConfig
 from rmvsnet.pipeline.depth import DepthOptions, run_depth
 from rmvsnet.pipeline.evaluation import evaluate_clouds
 from rmvsnet.pipeline.pointcloud import read_ply
@@ -40,41 +47,85 @@ def main() -> None:
     p.add_argument("--views", type=int, default=6)
     p.add_argument("--num-depth", type=int, default=96)
     p.add_argument("--work", default=os.path.join(tempfile.gettempdir(), "rmvsnet_postprocess"))
+    p.add_argument("--prob-thresh", default="0.3", help="photometric threshold (comma list with --tune)")
+    p.add_argument("--min-consistent", default="3", help="geometric filter's views (comma list with --tune)")
+    p.add_argument("--rel-depth", default="0.01", help="geometric filter's relative depth (comma list with --tune)")
+    p.add_argument("--upsample", default="1", help="refinement's upsampling (comma list with --tune)")
+    p.add_argument("--tune", action="store_true", help="sweep the full pipeline's settings instead of the ablation")
     a = p.parse_args()
     W, H = map(int, a.size.split("x"))
     model = load_pretrained("gru")
+    if a.tune:
+        return tune(a, model, W, H)
+    settings = dict(prob_thresh=float(a.prob_thresh), min_consistent=int(a.min_consistent),
+                    rel_depth=float(a.rel_depth))
+    up = int(a.upsample)
     rows = {k: [] for k in VARIANTS}
     for kind in a.kinds.split(","):
         for seed in map(int, a.seeds.split(",")):
-            root = os.path.join(a.work, f"{kind}_{seed}")
-            if not os.path.exists(os.path.join(root, "pair.txt")):
-                generate_scene(root, seed=seed, num_views=a.views, size=(W, H), kind=kind, num_depth=a.num_depth)
-            scene = Scene.from_folder(root)
-            gt, _ = read_ply(os.path.join(root, "gt.ply"))
-            tau = 0.005 * float(np.linalg.norm(gt.max(0) - gt.min(0)))
+            scene, gt, tau = _scene(a, kind, seed, W, H)
             for name, change in VARIANTS.items():
                 refine = change.get("refine", True)
-                dopts = DepthOptions(num_views=5, num_depth=a.num_depth, refine=refine)
-                out = os.path.join(a.work, f"out_{kind}_{seed}_{'ref' if refine else 'noref'}")
-                views = run_depth(scene, out, None, model, dopts, progress=False)
-                ropts = ReconstructOptions(depth=dopts, **{k: v for k, v in change.items() if k != "refine"})
-                if not refine:  # ignore refined maps of an earlier run in the same folder
-                    ropts = dataclasses.replace(ropts, depth=dopts)
-                cloud = fuse_scene(scene, out, views, ropts)
-                pts = np.asarray(cloud.points)
-                m = evaluate_clouds(pts, gt, tau=tau, max_dist=20 * tau) if len(pts) else None
-                rows[name].append((m, len(pts)))
+                rest = {k: v for k, v in change.items() if k != "refine"}
+                rows[name].append(_run(a, model, scene, gt, tau, f"{kind}_{seed}", refine, up if refine else 1,
+                                       {**settings, **rest}))
     print(f"\nheld-out synthetic scenes {a.kinds} seeds {a.seeds}, {W}x{H}, {a.views} views, D={a.num_depth}; "
-          "tau = 0.5% of the GT diagonal, distances capped at 20 tau")
-    print("| variant | points | accuracy | completeness | overall | precision | recall | F-score |")
+          f"tau = 0.5% of the GT diagonal, distances capped at 20 tau; {settings}, upsample {up}")
+    _table("variant", rows)
+
+
+def _scene(a, kind: str, seed: int, W: int, H: int):
+    root = os.path.join(a.work, f"{kind}_{seed}")
+    if not os.path.exists(os.path.join(root, "pair.txt")):
+        generate_scene(root, seed=seed, num_views=a.views, size=(W, H), kind=kind, num_depth=a.num_depth)
+    gt, _ = read_ply(os.path.join(root, "gt.ply"))
+    return Scene.from_folder(root), gt, 0.005 * float(np.linalg.norm(gt.max(0) - gt.min(0)))
+
+
+def _run(a, model, scene, gt, tau, tag: str, refine: bool, upsample: int, change: dict):
+    """Depth maps (cached per refine/upsample setting in ``a.work``), then filters and fusion."""
+    dopts = DepthOptions(num_views=5, num_depth=a.num_depth, refine=refine,
+                         refinement=RefinementConfig(upsample=upsample))
+    out = os.path.join(a.work, f"out_{tag}_{'ref' if refine else 'noref'}" + (f"_up{upsample}" if upsample > 1 else ""))
+    views = run_depth(scene, out, None, model, dopts, progress=False)
+    ropts = ReconstructOptions(depth=dopts, **change)
+    if not refine:  # ignore refined maps of an earlier run in the same folder
+        ropts = dataclasses.replace(ropts, depth=dopts)
+    cloud = fuse_scene(scene, out, views, ropts)
+    pts = np.asarray(cloud.points)
+    return (evaluate_clouds(pts, gt, tau=tau, max_dist=20 * tau) if len(pts) else None), len(pts)
+
+
+def _table(first: str, rows: dict, order=None) -> None:
+    print(f"| {first} | points | accuracy | completeness | overall | precision | recall | F-score |")
     print("|---|---|---|---|---|---|---|---|")
+    means = {}
     for name, rs in rows.items():
         ms = [m for m, _ in rs if m]
         f = {k: float(np.mean([m[k] for m in ms])) for k in ("accuracy", "completeness", "overall", "precision",
                                                                "recall", "fscore")}
-        n = int(np.mean([c for _, c in rs]))
+        means[name] = (f, int(np.mean([c for _, c in rs])))
+    for name in sorted(means, key=lambda k: means[k][0]["overall"]) if order == "overall" else means:
+        f, n = means[name]
         print(f"| {name} | {n} | {f['accuracy']:.4f} | {f['completeness']:.4f} | {f['overall']:.4f} | "
               f"{f['precision']:.3f} | {f['recall']:.3f} | {f['fscore']:.3f} |")
+
+
+def tune(a, model, W: int, H: int) -> None:
+    grid = list(itertools.product(map(float, a.prob_thresh.split(",")), map(int, a.min_consistent.split(",")),
+                                  map(float, a.rel_depth.split(",")), map(int, a.upsample.split(","))))
+    rows = {}
+    for kind in a.kinds.split(","):
+        for seed in map(int, a.seeds.split(",")):
+            scene, gt, tau = _scene(a, kind, seed, W, H)
+            for pt, mc, rd, up in grid:
+                key = f"prob {pt:g}, views {mc}, rel {rd:g}, up {up}"
+                change = dict(prob_thresh=pt, min_consistent=mc, rel_depth=rd)
+                rows.setdefault(key, []).append(_run(a, model, scene, gt, tau, f"{kind}_{seed}", True, up, change))
+            raw = {k: v for k, v in VARIANTS["nothing (raw union of depth maps)"].items() if k != "refine"}
+            rows.setdefault("raw union", []).append(_run(a, model, scene, gt, tau, f"{kind}_{seed}", False, 1, raw))
+    print(f"\ntuning scenes {a.kinds} seeds {a.seeds}, {W}x{H}, {a.views} views, D={a.num_depth}; best overall first")
+    _table("full pipeline setting", rows, order="overall")
 
 
 if __name__ == "__main__":

@@ -14,8 +14,9 @@ __all__ = ["InputError", "MEMORY_HINT", "is_out_of_memory", "memory_error_messag
 
 #: What to do when a run does not fit in memory: the options of ``rmvsnet depth`` / ``reconstruct``
 #: that shrink the peak (memory does not grow with D: the regularization streams over depth).
-MEMORY_HINT = ("reduce the image size with --scale (e.g. --scale 0.5), the planes warped per step with --chunk "
-               "(e.g. --chunk 1) or the source views with --views")
+MEMORY_HINT = ("sweep the image in tiles with --max-memory GB (e.g. --max-memory 4), or reduce the image size "
+               "with --scale (e.g. --scale 0.5), the planes warped per step with --chunk (e.g. --chunk 1) or the "
+               "source views with --views")
 
 # phrases of the allocation failures of torch (CPU and CUDA) and numpy
 _OOM_PHRASES = ("not enough memory", "defaultcpuallocator", "out of memory", "can't allocate memory",
@@ -63,7 +64,7 @@ def memory_error_message(exc: BaseException) -> str:
     Example:
         >>> memory_error_message(RuntimeError("DefaultCPUAllocator: not enough memory: you tried to allocate "
         ...                                   "4000000000 bytes."))[:60]
-        'out of memory (tried to allocate 4.0 GB); reduce the image s'
+        'out of memory (tried to allocate 4.0 GB); sweep the image in'
     """
     import re
 

@@ -19,6 +19,16 @@ def positive_int(s: str) -> int:
     return v
 
 
+def positive_float(s: str) -> float:
+    try:
+        v = float(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {s!r}") from None
+    if not v > 0 or v == float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {s}")
+    return v
+
+
 def add_depth_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--views", type=positive_int, default=5, help="views per reference incl. itself (default 5)")
     g = p.add_mutually_exclusive_group()
@@ -32,6 +42,10 @@ def add_depth_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--upsample", type=positive_int, default=1, help="upsample depth before refinement (paper T&T: 2)")
     p.add_argument("--scale", type=float, default=1.0, help="resize input images by this factor first")
     p.add_argument("--chunk", type=positive_int, default=4, help="depth planes per streaming step")
+    p.add_argument("--max-memory", type=positive_float, metavar="GB",
+                   help="memory budget of the network's inference: sweep the image in overlapping tiles sized "
+                        "to fit (gru, spatial, wta; any image size)")
+    p.add_argument("--tile", type=positive_int, metavar="PX", help="tile side in image pixels (overrides --max-memory)")
     p.add_argument("--threads", type=positive_int, help="torch CPU threads")
 
 
@@ -56,6 +70,8 @@ def depth_options(args: argparse.Namespace):
         scale=args.scale,
         refine=args.refine,
         refinement=RefinementConfig(upsample=args.upsample),
+        max_memory_gb=args.max_memory,
+        tile=args.tile,
     )
 
 

@@ -36,6 +36,10 @@ class DepthOptions:
     chunk: depth planes warped per streaming step (memory stays independent of D).
     scale: resize images by this factor before everything (K follows).
     refine / refinement: the variational refinement and its parameters (upsample in it).
+    max_memory_gb: memory budget of the network's inference; the image is swept in overlapping tiles
+        whose size :func:`rmvsnet.pipeline.tiling.choose_tile` picks to fit (None: one tile, after a check
+        that the estimate fits the memory available). Streaming regularizers only (gru, spatial, wta).
+    tile: tile side in full-resolution pixels (overrides ``max_memory_gb``).
     """
 
     num_views: int = 5
@@ -47,6 +51,8 @@ class DepthOptions:
     refine: bool = False
     refinement: RefinementConfig = field(default_factory=RefinementConfig)
     max_num_depth: int = 4096
+    max_memory_gb: float | None = None
+    tile: int | None = None
 
 
 @dataclass
@@ -121,7 +127,7 @@ def estimate_view_depth(scene: Scene, ref: int, model: torch.nn.Module, opts: De
     E = torch.from_numpy(np.stack([v.E for v in views]))[None].to(device, dtype)
     hyp = depth_hypotheses(dmin, dmax, D, inverse=opts.inverse_depth).to(device, dtype)
     with torch.no_grad():
-        res = model.infer(imgs, K, E, hyp, chunk=opts.chunk)
+        res = _infer(model, imgs, K, E, hyp, opts, scene.views[ref].image_path)
     depth = res["depth"][0]
     prob = res["prob"][0]
     Kd = intrinsics_scale(K[0, 0].double(), depth.shape[1] / imgs.shape[-1], depth.shape[0] / imgs.shape[-2])
@@ -138,6 +144,53 @@ def estimate_view_depth(scene: Scene, ref: int, model: torch.nn.Module, opts: De
     clean = lambda t: torch.nan_to_num(t.float(), nan=0.0, posinf=0.0, neginf=0.0).cpu().numpy()  # noqa: E731
     return ViewDepth(ref, clean(depth), clean(prob).clip(0, 1), Kd.numpy(), views[0].E, dmin, dmax, D,
                      None if refined is None else clean(refined))
+
+
+def available_memory_bytes() -> int | None:
+    """``MemAvailable`` of /proc/meminfo (Linux), else None."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None
+
+
+def _infer(model: torch.nn.Module, imgs: torch.Tensor, K: torch.Tensor, E: torch.Tensor, hyp: torch.Tensor,
+           opts: DepthOptions, where) -> dict[str, torch.Tensor]:
+    """The network's streaming inference, tiled when a budget or tile is given (streaming RMVSNet).
+
+    Shapes: imgs (1, N, 3, H, W), K (1, N, 3, 3), E (1, N, 4, 4), hyp (1, D); returns depth/prob (1, H/4, W/4).
+    Without a budget, a run whose estimated peak exceeds the memory available fails up front with a
+    message naming ``--max-memory`` (the image would not fit in one piece) instead of being killed.
+    """
+    from rmvsnet.models.rmvsnet import RMVSNet
+    from rmvsnet.pipeline.tiling import estimate_memory_bytes, tiled_infer
+
+    streaming = isinstance(model, RMVSNet) and model.regularizer.streaming
+    tiled = opts.tile is not None or opts.max_memory_gb is not None
+    if tiled and not streaming:
+        name = getattr(model, "regularizer_name", type(model).__name__)
+        raise InputError(f"--max-memory/--tile need a streaming regularizer (gru, spatial, wta), not {name}")
+    if not streaming or imgs.device.type != "cpu":
+        return model.infer(imgs, K, E, hyp, chunk=opts.chunk)
+    _, N, _, H, W = imgs.shape
+    if not tiled:
+        need, avail = estimate_memory_bytes(H, W, N, hyp.shape[1], opts.chunk), available_memory_bytes()
+        if avail is not None and need > 0.9 * avail:
+            raise InputError(
+                f"{W}x{H} with {N} views needs about {need / 1e9:.1f} GB in one piece but {avail / 1e9:.1f} GB "
+                f"are available; pass --max-memory {max(0.5, int(avail * 0.8 / 1e8) / 10):g} to sweep it in tiles "
+                "(or reduce --scale / --views)", where)
+    try:
+        return tiled_infer(model, imgs, K, E, hyp, tile=opts.tile, max_memory_gb=opts.max_memory_gb,
+                           chunk=opts.chunk)
+    except InputError as e:  # a budget too small even for the smallest tile: name the view it was for
+        if e.path is None:
+            raise InputError(f"{e.message}; raise --max-memory or reduce --scale / --views", where) from None
+        raise
 
 
 def write_view_depth(out: Path, vd: ViewDepth) -> None:

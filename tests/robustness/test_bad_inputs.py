@@ -515,7 +515,7 @@ def test_subprocess_out_of_memory(scene, tmp_path):
                         "--no-refine", "--num-depth", "8", "--ref", "0", "--scale", "24", "--chunk", "8"],
                        capture_output=True, text=True, timeout=300, env=dict(os.environ, OMP_NUM_THREADS="1"))
     line = assert_user_error(r.returncode, r.stderr, None, out, match="out of memory")
-    assert "--scale" in line and "--chunk" in line
+    assert "--max-memory" in line and "--scale" in line and "--chunk" in line
 
 
 def test_lightning_config_error_is_exit_2(tmp_path, capsys):

@@ -1,0 +1,28 @@
+# Network ablation (issue #9): the wta regularizer trained with the shipped GRU's budget
+# (2800 steps of batch 4 on the same scenes, crops and D). Layer it over the synthetic config:
+#   rmvsnet fit --config configs/synthetic.yaml --config configs/ablation/wta.yaml
+#   python scripts/export_weights.py runs/synthetic_wta/checkpoints/last.ckpt rmvsnet/weights/rmvsnet_wta.pt
+# Forward sweeps only: a wta regularizer does not depend on the plane order, so the backward sweep
+# would repeat the same loss at twice the cost.
+trainer:
+  max_steps: 2800
+  logger:
+    class_path: pytorch_lightning.loggers.TensorBoardLogger
+    init_args:
+      save_dir: runs
+      name: synthetic_wta
+  callbacks:
+  - class_path: pytorch_lightning.callbacks.ModelCheckpoint
+    init_args:
+      dirpath: runs/synthetic_wta/checkpoints
+      save_last: true
+      every_n_train_steps: 100
+      save_top_k: 1
+      monitor: val/within_2_interval
+      mode: max
+  - class_path: pytorch_lightning.callbacks.LearningRateMonitor
+    init_args:
+      logging_interval: step
+model:
+  regularizer: wta
+  bidirectional: false
