@@ -1,5 +1,6 @@
 """Datasets and the LightningDataModule: N-view samples from scene folders of any supported layout
-(plain, DTU training, BlendedMVS) and from generated synthetic scenes.
+(plain, DTU training, BlendedMVS) and from generated synthetic scenes; for ``predict``, one item per
+reference view of one scene, sharded across processes (:mod:`rmvsnet.lightning.predict`).
 
 A sample is a dict of tensors:
     images (N, 3, H, W) in [0, 1], reference first; K (N, 3, 3) at image resolution; E (N, 4, 4)
@@ -21,6 +22,7 @@ from torch.utils.data import DataLoader, Dataset
 from rmvsnet.data.scene import Scene
 from rmvsnet.errors import InputError
 from rmvsnet.geometry import depth_hypotheses, intrinsics_crop
+from rmvsnet.lightning.predict import ViewPredictionDataset, view_prediction_dataloader
 
 __all__ = ["MVSDataset", "MVSDataModule", "SceneSpec", "depth_at_feature_resolution", "open_scene"]
 
@@ -147,6 +149,15 @@ class MVSDataModule(pl.LightningDataModule):
         passed to :func:`rmvsnet.data.synthetic.generate_scene` as options (e.g. ``gt_points``).
         num_views / test_num_views: N in training (3) and at validation/test (5).
         num_depth, inverse_depth, scale, crop: see :class:`MVSDataset`.
+        predict_scene: the scene folder ``rmvsnet predict`` estimates depth for (test_num_views views per
+            reference, images resized by ``scale``; see :class:`~rmvsnet.lightning.predict.ViewPredictionDataset`).
+        predict_out: its output folder (``rmvsnet depth``'s layout); views already complete there are
+            skipped (resume), and :class:`~rmvsnet.lightning.predict.DepthPredictionWriter` writes there
+            unless given a folder of its own.
+        predict_views: reference view ids (default: every view with a source).
+        predict_num_depth: D; None takes DEPTH_NUM from each cam file, else the resolution formula
+            (as ``rmvsnet depth``). predict_auto_depth: always the resolution formula.
+        predict_inverse_depth: inverse-depth hypotheses (``rmvsnet depth``'s default) or uniform.
     """
 
     def __init__(
@@ -171,9 +182,17 @@ class MVSDataModule(pl.LightningDataModule):
         random_light: bool = True,
         batch_size: int = 1,
         num_workers: int = 0,
+        predict_scene: str | None = None,
+        predict_out: str | None = None,
+        predict_views: list[int] | None = None,
+        predict_num_depth: int | None = None,
+        predict_auto_depth: bool = False,
+        predict_inverse_depth: bool = True,
     ):
         super().__init__()
         self.save_hyperparameters()
+        self.predict_out = predict_out  # read by DepthPredictionWriter
+        self.predict_set: ViewPredictionDataset | None = None
 
     # -------------------------------------------------------------- synthetic generation
     def _synthetic_roots(self, specs: list[dict] | None) -> list[str]:
@@ -223,7 +242,33 @@ class MVSDataModule(pl.LightningDataModule):
             random_light=train and h.random_light,
         )
 
+    def predict_dataset(self) -> ViewPredictionDataset:
+        """The views of ``predict_scene`` still missing in ``predict_out``, every input checked.
+
+        Raises:
+            InputError: no scene or output folder configured, a bad scene, or an unwritable output.
+        """
+        from rmvsnet.data.io import prepare_output_folder
+
+        h = self.hparams
+        if not h.predict_scene or not h.predict_out:
+            raise InputError("predict needs a scene and an output folder: pass --data.predict_scene SCENE "
+                             "--data.predict_out OUT (see configs/predict.yaml)")
+        if h.predict_num_depth is not None and h.predict_num_depth < 2:
+            raise InputError(f"data.predict_num_depth must be at least 2, got {h.predict_num_depth}")
+        ds = ViewPredictionDataset(h.predict_scene, num_views=h.test_num_views, num_depth=h.predict_num_depth,
+                                   views=h.predict_views, inverse_depth=h.predict_inverse_depth,
+                                   auto_depth=h.predict_auto_depth, scale=h.scale, skip_complete=h.predict_out)
+        for sub in ("depths", "cams", "logs"):  # an unwritable output fails now, not after the first view
+            prepare_output_folder(Path(h.predict_out) / sub)
+        return ds
+
     def setup(self, stage: str | None = None) -> None:
+        if stage == "predict":
+            # every rank lists the missing views here, before any rank writes: Lightning's "post_setup"
+            # barrier follows, so all ranks shard the same list
+            self.predict_set = self.predict_dataset()
+            return
         self.train_set = self._dataset("train")
         self.val_set = self._dataset("val")
         self.test_set = self._dataset("test") or self.val_set
@@ -242,5 +287,13 @@ class MVSDataModule(pl.LightningDataModule):
 
     def test_dataloader(self) -> DataLoader:
         return self._loader(self.test_set, False)
+
+    def predict_dataloader(self) -> DataLoader:
+        """Batch size 1, rank ``r`` of ``W`` taking views ``r, r + W, …`` (run the Trainer with
+        ``use_distributed_sampler=False``)."""
+        if self.predict_set is None:
+            self.setup("predict")
+        assert self.predict_set is not None
+        return view_prediction_dataloader(self.predict_set, self.hparams.num_workers)
 
 

@@ -1,4 +1,5 @@
-"""LightningModule for R-MVSNet: forward + backward GRU training with masked cross-entropy.
+"""LightningModule for R-MVSNet: forward + backward GRU training with masked cross-entropy, and
+streaming depth prediction over reference views (``predict_step``, ``rmvsnet predict``).
 
 Both depth directions run in EVERY step: the features and the cost volume are computed once and
 the regularizer sweeps the forward (d_min → d_max) and backward (d_max → d_min) orders stacked in
@@ -13,7 +14,9 @@ import torch
 import torch.nn.functional as F
 
 from rmvsnet.geometry import nearest_hypothesis_index
+from rmvsnet.lightning.predict import predict_views
 from rmvsnet.models import build_model
+from rmvsnet.pipeline.depth import ViewDepth
 
 __all__ = ["RMVSNetModule", "depth_metrics_batch", "masked_cross_entropy"]
 
@@ -58,6 +61,11 @@ class RMVSNetModule(pl.LightningModule):
             0.9, 10k).
         log_images_every: log reference image, predicted/GT depth and probability to TensorBoard every
             this many validation epochs (first batch).
+        init_weights: weights to start from: a weights file, a Lightning checkpoint, or ``"shipped"``
+            (the weights shipped for ``regularizer``, :func:`rmvsnet.weights.shipped_path`).
+        predict_chunk: depth planes per streaming step in ``predict_step`` (memory is independent of D).
+        predict_tile, predict_max_memory_gb: tiled inference in ``predict_step`` (a tile size in pixels, or
+            a memory budget that picks it; :func:`rmvsnet.pipeline.tiling.tiled_infer`); None = whole images.
     """
 
     def __init__(
@@ -70,14 +78,18 @@ class RMVSNetModule(pl.LightningModule):
         lr_decay_steps: int = 10000,
         log_images_every: int = 1,
         init_weights: str | None = None,
+        predict_chunk: int = 4,
+        predict_tile: int | None = None,
+        predict_max_memory_gb: float | None = None,
     ):
         super().__init__()
         self.save_hyperparameters()
         self.model = build_model(regularizer)
         if init_weights:
-            from rmvsnet.weights import load_state
+            from rmvsnet.weights import load_state, shipped_path
 
-            self.model.load_state_dict(load_state(init_weights, regularizer))
+            path = shipped_path(regularizer) if init_weights == "shipped" else init_weights
+            self.model.load_state_dict(load_state(path, regularizer))
 
     def forward(self, batch: dict, direction: str = "forward") -> dict:
         return self.model.infer(batch["images"], batch["K"], batch["E"], batch["depths"], direction=direction)
@@ -113,6 +125,15 @@ class RMVSNetModule(pl.LightningModule):
 
     def test_step(self, batch: dict, batch_idx: int) -> dict:
         return self._eval_step(batch, "test", batch_idx)
+
+    def predict_step(self, batch: dict, batch_idx: int) -> list[ViewDepth]:
+        """Streaming inference for a :class:`~rmvsnet.lightning.predict.ViewPredictionDataset` batch
+        (``images`` (B, N, 3, H, W), ``K`` (B, N, 3, 3), ``E`` (B, N, 4, 4), ``depths`` (B, D), ``view`` (B,),
+        ``depth_min``/``depth_max`` (B,)): one :class:`ViewDepth` per item, at 1/4 resolution, for
+        :class:`~rmvsnet.lightning.predict.DepthPredictionWriter` to write."""
+        h = self.hparams
+        return predict_views(self.model, batch, chunk=h.predict_chunk, tile=h.predict_tile,
+                             max_memory_gb=h.predict_max_memory_gb)
 
     def _log_images(self, batch: dict, out: dict) -> None:
         logger = getattr(self, "logger", None)

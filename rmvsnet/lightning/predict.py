@@ -13,7 +13,7 @@
 * :class:`DepthPredictionWriter`: writes each view's outputs with
   :func:`rmvsnet.pipeline.depth.write_view_depth` (every file atomic, the cam file last) as soon as
   its batch ends, and keeps a per-rank log ``OUT/logs/predict_rank{r}.txt`` (one ``rank view`` line
-  per written view, rewritten atomically).
+  per view this run wrote, rewritten atomically; empty when every view was already complete).
 
 Usage::
 
@@ -244,17 +244,35 @@ class DepthPredictionWriter(BasePredictionWriter):
     """Writes every predicted view as its batch ends, and logs ``rank view`` lines per rank.
 
     Args:
-        output_dir: the depth run's output folder (``depths/``, ``cams/``, ``logs/`` inside).
+        output_dir: the depth run's output folder (``depths/``, ``cams/``, ``logs/`` inside); None takes
+            the datamodule's ``predict_out`` (:class:`~rmvsnet.lightning.data.MVSDataModule`), so a
+            config names the folder once.
         write_interval: ``"batch"`` (default: a crash loses at most the current view).
     """
 
-    def __init__(self, output_dir: str | os.PathLike, write_interval: str = "batch"):
+    def __init__(self, output_dir: str | os.PathLike | None = None, write_interval: str = "batch"):
         super().__init__(write_interval)
-        self.output_dir = Path(output_dir)
+        self._given_dir = Path(output_dir) if output_dir is not None else None
+        self.output_dir = self._given_dir  # resolved again at each predict start
         self.written: list[int] = []
 
     def log_path(self, rank: int) -> Path:
+        if self.output_dir is None:
+            raise InputError("DepthPredictionWriter has no output folder (pass output_dir or --data.predict_out)")
         return self.output_dir / "logs" / f"predict_rank{rank}.txt"
+
+    def setup(self, trainer: pl.Trainer, pl_module: pl.LightningModule, stage: str) -> None:
+        if stage != "predict":
+            return
+        out = self._given_dir or getattr(trainer.datamodule, "predict_out", None)
+        if out is None:
+            raise InputError("DepthPredictionWriter has no output folder: pass its output_dir or "
+                             "--data.predict_out OUT")
+        self.output_dir = Path(out)
+        self.written = []
+        # the log lists this run's views, even none: with nothing left to predict (resume) Lightning
+        # skips the predict loop and its hooks, but not setup
+        write_text(self.log_path(trainer.global_rank), "")
 
     def on_predict_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
         loaders = trainer.predict_dataloaders
@@ -268,7 +286,6 @@ class DepthPredictionWriter(BasePredictionWriter):
                     f"predicting over {trainer.world_size} processes needs a non-padding sampler "
                     f"(got {type(sampler).__name__}): build the Trainer with use_distributed_sampler=False "
                     "and load views with view_prediction_dataloader / ViewPredictionDataModule")
-        self.written = []
 
     def write_on_batch_end(
         self, trainer: pl.Trainer, pl_module: pl.LightningModule, prediction: Any,
