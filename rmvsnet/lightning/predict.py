@@ -40,7 +40,14 @@ from rmvsnet.data.io import write_text
 from rmvsnet.data.scene import Scene
 from rmvsnet.errors import InputError
 from rmvsnet.geometry import depth_hypotheses, intrinsics_scale
-from rmvsnet.pipeline.depth import DepthOptions, ViewDepth, choose_num_depth, view_outputs, write_view_depth
+from rmvsnet.pipeline.depth import (
+    DepthOptions,
+    ViewDepth,
+    check_views,
+    choose_num_depth,
+    view_outputs,
+    write_view_depth,
+)
 
 __all__ = [
     "DepthPredictionWriter",
@@ -100,12 +107,7 @@ class ViewPredictionDataset(Dataset):
         ids = [ref] + self.scene.source_ids(ref, self.opts.num_views)
         loaded = [self.scene.load_view(v, scale=self.opts.scale, with_depth=False, num_depth=self.opts.num_depth)
                   for v in ids]
-        H, W = loaded[0].image.shape[:2]
-        for v in loaded[1:]:
-            if v.image.shape[:2] != (H, W):
-                raise InputError(f"image is {v.image.shape[1]}x{v.image.shape[0]} but reference view {ref} is "
-                                 f"{W}x{H}; all views of a sample must share one size",
-                                 self.scene.views[v.id].image_path)
+        check_views(self.scene, loaded, ids)  # the checks of rmvsnet depth: sizes, finite values, at least 16×16
         D = choose_num_depth(self.scene, loaded[0], self.opts)
         v0 = loaded[0]
         return {

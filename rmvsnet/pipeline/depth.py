@@ -21,7 +21,8 @@ from rmvsnet.errors import InputError
 from rmvsnet.geometry import depth_hypotheses, intrinsics_scale, num_depth_from_resolution
 from rmvsnet.geometry.refinement import RefinementConfig, refine_depth
 
-__all__ = ["DepthOptions", "ViewDepth", "choose_num_depth", "estimate_view_depth", "run_depth", "view_outputs"]
+__all__ = ["DepthOptions", "ViewDepth", "check_views", "choose_num_depth", "estimate_view_depth", "run_depth",
+           "view_outputs"]
 
 FEATURE_SCALE = 0.25  # the network predicts at 1/4 resolution
 
@@ -97,7 +98,8 @@ def view_outputs(out: Path, vid: int, refine: bool) -> list[Path]:
     return [d / n for n in names] + [out / "cams" / f"{vid:08d}_cam.txt"]
 
 
-def _check_views(scene: Scene, views: list[LoadedView], ids: list[int]) -> None:
+def check_views(scene: Scene, views: list[LoadedView], ids: list[int]) -> None:
+    """The loaded views of one sample (reference first) share one size, are finite and at least 16×16."""
     H, W = views[0].image.shape[:2]
     for v in views[1:]:
         if v.image.shape[:2] != (H, W):
@@ -116,7 +118,7 @@ def estimate_view_depth(scene: Scene, ref: int, model: torch.nn.Module, opts: De
     src = scene.source_ids(ref, opts.num_views)
     ids = [ref] + src
     views = [scene.load_view(v, scale=opts.scale, with_depth=False, num_depth=opts.num_depth) for v in ids]
-    _check_views(scene, views, ids)
+    check_views(scene, views, ids)
     D = choose_num_depth(scene, views[0], opts)
     dmin, dmax = views[0].depth_min, views[0].depth_max
     param = next(iter(model.parameters()), None)

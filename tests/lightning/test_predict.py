@@ -128,3 +128,20 @@ def test_ddp_prediction_writes_every_view_once(scene, tmp_path):
         vd = read_view_depth(out, v)
         assert vd.depth.shape == (12, 16) and vd.num_depth == 16
         assert np.isfinite(vd.depth).all() and (vd.prob >= 0).all() and (vd.prob <= 1).all()
+
+
+def test_dataset_checks_images_as_depth_does(scene, tmp_path):
+    """A source image of another size fails before any view is predicted, naming that file."""
+    import shutil
+
+    from PIL import Image
+
+    from rmvsnet.errors import InputError
+
+    bad = tmp_path / "scene"
+    shutil.copytree(scene, bad)
+    img = bad / "images" / "00000001.png"
+    Image.open(img).resize((32, 24)).save(img)
+    with pytest.raises(InputError, match="share one image size") as e:
+        ViewPredictionDataset(bad, num_views=3, num_depth=8)
+    assert e.value.path == str(img)
