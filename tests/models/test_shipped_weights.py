@@ -1,6 +1,7 @@
 """The shipped GRU weights load and reach their measured accuracy (docs/RESULTS.md)."""
 
 import pytest
+import torch
 
 from rmvsnet.data.scene import Scene
 from rmvsnet.data.synthetic import generate_scene
@@ -44,3 +45,13 @@ def test_shipped_gru_on_middlebury_motorcycle(tmp_path):
     print(m)
     # measured with benchmarks/middlebury.py: MAE 159.1 mm, 0.533 within 2 intervals
     assert m["mae"] < 190 and m["within_2_interval"] > 0.48
+
+
+@pytest.mark.parametrize("name", ["spatial", "wta"])
+def test_shipped_ablation_weights_load(name):
+    """The ablation regularizers trained with the GRU's budget ship too (docs/RESULTS.md, network ablation)."""
+    model = load_pretrained(name)
+    assert model.regularizer_name == name and not model.training
+    fresh = build_model(name)
+    # trained, not the initialisation: some weight differs from a fresh model's
+    assert any(not torch.equal(a, b) for a, b in zip(model.state_dict().values(), fresh.state_dict().values()))
