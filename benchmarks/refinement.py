@@ -1,4 +1,5 @@
-"""Seconds per view of the variational depth refinement (paper §4.2: 6.2 s/view on a GTX 1080 Ti).
+"""Seconds per view of the variational depth refinement (paper §4.2: 6.2 s/view on a GTX 1080 Ti), and
+(``--accuracy``) its effect on the shipped GRU's depth maps on held-out generated scenes.
 
 A reference view and 4 source views of a textured slanted plane (rendered analytically at the
 depth-map size), a depth map half a plane step off, 20 iterations, float32, all torch threads (or
@@ -6,12 +7,22 @@ depth-map size), a depth map half a plane step off, 20 iterations, float32, all 
 the wall time includes waiting for the cores); a one-iteration warm-up per size is not timed.
 
     .venv/bin/python benchmarks/refinement.py [--sizes 160x128 320x256 800x600] [--repeats 2]
+
+With ``--accuracy``: the shipped GRU (``load_pretrained("gru")``) through
+:func:`rmvsnet.pipeline.depth.estimate_view_depth` with and without ``refine`` on generated scenes
+(seeds 9100+, never used in training), every view as reference; depth MAE of the network's map
+(its winner-take-all staircase) and of the refined map against the GT sampled at the depth map's
+pixel centres (:func:`rmvsnet.pipeline.depth_eval.gt_at_resolution`), one Markdown row per scene.
+
+    .venv/bin/python benchmarks/refinement.py --accuracy [--seeds 9100,9101] [--kinds ring,walk]
+        [--size 160x128] [--views 6] [--num-depth 48]
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import tempfile
 import time
 
 import numpy as np
@@ -87,13 +98,79 @@ def time_refinement(width: int, height: int, repeats: int, iterations: int = 20)
     return min(times)
 
 
+def accuracy_rows(seeds: list[int], kinds: list[str], size: tuple[int, int], views: int, num_depth: int,
+                  scenes_dir: str) -> list[dict]:
+    """Per scene: depth MAE of the GRU's map and of its refinement, over the views' valid GT pixels."""
+    from rmvsnet.data.scene import Scene
+    from rmvsnet.data.synthetic import generate_scene
+    from rmvsnet.pipeline.depth import DepthOptions, estimate_view_depth
+    from rmvsnet.pipeline.depth_eval import gt_at_resolution
+    from rmvsnet.weights import load_pretrained
+
+    model = load_pretrained("gru")
+    opts = DepthOptions(num_views=views, num_depth=num_depth, refine=True)  # num_views counts the reference
+    W, H = size
+    rows = []
+    for kind in kinds:
+        for seed in seeds:
+            root = os.path.join(scenes_dir, f"{kind}_{seed}_{W}x{H}_v{views}")
+            if not os.path.exists(os.path.join(root, "pair.txt")):
+                generate_scene(root, seed=seed, num_views=views, size=(W, H), kind=kind, num_depth=num_depth)
+            scene = Scene.from_folder(root)
+            err0, err1, seconds, worse = [], [], 0.0, 0
+            for v in scene.ids:
+                t = time.perf_counter()
+                vd = estimate_view_depth(scene, v, model, opts)  # one network run gives both maps
+                seconds += time.perf_counter() - t
+                gt = gt_at_resolution(scene.load_view(v, num_depth=num_depth).depth, vd.depth.shape)
+                ok = (gt > 0) & np.isfinite(gt) & (vd.depth > 0) & (vd.refined > 0)
+                e0, e1 = np.abs(vd.depth - gt)[ok], np.abs(vd.refined - gt)[ok]
+                err0.append(e0)
+                err1.append(e1)
+                worse += int(e1.mean() > e0.mean())
+            e0, e1 = np.concatenate(err0), np.concatenate(err1)
+            rows.append(dict(scene=f"{kind} {seed}", views=len(scene.ids), pixels=e0.size, mae0=float(e0.mean()),
+                             mae1=float(e1.mean()), med0=float(np.median(e0)), med1=float(np.median(e1)),
+                             worse=worse, seconds=seconds / len(scene.ids)))
+    return rows
+
+
+def print_accuracy(rows: list[dict], size: tuple[int, int], views: int, num_depth: int) -> None:
+    W, H = size
+    print(f"shipped GRU, {W}×{H} images, {views} views (all as reference, {views - 1} sources each), D={num_depth} "
+          f"inverse depth; depth maps at {W // 4}×{H // 4}, refined at that size (upsample 1)")
+    print()
+    print("| scene | pixels | MAE network | MAE refined | change | median network | median refined "
+          "| views worse | s / view (net + refine) |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        change = 100 * (r["mae1"] / r["mae0"] - 1)
+        print(f"| {r['scene']} | {r['pixels']} | {r['mae0']:.4f} | {r['mae1']:.4f} | {change:+.1f} % | "
+              f"{r['med0']:.4f} | {r['med1']:.4f} | {r['worse']}/{r['views']} | {r['seconds']:.2f} |")
+    mean = np.mean([100 * (r["mae1"] / r["mae0"] - 1) for r in rows])
+    print(f"\nmean change of the MAE: {mean:+.1f} %")
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--sizes", nargs="+", default=["160x128", "320x256", "800x600"], help="depth-map sizes WxH")
     p.add_argument("--repeats", type=int, default=2, help="timed runs per size (the minimum is reported)")
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: all cores)")
+    p.add_argument("--accuracy", action="store_true", help="MAE of the GRU's depth with and without refinement")
+    p.add_argument("--seeds", default="9100,9101", help="--accuracy: scene seeds (9100+ are held out)")
+    p.add_argument("--kinds", default="ring,walk", help="--accuracy: scene kinds")
+    p.add_argument("--size", default="160x128", help="--accuracy: image size WxH")
+    p.add_argument("--views", type=int, default=6, help="--accuracy: views per scene")
+    p.add_argument("--num-depth", type=int, default=48, help="--accuracy: depth planes D")
+    p.add_argument("--scenes-dir", default=os.path.join(tempfile.gettempdir(), "rmvsnet_refinement_scenes"))
     a = p.parse_args(argv)
     torch.set_num_threads(a.threads or os.cpu_count() or 1)
+    if a.accuracy:
+        size = tuple(int(x) for x in a.size.lower().split("x"))
+        rows = accuracy_rows([int(s) for s in a.seeds.split(",")], a.kinds.split(","), size, a.views, a.num_depth,
+                             a.scenes_dir)
+        print_accuracy(rows, size, a.views, a.num_depth)
+        return 0
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {os.cpu_count()} cores, "
           f"load average {load:.1f} at start; 4 source views, 20 iterations, float32")

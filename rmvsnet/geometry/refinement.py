@@ -33,9 +33,24 @@ Convention:
       ``min_window_fraction`` of, or (when source depth maps are given) that lie more than
       ``occlusion_intervals`` plane steps behind the source's own surface. The paper's Σ_i is
       divided by the number of source views S, so the step means the same for any S.
-    * **Smoothness.** ``λ_s Σ_p (1/|N|) Σ_{p'∈N(p)} w(p, p')·((D(p) − D(p'))/u)²`` with u the
-      larger unit of the pair, so the term is in the units of x (scale-free) and its curvature is
-      at most ``4λ_s`` per unit²: the default ``λ(0)·4λ_s = 1.6 < 2`` is stable. Pairs whose
+    * **Smoothness.** ``λ_s Σ_p (1/|N|) Σ_{p'∈N(p)} w(p, p')·((D(p) − D(p'))/v)²`` with
+      ``v = min(max(u(p), u(p')), u_ref)`` and ``u_ref`` the ``smoothness_unit_quantile`` (median) of
+      u over the map's valid pixels. Where units are small (near, well-measured pixels) this is the
+      term in units of x; above ``u_ref`` it is the paper's (D(p) − D(p'))² in depth units, scaled by
+      the one global ``u_ref`` (so still scale-free). The step at each pixel is divided by the
+      stiffness that adds, ``λ(t)·(v_p/u(p))²`` with ``v_p = min(u(p), u_ref)`` (a Jacobi-style
+      preconditioner): every pixel's smoothness curvature stays at most ``4λ_s`` per unit² of its
+      own step, so the default ``λ(0)·4λ_s = 1.6 < 2`` is stable, and a pixel whose one unit of x
+      is k times ``u_ref`` in depth weighs its photo term k² less against its neighbours.
+      Why: with a purely per-pixel unit (``smoothness_unit_quantile = 1``, the previous behaviour)
+      every pixel trusts its photo term equally *per pixel of epipolar motion*, and the ZNCC's
+      sub-pixel noise (~0.2 px at 128×96) becomes a depth error ∝ the interval. From a pure
+      staircase on the walk scenes (far wall on the widest plane, 26× the near interval) that noise
+      raised the depth MAE of the farthest 10 % of pixels by 32 % (4.70 → 6.19) and the whole map's
+      by 5 %, while the error in plane steps fell everywhere; it also beat the accept-if-the-photo-
+      cost-fell safeguard, since the photo cost there did fall (0.796 → 0.781, below its 0.794 at the
+      GT). In depth units the far pixels lean on their neighbours, as in the paper's energy; the far
+      decile then falls 4.70 → 4.55 and the map 15 %. Pairs whose
       initial depths differ by more than ``2·max_offset`` plane steps are left out: two clamped
       pixels can never meet, and the quadratic would only drag both sides of a depth edge to their
       clamp limits. ``w = exp(−ΔI²/σ)`` on the grey reference (mean of RGB) on the **[0, 255]**
@@ -74,6 +89,7 @@ __all__ = [
 # Projected points closer than this (relative to the reference depth) to a camera plane are "behind".
 _MIN_DEPTH_FRACTION = 1e-3
 _TINY = 1e-30
+_QUANTILE_MAX = 1 << 24
 
 
 @dataclass
@@ -108,6 +124,9 @@ class RefinementConfig:
             far plane, −max_offset steps in inverse depth can reach infinity).
         min_window_fraction: a view counts at a pixel only where it sees at least this fraction of
             the ZNCC window (a correlation over a few pixels is noise with large gradients).
+        smoothness_unit_quantile: u_ref, above which the smoothness is in depth units, is this
+            quantile of the per-pixel units over the valid pixels (0.5: the median); 1 makes the
+            smoothness per-pixel (in units of x) everywhere. See the module Convention.
     """
 
     iterations: int = 20
@@ -126,6 +145,7 @@ class RefinementConfig:
     zncc_eps: float = 3e-2
     max_depth_ratio: float = 2.0
     min_window_fraction: float = 0.5
+    smoothness_unit_quantile: float = 0.5
 
     def __post_init__(self) -> None:
         if self.iterations < 0:
@@ -134,6 +154,8 @@ class RefinementConfig:
             raise InputError("step, max_offset and smoothness must be >= 0 and decay > 0")
         if self.unit_pixels <= 0 or self.zncc_eps <= 0 or self.max_depth_ratio <= 1:
             raise InputError("unit_pixels and zncc_eps must be > 0 and max_depth_ratio > 1")
+        if not 0 <= self.smoothness_unit_quantile <= 1:
+            raise InputError(f"smoothness_unit_quantile must be in [0, 1], got {self.smoothness_unit_quantile}")
         if not 0 <= self.min_window_fraction <= 1 or self.occlusion_intervals < 0:
             raise InputError("min_window_fraction must be in [0, 1] and occlusion_intervals >= 0")
         if self.sigma <= 0 or self.intensity_scale <= 0:
@@ -410,7 +432,8 @@ def smoothness_energy(
     Args:
         depth: (B, H, W). ref_image: (B, C, H, W) in [0, 1].
         depth_unit: (B,) or (B, H, W) positive depth of one unit u of the normalised variable
-            (refine_depth: the depth step that moves the source projections by ``unit_pixels``).
+            (refine_depth: ``min(u, u_ref)``, u the depth step that moves the source projections by
+            ``unit_pixels``).
         valid: optional (B, H, W) bool. sigma, intensity_scale, neighbourhood: see :class:`RefinementConfig`.
         initial_depth: optional (B, H, W) depths that define the depth edges; max_jump: (B,),
             (B, H, W) or float, in depth units (both or neither).
@@ -573,7 +596,8 @@ def refine_depth(
     Each step re-warps the sources through the current depth, takes ``∂E/∂x`` by autograd
     (``x`` = normalised offset in inverse depth, see the module Convention), moves
     ``x ← x − λ(t)·∂E/∂x``, clamps it so the depth stays within ±max_offset plane steps and decays
-    ``λ(t+1) = decay·λ(t)``.
+    ``λ(t+1) = decay·λ(t)``; the step is scaled per pixel where the smoothness is in depth units
+    (see the module Convention, Smoothness).
 
     Args:
         depth: (B, h, w) initial z-depths (e.g. winner-take-all at 1/4 resolution); 0 = none.
@@ -662,6 +686,10 @@ def refine_depth(
         lo, hi = (lo - rho0) / unit_rho, (hi - rho0) / unit_rho  # the clamp, in units of x
         margin = (cfg.occlusion_intervals * iv_opt).detach()
         edge_depth, max_jump = d0.detach(), (2 * cfg.max_offset * iv_opt).detach()
+        # smoothness in depth units above the reference unit u_ref (the paper's (D(p) − D(p'))²), with
+        # the step divided by the stiffness that adds, so every pixel stays stable
+        smooth_unit = torch.minimum(unit, _unit_reference(unit, ok_up, cfg.smoothness_unit_quantile))
+        step_scale = (smooth_unit / unit) ** 2
         lam = float(cfg.step)
         x = torch.zeros_like(d0, requires_grad=True)
         for _ in range(cfg.iterations):
@@ -669,15 +697,26 @@ def refine_depth(
                 x = x.detach().requires_grad_(True)
             D = torch.where(ok_up, 1 / (rho0 + x * unit_rho), torch.zeros_like(d0))
             energy = refinement_energy(
-                D, ref, src, Kr, Er, Ks, Es, unit, ok_up, cfg, sd, margin, edge_depth, max_jump
+                D, ref, src, Kr, Er, Ks, Es, smooth_unit, ok_up, cfg, sd, margin, edge_depth, max_jump
             ).sum()
             (grad,) = torch.autograd.grad(energy, x, create_graph=create_graph)
-            x = torch.minimum(torch.maximum(x - lam * grad, lo), hi)
+            x = torch.minimum(torch.maximum(x - lam * step_scale * grad, lo), hi)
             lam *= cfg.decay
         refined = 1 / (rho0 + x * unit_rho)
     if not create_graph:  # the steps are constants; the gradient w.r.t. the input depth is the identity
         refined = D0 + (refined - D0).detach()
     return torch.where(ok_up, refined, torch.zeros_like(refined))
+
+
+def _unit_reference(unit: torch.Tensor, valid: torch.Tensor, quantile: float) -> torch.Tensor:
+    """Per batch element, the ``quantile`` of ``unit`` over the valid pixels → (B, 1, 1) (1 where none)."""
+    refs = []
+    for u, ok in zip(unit, valid, strict=True):
+        values = u[ok]
+        if values.numel() > _QUANTILE_MAX:  # torch.quantile's input limit: an even subsample
+            values = values[:: values.numel() // _QUANTILE_MAX + 1]
+        refs.append(torch.quantile(values, quantile) if values.numel() else u.new_ones(()))
+    return torch.stack(refs)[:, None, None]
 
 
 def _pixel_rate(

@@ -238,13 +238,14 @@ def test_refinement_reduces_error_from_a_wta_staircase(scenes):
     assert np.mean(reductions) >= 0.30, lines
 
 
-def test_pure_staircase_error_in_plane_steps_falls_on_every_scene(scenes):
-    # GT snapped to planes over the cam file's own range, no label noise: the error in plane steps
-    # (inverse depth) falls everywhere; depth MAE can rise on walk scenes, whose far wall sits on
-    # the last plane (staircase error there ~0.05 plane of a huge far interval)
+def test_pure_staircase_error_falls_on_every_scene(scenes):
+    # GT snapped to planes over the cam file's own range, no label noise. A walk scene's far wall
+    # sits on the last, widest plane (staircase error there ~0.05 of a huge interval), so a small
+    # inverse-depth wobble there is a large depth error: depth MAE must fall too, not only the
+    # error in plane steps (the depth-unit smoothness above the median unit is what keeps it so)
     lines = []
     for k, (name, scene) in enumerate(scenes):
-        if name not in ("ring0", "ring1", "walk0"):  # a subset keeps the file's run time down
+        if name not in ("ring0", "walk0", "walk1"):  # a subset keeps the file's run time down
             continue
         gt, init, out, interval, ok = _refine_scene(scene, k, noise=0.0, overshoot=False)
         step_rho = interval / init.clamp_min(1e-12) ** 2
@@ -252,8 +253,9 @@ def test_pure_staircase_error_in_plane_steps_falls_on_every_scene(scenes):
         s1 = ((1 / out - 1 / gt).abs() / step_rho)[ok].mean().item()
         med = ((out - gt).abs() / interval)[_smooth_surfaces(gt, ok)].median().item()
         e0, e1 = (init - gt).abs()[ok].mean().item(), (out - gt).abs()[ok].mean().item()
-        lines.append(f"{name}: plane-step MAE {s0:.3f} -> {s1:.3f}, smooth median {med:.3f}, "
-                     f"depth MAE {e0:.4f} -> {e1:.4f}")
+        lines.append(f"{name}: depth MAE {e0:.4f} -> {e1:.4f} ({100 * (1 - e1 / e0):.0f}%), "
+                     f"plane-step MAE {s0:.3f} -> {s1:.3f}, smooth median {med:.3f}")
+        assert e1 < 0.95 * e0, lines[-1]
         assert s1 < 0.9 * s0, lines[-1]
         assert med < 0.25, lines[-1]
     print("\n" + "\n".join(lines))
