@@ -15,7 +15,6 @@ import tempfile
 import time
 
 import numpy as np
-import torch
 
 from rmvsnet.data.middlebury import MOTORCYCLE, motorcycle_scene
 from rmvsnet.data.scene import Scene
@@ -68,7 +67,8 @@ def main() -> None:
     sg_q = gt_at_resolution(sg, (h, w))
     g = gt_at_resolution(lv.depth, (h, w))
     interval = (lv.depth_max - lv.depth_min) / (a.num_depth - 1)
-    rows.append(("opencv-sgbm", depth_metrics(sg_q, g, depth_interval=interval, depth_range=(lv.depth_min, lv.depth_max)),
+    rows.append(("opencv-sgbm",
+                 depth_metrics(sg_q, g, depth_interval=interval, depth_range=(lv.depth_min, lv.depth_max)),
                  time.time() - t))
     print(f"\nMiddlebury 2014 Motorcycle (skimage), scale {a.scale}: {lv.image.shape[1]}x{lv.image.shape[0]}, "
           f"D={a.num_depth} inverse depth over {lv.depth_min:.0f}-{lv.depth_max:.0f} mm, errors at {w}x{h}")

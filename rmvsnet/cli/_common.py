@@ -29,7 +29,7 @@ def positive_float(s: str) -> float:
     return v
 
 
-def add_depth_arguments(p: argparse.ArgumentParser) -> None:
+def add_depth_arguments(p: argparse.ArgumentParser, upsample: int = 1) -> None:
     p.add_argument("--views", type=positive_int, default=5, help="views per reference incl. itself (default 5)")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--num-depth", type=positive_int, help="depth planes D (default: the cam file's, else --auto-depth)")
@@ -39,7 +39,8 @@ def add_depth_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--weights", help="weights file (.pt or Lightning .ckpt); default: the shipped ones")
     p.add_argument("--refine", action=argparse.BooleanOptionalAction, default=True,
                    help="variational depth refinement (default on)")
-    p.add_argument("--upsample", type=positive_int, default=1, help="upsample depth before refinement (paper T&T: 2)")
+    p.add_argument("--upsample", type=positive_int, default=upsample,
+                   help=f"upsample depth before refinement (paper T&T: 2; default {upsample})")
     p.add_argument("--scale", type=float, default=1.0, help="resize input images by this factor first")
     p.add_argument("--chunk", type=positive_int, default=4, help="depth planes per streaming step")
     p.add_argument("--max-memory", type=positive_float, metavar="GB",

@@ -13,11 +13,12 @@ def add_parser(sub) -> None:
                        "visibility-based fusion; writes OUT/fused.ply, OUT/fused.png and per-view PFM/PNG maps.")
     p.add_argument("scene", help="scene folder")
     p.add_argument("-o", "--out", required=True, help="output folder")
-    add_depth_arguments(p)
+    add_depth_arguments(p, upsample=2)  # fused clouds from 1/4-resolution maps are too sparse
     p.add_argument("--prob-thresh", type=float,
                    help="photometric filter: min probability (default per model: gru/spatial/wta 0.3 as in the "
                    "paper, cnn3d 0.8 as MVSNet, zncc 0.1)")
-    p.add_argument("--min-consistent", type=positive_int, default=3, help="geometric filter: min consistent views (3)")
+    p.add_argument("--min-consistent", type=positive_int, default=2,
+                   help="geometric filter: min consistent views (default 2; the paper's 3 is for DTU's 49 views)")
     p.add_argument("--reproj-px", type=float, default=1.0, help="geometric filter: max reprojection error px (1)")
     p.add_argument("--rel-depth", type=float, default=0.01, help="geometric filter: max relative depth diff (0.01)")
     p.add_argument("--no-photometric", action="store_true", help="skip the photometric filter (ablation)")
@@ -31,7 +32,8 @@ def run(args: argparse.Namespace) -> int:
 
     opts = ReconstructOptions(
         depth=depth_options(args),
-        prob_thresh=args.prob_thresh if args.prob_thresh is not None else PROB_THRESHOLDS[args.regularizer], min_consistent=args.min_consistent,
+        prob_thresh=args.prob_thresh if args.prob_thresh is not None else PROB_THRESHOLDS[args.regularizer],
+        min_consistent=args.min_consistent,
         reproj_px=args.reproj_px, rel_depth=args.rel_depth, photometric_filter=not args.no_photometric,
         geometric_filter=not args.no_geometric, visibility_fusion=not args.no_visibility,
     )

@@ -222,7 +222,8 @@ class MVSDataModule(pl.LightningDataModule):
         synth = self._synthetic_roots({"train": h.synthetic_train, "val": h.synthetic_val,
                                        "test": h.synthetic_test}[stage])
         scans = {"train": h.dtu_train_scans, "val": h.dtu_val_scans, "test": h.dtu_val_scans}[stage] or []
-        dtu = [SceneSpec(h.dtu_root, scan=s, light=None if stage == "train" else 3) for s in scans] if h.dtu_root else []
+        light = None if stage == "train" else 3
+        dtu = [SceneSpec(h.dtu_root, scan=s, light=light) for s in scans] if h.dtu_root else []
         return list(plain) + synth + dtu
 
     def _dataset(self, stage: str) -> Dataset | None:
@@ -275,7 +276,8 @@ class MVSDataModule(pl.LightningDataModule):
 
     def _loader(self, ds, shuffle: bool) -> DataLoader:
         if ds is None:
-            raise InputError("no scenes configured for this stage (data.init_args: train_scenes / synthetic_train / ...)")
+            raise InputError("no scenes configured for this stage "
+                             "(data.init_args: train_scenes / synthetic_train / ...)")
         return DataLoader(ds, batch_size=self.hparams.batch_size if shuffle else 1, shuffle=shuffle,
                           num_workers=self.hparams.num_workers, persistent_workers=self.hparams.num_workers > 0)
 

@@ -10,6 +10,7 @@ import numpy as np
 import torch
 
 from rmvsnet.data.scene import Scene
+from rmvsnet.geometry.refinement import RefinementConfig
 from rmvsnet.pipeline.depth import DepthOptions
 from rmvsnet.pipeline.reconstruct import ReconstructOptions, reconstruct
 
@@ -43,7 +44,8 @@ def run_demo(out: str | Path, cfg: DemoConfig | None = None, weights: str | None
         generate_scene(scene_dir, seed=cfg.seed, num_views=cfg.views, size=cfg.size, kind=cfg.kind,
                        num_depth=cfg.num_depth)
     scene = Scene.from_folder(scene_dir)
-    opts = ReconstructOptions(depth=DepthOptions(num_views=5, num_depth=cfg.num_depth, refine=cfg.refine))
+    opts = ReconstructOptions(depth=DepthOptions(num_views=5, num_depth=cfg.num_depth, refine=cfg.refine,
+                                                 refinement=RefinementConfig(upsample=2)))
     rec_dir = out / "reconstruction"
     res = reconstruct(scene, rec_dir, model, opts, progress=progress)
     pred, _ = read_ply(res.ply)

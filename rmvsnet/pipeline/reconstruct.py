@@ -18,6 +18,7 @@ import torch.nn.functional as F
 
 from rmvsnet.data.scene import Scene
 from rmvsnet.geometry import intrinsics_scale
+from rmvsnet.geometry.refinement import RefinementConfig
 from rmvsnet.pipeline.depth import DepthOptions, read_view_depth, run_depth
 from rmvsnet.pipeline.filtering import geometric_filter, photometric_mask
 from rmvsnet.pipeline.fusion import FusedCloud, FusionConfig, fuse_depth_maps
@@ -33,12 +34,18 @@ __all__ = ["PROB_THRESHOLDS", "ReconstructOptions", "ReconstructResult", "recons
 
 @dataclass
 class ReconstructOptions:
-    """Post-processing parameters with the paper's defaults (GRU model: probability ≥ 0.3; consistent
-    in ≥ 3 views with reprojection error < 1 px and relative depth difference < 0.01)."""
+    """Post-processing parameters. The paper's, except two measured choices (docs/RESULTS.md,
+    post-processing ablation; ``benchmarks/postprocess.py --tune`` on seeds 9300–9301, checked on the
+    held-out 9200–9201): refinement at ×2 the network's depth resolution (the paper's Tanks and Temples
+    setting; fusing 1/4-resolution maps leaves the cloud too sparse) and consistency in ≥ 2 views
+    rather than the paper's 3, which is for DTU's 49-view scenes with 10 sources (``min_consistent=3``
+    reproduces it). GRU model: probability ≥ 0.3; reprojection error < 1 px and relative depth
+    difference < 0.01."""
 
-    depth: DepthOptions = field(default_factory=lambda: DepthOptions(refine=True))
+    depth: DepthOptions = field(
+        default_factory=lambda: DepthOptions(refine=True, refinement=RefinementConfig(upsample=2)))
     prob_thresh: float = 0.3
-    min_consistent: int = 3
+    min_consistent: int = 2
     reproj_px: float = 1.0
     rel_depth: float = 0.01
     max_sources: int = 10

@@ -13,7 +13,8 @@ def test_inverse_sampling_matches_the_paper_formula_by_hand():
     assert torch.allclose(got, torch.tensor(want, dtype=torch.float64), rtol=1e-12)
     assert got[0].item() == pytest.approx(425.0) and got[-1].item() == pytest.approx(935.0)
     # equal spacing in 1/d
-    assert torch.allclose(torch.diff(1 / got), torch.full((D - 1,), (1 / dmax - 1 / dmin) / (D - 1), dtype=torch.float64))
+    step = torch.full((D - 1,), (1 / dmax - 1 / dmin) / (D - 1), dtype=torch.float64)
+    assert torch.allclose(torch.diff(1 / got), step)
 
 
 def test_uniform_sampling_and_batching():
@@ -47,7 +48,8 @@ def test_num_depth_formula_by_hand():
     dmin, dmax = 2.0, 8.0
     rho = dmin / 200.0  # neighbouring pixels at depth dmin are dmin/f apart
     want = round((1 / dmin - 1 / dmax) / (1 / dmin - 1 / (dmin + rho)))
-    got = num_depth_from_resolution(K, E, torch.tensor([dmin], dtype=torch.float64), torch.tensor([dmax], dtype=torch.float64))
+    got = num_depth_from_resolution(K, E, torch.tensor([dmin], dtype=torch.float64),
+                                    torch.tensor([dmax], dtype=torch.float64))
     assert got.item() == want == 151
 
 

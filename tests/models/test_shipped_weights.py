@@ -54,4 +54,5 @@ def test_shipped_ablation_weights_load(name):
     assert model.regularizer_name == name and not model.training
     fresh = build_model(name)
     # trained, not the initialisation: some weight differs from a fresh model's
-    assert any(not torch.equal(a, b) for a, b in zip(model.state_dict().values(), fresh.state_dict().values()))
+    pairs = zip(model.state_dict().values(), fresh.state_dict().values(), strict=True)
+    assert any(not torch.equal(a, b) for a, b in pairs)
