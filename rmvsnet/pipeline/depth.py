@@ -21,8 +21,8 @@ from rmvsnet.errors import InputError
 from rmvsnet.geometry import depth_hypotheses, intrinsics_scale, num_depth_from_resolution
 from rmvsnet.geometry.refinement import RefinementConfig, refine_depth
 
-__all__ = ["DepthOptions", "ViewDepth", "check_views", "choose_num_depth", "estimate_view_depth", "run_depth",
-           "view_outputs"]
+__all__ = ["DepthOptions", "ViewDepth", "check_memory", "check_views", "choose_num_depth", "estimate_view_depth",
+           "run_depth", "view_outputs"]
 
 FEATURE_SCALE = 0.25  # the network predicts at 1/4 resolution
 
@@ -160,6 +160,27 @@ def available_memory_bytes() -> int | None:
     return None
 
 
+def check_memory(H: int, W: int, N: int, D: int, opts: DepthOptions, where=None) -> None:
+    """Without a budget or tile, fail when one piece of H×W×N (streaming, D planes) is estimated to need
+    more than 90 % of the memory available, naming ``--max-memory`` (with a budget, tiling fits it)."""
+    from rmvsnet.pipeline.tiling import estimate_memory_bytes
+
+    if opts.tile is not None or opts.max_memory_gb is not None:
+        return
+    need, avail = estimate_memory_bytes(H, W, N, D, opts.chunk), available_memory_bytes()
+    if avail is not None and need > 0.9 * avail:
+        raise InputError(
+            f"{W}x{H} with {N} views needs about {need / 1e9:.1f} GB in one piece but {avail / 1e9:.1f} GB "
+            f"are available; pass --max-memory {max(0.5, int(avail * 0.8 / 1e8) / 10):g} to sweep it in tiles "
+            "(or reduce --scale / --views)", where)
+
+
+def _is_streaming(model: torch.nn.Module) -> bool:
+    from rmvsnet.models.rmvsnet import RMVSNet
+
+    return isinstance(model, RMVSNet) and model.regularizer.streaming
+
+
 def _infer(model: torch.nn.Module, imgs: torch.Tensor, K: torch.Tensor, E: torch.Tensor, hyp: torch.Tensor,
            opts: DepthOptions, where) -> dict[str, torch.Tensor]:
     """The network's streaming inference, tiled when a budget or tile is given (streaming RMVSNet).
@@ -168,10 +189,9 @@ def _infer(model: torch.nn.Module, imgs: torch.Tensor, K: torch.Tensor, E: torch
     Without a budget, a run whose estimated peak exceeds the memory available fails up front with a
     message naming ``--max-memory`` (the image would not fit in one piece) instead of being killed.
     """
-    from rmvsnet.models.rmvsnet import RMVSNet
-    from rmvsnet.pipeline.tiling import estimate_memory_bytes, tiled_infer
+    from rmvsnet.pipeline.tiling import tiled_infer
 
-    streaming = isinstance(model, RMVSNet) and model.regularizer.streaming
+    streaming = _is_streaming(model)
     tiled = opts.tile is not None or opts.max_memory_gb is not None
     if tiled and not streaming:
         name = getattr(model, "regularizer_name", type(model).__name__)
@@ -179,13 +199,7 @@ def _infer(model: torch.nn.Module, imgs: torch.Tensor, K: torch.Tensor, E: torch
     if not streaming or imgs.device.type != "cpu":
         return model.infer(imgs, K, E, hyp, chunk=opts.chunk)
     _, N, _, H, W = imgs.shape
-    if not tiled:
-        need, avail = estimate_memory_bytes(H, W, N, hyp.shape[1], opts.chunk), available_memory_bytes()
-        if avail is not None and need > 0.9 * avail:
-            raise InputError(
-                f"{W}x{H} with {N} views needs about {need / 1e9:.1f} GB in one piece but {avail / 1e9:.1f} GB "
-                f"are available; pass --max-memory {max(0.5, int(avail * 0.8 / 1e8) / 10):g} to sweep it in tiles "
-                "(or reduce --scale / --views)", where)
+    check_memory(H, W, N, hyp.shape[1], opts, where)
     try:
         return tiled_infer(model, imgs, K, E, hyp, tile=opts.tile, max_memory_gb=opts.max_memory_gb,
                            chunk=opts.chunk)
@@ -247,6 +261,15 @@ def run_depth(scene: Scene, out: str | Path, refs: list[int] | None, model: torc
                 scene.views[v].cam.depth_range(opts.num_depth)
             except InputError as e:
                 raise InputError(e.message, scene.views[v].cam_path) from None
+    if _is_streaming(model):  # a view too large for memory fails now, naming --max-memory
+        from rmvsnet.data.io import image_size
+
+        for r in refs:
+            W0, H0 = image_size(scene.views[r].image_path, decode=False)
+            if opts.scale != 1.0:
+                W0, H0 = round(W0 * opts.scale), round(H0 * opts.scale)
+            check_memory(H0 - H0 % 4, W0 - W0 % 4, 1 + len(scene.source_ids(r, opts.num_views)),
+                         opts.num_depth or 256, opts, scene.views[r].image_path)
     for sub in ("depths", "cams"):  # an unwritable output fails now, not after the first view
         prepare_output_folder(out / sub)
     done = []

@@ -67,10 +67,17 @@ def test_one_piece_beyond_available_memory_names_the_tiling_option(scene_dir, tm
     run stops before computing, naming --max-memory and the reference image."""
     monkeypatch.setattr(depth_mod, "available_memory_bytes", lambda: estimate_memory_bytes(128, 192, 4, 24) // 2)
     out = tmp_path / "out"
-    rc, err = _run(capsys, ["depth", scene_dir, "-o", out, "--ref", "0", "--views", "4", "--num-depth", "24",
-                            "--no-refine"])
-    assert rc == 2 and err.count("\n") == 1 and "--max-memory" in err, err
+    capsys.readouterr()
+    rc = main([str(a) for a in ["depth", scene_dir, "-o", out, "--ref", "0", "--views", "4", "--num-depth", "24",
+                                "--no-refine"]])
+    err = capsys.readouterr().err
+    # before any compute: no progress bar was drawn, one line
+    assert rc == 2 and err.count("\n") == 1 and err.startswith("rmvsnet: error: ") and "--max-memory" in err, err
     assert str(scene_dir / "images") in err and not list(out.rglob("*.pfm"))
+    # estimate_view_depth (the API) checks too
+    with pytest.raises(InputError, match="--max-memory"):
+        estimate_view_depth(Scene.from_folder(scene_dir), 0, load_pretrained("gru"),
+                            DepthOptions(num_views=4, num_depth=24))
 
 
 def test_tiling_needs_a_streaming_regularizer(scene_dir, tmp_path, capsys):
