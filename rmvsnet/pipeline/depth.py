@@ -268,6 +268,8 @@ def run_depth(scene: Scene, out: str | Path, refs: list[int] | None, model: torc
             W0, H0 = image_size(scene.views[r].image_path, decode=False)
             if opts.scale != 1.0:
                 W0, H0 = round(W0 * opts.scale), round(H0 * opts.scale)
+            # D only adds its homographies (72 bytes a plane) to the streaming peak: 256 stands in for the
+            # cam file's or the resolution formula's D, known only once the view is loaded
             check_memory(H0 - H0 % 4, W0 - W0 % 4, 1 + len(scene.source_ids(r, opts.num_views)),
                          opts.num_depth or 256, opts, scene.views[r].image_path)
     for sub in ("depths", "cams"):  # an unwritable output fails now, not after the first view
