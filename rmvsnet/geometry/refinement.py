@@ -40,7 +40,7 @@ Convention:
       the one global ``u_ref`` (so still scale-free). The step at each pixel is divided by the
       stiffness that adds, ``λ(t)·(v_p/u(p))²`` with ``v_p = min(u(p), u_ref)`` (a Jacobi-style
       preconditioner): every pixel's smoothness curvature stays at most ``4λ_s`` per unit² of its
-      own step, so the default ``λ(0)·4λ_s = 1.6 < 2`` is stable, and a pixel whose one unit of x
+      own step, so the default ``λ(0)·4λ_s = 0.8 < 2`` is stable, and a pixel whose one unit of x
       is k times ``u_ref`` in depth weighs its photo term k² less against its neighbours.
       Why: with a purely per-pixel unit (``smoothness_unit_quantile = 1``, the previous behaviour)
       every pixel trusts its photo term equally *per pixel of epipolar motion*, and the ZNCC's
@@ -53,10 +53,25 @@ Convention:
       decile then falls 4.70 → 4.55 and the map 15 %. Pairs whose
       initial depths differ by more than ``2·max_offset`` plane steps are left out: two clamped
       pixels can never meet, and the quadratic would only drag both sides of a depth edge to their
-      clamp limits. ``w = exp(−ΔI²/σ)`` on the grey reference (mean of RGB) on the **[0, 255]**
-      scale with σ = 10, the scale at which the paper's σ is meaningful: on [0, 1] intensities
-      ``exp(−ΔI²/10) ≥ 0.90`` for every pair, i.e. no edge awareness, and plain first-order
-      smoothing flattens slanted textured surfaces into fronto-parallel terraces (measured worse).
+      clamp limits. ``w = exp(−ΔI²/σ)`` on the grey reference (mean of RGB) times
+      ``intensity_scale`` = 64 with σ = 10: the edge threshold (w = 1/e) is ``ΔI = √σ/64 ≈ 0.05`` of
+      the [0, 1] range (≈ 13 of 255 grey levels). Why this scale: the weights are meant to cut the
+      smoothness at *depth* edges, which show as strong intensity edges, not at the neighbour-to-
+      neighbour contrast of a surface's own texture. On the 8-bit scale (255, the previous default;
+      1/e at ≈ 3 grey levels, below the texture's and even the sensor noise's neighbour contrast)
+      most pairs on a textured surface had w ≈ 0, the smoothness hardly acted and a pure staircase
+      kept its steps: its depth MAE fell 24 % on average over the test scenes (ring 0–2, walk 0–1 at
+      128×96, 5 views, D = 16; walk 0 only 15 %). At 64 (and λ_s 0.04 → 0.02, since many more pairs
+      now count) it falls 33 % (walk 0: 21 %; ring 5–6, walk 5–6: 34.5 %, none rising), the
+      smooth-surface median error halves (≈ 0.11 → 0.06 plane steps on ring) and the WTA-like start
+      improves from 42 % to 47 %. Neighbouring scales measured flat (45: 26 %, 80: 32 % at λ_s 0.03);
+      on [0, 1] intensities (scale 1) ``exp(−ΔI²/10) ≥ 0.90`` for every pair, i.e. no edge awareness,
+      and plain first-order smoothing flattens slanted textured surfaces into fronto-parallel terraces
+      (measured worse). Tried without gain on the same scenes (photo-term changes): bicubic source
+      sampling, Gaussian pre-smoothing of the images (σ 0.7–1.5 px), truncating each view's cost
+      (0.3, 0.6), a semi-implicit (smoothness-Hessian-preconditioned) step: started from the GT, the
+      photo term alone drifts to ~½ of the staircase error at 128×96, so it is the smoothness that
+      has to remove the steps.
     * **Resolution.** Images come at full resolution (H, W) with intrinsics for that resolution; the
       depth map may be smaller (e.g. 1/4 from the network). Refinement runs at
       ``(h·upsample, w·upsample)``: the depth is upsampled (bilinear over valid pixels, validity by
@@ -105,7 +120,8 @@ class RefinementConfig:
         smoothness: λ_s, weight of the smoothness term (the paper gives the form, not the weight);
             keep ``step·4·smoothness < 2`` for a stable first step.
         sigma: σ of the smoothness weights (paper: 10), on the intensity scale below.
-        intensity_scale: factor from [0, 1] images to the scale σ refers to (255: 8-bit grey levels).
+        intensity_scale: factor from [0, 1] images to the scale σ refers to (64: the edge threshold
+            w = 1/e at ΔI ≈ 0.05 of the range; see the module Convention, Smoothness).
         window: ZNCC box size of the photo cost (odd).
         neighbourhood: 4 or 8.
         upsample: integer factor applied to the input depth before refinement (paper: 2 on Tanks
@@ -133,9 +149,9 @@ class RefinementConfig:
     step: float = 10.0
     decay: float = 0.9
     max_offset: float = 2.0
-    smoothness: float = 0.04
+    smoothness: float = 0.02
     sigma: float = 10.0
-    intensity_scale: float = 255.0
+    intensity_scale: float = 64.0
     window: int = 5
     neighbourhood: int = 4
     upsample: int = 1

@@ -138,7 +138,7 @@ def test_smoothness_energy_against_a_loop():
     depth[0, 2, 3] = 0.0  # a hole: its pairs drop out
     img = torch.from_numpy(rng.uniform(0, 1, (1, 3, 5, 6)))
     unit = torch.from_numpy(rng.uniform(0.05, 0.1, (1, 5, 6)))
-    grey = img[0].mean(0) * 255
+    grey = img[0].mean(0) * RefinementConfig.intensity_scale
     for nb, offs in [(4, [(0, 1), (1, 0), (0, -1), (-1, 0)]), (8, [(a, b) for a in (-1, 0, 1) for b in (-1, 0, 1)])]:
         want = 0.0
         for y in range(5):
@@ -234,31 +234,33 @@ def test_refinement_reduces_error_from_a_wta_staircase(scenes):
         lines.append(f"{name}: MAE {e0:.4f} -> {e1:.4f} ({100 * reductions[-1]:.0f}%), smooth median {med:.3f} planes")
         assert e1 < e0, lines[-1]  # rises on no scene
         assert med < 0.25, lines[-1]
-    print("\n" + "\n".join(lines))
-    assert np.mean(reductions) >= 0.30, lines
+    print("\n" + "\n".join(lines) + f"\nmean {100 * np.mean(reductions):.1f}%")
+    assert np.mean(reductions) >= 0.42, lines  # measured 47.4 % (ring 55-60 %, walk 29-34 %)
 
 
 def test_pure_staircase_error_falls_on_every_scene(scenes):
-    # GT snapped to planes over the cam file's own range, no label noise. A walk scene's far wall
-    # sits on the last, widest plane (staircase error there ~0.05 of a huge interval), so a small
-    # inverse-depth wobble there is a large depth error: depth MAE must fall too, not only the
-    # error in plane steps (the depth-unit smoothness above the median unit is what keeps it so)
-    lines = []
+    # GT snapped to planes over the cam file's own range, no label noise (issue #4: the depth MAE falls
+    # by >= 30 % on average and rises on no scene). A walk scene's far wall sits on the last, widest
+    # plane (staircase error there ~0.1-0.2 of a huge interval), so a small inverse-depth wobble there
+    # is a large depth error: depth MAE must fall too, not only the error in plane steps. Measured at
+    # the defaults: ring0 44 %, ring1 42 %, ring2 37 %, walk0 21 %, walk1 20 %, mean 32.9 %
+    # (ring 5-6 / walk 5-6 with seeds 5-8: 54, 43, 24, 17 %, mean 34.5 %)
+    lines, reductions = [], []
     for k, (name, scene) in enumerate(scenes):
-        if name not in ("ring0", "walk0", "walk1"):  # a subset keeps the file's run time down
-            continue
         gt, init, out, interval, ok = _refine_scene(scene, k, noise=0.0, overshoot=False)
         step_rho = interval / init.clamp_min(1e-12) ** 2
         s0 = ((1 / init - 1 / gt).abs() / step_rho)[ok].mean().item()
         s1 = ((1 / out - 1 / gt).abs() / step_rho)[ok].mean().item()
         med = ((out - gt).abs() / interval)[_smooth_surfaces(gt, ok)].median().item()
         e0, e1 = (init - gt).abs()[ok].mean().item(), (out - gt).abs()[ok].mean().item()
-        lines.append(f"{name}: depth MAE {e0:.4f} -> {e1:.4f} ({100 * (1 - e1 / e0):.0f}%), "
+        reductions.append(1 - e1 / e0)
+        lines.append(f"{name}: depth MAE {e0:.4f} -> {e1:.4f} ({100 * reductions[-1]:.0f}%), "
                      f"plane-step MAE {s0:.3f} -> {s1:.3f}, smooth median {med:.3f}")
-        assert e1 < 0.95 * e0, lines[-1]
+        assert e1 < 0.85 * e0, lines[-1]  # measured >= 20 % on every scene
         assert s1 < 0.9 * s0, lines[-1]
-        assert med < 0.25, lines[-1]
-    print("\n" + "\n".join(lines))
+        assert med < 0.15, lines[-1]  # measured <= 0.10
+    print("\n" + "\n".join(lines) + f"\nmean {100 * np.mean(reductions):.1f}%")
+    assert np.mean(reductions) >= 0.30, lines  # measured 32.9 %
 
 
 # ----------------------------------------------------------------------------------------------
