@@ -47,7 +47,7 @@ def test_shipped_gru_on_middlebury_motorcycle(tmp_path):
     assert m["mae"] < 190 and m["within_2_interval"] > 0.48
 
 
-@pytest.mark.parametrize("name", ["spatial", "wta"])
+@pytest.mark.parametrize("name", ["spatial", "wta", "cnn3d"])
 def test_shipped_ablation_weights_load(name):
     """The ablation regularizers trained with the GRU's budget ship too (docs/RESULTS.md, network ablation)."""
     model = load_pretrained(name)
