@@ -11,6 +11,7 @@ from rmvsnet.geometry.cameras import (
     intrinsics_scale,
     project,
     relative_pose,
+    similarity_from_points,
     to_pinhole_camera,
 )
 from rmvsnet.geometry.homography import (
@@ -49,6 +50,7 @@ __all__ = [
     "plane_sweep_homographies",
     "project",
     "relative_pose",
+    "similarity_from_points",
     "reproject_depth",
     "sample_map",
     "select_source_views",

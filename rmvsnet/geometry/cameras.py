@@ -27,6 +27,7 @@ __all__ = [
     "intrinsics_scale",
     "project",
     "relative_pose",
+    "similarity_from_points",
     "to_pinhole_camera",
 ]
 
@@ -109,6 +110,37 @@ def camera_centers(E: torch.Tensor) -> torch.Tensor:
     R = E[..., :3, :3]
     t = E[..., :3, 3:]
     return -(R.transpose(-1, -2) @ t)[..., 0]
+
+
+def similarity_from_points(src: torch.Tensor, dst: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Least-squares similarity ``dst ≈ s·R·src + t`` between corresponding points (Umeyama 1991), e.g.
+    camera centres of a structure-from-motion model (arbitrary frame and scale) and of ground truth.
+
+    Args:
+        src, dst: (B, N, 3) corresponding points, N ≥ 3, not collinear.
+
+    Returns:
+        s (B,), R (B, 3, 3) a rotation (det +1, no reflection), t (B, 3).
+
+    Example:
+        >>> src = torch.tensor([[[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]]], dtype=torch.float64)
+        >>> Rz = torch.tensor([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]], dtype=torch.float64)
+        >>> s, R, t = similarity_from_points(src, 2 * src @ Rz.T + torch.tensor([1.0, 2, 3], dtype=torch.float64))
+        >>> round(float(s[0]), 6), bool(torch.allclose(R[0], Rz)), [round(v, 6) for v in t[0].tolist()]
+        (2.0, True, [1.0, 2.0, 3.0])
+    """
+    check_shape(src, ["B", "N", 3], "src")
+    check_shape(dst, list(src.shape), "dst")
+    mu_s, mu_d = src.mean(1, keepdim=True), dst.mean(1, keepdim=True)
+    a, b = src - mu_s, dst - mu_d
+    cov = b.transpose(1, 2) @ a / src.shape[1]  # (B, 3, 3)
+    U, S, Vh = torch.linalg.svd(cov)
+    d = torch.ones_like(S)
+    d[:, 2] = torch.sign(torch.linalg.det(U) * torch.linalg.det(Vh))  # no reflection
+    R = U @ torch.diag_embed(d) @ Vh
+    scale = (S * d).sum(-1) / (a * a).sum(-1).mean(-1)
+    t = mu_d[:, 0] - scale[:, None] * (R @ mu_s[:, 0, :, None])[..., 0]
+    return scale, R, t
 
 
 def project(points: torch.Tensor, K: torch.Tensor, E: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -11,10 +11,12 @@ import shutil
 
 import numpy as np
 import pytest
+import torch
 from PIL import Image
 
 from rmvsnet.cli import main
 from rmvsnet.data import Scene, read_pfm
+from rmvsnet.geometry import similarity_from_points
 
 pytest.importorskip("pycolmap")
 synthetic = pytest.importorskip("rmvsnet.data.synthetic")
@@ -24,20 +26,9 @@ SIZE = (640, 480)
 
 
 def umeyama(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
-    """Similarity (s, R, t) minimising Σ‖dst − (s·R·src + t)‖² (Umeyama 1991).
-
-    Args:
-        src, dst: (N, 3) corresponding points, N ≥ 3 and not collinear.
-    """
-    mu_s, mu_d = src.mean(0), dst.mean(0)
-    a, b = src - mu_s, dst - mu_d
-    cov = b.T @ a / len(src)
-    U, S, Vt = np.linalg.svd(cov)
-    d = np.ones(3)
-    d[2] = np.sign(np.linalg.det(U) * np.linalg.det(Vt))  # no reflection
-    R = U @ np.diag(d) @ Vt
-    s = float((S * d).sum() / (a**2).sum(1).mean())
-    return s, R, mu_d - s * R @ mu_s
+    """:func:`rmvsnet.geometry.similarity_from_points` on one (N, 3) pair, in float64 numpy."""
+    s, R, t = similarity_from_points(torch.from_numpy(src)[None].double(), torch.from_numpy(dst)[None].double())
+    return float(s[0]), R[0].numpy(), t[0].numpy()
 
 
 def rotation_angle_deg(R: np.ndarray) -> float:
@@ -54,6 +45,16 @@ def test_umeyama_recovers_a_known_similarity():
     assert s == pytest.approx(2.5, rel=1e-12)
     np.testing.assert_allclose(R_hat, R, atol=1e-12)
     np.testing.assert_allclose(t, [1.0, -2.0, 0.5], atol=1e-12)
+    # noisy points: the closed form is the least-squares optimum (no small perturbation of s, R, t does better)
+    noisy = dst + 0.05 * rng.normal(size=dst.shape)
+    s, R_hat, t = umeyama(src, noisy)
+    best = ((s * src @ R_hat.T + t - noisy) ** 2).sum()
+    for _ in range(20):
+        w = 1e-3 * rng.normal(size=3)
+        W = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
+        dR = np.linalg.solve(np.eye(3) - W, np.eye(3) + W)  # Cayley: an exact small rotation
+        s2, t2 = s * (1 + 1e-3 * rng.normal()), t + 1e-3 * rng.normal(size=3)
+        assert ((s2 * src @ (dR @ R_hat).T + t2 - noisy) ** 2).sum() > best
 
 
 @pytest.fixture(scope="module")
