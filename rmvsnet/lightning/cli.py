@@ -9,6 +9,7 @@ the views across processes with DDP and writing each exactly once (``configs/pre
 from __future__ import annotations
 
 import sys
+import warnings
 from pathlib import Path
 
 import pytorch_lightning as pl
@@ -27,7 +28,9 @@ def run_lightning_cli(argv: list[str]) -> int:
     # sys.argv, so sys.argv must be this very command while it runs
     saved, sys.argv = sys.argv, sys.argv[:1] + list(argv)
     try:
-        _run(argv)
+        with warnings.catch_warnings():  # `args` and sys.argv are the same command here, on purpose
+            warnings.filterwarnings("ignore", message="LightningCLI's args parameter is intended")
+            _run(argv)
     finally:
         sys.argv = saved
     return 0
