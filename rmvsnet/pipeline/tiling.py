@@ -72,6 +72,7 @@ from rmvsnet.models.gru import GRURegularizer
 from rmvsnet.models.regularizers import DepthRegularizer
 from rmvsnet.models.rmvsnet import DIRECTIONS, RMVSNet, check_mvs_inputs
 from rmvsnet.models.streaming import StreamingWinnerTakeAll
+from rmvsnet.pipeline.native_sweep import NativeGRUStep, channels_last_view, native_cost, native_usable
 
 __all__ = [
     "DEFAULT_OVERLAP",
@@ -228,7 +229,9 @@ def tile_grid(height: int, width: int, tile: int, overlap: int) -> Iterator[Tile
 
 
 # ---------------------------------------------------------------------------------------------- features
-def tiled_features(model: RMVSNet, images: torch.Tensor, feature_tile: int | None = None) -> torch.Tensor:
+def tiled_features(
+    model: RMVSNet, images: torch.Tensor, feature_tile: int | None = None, channels_last: bool = False
+) -> torch.Tensor:
     """Features of every view, computed in input tiles, equal to ``model.features(images)`` (eval mode).
 
     Args:
@@ -236,9 +239,11 @@ def tiled_features(model: RMVSNet, images: torch.Tensor, feature_tile: int | Non
         images: (B, N, 3, H, W), H and W multiples of 4.
         feature_tile: side of the input tiles (full-resolution pixels, rounded up to a multiple of 4;
             None = the whole image); each tile is extended by the feature net's receptive radius.
+        channels_last: run the feature net in channels_last (2× faster on a CPU) and store the features
+            channels-last (what the native sweep reads); the values are the same to rounding.
 
     Returns:
-        (B, N, C, H/4, W/4).
+        (B, N, C, H/4, W/4), planar or (``channels_last``) with channels-last strides.
 
     Example:
         >>> net = RMVSNet().eval()
@@ -256,9 +261,12 @@ def tiled_features(model: RMVSNet, images: torch.Tensor, feature_tile: int | Non
     tile = max(H, W) if feature_tile is None else _round_up(max(1, feature_tile), stride)
     margin = _round_up(radius, stride)  # crops start on the stride grid so features align exactly
     h, w = H // stride, W // stride
-    # planar (NCHW) storage: with smooth plane-sweep grids it warps as fast as channels-last, which only
-    # wins for random sampling patterns (benchmarks/flops.py)
-    out = images.new_empty(B, N, fnet.out_channels, h, w)
+    # planar storage for the torch sweep (grid_sample reads it faster), channels-last for the native one
+    folded = _fold_batchnorm(fnet.layers) if channels_last else None
+    if channels_last:
+        out = images.new_empty(B, N, h, w, fnet.out_channels).permute(0, 1, 4, 2, 3)
+    else:
+        out = images.new_empty(B, N, fnet.out_channels, h, w)
     eps = 1e-5  # standardize_images' default
     for b in range(B):
         for v in range(N):
@@ -268,13 +276,46 @@ def tiled_features(model: RMVSNet, images: torch.Tensor, feature_tile: int | Non
                 inv_std = torch.rsqrt(var + eps)
             for t in tile_grid(h, w, tile // stride, margin // stride):
                 crop = img[:, t.cy0 * stride : t.cy1 * stride, t.cx0 * stride : t.cx1 * stride]
-                x = (crop - mean) * inv_std if fnet.normalize_input else crop
-                f = fnet.layers(x[None])[0]  # (C, crop h, crop w)
+                x = ((crop - mean) * inv_std if fnet.normalize_input else crop)[None]
+                if channels_last:
+                    f = _run_folded(folded, x.contiguous(memory_format=torch.channels_last))[0]
+                else:
+                    f = fnet.layers(x)[0]  # (C, crop h, crop w)
                 out[b, v, :, t.y0 : t.y1, t.x0 : t.x1] = f[:, t.y0 - t.cy0 : t.y1 - t.cy0, t.x0 - t.cx0 : t.x1 - t.cx0]
     return out
 
 
 # ---------------------------------------------------------------------------------------------- source windows
+def _fold_batchnorm(layers: nn.Sequential) -> list[tuple[torch.Tensor, torch.Tensor | None, tuple, tuple, bool]]:
+    """The feature net's layers (Conv+BN+ReLU blocks, plain convs) as (weight, bias, stride, padding, relu)
+    with each eval-mode BatchNorm folded into its conv, weights channels-last: one oneDNN call per layer."""
+    out = []
+    for layer in layers:
+        if isinstance(layer, nn.Conv2d):
+            conv, bn, relu = layer, None, False
+        elif (isinstance(layer, nn.Sequential) and len(layer) == 3 and isinstance(layer[0], nn.Conv2d)
+              and isinstance(layer[1], nn.BatchNorm2d) and isinstance(layer[2], nn.ReLU)):
+            conv, bn, relu = layer[0], layer[1], True
+        else:
+            raise InputError(f"cannot fold feature layer {layer.__class__.__name__}")
+        weight = conv.weight.detach()
+        bias = None if conv.bias is None else conv.bias.detach()
+        if bn is not None:
+            scale = bn.weight.detach() * torch.rsqrt(bn.running_var + bn.eps)
+            weight = weight * scale[:, None, None, None]
+            bias = bn.bias.detach() - bn.running_mean * scale + (0 if bias is None else bias * scale)
+        out.append((weight.contiguous(memory_format=torch.channels_last), bias, conv.stride, conv.padding, relu))
+    return out
+
+
+def _run_folded(folded: list, x: torch.Tensor) -> torch.Tensor:
+    for weight, bias, stride, padding, relu in folded:
+        x = F.conv2d(x, weight, bias, stride, padding)
+        if relu:
+            x = x.relu_()
+    return x
+
+
 def source_window(
     K_ref: torch.Tensor, E_ref: torch.Tensor, K_src: torch.Tensor, E_src: torch.Tensor, depths: torch.Tensor,
     crop: tuple[int, int, int, int], src_size: tuple[int, int],
@@ -450,6 +491,7 @@ def sweep_features(
     crop: tuple[int, int, int, int] | None = None,
     max_planes: int | None = None,
     compile_step: bool = False,
+    native: bool | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Streaming sweep of one sample on precomputed features (an ``infer`` on features).
 
@@ -462,7 +504,10 @@ def sweep_features(
         crop: (y0, y1, x0, x1) reference feature pixels to sweep (default all); each source
             contributes only its :func:`source_window`.
         max_planes: stop after this many planes (benchmarks: time per plane); default all D.
-        compile_step: run the ConvGRU cells through :func:`compiled_cells_step` (GRU only).
+        compile_step: run the ConvGRU cells through :func:`compiled_cells_step` (GRU only, torch path).
+        native: use the native CPU kernels (:mod:`rmvsnet.pipeline.native_sweep`: fused cost, and for the
+            GRU the fused cell steps); None = wherever they can run (CPU, float32/64, kernels built).
+            Features in channels-last storage (``tiled_features(channels_last=True)``) avoid a copy.
 
     Returns:
         (best score, best index (long), log-sum-exp), each (h_crop, w_crop).
@@ -489,6 +534,10 @@ def sweep_features(
         order = order[:max_planes]
     reg = model.regularizer
     gru = isinstance(reg, GRURegularizer)
+    if native is None:
+        native = native_usable(feats) and not compile_step
+    if native:
+        return _sweep_native(reg, ref, sources, K_ref, E[0], K_srcs, E_srcs, depths, order, chunk)
     cells_step = compiled_cells_step(reg) if compile_step and gru else None
     acc = StreamingWinnerTakeAll()
     state = None
@@ -502,6 +551,33 @@ def sweep_features(
         else:
             scores, state = reg.step_chunk(cost, state)
         del cost
+        acc.update(scores, idx)
+    best, index, lse = acc.result()
+    return best[0], index[0], lse[0]
+
+
+def _sweep_native(
+    reg: DepthRegularizer, ref: torch.Tensor, sources: list[torch.Tensor], K_ref: torch.Tensor, E_ref: torch.Tensor,
+    K_srcs: list[torch.Tensor], E_srcs: list[torch.Tensor], depths: torch.Tensor, order: torch.Tensor, chunk: int,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`sweep_features`' loop on the native kernels (same outputs as the torch loop, to rounding)."""
+    ref = channels_last_view(ref)
+    sources = [channels_last_view(s) for s in sources]
+    C, h, w = ref.shape
+    buf = ref.new_empty(min(chunk, order.shape[0]), h, w, C)  # reused: a fresh buffer per chunk page-faults
+    gru = NativeGRUStep(reg, h, w, ref.dtype) if isinstance(reg, GRURegularizer) else None
+    acc = StreamingWinnerTakeAll()
+    state = None
+    for s in range(0, order.shape[0], chunk):
+        idx = order[s : s + chunk]
+        cost = native_cost(ref, sources, K_ref, E_ref, K_srcs, E_srcs, depths[idx], buf, BEHIND_CAMERA_EPS)
+        if gru is not None:  # cost (c, C, h, w) channels-last, one plane at a time
+            scores = torch.stack([gru(cost[j : j + 1]) for j in range(cost.shape[0])], 1)
+        else:
+            planes = cost.permute(1, 0, 2, 3)[None]  # (1, C, c, h, w) view
+            if state is None:
+                state = reg.initial_state(planes[:, :, 0])
+            scores, state = reg.step_chunk(planes, state)
         acc.update(scores, idx)
     best, index, lse = acc.result()
     return best[0], index[0], lse[0]
@@ -648,6 +724,7 @@ def tiled_infer(
     max_planes: int | None = None,
     compile_step: bool = False,
     timings: dict[str, float] | None = None,
+    native: bool | None = None,
 ) -> dict[str, torch.Tensor]:
     """Winner-take-all depth and probability, computed tile by tile (same outputs as :meth:`RMVSNet.infer`).
 
@@ -669,7 +746,9 @@ def tiled_infer(
             a few seconds of compilation first; see ``benchmarks/flops.py`` for whether it pays).
         timings: if given, receives the process CPU seconds of the stages (``features_cpu_s``,
             ``sweep_cpu_s``), their wall seconds (``features_s``, ``sweep_s``), the tile (``tile_px``,
-            0 = one tile) and the number of tiles (``tiles``).
+            0 = one tile), the number of tiles (``tiles``) and whether the native kernels ran (``native``).
+        native: run the sweep on the native CPU kernels (features then in channels_last); None = where
+            they can run (:func:`rmvsnet.pipeline.native_sweep.native_usable`) unless ``compile_step``.
 
     Returns:
         dict with ``depth`` (B, h, w), ``prob`` (B, h, w) and ``index`` (B, h, w) int64, h = H/4, w = W/4.
@@ -716,7 +795,9 @@ def tiled_infer(
         feature_tile = min(MAX_FEATURE_TILE, FEATURE_STRIDE * min(max(h, w), t + 2 * o))
     clock = (time.perf_counter(), time.process_time())
     with torch.no_grad():
-        feats = tiled_features(model, images, feature_tile)  # (B, N, C, h, w)
+        if native is None:
+            native = native_usable(images) and not compile_step
+        feats = tiled_features(model, images, feature_tile, channels_last=native)  # (B, N, C, h, w)
         after_features = (time.perf_counter(), time.process_time())
         num_tiles = 0
         depth = images.new_empty(B, h, w)
@@ -725,7 +806,7 @@ def tiled_infer(
         for b in range(B):
             for tl in tile_grid(h, w, t, o):
                 best, idx, lse = sweep_features(model, feats[b], K_feat[b], E[b], depths[b], direction, chunk,
-                                                (tl.cy0, tl.cy1, tl.cx0, tl.cx1), max_planes, compile_step)
+                                                (tl.cy0, tl.cy1, tl.cx0, tl.cx1), max_planes, compile_step, native)
                 keep = (slice(tl.y0 - tl.cy0, tl.y1 - tl.cy0), slice(tl.x0 - tl.cx0, tl.x1 - tl.cx0))
                 index[b, tl.y0 : tl.y1, tl.x0 : tl.x1] = idx[keep]
                 prob[b, tl.y0 : tl.y1, tl.x0 : tl.x1] = torch.exp(best[keep] - lse[keep])
@@ -736,5 +817,5 @@ def tiled_infer(
         end = (time.perf_counter(), time.process_time())
         timings.update(features_s=after_features[0] - clock[0], features_cpu_s=after_features[1] - clock[1],
                        sweep_s=end[0] - after_features[0], sweep_cpu_s=end[1] - after_features[1],
-                       tile_px=0 if tile is None else FEATURE_STRIDE * t, tiles=num_tiles)
+                       tile_px=0 if tile is None else FEATURE_STRIDE * t, tiles=num_tiles, native=float(native))
     return {"depth": depth, "prob": prob, "index": index}
