@@ -14,9 +14,12 @@
    the tiled sweep's fused cost (:mod:`rmvsnet.pipeline.tiling`: each source sampled once for all planes
    of a chunk, mask through the grid, sums in place) with the model's GRU step, with
    :func:`rmvsnet.pipeline.tiling.gru_step_chunk` (reduce conv batched over the chunk, negation folded
-   into its weights, channels_last; the tiled default), with its cells compiled by ``torch.compile``,
-   and on channels-last features. Time per view =
-   features + D × per-plane time; floor = conv FLOPs / the best sustained conv rate. Times are
+   into its weights, channels_last; the torch path's default), with its cells compiled by ``torch.compile``,
+   on channels-last features, and on the native CPU kernels (:mod:`rmvsnet.pipeline.native_sweep`: the
+   fused C warp + variance and :class:`NativeGRUStep`; the default wherever they build), each step alone
+   and end to end through :func:`rmvsnet.pipeline.tiling.tiled_infer` (features, sweep, winner-take-all).
+   Time per view = features + D × per-plane time; floor = conv FLOPs / the best sustained conv rate
+   (planar or channels-last, whichever is faster). Times are
    process CPU seconds (fair on a shared machine; wall in brackets); throughput and the model are
    measured in the same run and the load average is printed before and after.
 4. ``--profile``: where the time of one chunk goes (torch.profiler, top operators).
@@ -51,11 +54,14 @@ from rmvsnet.geometry import (  # noqa: E402
 )
 from rmvsnet.models import RMVSNet  # noqa: E402
 from rmvsnet.models.cost import variance_cost  # noqa: E402
+from rmvsnet.pipeline.native_sweep import NativeGRUStep, native_cost, native_usable  # noqa: E402
 from rmvsnet.pipeline.tiling import (  # noqa: E402
+    BEHIND_CAMERA_EPS,
     _tile_cost,
     compiled_cells_step,
     gru_step_chunk,
     tiled_features,
+    tiled_infer,
 )
 
 #: FLOPs of one bilinear sample per channel (4 products and 3 sums of the taps) and of the variance
@@ -125,13 +131,17 @@ class Clock:
 
 def conv_throughput(threads: int, cpu_seconds: float = 1.0) -> dict[str, tuple[float, float]]:
     """(GFLOP per wall second, GFLOP per CPU second) of a loop of 3×3 convolutions (batch 1, 256×256)
-    at several widths with ``threads`` threads, each run for about ``cpu_seconds`` of CPU time."""
+    at several widths, planar and channels-last ("CL"), with ``threads`` threads, each run for about
+    ``cpu_seconds`` of CPU time."""
     torch.set_num_threads(threads)
     rates = {}
     with torch.no_grad():
-        for c_in, c_out in ((32, 32), (64, 64), (128, 128)):
+        for (c_in, c_out), cl in [(shape, cl) for cl in (False, True) for shape in ((32, 32), (64, 64), (128, 128))]:
             conv = nn.Conv2d(c_in, c_out, 3, padding=1)
             x = torch.randn(1, c_in, 256, 256)
+            if cl:
+                conv = conv.to(memory_format=torch.channels_last)
+                x = x.contiguous(memory_format=torch.channels_last)
             conv(x)
             n, clock = 0, Clock()
             while clock.read()[1] < cpu_seconds:
@@ -139,7 +149,7 @@ def conv_throughput(threads: int, cpu_seconds: float = 1.0) -> dict[str, tuple[f
                 n += 1
             wall, cpu = clock.read()
             fl = n * conv_flops(conv, 256, 256) / 1e9
-            rates[f"{c_in}->{c_out}"] = (fl / wall, fl / cpu)
+            rates[f"{c_in}->{c_out}{' CL' if cl else ''}"] = (fl / wall, fl / cpu)
     return rates
 
 
@@ -253,11 +263,15 @@ def main(argv: list[str] | None = None) -> int:
     # ---------------------------------------------------------------- 3. the streaming step
     images, K, E = synthetic_rig(N, W, H)
     depths = depth_hypotheses(425.0, 935.0, D).float()
+    use_native = native_usable(images)
     with torch.no_grad():
+        tiled_features(model, images[:, :1], feature_tile=None)  # warm-up
         clock = Clock()
         feats = tiled_features(model, images, feature_tile=None)[0]  # planar (N, C, h, w)
         t_feat = clock.read()[1]
-        feats_cl = feats.permute(0, 2, 3, 1).contiguous().permute(0, 3, 1, 2)  # channels-last strides
+        clock = Clock()
+        feats_cl = tiled_features(model, images, feature_tile=None, channels_last=True)[0]  # channels-last strides
+        t_feat_cl = clock.read()[1]
     K_feat = intrinsics_scale(K[0], 0.25)
     reg = model.regularizer
 
@@ -293,6 +307,27 @@ def main(argv: list[str] | None = None) -> int:
     def compiled_step(cost, state):
         return gru_step_chunk(reg, cost, state, compiled_cells_step(reg))
 
+    def native_cost_fn(s: int, c: int, box: dict = {}) -> torch.Tensor:  # noqa: B006 - the reused buffer
+        buf = box.setdefault("buf", torch.empty(args.chunk, h, w, feats_cl.shape[1]))
+        return native_cost(feats_cl[0], [feats_cl[v] for v in range(1, N)], K_feat[0], E[0, 0],
+                           [K_feat[v] for v in range(1, N)], [E[0, v] for v in range(1, N)], depths[0, s : s + c],
+                           buf, BEHIND_CAMERA_EPS)
+
+    def native_step() -> callable:
+        gru = NativeGRUStep(reg, h, w, torch.float32, args.chunk)
+
+        def step(s: int, c: int) -> None:
+            gru(native_cost_fn(s, c))
+
+        return step
+
+    def end_to_end(native: bool) -> tuple[float, float, float]:
+        """tiled_infer over P planes: (wall, CPU) per plane of the sweep and the features' CPU seconds."""
+        tiled_infer(model, images, K, E, depths, max_planes=args.chunk, native=native)  # warm-up
+        tm: dict[str, float] = {}
+        tiled_infer(model, images, K, E, depths, max_planes=args.planes, native=native, timings=tm)
+        return tm["sweep_s"] / args.planes, tm["sweep_cpu_s"] / args.planes, tm["features_cpu_s"]
+
     variants = {}
     with torch.no_grad():
         cost = fused_cost(feats)(0, 2)  # the reorganised step computes the model's scores
@@ -313,10 +348,19 @@ def main(argv: list[str] | None = None) -> int:
             ("tiled: default on channels-last features", fused_cost(feats_cl), fast_step),
         ]
         for name, cost_fn, step_fn in steps:
-            variants[name] = time_planes(make_step(cost_fn, step_fn), args.planes, args.chunk)
+            variants[name] = (*time_planes(make_step(cost_fn, step_fn), args.planes, args.chunk),
+                              t_feat_cl if "channels-last" in name else t_feat)
+        if use_native:
+            variants["native: fused C cost + NativeGRUStep"] = (*time_planes(native_step(), args.planes, args.chunk),
+                                                               t_feat_cl)
+        variants["tiled_infer end to end, torch path"] = end_to_end(False)
+        if use_native:
+            variants["tiled_infer end to end, native [default]"] = end_to_end(True)
         variants["  warp + variance alone, fused"] = time_planes(fused_cost(feats), args.planes, args.chunk)
         variants["  warp + variance alone, fused, channels-last"] = time_planes(fused_cost(feats_cl), args.planes,
                                                                               args.chunk)
+        if use_native:
+            variants["  warp + variance alone, native"] = time_planes(native_cost_fn, args.planes, args.chunk)
         if not args.skip_infer:
             variants["  warp + variance alone, variance_cost"] = time_planes(infer_cost, args.planes, args.chunk)
             variants["  warp + variance alone, proposed variance_cost"] = time_planes(proposed_cost, args.planes,
@@ -331,16 +375,17 @@ def main(argv: list[str] | None = None) -> int:
     print(f"# Streaming inference at {W}x{H}, N={N}, D={D}, chunk {args.chunk}, {args.threads} thread(s); "
           f"{args.planes} planes timed after a warm-up chunk, extrapolated to D")
     print(f"floor rate {floor_rate:.1f} GFLOP/CPU-s before, {floor_rate_after:.1f} after (mean {rate:.1f}); "
-          f"features of {N} views {t_feat:.1f} CPU s ({N * f_feat / t_feat / 1e9:.1f} GFLOP/CPU-s, floor "
-          f"{N * f_feat / rate / 1e9:.1f} s)")
+          f"features of {N} views {t_feat:.1f} CPU s planar, {t_feat_cl:.1f} channels-last with folded BatchNorm "
+          f"({N * f_feat / t_feat_cl / 1e9:.1f} GFLOP/CPU-s, floor {N * f_feat / rate / 1e9:.1f} s); native kernels "
+          f"{'used' if use_native else 'unavailable'}")
     print("| path | CPU s / plane (wall) | GFLOP / CPU s (convs) | CPU s / view (features + D planes) "
           "| floor s / view | achieved / floor |")
     print("|---|---:|---:|---:|---:|---:|")
-    for name, (wall, cpu) in variants.items():
+    for name, (wall, cpu, *feat) in variants.items():
         if name.startswith("  "):
             print(f"| {name.strip()} | {cpu:.3f} ({wall:.2f}) | - | {D * cpu:.0f} (planes only) | - | - |")
             continue
-        view = t_feat + D * cpu
+        view = feat[0] + D * cpu
         print(f"| {name} | {cpu:.3f} ({wall:.2f}) | {f_reg / cpu / 1e9:.1f} | {view:.0f} | {floor_view:.0f} | "
               f"{view / floor_view:.2f} |")
     print(f"(floor per plane {floor_plane:.3f} CPU s; torch.compile took {t_compile[1]:.1f} CPU s "

@@ -207,7 +207,9 @@ def predict_views(
             ``depths`` (B, D), ``view``, ``depth_min``, ``depth_max``).
         chunk, direction: streaming options of ``infer``.
         tile, overlap, max_memory_gb: when ``tile`` or ``max_memory_gb`` is given, run
-            :func:`rmvsnet.pipeline.tiling.tiled_infer` (an ``RMVSNet`` only).
+            :func:`rmvsnet.pipeline.tiling.tiled_infer` (an ``RMVSNet`` only). A streaming ``RMVSNet`` on
+            the CPU always runs through it (one tile without these), as ``rmvsnet depth`` does, so both
+            commands write the same maps (the native CPU kernels where they build).
 
     Returns:
         one :class:`ViewDepth` per batch item (numpy, float32 depth/prob at 1/4 resolution, K at that
@@ -217,8 +219,11 @@ def predict_views(
     dtype = param.dtype if param is not None else torch.float32
     images = batch["images"].to(dtype)
     K, E, depths = batch["K"], batch["E"], batch["depths"]
+    from rmvsnet.models.rmvsnet import RMVSNet
+
+    streaming_cpu = isinstance(model, RMVSNet) and model.regularizer.streaming and images.device.type == "cpu"
     with torch.no_grad():
-        if tile is not None or max_memory_gb is not None:
+        if tile is not None or max_memory_gb is not None or streaming_cpu:
             from rmvsnet.pipeline.tiling import tiled_infer
 
             res = tiled_infer(model, images, K.to(dtype), E.to(dtype), depths.to(dtype), tile=tile, overlap=overlap,

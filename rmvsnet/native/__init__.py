@@ -75,8 +75,9 @@ def _declare(lib: ctypes.CDLL) -> None:
     for suffix in ("f32", "f64"):
         getattr(lib, f"rmvsnet_variance_cost_{suffix}").argtypes = [p, i64, i64, i64, i64, i64, p, p, p, p, p, i64,
                                                                     f64, p, i32]
-        getattr(lib, f"rmvsnet_gru_gates_{suffix}").argtypes = [p, p, p, i64, i64, i64, i32]
-        getattr(lib, f"rmvsnet_gru_blend_{suffix}").argtypes = [p, p, p, p, p, i64, i64, i64, i64, i32]
+        getattr(lib, f"rmvsnet_gru_gates_{suffix}").argtypes = [p, i64, p, i64, p, p, i64, p, i64, i64, i64, i32]
+        getattr(lib, f"rmvsnet_gru_blend_{suffix}").argtypes = [p, i64, p, i64, p, i64, p, p, i64, p, i64, i64, i64,
+                                                                i32]
 
 
 def _load() -> ctypes.CDLL | None:
@@ -167,51 +168,63 @@ def variance_cost_nhwc(
     return out
 
 
-def _cl_pixels(t: torch.Tensor, name: str) -> tuple[int, int]:
-    """(pixels, channels) of a (1, K, h, w) channels-last-contiguous map."""
-    if t.dim() != 4 or t.shape[0] != 1 or not t.is_contiguous(memory_format=torch.channels_last):
-        raise ValueError(f"{name} must be a (1, K, h, w) channels-last contiguous tensor, got {tuple(t.shape)} "
-                         f"strides {t.stride()}")
-    return t.shape[2] * t.shape[3], t.shape[1]
+def _pixel_map(t: torch.Tensor | None, name: str, channels: int, ref: torch.Tensor) -> tuple[int | None, int]:
+    """(data pointer, pixel stride) of a (1, ``channels``, h, w) map whose pixels are evenly spaced and whose
+    channels are contiguous (a channels-last tensor or a channel slice of one); (None, 0) for None."""
+    if t is None:
+        return None, 0
+    ok = (t.dim() == 4 and t.shape[0] == 1 and t.shape[1] == channels and t.shape[2:] == ref.shape[2:]
+          and t.dtype == ref.dtype and t.device.type == "cpu"
+          and (t.stride(1) == 1 or channels == 1) and t.stride(3) >= channels
+          and (t.shape[2] == 1 or t.stride(2) == t.shape[3] * t.stride(3)))
+    if not ok:
+        raise ValueError(f"{name} must be a (1, {channels}, {ref.shape[2]}, {ref.shape[3]}) {ref.dtype} channels-last "
+                         f"map (or a channel slice of one), got shape {tuple(t.shape)} strides {t.stride()}")
+    return t.data_ptr(), t.stride(3)
 
 
-def gru_gates_(g: torch.Tensor, h: torch.Tensor, xh: torch.Tensor) -> None:
-    """In place: ``xh[:, X:] = σ(g[:, :K]) · h`` and ``g[:, K:] = σ(g[:, K:])``.
+def _hidden(h: torch.Tensor) -> int:
+    if not (h.dim() == 4 and h.shape[0] == 1 and h.is_contiguous(memory_format=torch.channels_last)):
+        raise ValueError(f"h must be a (1, K, h, w) channels-last contiguous tensor, got {tuple(h.shape)} "
+                         f"strides {h.stride()}")
+    return h.shape[1]
 
-    g (1, 2K, h, w) the gates' pre-activations [r, u]; h (1, K, h, w) the state; xh (1, X + K, h, w) the
-    cell's [x, h] buffer; all channels-last contiguous, one dtype.
+
+def gru_gates_(g: torch.Tensor, h: torch.Tensor, rh: torch.Tensor, u: torch.Tensor,
+               g2: torch.Tensor | None = None) -> None:
+    """ConvGRU gates, in place: ``rh = σ(g[:, :K] + g2[:, :K]) · h`` and ``u = σ(g[:, K:] + g2[:, K:])``.
+
+    Args:
+        g: (1, 2K, h, w) the gates' pre-activations [r, u]; g2: a second part to add (or None).
+        h: (1, K, h, w) the state, channels-last contiguous.
+        rh, u: (1, K, h, w) outputs (u may be a slice of g or g2).
+        All maps channels-last or channel slices of channels-last tensors (:func:`_pixel_map`), one dtype.
     """
     lib = _load()
-    sfx = _suffix(g)
-    npix, K2 = _cl_pixels(g, "g")
-    _, K = _cl_pixels(h, "h")
-    _, XK = _cl_pixels(xh, "xh")
-    if K2 != 2 * K or XK <= K or not (g.dtype == h.dtype == xh.dtype) or h.shape[2:] != g.shape[2:] \
-            or xh.shape[2:] != g.shape[2:]:
-        raise ValueError("gru_gates_: g must have 2K channels, h K and xh more than K, all of one size and dtype")
-    getattr(lib, f"rmvsnet_gru_gates_{sfx}")(g.data_ptr(), h.data_ptr(), xh.data_ptr(), npix, K, XK - K,
-                                             torch.get_num_threads())
+    sfx = _suffix(h)
+    K = _hidden(h)
+    args = [*_pixel_map(g, "g", 2 * K, h), *_pixel_map(g2, "g2", 2 * K, h), h.data_ptr(),
+            *_pixel_map(rh, "rh", K, h), *_pixel_map(u, "u", K, h)]
+    if getattr(lib, f"rmvsnet_gru_gates_{sfx}")(*args, h.shape[2] * h.shape[3], K, torch.get_num_threads()):
+        raise ValueError(f"hidden width {K} exceeds the kernels' 64")
 
 
-def gru_blend_(c: torch.Tensor, g: torch.Tensor, h: torch.Tensor, xh: torch.Tensor,
-               xn: torch.Tensor | None = None) -> None:
-    """In place: ``h = u·h + (1 − u)·tanh(c)`` with u = ``g[:, K:]`` (already σ), copied into ``xh[:, X:]``
-    and, if given, into ``xn[:, :K]`` (the next cell's [x, h] buffer). Shapes as :func:`gru_gates_`;
-    c (1, K, h, w)."""
+def gru_blend_(c: torch.Tensor, u: torch.Tensor, h: torch.Tensor, outs: tuple[torch.Tensor, ...] = (),
+               c2: torch.Tensor | None = None) -> None:
+    """ConvGRU blend, in place: ``h = u·h + (1 − u)·tanh(c + c2)``, copied into each of ``outs`` (at most 2).
+
+    Args:
+        c: (1, K, h, w) the candidate's pre-activation; c2: a second part to add (or None).
+        u: (1, K, h, w) the update gate (σ applied, :func:`gru_gates_`).
+        h: (1, K, h, w) the state, channels-last contiguous. outs: (1, K, h, w) maps to copy the new state to.
+    """
     lib = _load()
-    sfx = _suffix(c)
-    npix, K = _cl_pixels(c, "c")
-    _, K2 = _cl_pixels(g, "g")
-    _, Kh = _cl_pixels(h, "h")
-    _, XK = _cl_pixels(xh, "xh")
-    XN = 0
-    if xn is not None:
-        _, XN = _cl_pixels(xn, "xn")
-        if XN <= K or xn.dtype != c.dtype or xn.shape[2:] != c.shape[2:]:
-            raise ValueError("gru_blend_: xn must have more than K channels, the same size and dtype")
-    if K2 != 2 * K or Kh != K or XK <= K or not (c.dtype == g.dtype == h.dtype == xh.dtype) \
-            or not (g.shape[2:] == h.shape[2:] == xh.shape[2:] == c.shape[2:]):
-        raise ValueError("gru_blend_: c and h must have K channels, g 2K and xh more than K, one size and dtype")
-    getattr(lib, f"rmvsnet_gru_blend_{sfx}")(c.data_ptr(), g.data_ptr(), h.data_ptr(), xh.data_ptr(),
-                                             None if xn is None else xn.data_ptr(), npix, K, XK - K, XN,
-                                             torch.get_num_threads())
+    sfx = _suffix(h)
+    K = _hidden(h)
+    if len(outs) > 2:
+        raise ValueError("gru_blend_ copies the state into at most 2 maps")
+    o = [_pixel_map(t, f"outs[{i}]", K, h) for i, t in enumerate(outs)] + [(None, 0)] * (2 - len(outs))
+    args = [*_pixel_map(c, "c", K, h), *_pixel_map(c2, "c2", K, h), *_pixel_map(u, "u", K, h), h.data_ptr(),
+            *o[0], *o[1]]
+    if getattr(lib, f"rmvsnet_gru_blend_{sfx}")(*args, h.shape[2] * h.shape[3], K, torch.get_num_threads()):
+        raise ValueError(f"hidden width {K} exceeds the kernels' 64")

@@ -79,14 +79,15 @@ DEFINE_VARIANCE_COST(rmvsnet_variance_cost_f32, float)
 DEFINE_VARIANCE_COST(rmvsnet_variance_cost_f64, double)
 
 /* ------------------------------------------------------------------------------------------------
- * ConvGRU element-wise steps around the two convolutions of a cell (hidden width K, input width X).
- * xh is the cell's (npix, X + K) concatenation buffer [x, h] that both convolutions read.
+ * ConvGRU element-wise steps around a cell's convolutions (hidden width K). Every map is (npix, *) with
+ * its own pixel stride (s*, elements); pre-activations may come in two parts that are summed (a conv of
+ * x and a conv of h, when the cell's input is not concatenated): the second part may be NULL.
  *
- * gates: g (npix, 2K) holds the gates' pre-activations [r, u]; h (npix, K) the state.
- *        Writes r*h into xh's state slots and sigmoid(u) over g's u half.
- * blend: c (npix, K) the candidate's pre-activation, g's u half from gates.
- *        h <- u*h + (1-u)*tanh(c), also written into xh's state slots (the next plane's [x, h]) and,
- *        when xn is not NULL, into the next cell's input slots xn (npix, XN), channels 0..K-1.
+ * gates: r = sigmoid(g[0:K] + g2[0:K]), u = sigmoid(g[K:2K] + g2[K:2K]);
+ *        writes rh = r * h (into rh, stride srh) and u (into u, stride su; may alias g or g2).
+ * blend: h <- u * h + (1 - u) * tanh(c + c2) (h contiguous, stride K), and copies of the new state
+ *        into o1 and o2 (strides so1, so2; NULL = none), e.g. the next plane's [x, h] buffer and the
+ *        next cell's input.
  * ------------------------------------------------------------------------------------------------ */
 
 /* e^x for float, vectorisable: Cody-Waite reduction by ln 2 and a degree-7 Taylor polynomial
@@ -118,31 +119,37 @@ static inline float tanh_f32(float x) { return 1.0f - 2.0f / (1.0f + exp_f32(2.0
 static inline double sigmoid_f64(double x) { return 1.0 / (1.0 + exp(-x)); }
 static inline double tanh_f64(double x) { return tanh(x); }
 
-/* one pixel range of each kernel, for a hidden width KK that is a compile-time constant (the paper's 16, 4
-   and 1: the loops unroll and vectorise) or the runtime K */
+/* a second part that is absent reads zeros: KMAX zeros at pixel stride 0 */
+#define KMAX 64
+static const float zeros_f32[2 * KMAX];
+static const double zeros_f64[2 * KMAX];
+
+/* one thread's pixel range, for a hidden width KK that is a compile-time constant (the paper's 16, 4 and 1:
+   the loops unroll and vectorise) or the runtime K */
 #define GRU_GATES_BODY(SUFFIX, T, KK)                                                                  \
     for (int64_t p = p0; p < p1; ++p) {                                                                \
-        T *gp = g + p * 2 * KK;                                                                        \
-        const T *hp = h + p * KK;                                                                      \
-        T *sp = xh + p * XK + X;                                                                       \
+        const T *gp = g + p * sg, *g2p = g2 + p * sg2, *hp = h + p * KK;                               \
+        T *rp = rh + p * srh, *upo = u + p * su;                                                       \
+        T uu[KK];                                                                                      \
         _Pragma("omp simd")                                                                            \
         for (int64_t k = 0; k < KK; ++k) {                                                             \
-            sp[k] = sigmoid_##SUFFIX(gp[k]) * hp[k];                                                   \
-            gp[KK + k] = sigmoid_##SUFFIX(gp[KK + k]);                                                 \
+            rp[k] = sigmoid_##SUFFIX(gp[k] + g2p[k]) * hp[k];                                          \
+            uu[k] = sigmoid_##SUFFIX(gp[KK + k] + g2p[KK + k]);                                        \
         }                                                                                              \
+        for (int64_t k = 0; k < KK; ++k) upo[k] = uu[k];                                               \
     }
 
 #define GRU_BLEND_BODY(SUFFIX, T, KK)                                                                  \
     for (int64_t p = p0; p < p1; ++p) {                                                                \
-        const T *cp = c + p * KK, *up = g + p * 2 * KK + KK;                                           \
-        T *hp = h + p * KK, *sp = xh + p * XK + X, *np_ = xn ? xn + p * XN : sp;                       \
+        const T *cp = c + p * sc, *c2p = c2 + p * sc2, *up = u + p * su;                               \
+        T *hp = h + p * KK, *a = o1 + p * so1, *b = o2 + p * so2;                                      \
         _Pragma("omp simd")                                                                            \
         for (int64_t k = 0; k < KK; ++k) {                                                             \
-            const T u = up[k];                                                                         \
-            const T hn = u * hp[k] + (1 - u) * tanh_##SUFFIX(cp[k]);                                   \
+            const T uk = up[k];                                                                        \
+            const T hn = uk * hp[k] + (1 - uk) * tanh_##SUFFIX(cp[k] + c2p[k]);                        \
             hp[k] = hn;                                                                                \
-            sp[k] = hn;                                                                                \
-            np_[k] = hn;                                                                               \
+            a[k] = hn;                                                                                 \
+            b[k] = hn;                                                                                 \
         }                                                                                              \
     }
 
@@ -160,17 +167,25 @@ static inline double tanh_f64(double x) { return tanh(x); }
     }
 
 #define DEFINE_GRU(SUFFIX, T)                                                                          \
-    void rmvsnet_gru_gates_##SUFFIX(T *g, const T *h, T *xh, int64_t npix, int64_t K, int64_t X,       \
-                                    int nthreads)                                                      \
+    int rmvsnet_gru_gates_##SUFFIX(const T *g, int64_t sg, const T *g2, int64_t sg2, const T *h,       \
+                                   T *rh, int64_t srh, T *u, int64_t su, int64_t npix, int64_t K,      \
+                                   int nthreads)                                                       \
     {                                                                                                  \
-        const int64_t XK = X + K;                                                                      \
+        if (K > KMAX) return 1;                                                                        \
+        if (!g2) { g2 = zeros_##SUFFIX; sg2 = 0; }                                                     \
         GRU_DISPATCH(GRU_GATES_BODY, SUFFIX, T)                                                        \
+        return 0;                                                                                      \
     }                                                                                                  \
-    void rmvsnet_gru_blend_##SUFFIX(const T *c, const T *g, T *h, T *xh, T *xn, int64_t npix,          \
-                                    int64_t K, int64_t X, int64_t XN, int nthreads)                    \
+    int rmvsnet_gru_blend_##SUFFIX(const T *c, int64_t sc, const T *c2, int64_t sc2, const T *u,       \
+                                   int64_t su, T *h, T *o1, int64_t so1, T *o2, int64_t so2,           \
+                                   int64_t npix, int64_t K, int nthreads)                              \
     {                                                                                                  \
-        const int64_t XK = X + K;                                                                      \
+        if (K > KMAX) return 1;                                                                        \
+        if (!c2) { c2 = zeros_##SUFFIX; sc2 = 0; }                                                     \
+        if (!o1) { o1 = h; so1 = K; }                                                                  \
+        if (!o2) { o2 = h; so2 = K; }                                                                  \
         GRU_DISPATCH(GRU_BLEND_BODY, SUFFIX, T)                                                        \
+        return 0;                                                                                      \
     }
 
 DEFINE_GRU(f32, float)

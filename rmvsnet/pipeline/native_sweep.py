@@ -4,11 +4,10 @@ for a CPU (measured in ``benchmarks/flops.py``; compared with the torch path in 
 
 * Cost: :func:`native_cost` warps, samples and reduces the sources in one pass over channels-last
   features into a reused (c, h, w, C) buffer, which is the reduce conv's channels-last input as it is.
-* ConvGRU: :class:`NativeGRUStep` runs every convolution on one plane (batch 1 runs faster per plane than
+* ConvGRU: :class:`NativeGRUStep` runs the convolutions plane by plane (batch 1 runs faster per plane than
   a batch of planes here) in channels_last, oneDNN's native layout, with the cost's negation folded into
-  the reduce weights. Each cell keeps one [x, h] buffer that both its convolutions read, so nothing is
-  concatenated: the fused kernels write r ⊙ h into it after the gates' conv and the blended state after
-  the candidate's conv (which is the next plane's [x, h], and the next cell's input).
+  the reduce weights; the gates' and the state update's element-wise work is two fused kernels per cell,
+  which also write the new state where the next convolutions read it (nothing is concatenated).
 
 Convention: the CPU only, float32 or float64, no gradients (inference).
 """
@@ -66,44 +65,59 @@ def native_cost(
 
 
 class NativeGRUStep:
-    """The ConvGRU regularizer of one sweep, plane by plane, on channels-last buffers it owns (its state).
+    """The ConvGRU regularizer of one sweep on channels-last buffers it owns (its state), plane by plane.
+
+    A cell whose input and state widths add up to a multiple of 16 (the first: 16 + 16) keeps one [x, h]
+    buffer that both its convolutions read; the fused kernels write r ⊙ h into it after the gates' conv and
+    the new state after the candidate's (the next plane's [x, h]). Narrower cells (16 + 4, 4 + 1), where
+    oneDNN is slow on the odd widths, convolve x and h apart (x's gates and candidate in one conv) and the
+    kernels add the parts. The score conv runs once per chunk on the last cell's states.
 
     Args:
-        reg: the model's :class:`GRURegularizer` (its weights are read, not copied per plane).
+        reg: the model's :class:`GRURegularizer` (weights are read once, per sweep).
         height, width: the swept crop (feature pixels). dtype: float32 or float64.
+        chunk: most planes per call. split: per cell, force the split (True) or concatenated (False) form.
 
     Example:
         >>> reg = GRURegularizer().eval()
         >>> cost = torch.rand(2, 32, 6, 7)
-        >>> cl = cost.contiguous(memory_format=torch.channels_last)
-        >>> step = NativeGRUStep(reg, 6, 7, torch.float32)
-        >>> got = torch.stack([step(cl[j : j + 1]) for j in range(2)], 1)
+        >>> step = NativeGRUStep(reg, 6, 7, torch.float32, chunk=2)
+        >>> got = step(cost.contiguous(memory_format=torch.channels_last))
         >>> want, _ = reg.step_chunk(cost.transpose(0, 1)[None], reg.initial_state(cost[:1]))
         >>> bool(torch.allclose(got, want, atol=1e-5))
         True
     """
 
-    def __init__(self, reg: GRURegularizer, height: int, width: int, dtype: torch.dtype):
+    def __init__(self, reg: GRURegularizer, height: int, width: int, dtype: torch.dtype, chunk: int = 4,
+                 split: list[bool] | None = None):
         like = dict(dtype=dtype, device="cpu")
 
         def cl(t: torch.Tensor) -> torch.Tensor:
             return t.detach().to(**like).contiguous(memory_format=CL)
 
+        def zeros(channels: int, batch: int = 1) -> torch.Tensor:
+            return torch.zeros(batch, channels, height, width, **like).contiguous(memory_format=CL)
+
         self.reduce = (cl(-reg.reduce.weight), reg.reduce.bias.detach().to(**like), reg.reduce.padding)
         self.cells = []
-        x_channels = reg.reduce.out_channels
-        for cell in reg.cells:
+        X = reg.reduce.out_channels
+        for i, cell in enumerate(reg.cells):
             K = cell.hidden_channels
-            self.cells.append(dict(
-                K=K, X=x_channels,
-                gates=(cl(cell.gates.weight), cell.gates.bias.detach().to(**like), cell.gates.padding),
-                candidate=(cl(cell.candidate.weight), cell.candidate.bias.detach().to(**like),
-                           cell.candidate.padding),
-                xh=torch.zeros(1, x_channels + K, height, width, **like).contiguous(memory_format=CL),
-                h=torch.zeros(1, K, height, width, **like).contiguous(memory_format=CL),
-            ))
-            x_channels = K
+            Wg, Wc = cell.gates.weight.detach(), cell.candidate.weight.detach()
+            bg, bc = cell.gates.bias.detach().to(**like), cell.candidate.bias.detach().to(**like)
+            pad = cell.gates.padding
+            sp = (X + K) % 16 != 0 if split is None else split[i]
+            c = dict(K=K, X=X, split=sp, h=zeros(K))
+            if sp:  # x's gates and candidate in one conv (no bias on the h parts)
+                c.update(x_conv=(cl(torch.cat([Wg[:, :X], Wc[:, :X]])), torch.cat([bg, bc]), pad),
+                         gh_conv=(cl(Wg[:, X:]), None, pad), ch_conv=(cl(Wc[:, X:]), None, pad), rh=zeros(K))
+            else:
+                c.update(gates=(cl(Wg), bg, pad), candidate=(cl(Wc), bc, pad), xh=zeros(X + K))
+            self.cells.append(c)
+            X = K
+        self.history = zeros(X, chunk)  # the last cell's states of a chunk, for one score conv
         self.score = (cl(reg.score.weight), reg.score.bias.detach().to(**like), reg.score.padding)
+        self.chunk = chunk
 
     @staticmethod
     def _conv(x: torch.Tensor, params) -> torch.Tensor:
@@ -111,20 +125,41 @@ class NativeGRUStep:
         y = F.conv2d(x, weight, bias, padding=padding)
         return y if y.is_contiguous(memory_format=CL) else y.contiguous(memory_format=CL)
 
+    def _plane(self, cost: torch.Tensor, j: int) -> None:
+        x = self._conv(cost, self.reduce)  # (1, X, h, w)
+        cells = self.cells
+        if not cells[0]["split"]:
+            cells[0]["xh"][:, : cells[0]["X"]].copy_(x)
+        for k, c in enumerate(cells):
+            K, X, h = c["K"], c["X"], c["h"]
+            if k + 1 < len(cells) and not cells[k + 1]["split"]:
+                outs = [cells[k + 1]["xh"][:, :K]]  # the next cell's input slots
+            else:
+                outs = []
+            if k + 1 == len(cells):
+                outs.append(self.history[j : j + 1])
+            if c["split"]:
+                xin = x if k == 0 else cells[k - 1]["h"]
+                xg = self._conv(xin, c["x_conv"])  # (1, 3K): x's [r, u, candidate]
+                gh = self._conv(h, c["gh_conv"])  # (1, 2K)
+                native.gru_gates_(xg[:, : 2 * K], h, c["rh"], gh[:, K:], g2=gh)
+                ch = self._conv(c["rh"], c["ch_conv"])
+                native.gru_blend_(xg[:, 2 * K :], gh[:, K:], h, tuple(outs), c2=ch)
+            else:
+                xh = c["xh"]
+                g = self._conv(xh, c["gates"])
+                native.gru_gates_(g, h, xh[:, X:], g[:, K:])
+                cand = self._conv(xh, c["candidate"])
+                native.gru_blend_(cand, g[:, K:], h, (xh[:, X:], *outs))
+
     def __call__(self, cost: torch.Tensor) -> torch.Tensor:
-        """One plane: cost (1, C, h, w) channels-last → score (1, h, w); the state advances."""
-        x = self._conv(cost, self.reduce)
-        first = self.cells[0]
-        first["xh"][:, : first["X"]].copy_(x)
-        del x
-        for k, cell in enumerate(self.cells):
-            g = self._conv(cell["xh"], cell["gates"])
-            native.gru_gates_(g, cell["h"], cell["xh"])
-            c = self._conv(cell["xh"], cell["candidate"])
-            nxt = self.cells[k + 1]["xh"] if k + 1 < len(self.cells) else None
-            native.gru_blend_(c, g, cell["h"], cell["xh"], nxt)
-            del g, c
-        return self._conv(self.cells[-1]["h"], self.score)[:, 0]
+        """c ≤ chunk planes: cost (c, C, h, w) channels-last → scores (1, c, h, w); the state advances."""
+        c = cost.shape[0]
+        if c > self.chunk:
+            raise ValueError(f"at most {self.chunk} planes per call, got {c}")
+        for j in range(c):
+            self._plane(cost[j : j + 1], j)
+        return self._conv(self.history[:c], self.score)[:, 0][None]
 
     @property
     def state(self) -> list[torch.Tensor]:

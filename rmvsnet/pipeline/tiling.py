@@ -565,14 +565,14 @@ def _sweep_native(
     sources = [channels_last_view(s) for s in sources]
     C, h, w = ref.shape
     buf = ref.new_empty(min(chunk, order.shape[0]), h, w, C)  # reused: a fresh buffer per chunk page-faults
-    gru = NativeGRUStep(reg, h, w, ref.dtype) if isinstance(reg, GRURegularizer) else None
+    gru = NativeGRUStep(reg, h, w, ref.dtype, buf.shape[0]) if isinstance(reg, GRURegularizer) else None
     acc = StreamingWinnerTakeAll()
     state = None
     for s in range(0, order.shape[0], chunk):
         idx = order[s : s + chunk]
         cost = native_cost(ref, sources, K_ref, E_ref, K_srcs, E_srcs, depths[idx], buf, BEHIND_CAMERA_EPS)
-        if gru is not None:  # cost (c, C, h, w) channels-last, one plane at a time
-            scores = torch.stack([gru(cost[j : j + 1]) for j in range(cost.shape[0])], 1)
+        if gru is not None:  # cost (c, C, h, w) channels-last
+            scores = gru(cost)
         else:
             planes = cost.permute(1, 0, 2, 3)[None]  # (1, C, c, h, w) view
             if state is None:

@@ -120,9 +120,16 @@ def test_kernels_reject_wrong_layouts():
     planar = torch.randn(32, 6, 7)
     with pytest.raises(ValueError, match="channels-last"):
         native.variance_cost_nhwc(planar, [planar], torch.eye(3).expand(1, 1, 3, 3), torch.empty(1, 6, 7, 32))
-    g = torch.randn(1, 8, 5, 5)  # planar, 8 channels: not channels-last contiguous
+    cl = torch.channels_last
+    g = torch.randn(1, 8, 5, 5)  # planar, 8 channels: not channels-last
+    h = torch.randn(1, 4, 5, 5).contiguous(memory_format=cl)
+    rh = torch.randn(1, 4, 5, 5).contiguous(memory_format=cl)
     with pytest.raises(ValueError, match="channels-last"):
-        native.gru_gates_(g, torch.randn(1, 4, 5, 5), torch.randn(1, 8, 5, 5))
+        native.gru_gates_(g, h, rh, rh)
+    with pytest.raises(ValueError, match=r"\(1, 8, 5, 5\)"):  # g must have 2K channels
+        native.gru_gates_(h, h, rh, rh)
+    with pytest.raises(ValueError, match="at most 2"):
+        native.gru_blend_(h, h, h, (rh, rh, rh))
     with pytest.raises(ValueError, match="float32/float64"):
         native.variance_cost_nhwc(planar.half(), [], torch.empty(0, 1, 3, 3), torch.empty(1, 6, 7, 32).half())
 
@@ -136,12 +143,13 @@ def test_activations_match_torch_over_the_range():
     g = torch.stack([x, x.flip(0)], 0).reshape(1, 2, 1, n).contiguous(memory_format=cl)  # K = 1: [r, u]
     h = torch.full((1, 1, 1, n), 0.5).contiguous(memory_format=cl)
     xh = torch.zeros(1, 2, 1, n).contiguous(memory_format=cl)
-    native.gru_gates_(g, h, xh)
+    native.gru_gates_(g, h, xh[:, 1:], g[:, 1:])  # r·h into xh's state slot, u over g's u half
     r, u = torch.sigmoid(x), torch.sigmoid(x.flip(0))
     assert torch.allclose(xh[0, 1, 0], r * 0.5, atol=1e-6, equal_nan=True)
     assert torch.allclose(g[0, 1, 0], u, atol=1e-6, equal_nan=True)
     c = x.reshape(1, 1, 1, n).contiguous(memory_format=cl)
-    native.gru_blend_(c, g, h, xh)
+    native.gru_blend_(c, g[:, 1:], h, (xh[:, 1:],))
+    assert torch.allclose(xh[:, 1:], h, rtol=0, atol=0, equal_nan=True)
     want = u * 0.5 + (1 - u) * torch.tanh(x)
     assert torch.allclose(h[0, 0, 0], want, atol=1e-6, equal_nan=True)
     nan = torch.zeros(n, dtype=torch.bool)
@@ -149,8 +157,9 @@ def test_activations_match_torch_over_the_range():
     assert torch.equal(torch.isnan(h[0, 0, 0]), nan)
 
 
+@pytest.mark.parametrize("split", [None, [True, True, True], [False, False, False]])
 @pytest.mark.parametrize("dtype,atol", [(torch.float64, 1e-12), (torch.float32, 2e-5)])
-def test_gru_step_equals_step_chunk(dtype, atol):
+def test_gru_step_equals_step_chunk(dtype, atol, split):
     torch.manual_seed(0)
     reg = GRURegularizer().to(dtype).eval()
     with torch.no_grad():  # a stronger recurrence than the default init, so the state matters
@@ -159,9 +168,9 @@ def test_gru_step_equals_step_chunk(dtype, atol):
             cell.candidate.weight.mul_(3)
     cost = torch.rand(7, 32, 11, 14, dtype=dtype) * 2
     with torch.no_grad():
-        step = NativeGRUStep(reg, 11, 14, dtype)
+        step = NativeGRUStep(reg, 11, 14, dtype, chunk=4, split=split)
         cl = cost.contiguous(memory_format=torch.channels_last)
-        got = torch.stack([step(cl[j : j + 1]) for j in range(7)], 1)
+        got = torch.cat([step(cl[:4]), step(cl[4:])], 1)
         state = reg.initial_state(cost[:1])
         want1, state = reg.step_chunk(cost[:4].transpose(0, 1)[None], state)
         want2, state = reg.step_chunk(cost[4:].transpose(0, 1)[None], state)
