@@ -163,11 +163,13 @@ def available_memory_bytes() -> int | None:
 def check_memory(H: int, W: int, N: int, D: int, opts: DepthOptions, where=None) -> None:
     """Without a budget or tile, fail when one piece of H×W×N (streaming, D planes) is estimated to need
     more than 90 % of the memory available, naming ``--max-memory`` (with a budget, tiling fits it)."""
+    from rmvsnet import native
     from rmvsnet.pipeline.tiling import estimate_memory_bytes
 
     if opts.tile is not None or opts.max_memory_gb is not None:
         return
-    need, avail = estimate_memory_bytes(H, W, N, D, opts.chunk), available_memory_bytes()
+    need = estimate_memory_bytes(H, W, N, D, opts.chunk, native=native.available())
+    avail = available_memory_bytes()
     if avail is not None and need > 0.9 * avail:
         raise InputError(
             f"{W}x{H} with {N} views needs about {need / 1e9:.1f} GB in one piece but {avail / 1e9:.1f} GB "

@@ -602,9 +602,16 @@ class MemoryModel:
     6000×4000 sweep measured 6 % above it); ``allocator_slack_bytes`` the heap the allocator keeps
     after the feature stage, under the sweep (32–130 MiB measured). Validated against the peak RSS in
     ``benchmarks/scale.py``.
+
+    The native path (``native=True``) holds less: its feature stage (channels-last, BatchNorm folded, ReLU
+    in place) ``feature_stage_native`` per input pixel (23 measured, 1 view at 1600×1200); its sweep the
+    reused cost buffer (chunk · C), the GRU's buffers (per cell the state, and its [x, h] buffer or its
+    r ⊙ h map; the last cell's states of a chunk) and, at the peak, the reduce conv's output and the
+    widest cell's conv outputs (3 K concatenated, 6 K split), plus ``fixed_per_pixel``.
     """
 
     feature_stage: float = 54.0
+    feature_stage_native: float = 26.0
     grid_per_plane: float = 11.0
     cell_maps: float = 11.0
     fixed_per_pixel: float = 10.0
@@ -629,6 +636,7 @@ def estimate_memory_bytes(
     hidden_channels: tuple[int, ...] = (16, 4, 1),
     element_size: int = 4,
     include_inputs: bool = True,
+    native: bool = False,
 ) -> int:
     """Peak bytes of :func:`tiled_infer` beyond the interpreter, torch and the model themselves.
 
@@ -641,6 +649,7 @@ def estimate_memory_bytes(
         channels: feature channels C.
         input_channels, hidden_channels: the ConvGRU regularizer's widths.
         element_size: bytes per element (4 for float32). include_inputs: count the (B=1) image tensor.
+        native: the native CPU kernels' path (:mod:`rmvsnet.pipeline.native_sweep`), else the torch path.
 
     Returns:
         estimated peak bytes: inputs + features + outputs + max(margin · feature tile,
@@ -664,10 +673,19 @@ def estimate_memory_bytes(
         ch, cw = min(h, t + 2 * o), min(w, t + 2 * o)
     ft = min(MAX_FEATURE_TILE, s * max(ch, cw)) if feature_tile is None else _round_up(feature_tile, s)
     ft += 2 * _round_up(FEATURE_RADIUS, s)
-    feature_stage = min(ft, H) * min(ft, W) * mm.feature_stage * element_size
-    cost_stage = chunk * (3 * channels + mm.grid_per_plane)
-    regularizer_stage = chunk * (2 * channels + input_channels) + mm.cell_maps * hidden_channels[0]
-    per_pixel = max(cost_stage, regularizer_stage) + sum(hidden_channels) + mm.fixed_per_pixel
+    feature_stage = min(ft, H) * min(ft, W) * (mm.feature_stage_native if native else mm.feature_stage) * element_size
+    if native:
+        persistent, widest, x = chunk * hidden_channels[-1], 0, input_channels
+        for k in hidden_channels:
+            concat = (x + k) % 16 == 0  # NativeGRUStep's rule
+            persistent += k + (x + k if concat else k)
+            widest = max(widest, 3 * k if concat else 6 * k)
+            x = k
+        per_pixel = chunk * channels + persistent + input_channels + widest + chunk + mm.fixed_per_pixel
+    else:
+        cost_stage = chunk * (3 * channels + mm.grid_per_plane)
+        regularizer_stage = chunk * (2 * channels + input_channels) + mm.cell_maps * hidden_channels[0]
+        per_pixel = max(cost_stage, regularizer_stage) + sum(hidden_channels) + mm.fixed_per_pixel
     sweep = ch * cw * per_pixel * element_size + D * 9 * 8
     working = max(mm.margin * feature_stage, mm.allocator_slack_bytes + mm.margin * sweep)
     return int(inputs + features + outputs + working)
@@ -777,10 +795,13 @@ def tiled_infer(
         overlap = min(DEFAULT_OVERLAP, exact_overlap(model, D))
     if overlap < 0:
         raise InputError(f"overlap must be >= 0, got {overlap}")
+    if native is None:
+        native = native_usable(images) and not compile_step
     if tile is None and max_memory_gb is not None:
         fnet = model.feature_net
         gru = isinstance(model.regularizer, GRURegularizer)
-        kw = dict(channels=fnet.out_channels, element_size=images.element_size(), feature_tile=feature_tile)
+        kw = dict(channels=fnet.out_channels, element_size=images.element_size(), feature_tile=feature_tile,
+                  native=native and gru)
         if gru:
             kw.update(input_channels=model.regularizer.reduce.out_channels,
                       hidden_channels=tuple(c.hidden_channels for c in model.regularizer.cells))
@@ -795,8 +816,6 @@ def tiled_infer(
         feature_tile = min(MAX_FEATURE_TILE, FEATURE_STRIDE * min(max(h, w), t + 2 * o))
     clock = (time.perf_counter(), time.process_time())
     with torch.no_grad():
-        if native is None:
-            native = native_usable(images) and not compile_step
         feats = tiled_features(model, images, feature_tile, channels_last=native)  # (B, N, C, h, w)
         after_features = (time.perf_counter(), time.process_time())
         num_tiles = 0
