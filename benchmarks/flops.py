@@ -22,7 +22,12 @@
    (planar or channels-last, whichever is faster). Times are
    process CPU seconds (fair on a shared machine; wall in brackets); throughput and the model are
    measured in the same run and the load average is printed before and after.
-4. ``--profile``: where the time of one chunk goes (torch.profiler, top operators).
+4. ``--repeats R`` (default 5): the headline ratio, measured interleaved on a machine whose speed drifts
+   (a shared VM: the sustained rate moved by ±20 % between runs here): R times, the best sustained conv
+   rate (channels-last 64 and 128 channels, 1 CPU s each) and then the default path end to end
+   (:func:`rmvsnet.pipeline.tiling.tiled_infer` over ``--planes`` planes); each repeat's achieved / floor
+   uses its own rate; the median and the range are reported.
+5. ``--profile``: where the time of one chunk goes (torch.profiler, top operators).
 
 Usage::
 
@@ -216,6 +221,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--planes", type=int, default=8, help="planes timed per variant (then extrapolated to D)")
     ap.add_argument("--chunk", type=int, default=4)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--repeats", type=int, default=5, help="interleaved rate / pipeline measurements (0: none)")
     ap.add_argument("--profile", action="store_true")
     ap.add_argument("--skip-infer", action="store_true", help="skip RMVSNet.infer's per-plane path")
     args = ap.parse_args(argv)
@@ -393,7 +399,30 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\nload average before {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f}, "
           f"after {load1[0]:.2f} {load1[1]:.2f} {load1[2]:.2f} (2 cores; other jobs share them)")
 
-    # ---------------------------------------------------------------- 4. profile
+    # ---------------------------------------------------------------- 4. interleaved headline ratio
+    if args.repeats > 0:
+        print(f"\n# Default path end to end vs the floor, interleaved {args.repeats}x ({args.planes} planes each, "
+              f"extrapolated to D = {D})")
+        print("| repeat | floor rate GFLOP/CPU-s | floor s / view | features CPU s | sweep CPU s / plane "
+              "| CPU s / view | achieved / floor |")
+        print("|---|---:|---:|---:|---:|---:|---:|")
+        ratios = []
+        for r in range(args.repeats):
+            rate_r = max(cpu for name, (_, cpu) in conv_throughput(args.threads).items() if name.endswith("CL"))
+            torch.set_num_threads(args.threads)
+            tm: dict[str, float] = {}
+            with torch.no_grad():
+                tiled_infer(model, images, K, E, depths, max_planes=args.planes, timings=tm)
+            view = tm["features_cpu_s"] + D * tm["sweep_cpu_s"] / args.planes
+            floor_r = conv_total / (rate_r * 1e9)
+            ratios.append(view / floor_r)
+            print(f"| {r + 1} | {rate_r:.1f} | {floor_r:.1f} | {tm['features_cpu_s']:.1f} | "
+                  f"{tm['sweep_cpu_s'] / args.planes:.3f} | {view:.1f} | {view / floor_r:.2f} |")
+        ratios.sort()
+        print(f"median achieved / floor {ratios[len(ratios) // 2]:.2f} (range {ratios[0]:.2f}-{ratios[-1]:.2f}); "
+              f"native kernels {'used' if native_usable(images) else 'unavailable'}")
+
+    # ---------------------------------------------------------------- 5. profile
     if args.profile:
         from torch.profiler import ProfilerActivity, profile
 

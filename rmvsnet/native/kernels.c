@@ -30,13 +30,12 @@
         T acc[C], acc2[C];                                                                             \
         const T *r = ref + y * ref_rs + x * C;                                                         \
         for (int64_t c = 0; c < C; ++c) { acc[c] = r[c]; acc2[c] = r[c] * r[c]; }                      \
+        const double xd = (double)x;                                                                   \
         for (int64_t s = 0; s < S; ++s) {                                                              \
-            const double *m = H + (s * P + j) * 9;                                                     \
-            const double X = m[0] * x + m[1] * y + m[2];                                               \
-            const double Y = m[3] * x + m[4] * y + m[5];                                               \
-            const double Z = m[6] * x + m[7] * y + m[8];                                               \
+            const double *m = rowH + 6 * s; /* the homography's terms that vary along the row */       \
+            const double X = m[0] * xd + m[1], Y = m[2] * xd + m[3], Z = m[4] * xd + m[5];             \
             if (!(Z > eps)) continue;                                                                  \
-            const double u = X / Z, v = Y / Z;                                                         \
+            const double iz = 1.0 / Z, u = X * iz, v = Y * iz;                                         \
             const int64_t W_ = ws[s], H_ = hs[s];                                                      \
             if (!(u >= 0 && u <= (double)(W_ - 1) && v >= 0 && v <= (double)(H_ - 1))) continue;       \
             const int64_t x0 = (int64_t)u, y0 = (int64_t)v; /* u, v >= 0: truncation is floor */       \
@@ -67,6 +66,13 @@
         _Pragma("omp parallel for schedule(static) num_threads(nthreads)")                             \
         for (int64_t row = 0; row < P * h; ++row) {                                                    \
             const int64_t j = row % P, y = row / P;                                                    \
+            double rowH[6 * S];                                                                        \
+            for (int64_t s = 0; s < S; ++s) {                                                          \
+                const double *m = H + (s * P + j) * 9;                                                 \
+                rowH[6 * s + 0] = m[0]; rowH[6 * s + 1] = m[1] * (double)y + m[2];                     \
+                rowH[6 * s + 2] = m[3]; rowH[6 * s + 3] = m[4] * (double)y + m[5];                     \
+                rowH[6 * s + 4] = m[6]; rowH[6 * s + 5] = m[7] * (double)y + m[8];                     \
+            }                                                                                          \
             if (C_ == 32) { /* the paper's feature width: a constant trip count keeps acc in registers */ \
                 for (int64_t x = 0; x < w; ++x) VARIANCE_PIXEL(T, 32)                                  \
             } else {                                                                                   \
