@@ -435,6 +435,19 @@ def main(argv: list[str] | None = None) -> int:
                     step(0, args.chunk)
             print(f"\n# Profile of one chunk ({args.chunk} planes): fused cost + {name}")
             print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=14))
+        if use_native:  # the native kernels run outside torch's operators: their time is the total's remainder
+            step = native_step()
+            with torch.no_grad():
+                step(0, args.chunk)
+                clock = Clock()
+                with profile(activities=[ProfilerActivity.CPU]) as prof:
+                    for s in range(0, args.planes, args.chunk):
+                        step(s, min(args.chunk, args.planes - s))
+                total = clock.read()[1]
+            ops = sum(e.self_cpu_time_total for e in prof.key_averages()) / 1e6
+            print(f"\n# Profile of {args.planes} planes of the native sweep: {total:.2f} CPU s in all, torch operators "
+                  f"{ops:.2f} s, native kernels and Python the remaining {total - ops:.2f} s")
+            print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=8))
     return 0
 
 

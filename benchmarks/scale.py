@@ -54,6 +54,7 @@ def child(cfg: dict) -> dict:
     torch.set_num_threads(cfg["threads"])
     from rmvsnet.geometry import depth_hypotheses
     from rmvsnet.models import RMVSNet
+    from rmvsnet.pipeline.native_sweep import native_usable
     from rmvsnet.pipeline.tiling import choose_tile, estimate_memory_bytes, tiled_infer
 
     torch.manual_seed(0)
@@ -63,8 +64,9 @@ def child(cfg: dict) -> dict:
     images, K, E = synthetic_rig(N, W, H)
     depths = depth_hypotheses(425.0, 935.0, D).float()
     tile = cfg.get("tile")
+    native = native_usable(images)  # tiled_infer's default: the native kernels where they build
     if tile is None and cfg.get("budget_gb") is not None:
-        tile = choose_tile(H, W, N, D, cfg["chunk"], cfg["budget_gb"])
+        tile = choose_tile(H, W, N, D, cfg["chunk"], cfg["budget_gb"], native=native)
     t0, c0 = time.perf_counter(), time.process_time()
     timings: dict[str, float] = {}
     out = tiled_infer(model, images, K, E, depths, tile=tile, chunk=cfg["chunk"], max_planes=cfg.get("max_planes"),
@@ -72,7 +74,7 @@ def child(cfg: dict) -> dict:
     seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
     return {
         "peak_mb": peak_rss_mb(), "base_mb": base, "seconds": seconds, "cpu_seconds": cpu, "tile": tile,
-        "estimate_mb": estimate_memory_bytes(H, W, N, D, cfg["chunk"], tile) / 2**20,
+        "estimate_mb": estimate_memory_bytes(H, W, N, D, cfg["chunk"], tile, native=native) / 2**20,
         "mean_prob": float(out["prob"].mean()), "load": os.getloadavg()[0], **timings,
     }
 

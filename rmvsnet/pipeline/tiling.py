@@ -21,6 +21,10 @@ after the other and stitched, so the working set is proportional to one tile:
    accumulated in place (:func:`_tile_cost`, ~2× faster than :func:`rmvsnet.models.cost.variance_cost`),
    and the ConvGRU's reduce conv runs once per chunk with the cost's negation folded into its weights,
    in channels_last (:func:`gru_step_chunk`); ``compile_step`` compiles the cells with torch.compile.
+   Where the native CPU kernels build (the default on a CPU), the sweep runs on them instead
+   (:mod:`rmvsnet.pipeline.native_sweep`: the warp, sampling and variance in one C pass over
+   channels-last features, the ConvGRU's element-wise work fused around its convolutions; ~2.7× faster),
+   and the features are computed channels-last with the BatchNorms folded into the convolutions.
 
 Receptive field and overlap. Features do not limit tiling (step 1 is exact). The regularizer does:
 its score at plane j depends on the cost within about ``r_step + j · r_rec`` (feature pixels), where
