@@ -26,7 +26,8 @@ from pathlib import Path
 
 import torch
 
-__all__ = ["available", "disabled_reason", "gru_blend_", "gru_gates_", "library_path", "variance_cost_nhwc"]
+__all__ = ["available", "copy_channels_", "disabled_reason", "gru_blend_", "gru_gates_", "library_path",
+           "variance_cost_nhwc"]
 
 _SOURCE = Path(__file__).with_name("kernels.c")
 _FLAGS = ["-O3", "-march=native", "-fno-math-errno", "-ffp-contract=fast", "-fopenmp", "-shared", "-fPIC",
@@ -78,6 +79,7 @@ def _declare(lib: ctypes.CDLL) -> None:
         getattr(lib, f"rmvsnet_gru_gates_{suffix}").argtypes = [p, i64, p, i64, p, p, i64, p, i64, i64, i64, i32]
         getattr(lib, f"rmvsnet_gru_blend_{suffix}").argtypes = [p, i64, p, i64, p, i64, p, p, i64, p, i64, i64, i64,
                                                                 i32]
+        getattr(lib, f"rmvsnet_copy_channels_{suffix}").argtypes = [p, i64, p, i64, i64, i64, i32]
 
 
 def _load() -> ctypes.CDLL | None:
@@ -228,3 +230,14 @@ def gru_blend_(c: torch.Tensor, u: torch.Tensor, h: torch.Tensor, outs: tuple[to
             *o[0], *o[1]]
     if getattr(lib, f"rmvsnet_gru_blend_{sfx}")(*args, h.shape[2] * h.shape[3], K, torch.get_num_threads()):
         raise ValueError(f"hidden width {K} exceeds the kernels' 64")
+
+
+def copy_channels_(dst: torch.Tensor, src: torch.Tensor) -> None:
+    """``dst.copy_(src)`` for (1, K, h, w) channels-last maps or channel slices of them (:func:`_pixel_map`)."""
+    lib = _load()
+    sfx = _suffix(src)
+    K = src.shape[1]
+    ps, ss = _pixel_map(src, "src", K, src)
+    pd, sd = _pixel_map(dst, "dst", K, src)
+    getattr(lib, f"rmvsnet_copy_channels_{sfx}")(ps, ss, pd, sd, src.shape[2] * src.shape[3], K,
+                                                 torch.get_num_threads())

@@ -196,3 +196,18 @@ static const double zeros_f64[2 * KMAX];
 
 DEFINE_GRU(f32, float)
 DEFINE_GRU(f64, double)
+
+/* ------------------------------------------------------------------------------------------------
+ * dst[p*sd + k] = src[p*ss + k] for K channels of npix pixels (a channel slice of a channels-last
+ * map into another: torch's strided copy_ of such slices is ~4x slower).
+ * ------------------------------------------------------------------------------------------------ */
+#define DEFINE_COPY(SUFFIX, T)                                                                         \
+    void rmvsnet_copy_channels_##SUFFIX(const T *src, int64_t ss, T *dst, int64_t sd, int64_t npix,    \
+                                        int64_t K, int nthreads)                                       \
+    {                                                                                                  \
+        _Pragma("omp parallel for schedule(static) num_threads(nthreads)")                             \
+        for (int64_t p = 0; p < npix; ++p) memcpy(dst + p * sd, src + p * ss, sizeof(T) * (size_t)K);  \
+    }
+
+DEFINE_COPY(f32, float)
+DEFINE_COPY(f64, double)

@@ -129,7 +129,7 @@ class NativeGRUStep:
         x = self._conv(cost, self.reduce)  # (1, X, h, w)
         cells = self.cells
         if not cells[0]["split"]:
-            cells[0]["xh"][:, : cells[0]["X"]].copy_(x)
+            native.copy_channels_(cells[0]["xh"][:, : cells[0]["X"]], x)
         for k, c in enumerate(cells):
             K, X, h = c["K"], c["X"], c["h"]
             if k + 1 < len(cells) and not cells[k + 1]["split"]:

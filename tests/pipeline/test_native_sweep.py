@@ -134,6 +134,18 @@ def test_kernels_reject_wrong_layouts():
         native.variance_cost_nhwc(planar.half(), [], torch.empty(0, 1, 3, 3), torch.empty(1, 6, 7, 32).half())
 
 
+def test_copy_channels_between_slices():
+    cl = torch.channels_last
+    src = torch.randn(1, 24, 5, 7, dtype=torch.float64).contiguous(memory_format=cl)
+    dst = torch.zeros(1, 20, 5, 7, dtype=torch.float64).contiguous(memory_format=cl)
+    native.copy_channels_(dst[:, 4:16], src[:, 8:20])
+    want = torch.zeros_like(dst)
+    want[:, 4:16] = src[:, 8:20]
+    assert torch.equal(dst, want)
+    with pytest.raises(ValueError, match="dst"):
+        native.copy_channels_(dst[:, :5], src[:, :4])
+
+
 def test_activations_match_torch_over_the_range():
     """gates/blend on float32 values from −100 to 100 and NaN: σ and tanh to 1e-6 absolute, NaN propagates."""
     x = torch.linspace(-100, 100, 4001)
