@@ -27,7 +27,8 @@
    rate (channels-last 64 and 128 channels, 1 CPU s each) and then the default path end to end
    (:func:`rmvsnet.pipeline.tiling.tiled_infer` over ``--planes`` planes); each repeat's achieved / floor
    uses its own rate; the median and the range are reported.
-5. ``--profile``: where the time of one chunk goes (torch.profiler, top operators).
+5. ``--profile``: where the time of one chunk goes (torch.profiler, top operators) for the torch paths,
+   and per kind of call (process CPU time around each) for the native sweep.
 
 Usage::
 
@@ -211,6 +212,49 @@ def variance_cost_proposed(features: torch.Tensor, K_feat: torch.Tensor, E: torc
             total_sq.addcmul_(warped, warped)
     mean = total / N
     return total_sq / N - mean * mean
+
+
+def native_breakdown(model: RMVSNet, feats: torch.Tensor, K_feat: torch.Tensor, E: torch.Tensor,
+                     depths: torch.Tensor, planes: int, chunk: int) -> None:
+    """Process CPU time per plane of each kind of call in the native sweep (the convolutions, each native
+    kernel, the winner-take-all update), by wrapping them for one sweep of ``planes`` planes."""
+    import collections
+
+    from rmvsnet import native
+    from rmvsnet.pipeline import native_sweep, tiling
+
+    spent: dict[str, float] = collections.defaultdict(float)
+    patched = [(native_sweep.F, "conv2d"), (native_sweep, "plane_sweep_homographies"),
+               (tiling.StreamingWinnerTakeAll, "update")]
+    patched += [(native, n) for n in ("variance_cost_nhwc", "gru_gates_", "gru_blend_", "copy_channels_")]
+    saved = [(obj, name, getattr(obj, name)) for obj, name in patched]
+
+    def timed(name, fn):
+        def wrapper(*a, **kw):
+            t = time.process_time()
+            out = fn(*a, **kw)
+            spent[name] += time.process_time() - t
+            return out
+        return wrapper
+
+    with torch.no_grad():
+        tiling.sweep_features(model, feats, K_feat, E, depths, chunk=chunk, max_planes=chunk, native=True)
+        try:
+            for obj, name, fn in saved:
+                setattr(obj, name, timed(name, fn))
+            clock = Clock()
+            tiling.sweep_features(model, feats, K_feat, E, depths, chunk=chunk, max_planes=planes, native=True)
+            total = clock.read()[1]
+        finally:
+            for obj, name, fn in saved:
+                setattr(obj, name, fn)
+    print(f"\n# Where the native sweep's time goes ({planes} planes, process CPU ms per plane)")
+    print("| call | ms / plane |")
+    print("|---|---:|")
+    for name, sec in sorted(spent.items(), key=lambda kv: -kv[1]):
+        print(f"| {name} | {sec / planes * 1e3:.2f} |")
+    print(f"| other (Python, small torch ops) | {(total - sum(spent.values())) / planes * 1e3:.2f} |")
+    print(f"| **total** | {total / planes * 1e3:.2f} |")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -435,19 +479,8 @@ def main(argv: list[str] | None = None) -> int:
                     step(0, args.chunk)
             print(f"\n# Profile of one chunk ({args.chunk} planes): fused cost + {name}")
             print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=14))
-        if use_native:  # the native kernels run outside torch's operators: their time is the total's remainder
-            step = native_step()
-            with torch.no_grad():
-                step(0, args.chunk)
-                clock = Clock()
-                with profile(activities=[ProfilerActivity.CPU]) as prof:
-                    for s in range(0, args.planes, args.chunk):
-                        step(s, min(args.chunk, args.planes - s))
-                total = clock.read()[1]
-            ops = sum(e.self_cpu_time_total for e in prof.key_averages()) / 1e6
-            print(f"\n# Profile of {args.planes} planes of the native sweep: {total:.2f} CPU s in all, torch operators "
-                  f"{ops:.2f} s, native kernels and Python the remaining {total - ops:.2f} s")
-            print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=8))
+        if use_native:
+            native_breakdown(model, feats_cl, K_feat, E[0], depths[0], max(args.planes, 4 * args.chunk), args.chunk)
     return 0
 
 
