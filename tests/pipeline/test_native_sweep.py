@@ -13,10 +13,11 @@ from pathlib import Path
 
 import pytest
 import torch
+from test_tiling import one_thread, random_model, ring_rig  # noqa: F401 - the same rigs, models, 1 thread
 
 from rmvsnet import native
 from rmvsnet.geometry import depth_hypotheses, intrinsics_crop, intrinsics_scale
-from rmvsnet.models import GRURegularizer, RMVSNet
+from rmvsnet.models import GRURegularizer
 from rmvsnet.models.cost import variance_cost
 from rmvsnet.pipeline.native_sweep import NativeGRUStep, channels_last_view, native_cost
 from rmvsnet.pipeline.tiling import source_window, sweep_features, tiled_features, tiled_infer
@@ -25,14 +26,6 @@ from rmvsnet.weights import load_pretrained
 pytestmark = pytest.mark.skipif(not native.available(), reason=f"native kernels: {native.disabled_reason()}")
 
 REPO = Path(__file__).resolve().parents[2]
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 def rig(num_views: int, h: int, w: int, seed: int = 0, dtype=torch.float64, baseline: float = 0.3):
@@ -193,33 +186,9 @@ def test_gru_step_equals_step_chunk(dtype, atol, split):
         assert torch.allclose(a, b, rtol=0, atol=atol)
 
 
-def random_model(seed: int = 0, regularizer: str = "gru") -> RMVSNet:
-    torch.manual_seed(seed)
-    model = RMVSNet(regularizer=regularizer).double()
-    with torch.no_grad():
-        for m in model.modules():
-            if isinstance(m, torch.nn.BatchNorm2d):
-                m.running_mean.uniform_(-0.2, 0.2)
-                m.running_var.uniform_(0.5, 1.5)
-    return model.eval()
-
-
-def image_rig(num_views: int, width: int, height: int, seed: int = 0, dtype=torch.float64):
-    g = torch.Generator().manual_seed(seed)
-    noise = torch.rand(num_views, 3, height // 4, width // 4, generator=g, dtype=torch.float64)
-    images = torch.nn.functional.interpolate(noise, size=(height, width), mode="bilinear", align_corners=False)
-    f = 1.2 * width
-    K = torch.tensor([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1.0]], dtype=torch.float64)
-    E = torch.eye(4, dtype=torch.float64).repeat(num_views, 1, 1)
-    for v in range(1, num_views):
-        a = 2 * math.pi * v / (num_views - 1)
-        E[v, 0, 3], E[v, 1, 3] = 0.08 * math.cos(a), 0.08 * math.sin(a)
-    return images[None].to(dtype), K.expand(1, num_views, 3, 3).clone().to(dtype), E[None].to(dtype)
-
-
 def test_channels_last_features_equal_planar():
     model = random_model(1)
-    images, _, _ = image_rig(2, 64, 48)
+    images, _, _ = ring_rig(2, 64, 48)
     planar = tiled_features(model, images)
     cl = tiled_features(model, images, channels_last=True)
     assert cl[0, 0].stride(0) == 1  # channels innermost
@@ -231,8 +200,8 @@ def test_channels_last_features_equal_planar():
 @pytest.mark.parametrize("regularizer", ["gru", "spatial"])
 @pytest.mark.parametrize("direction", ["forward", "backward"])
 def test_sweep_native_equals_torch_float64(regularizer, direction):
-    model = random_model(2, regularizer)
-    images, K, E = image_rig(4, 96, 64, seed=5)
+    model = random_model(2, regularizer=regularizer)
+    images, K, E = ring_rig(4, 96, 64, seed=5)
     depths = depth_hypotheses(1.0, 3.0, 12).double()[0]
     with torch.no_grad():
         feats = tiled_features(model, images)[0]
