@@ -95,7 +95,7 @@ def _load() -> ctypes.CDLL | None:
                 _build(path)
             lib = ctypes.CDLL(str(path))
             _declare(lib)
-        except (OSError, RuntimeError, subprocess.SubprocessError) as e:
+        except (OSError, RuntimeError, AttributeError, subprocess.SubprocessError) as e:
             _state["reason"] = f"native kernels unavailable ({e}); using the torch path"
             warnings.warn(f"rmvsnet: {_state['reason']}", stacklevel=3)
             lib = None

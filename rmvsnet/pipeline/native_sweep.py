@@ -21,7 +21,7 @@ from rmvsnet import native
 from rmvsnet.geometry import plane_sweep_homographies
 from rmvsnet.models.gru import GRURegularizer
 
-__all__ = ["NativeGRUStep", "native_cost", "native_usable"]
+__all__ = ["NativeGRUStep", "channels_last_view", "native_cost", "native_usable"]
 
 CL = torch.channels_last
 

@@ -282,17 +282,18 @@ def tiled_features(
                 crop = img[:, t.cy0 * stride : t.cy1 * stride, t.cx0 * stride : t.cx1 * stride]
                 x = ((crop - mean) * inv_std if fnet.normalize_input else crop)[None]
                 if channels_last:
-                    f = _run_folded(folded, x.contiguous(memory_format=torch.channels_last))[0]
+                    x = x.contiguous(memory_format=torch.channels_last)
+                    f = (fnet.layers(x) if folded is None else _run_folded(folded, x))[0]
                 else:
                     f = fnet.layers(x)[0]  # (C, crop h, crop w)
                 out[b, v, :, t.y0 : t.y1, t.x0 : t.x1] = f[:, t.y0 - t.cy0 : t.y1 - t.cy0, t.x0 - t.cx0 : t.x1 - t.cx0]
     return out
 
 
-# ---------------------------------------------------------------------------------------------- source windows
-def _fold_batchnorm(layers: nn.Sequential) -> list[tuple[torch.Tensor, torch.Tensor | None, tuple, tuple, bool]]:
+def _fold_batchnorm(layers: nn.Sequential) -> list[tuple[torch.Tensor, torch.Tensor | None, tuple, tuple, bool]] | None:
     """The feature net's layers (Conv+BN+ReLU blocks, plain convs) as (weight, bias, stride, padding, relu)
-    with each eval-mode BatchNorm folded into its conv, weights channels-last: one oneDNN call per layer."""
+    with each eval-mode BatchNorm folded into its conv, weights channels-last: one oneDNN call per layer.
+    None for layers of another kind (a custom feature net then runs as it is, on channels-last input)."""
     out = []
     for layer in layers:
         if isinstance(layer, nn.Conv2d):
@@ -301,7 +302,7 @@ def _fold_batchnorm(layers: nn.Sequential) -> list[tuple[torch.Tensor, torch.Ten
               and isinstance(layer[1], nn.BatchNorm2d) and isinstance(layer[2], nn.ReLU)):
             conv, bn, relu = layer[0], layer[1], True
         else:
-            raise InputError(f"cannot fold feature layer {layer.__class__.__name__}")
+            return None
         weight = conv.weight.detach()
         bias = None if conv.bias is None else conv.bias.detach()
         if bn is not None:
@@ -320,6 +321,7 @@ def _run_folded(folded: list, x: torch.Tensor) -> torch.Tensor:
     return x
 
 
+# ---------------------------------------------------------------------------------------------- source windows
 def source_window(
     K_ref: torch.Tensor, E_ref: torch.Tensor, K_src: torch.Tensor, E_src: torch.Tensor, depths: torch.Tensor,
     crop: tuple[int, int, int, int], src_size: tuple[int, int],
