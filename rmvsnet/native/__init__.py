@@ -77,8 +77,8 @@ def _declare(lib: ctypes.CDLL) -> None:
         getattr(lib, f"rmvsnet_variance_cost_{suffix}").argtypes = [p, i64, i64, i64, i64, i64, p, p, p, p, p, i64,
                                                                     f64, p, i32]
         getattr(lib, f"rmvsnet_gru_gates_{suffix}").argtypes = [p, i64, p, i64, p, p, i64, p, i64, i64, i64, i32]
-        getattr(lib, f"rmvsnet_gru_blend_{suffix}").argtypes = [p, i64, p, i64, p, i64, p, p, i64, p, i64, i64, i64,
-                                                                i32]
+        getattr(lib, f"rmvsnet_gru_blend_{suffix}").argtypes = [p, i64, p, i64, p, i64, p, p, i64, p, i64, p, i64, p,
+                                                                i64, i64, i64, i64, i32]
         getattr(lib, f"rmvsnet_copy_channels_{suffix}").argtypes = [p, i64, p, i64, i64, i64, i32]
 
 
@@ -212,13 +212,14 @@ def gru_gates_(g: torch.Tensor, h: torch.Tensor, rh: torch.Tensor, u: torch.Tens
 
 
 def gru_blend_(c: torch.Tensor, u: torch.Tensor, h: torch.Tensor, outs: tuple[torch.Tensor, ...] = (),
-               c2: torch.Tensor | None = None) -> None:
+               c2: torch.Tensor | None = None, copy: tuple[torch.Tensor, torch.Tensor] | None = None) -> None:
     """ConvGRU blend, in place: ``h = u·h + (1 − u)·tanh(c + c2)``, copied into each of ``outs`` (at most 2).
 
     Args:
         c: (1, K, h, w) the candidate's pre-activation; c2: a second part to add (or None).
         u: (1, K, h, w) the update gate (σ applied, :func:`gru_gates_`).
         h: (1, K, h, w) the state, channels-last contiguous. outs: (1, K, h, w) maps to copy the new state to.
+        copy: (dst, src), (1, X, h, w) maps: ``dst.copy_(src)`` in the same pass (:func:`copy_channels_`).
     """
     lib = _load()
     sfx = _suffix(h)
@@ -226,8 +227,13 @@ def gru_blend_(c: torch.Tensor, u: torch.Tensor, h: torch.Tensor, outs: tuple[to
     if len(outs) > 2:
         raise ValueError("gru_blend_ copies the state into at most 2 maps")
     o = [_pixel_map(t, f"outs[{i}]", K, h) for i, t in enumerate(outs)] + [(None, 0)] * (2 - len(outs))
+    cp = [(None, 0), (None, 0)]
+    XC = 0
+    if copy is not None:
+        XC = copy[1].shape[1]
+        cp = [_pixel_map(copy[1], "copy src", XC, h), _pixel_map(copy[0], "copy dst", XC, h)]
     args = [*_pixel_map(c, "c", K, h), *_pixel_map(c2, "c2", K, h), *_pixel_map(u, "u", K, h), h.data_ptr(),
-            *o[0], *o[1]]
+            *o[0], *o[1], *cp[0], *cp[1], XC]
     if getattr(lib, f"rmvsnet_gru_blend_{sfx}")(*args, h.shape[2] * h.shape[3], K, torch.get_num_threads()):
         raise ValueError(f"hidden width {K} exceeds the kernels' 64")
 

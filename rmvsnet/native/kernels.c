@@ -93,7 +93,8 @@ DEFINE_VARIANCE_COST(rmvsnet_variance_cost_f64, double)
  *        writes rh = r * h (into rh, stride srh) and u (into u, stride su; may alias g or g2).
  * blend: h <- u * h + (1 - u) * tanh(c + c2) (h contiguous, stride K), and copies of the new state
  *        into o1 and o2 (strides so1, so2; NULL = none), e.g. the next plane's [x, h] buffer and the
- *        next cell's input.
+ *        next cell's input; and, when xs is not NULL, a copy of XC channels xs -> xd in the same pass
+ *        (the next plane's x into the [x, h] buffer, whose cache lines the state fills too).
  * ------------------------------------------------------------------------------------------------ */
 
 /* e^x for float, vectorisable: Cody-Waite reduction by ln 2 and a degree-7 Taylor polynomial
@@ -157,6 +158,7 @@ static const double zeros_f64[2 * KMAX];
             a[k] = hn;                                                                                 \
             b[k] = hn;                                                                                 \
         }                                                                                              \
+        if (xs) memcpy(xd + p * sxd, xs + p * sxs, sizeof(T) * (size_t)XC);                            \
     }
 
 #define GRU_DISPATCH(BODY, SUFFIX, T)                                                                  \
@@ -184,6 +186,7 @@ static const double zeros_f64[2 * KMAX];
     }                                                                                                  \
     int rmvsnet_gru_blend_##SUFFIX(const T *c, int64_t sc, const T *c2, int64_t sc2, const T *u,       \
                                    int64_t su, T *h, T *o1, int64_t so1, T *o2, int64_t so2,           \
+                                   const T *xs, int64_t sxs, T *xd, int64_t sxd, int64_t XC,           \
                                    int64_t npix, int64_t K, int nthreads)                              \
     {                                                                                                  \
         if (K > KMAX) return 1;                                                                        \

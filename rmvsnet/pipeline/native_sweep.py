@@ -125,11 +125,10 @@ class NativeGRUStep:
         y = F.conv2d(x, weight, bias, padding=padding)
         return y if y.is_contiguous(memory_format=CL) else y.contiguous(memory_format=CL)
 
-    def _plane(self, cost: torch.Tensor, j: int) -> None:
-        x = self._conv(cost, self.reduce)  # (1, X, h, w)
+    def _plane(self, x: torch.Tensor, j: int, x_next: torch.Tensor | None) -> None:
+        """Plane j from its reduced cost x (1, X, h, w); ``x_next``, the next plane's, goes into the first
+        cell's [x, h] buffer in the same pass as the first cell's blend (when that cell concatenates)."""
         cells = self.cells
-        if not cells[0]["split"]:
-            native.copy_channels_(cells[0]["xh"][:, : cells[0]["X"]], x)
         for k, c in enumerate(cells):
             K, X, h = c["K"], c["X"], c["h"]
             if k + 1 < len(cells) and not cells[k + 1]["split"]:
@@ -150,15 +149,24 @@ class NativeGRUStep:
                 g = self._conv(xh, c["gates"])
                 native.gru_gates_(g, h, xh[:, X:], g[:, K:])
                 cand = self._conv(xh, c["candidate"])
-                native.gru_blend_(cand, g[:, K:], h, (xh[:, X:], *outs))
+                copy = (xh[:, :X], x_next) if k == 0 and x_next is not None else None
+                native.gru_blend_(cand, g[:, K:], h, (xh[:, X:], *outs), copy=copy)
 
     def __call__(self, cost: torch.Tensor) -> torch.Tensor:
         """c ≤ chunk planes: cost (c, C, h, w) channels-last → scores (1, c, h, w); the state advances."""
         c = cost.shape[0]
         if c > self.chunk:
             raise ValueError(f"at most {self.chunk} planes per call, got {c}")
+        first = self.cells[0]
+        x = self._conv(cost[:1], self.reduce)  # (1, X, h, w)
+        if not first["split"]:
+            native.copy_channels_(first["xh"][:, : first["X"]], x)
         for j in range(c):
-            self._plane(cost[j : j + 1], j)
+            # the next plane's reduce conv does not depend on the state: run it now, so its copy into the
+            # [x, h] buffer rides on this plane's blend
+            x_next = self._conv(cost[j + 1 : j + 2], self.reduce) if j + 1 < c else None
+            self._plane(x, j, x_next)
+            x = x_next
         return self._conv(self.history[:c], self.score)[:, 0][None]
 
     @property

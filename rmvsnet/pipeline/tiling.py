@@ -313,11 +313,24 @@ def _fold_batchnorm(layers: nn.Sequential) -> list[tuple[torch.Tensor, torch.Ten
     return out
 
 
+def _conv_relu(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, stride, padding) -> torch.Tensor:
+    """relu(conv2d(x)): oneDNN's conv with a fused ReLU post-op for float32 on the CPU (one pass over the
+    output instead of two: the full-resolution layers are memory-bound), else conv2d + relu_."""
+    if x.dtype == torch.float32 and x.device.type == "cpu" and not _NO_FUSED_RELU:
+        try:
+            return torch.ops.mkldnn._convolution_pointwise(x, weight, bias, list(padding), list(stride), [1, 1], 1,
+                                                           "relu", [], "")
+        except (AttributeError, RuntimeError):  # a torch without the op: the plain path from now on
+            _NO_FUSED_RELU.append(True)
+    return F.conv2d(x, weight, bias, stride, padding).relu_()
+
+
+_NO_FUSED_RELU: list[bool] = []
+
+
 def _run_folded(folded: list, x: torch.Tensor) -> torch.Tensor:
     for weight, bias, stride, padding, relu in folded:
-        x = F.conv2d(x, weight, bias, stride, padding)
-        if relu:
-            x = x.relu_()
+        x = _conv_relu(x, weight, bias, stride, padding) if relu else F.conv2d(x, weight, bias, stride, padding)
     return x
 
 

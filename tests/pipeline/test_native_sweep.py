@@ -195,6 +195,13 @@ def test_channels_last_features_equal_planar():
     assert torch.allclose(cl, planar, rtol=0, atol=1e-12)
     tiles = tiled_features(model, images, feature_tile=16, channels_last=True)
     assert torch.allclose(tiles, planar, rtol=0, atol=1e-12)
+    # float32: oneDNN's conv with the ReLU fused (a different code path from float64's conv + relu_)
+    model32, images32 = model.float(), images.float()
+    with torch.no_grad():
+        planar32 = tiled_features(model32, images32)
+        cl32 = tiled_features(model32, images32, channels_last=True)
+    assert torch.allclose(cl32, planar32, rtol=0, atol=1e-5 * float(planar32.abs().max()))
+    assert torch.allclose(cl32.double(), planar, rtol=0, atol=1e-5 * float(planar.abs().max()))
 
 
 @pytest.mark.parametrize("regularizer", ["gru", "spatial"])
