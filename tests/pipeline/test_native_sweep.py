@@ -189,7 +189,8 @@ def test_gru_step_equals_step_chunk(dtype, atol, split):
 def test_channels_last_features_equal_planar():
     model = random_model(1)
     images, _, _ = ring_rig(2, 64, 48)
-    planar = tiled_features(model, images)
+    with torch.no_grad():
+        planar = tiled_features(model, images)
     cl = tiled_features(model, images, channels_last=True)
     assert cl[0, 0].stride(0) == 1  # channels innermost
     assert torch.allclose(cl, planar, rtol=0, atol=1e-12)
