@@ -23,7 +23,7 @@ after the other and stitched, so the working set is proportional to one tile:
    in channels_last (:func:`gru_step_chunk`); ``compile_step`` compiles the cells with torch.compile.
    Where the native CPU kernels build (the default on a CPU), the sweep runs on them instead
    (:mod:`rmvsnet.pipeline.native_sweep`: the warp, sampling and variance in one C pass over
-   channels-last features, the ConvGRU's element-wise work fused around its convolutions; ~2.7× faster),
+   channels-last features, the ConvGRU's element-wise work fused around its convolutions; ~2.8× faster),
    and the features are computed channels-last with the BatchNorms folded into the convolutions.
 
 Receptive field and overlap. Features do not limit tiling (step 1 is exact). The regularizer does:
