@@ -64,7 +64,8 @@ def _build(target: Path) -> None:
     try:
         proc = subprocess.run([cc, *_FLAGS, str(_SOURCE), "-o", tmp, "-lm"], capture_output=True, text=True)
         if proc.returncode != 0:
-            raise RuntimeError(f"{cc} failed: {proc.stderr.strip().splitlines()[-1:] or proc.returncode}")
+            last = (proc.stderr.strip().splitlines() or [f"exit code {proc.returncode}"])[-1]
+            raise RuntimeError(f"{cc} failed: {last}")
         os.replace(tmp, target)
     finally:
         if os.path.exists(tmp):
@@ -100,6 +101,13 @@ def _load() -> ctypes.CDLL | None:
             warnings.warn(f"rmvsnet: {_state['reason']}", stacklevel=3)
             lib = None
     _state["lib"] = lib
+    return lib
+
+
+def _lib() -> ctypes.CDLL:
+    lib = _load()
+    if lib is None:
+        raise RuntimeError(f"rmvsnet native kernels: {_state.get('reason')}")
     return lib
 
 
@@ -144,9 +152,7 @@ def variance_cost_nhwc(
     Returns:
         ``out``. Samples behind a source or outside it are 0 (as ``rmvsnet.models.cost.variance_cost``).
     """
-    lib = _load()
-    if lib is None:
-        raise RuntimeError(disabled_reason())
+    lib = _lib()
     sfx = _suffix(ref)
     C, h, w = ref.shape
     S, P = len(sources), homographies.shape[1]
@@ -202,7 +208,7 @@ def gru_gates_(g: torch.Tensor, h: torch.Tensor, rh: torch.Tensor, u: torch.Tens
         rh, u: (1, K, h, w) outputs (u may be a slice of g or g2).
         All maps channels-last or channel slices of channels-last tensors (:func:`_pixel_map`), one dtype.
     """
-    lib = _load()
+    lib = _lib()
     sfx = _suffix(h)
     K = _hidden(h)
     args = [*_pixel_map(g, "g", 2 * K, h), *_pixel_map(g2, "g2", 2 * K, h), h.data_ptr(),
@@ -221,7 +227,7 @@ def gru_blend_(c: torch.Tensor, u: torch.Tensor, h: torch.Tensor, outs: tuple[to
         h: (1, K, h, w) the state, channels-last contiguous. outs: (1, K, h, w) maps to copy the new state to.
         copy: (dst, src), (1, X, h, w) maps: ``dst.copy_(src)`` in the same pass (:func:`copy_channels_`).
     """
-    lib = _load()
+    lib = _lib()
     sfx = _suffix(h)
     K = _hidden(h)
     if len(outs) > 2:
@@ -240,7 +246,7 @@ def gru_blend_(c: torch.Tensor, u: torch.Tensor, h: torch.Tensor, outs: tuple[to
 
 def copy_channels_(dst: torch.Tensor, src: torch.Tensor) -> None:
     """``dst.copy_(src)`` for (1, K, h, w) channels-last maps or channel slices of them (:func:`_pixel_map`)."""
-    lib = _load()
+    lib = _lib()
     sfx = _suffix(src)
     K = src.shape[1]
     ps, ss = _pixel_map(src, "src", K, src)

@@ -265,10 +265,15 @@ def test_switched_off_falls_back_to_torch():
             "K = torch.tensor([[32.0, 0, 15.5], [0, 32.0, 15.5], [0, 0, 1]]).expand(1, 2, 3, 3);"
             "E = torch.eye(4).repeat(1, 2, 1, 1); E[0, 1, 0, 3] = 0.1;"
             "tiled_infer(m, torch.rand(1, 2, 3, 32, 32), K, E, torch.linspace(1, 2, 3)[None], timings=t);"
-            "print(native.available(), native.disabled_reason(), t['native'])")
+            "print(native.available(), native.disabled_reason(), t['native']);"
+            "f = torch.zeros(1, 4, 4, 32).permute(0, 3, 1, 2)[0]\n"
+            "try: native.variance_cost_nhwc(f, [f], torch.zeros(1, 1, 3, 3), torch.empty(1, 4, 4, 32))\n"
+            "except RuntimeError as e: print(e)")
     proc = run_python(code, RMVSNET_NATIVE="0")
     assert proc.returncode == 0, proc.stderr
-    assert proc.stdout.split() == ["False", "disabled", "by", "RMVSNET_NATIVE", "0.0"]
+    first, second = proc.stdout.splitlines()
+    assert first.split() == ["False", "disabled", "by", "RMVSNET_NATIVE", "0.0"]
+    assert second == "rmvsnet native kernels: disabled by RMVSNET_NATIVE"
 
 
 def test_builds_into_a_fresh_cache(tmp_path):
