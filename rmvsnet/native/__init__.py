@@ -27,7 +27,8 @@ from pathlib import Path
 import torch
 
 __all__ = ["available", "copy_channels_", "disabled_reason", "gru_blend_", "gru_gates_", "library_path",
-           "variance_cost_nhwc"]
+           "planar_cell_", "planar_maps", "planar_score", "planar_weights", "to_planar_", "variance_cost_nhwc",
+           "winograd_conv3_", "winograd_weights"]
 
 _SOURCE = Path(__file__).with_name("kernels.c")
 _FLAGS = ["-O3", "-march=native", "-fno-math-errno", "-ffp-contract=fast", "-fopenmp", "-shared", "-fPIC",
@@ -81,6 +82,12 @@ def _declare(lib: ctypes.CDLL) -> None:
         getattr(lib, f"rmvsnet_gru_blend_{suffix}").argtypes = [p, i64, p, i64, p, i64, p, p, i64, p, i64, p, i64, p,
                                                                 i64, i64, i64, i64, i32]
         getattr(lib, f"rmvsnet_copy_channels_{suffix}").argtypes = [p, i64, p, i64, i64, i64, i32]
+        getattr(lib, f"rmvsnet_planar_cell_{suffix}").argtypes = [p, i64, p, p, p, i64, p, p, p, p, i64, i64, i64, i64,
+                                                                  i32]
+        getattr(lib, f"rmvsnet_planar_score_{suffix}").argtypes = [p, i64, p, p, p, i64, i64, i64, i64, i64, i32]
+        getattr(lib, f"rmvsnet_to_planar_{suffix}").argtypes = [p, i64, i64, i64, i64, i64, p, i64, i64, i32]
+        getattr(lib, f"rmvsnet_winograd_conv3_{suffix}").argtypes = [p, i64, i64, i64, i64, i64, p, p, p, i64, i64,
+                                                                     i64, i32]
 
 
 def _load() -> ctypes.CDLL | None:
@@ -253,3 +260,155 @@ def copy_channels_(dst: torch.Tensor, src: torch.Tensor) -> None:
     pd, sd = _pixel_map(dst, "dst", K, src)
     getattr(lib, f"rmvsnet_copy_channels_{sfx}")(ps, ss, pd, sd, src.shape[2] * src.shape[3], K,
                                                  torch.get_num_threads())
+
+
+# ------------------------------------------------------------------------------------------------ planar maps
+#: zero columns before x = 0 in a planar map's rows (one vector: the rows stay aligned)
+_PLANAR_LEFT = 16
+#: widest hidden state of :func:`planar_cell_`
+PLANAR_MAX_HIDDEN = 4
+
+
+def _planar_row_stride(w: int) -> int:
+    return -(-w // 64) * 64 + 2 * _PLANAR_LEFT
+
+
+def planar_maps(n: int, height: int, width: int, dtype: torch.dtype) -> torch.Tensor:
+    """n zeroed planar maps in the padded layout the planar kernels read: an (n, height, width) view of an
+    (n, height + 2, ceil64(width) + 32) tensor (a zero row above and below, zero columns on both sides)."""
+    rs = _planar_row_stride(width)
+    base = torch.zeros(n, height + 2, rs, dtype=dtype)
+    return base[:, 1 : height + 1, _PLANAR_LEFT : _PLANAR_LEFT + width]
+
+
+def _planar(t: torch.Tensor, name: str, channels: int | None, like: torch.Tensor) -> int:
+    """Data pointer of a (channels, h, w) slice of :func:`planar_maps` (checked: its geometry and storage)."""
+    h, w = like.shape[-2:]
+    rs = _planar_row_stride(w)
+    ps = (h + 2) * rs
+    first = t.storage_offset() - rs - _PLANAR_LEFT
+    ok = (t.dim() == 3 and (channels is None or t.shape[0] == channels) and tuple(t.shape[1:]) == (h, w)
+          and t.stride() == (ps, rs, 1) and t.dtype == like.dtype and t.device.type == "cpu"
+          and first >= 0 and first % ps == 0
+          and t.untyped_storage().nbytes() >= (first + t.shape[0] * ps) * t.element_size())
+    if not ok:
+        raise ValueError(f"{name} must be a ({channels or 'C'}, {h}, {w}) {like.dtype} slice of planar_maps(), got "
+                         f"shape {tuple(t.shape)} strides {t.stride()}")
+    return t.data_ptr()
+
+
+def to_planar_(dst: torch.Tensor, src: torch.Tensor) -> None:
+    """``dst.copy_(src[0])``: a (1, C, h, w) channels-last map (or channel slice) into (C, h, w) planar maps."""
+    lib = _lib()
+    sfx = _suffix(src)
+    C, h, w = src.shape[1:]
+    ptr, spx = _pixel_map(src, "src", C, src)
+    getattr(lib, f"rmvsnet_to_planar_{sfx}")(ptr, w * spx, spx, C, h, w, _planar(dst, "dst", C, src[0]),
+                                             (h + 2) * _planar_row_stride(w), _planar_row_stride(w),
+                                             torch.get_num_threads())
+
+
+def _taps_last(weight: torch.Tensor) -> torch.Tensor:
+    """(CO, CI, 3, 3) → (CI, 3, 3, CO) contiguous, the planar kernels' weight layout."""
+    if weight.dim() != 4 or tuple(weight.shape[2:]) != (3, 3):
+        raise ValueError(f"planar kernels take 3x3 convolutions, got weight shape {tuple(weight.shape)}")
+    return weight.permute(1, 2, 3, 0).contiguous()
+
+
+def planar_cell_(x: torch.Tensor, h: torch.Tensor, rh: torch.Tensor, u: torch.Tensor,
+                 gates: tuple[torch.Tensor, torch.Tensor], candidate: tuple[torch.Tensor, torch.Tensor]) -> None:
+    """One ConvGRU cell on planar maps, in place: ``r, u = σ(conv([x, h]))``, ``rh = r·h``,
+    ``h = u·h + (1 − u)·tanh(conv([x, rh]))`` (3×3 convolutions, zero padding 1).
+
+    Args:
+        x: (X, h, w) input, h: (K, h, w) state (updated), rh, u: (K, h, w) scratch; all :func:`planar_maps`
+            slices of one dtype. K ≤ :data:`PLANAR_MAX_HIDDEN`.
+        gates: (weight (2K, X + K, 3, 3), bias (2K,)); candidate: (weight (K, X + K, 3, 3), bias (K,)), in
+            :func:`planar_weights` layout.
+    """
+    lib = _lib()
+    sfx = _suffix(h)
+    K, X = h.shape[0], x.shape[0]
+    if K > PLANAR_MAX_HIDDEN:
+        raise ValueError(f"planar cells take hidden widths up to {PLANAR_MAX_HIDDEN}, got {K}")
+    (wg, bg), (wc, bc) = gates, candidate
+    for name, t, n in (("gates weight", wg, (X + K) * 9 * 2 * K), ("gates bias", bg, 2 * K),
+                       ("candidate weight", wc, (X + K) * 9 * K), ("candidate bias", bc, K)):
+        if not (t.is_contiguous() and t.numel() == n and t.dtype == h.dtype):
+            raise ValueError(f"{name}: expected {n} contiguous {h.dtype} values in planar_weights layout")
+    ptrs = [_planar(x, "x", X, h), _planar(h, "h", K, h), _planar(rh, "rh", K, h), _planar(u, "u", K, h)]
+    H, W = h.shape[1:]
+    rs = _planar_row_stride(W)
+    getattr(lib, f"rmvsnet_planar_cell_{sfx}")(ptrs[0], X, ptrs[1], ptrs[2], ptrs[3], K, wg.data_ptr(),
+                                               bg.data_ptr(), wc.data_ptr(), bc.data_ptr(), H, W, (H + 2) * rs, rs,
+                                               torch.get_num_threads())
+
+
+def planar_weights(weight: torch.Tensor, bias: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+    """A 3×3 conv's (weight (CO, CI, 3, 3), bias (CO,) or None) in the planar kernels' layout."""
+    b = torch.zeros(weight.shape[0], dtype=weight.dtype) if bias is None else bias.detach().contiguous()
+    return _taps_last(weight.detach()), b
+
+
+def planar_score(x: torch.Tensor, conv: tuple[torch.Tensor, torch.Tensor], out: torch.Tensor) -> None:
+    """``out = conv(x)`` for a 3×3, one-output conv of planar maps x (K, h, w) into out (h, w) (rows contiguous).
+
+    conv: (weight (1, K, 3, 3), bias (1,)) in :func:`planar_weights` layout.
+    """
+    lib = _lib()
+    sfx = _suffix(x)
+    K, H, W = x.shape
+    wt, b = conv
+    if not (wt.is_contiguous() and wt.numel() == K * 9 and b.numel() == 1 and wt.dtype == b.dtype == x.dtype):
+        raise ValueError(f"score conv: expected a ({K}, 3, 3, 1) weight and one bias of {x.dtype}")
+    if not (out.dim() == 2 and tuple(out.shape) == (H, W) and out.stride(1) == 1 and out.dtype == x.dtype):
+        raise ValueError(f"out must be an ({H}, {W}) {x.dtype} map with contiguous rows, got {tuple(out.shape)} "
+                         f"strides {out.stride()}")
+    rs = _planar_row_stride(W)
+    getattr(lib, f"rmvsnet_planar_score_{sfx}")(_planar(x, "x", K, x), K, wt.data_ptr(), b.data_ptr(),
+                                                out.data_ptr(), out.stride(0), H, W, (H + 2) * rs, rs,
+                                                torch.get_num_threads())
+
+
+# ------------------------------------------------------------------------------------------------ Winograd
+#: Winograd F(2x2, 3x3)'s filter transform G (the input and output transforms live in kernels.c)
+_WINOGRAD_G = torch.tensor([[1.0, 0.0, 0.0], [0.5, 0.5, 0.5], [0.5, -0.5, 0.5], [0.0, 0.0, 1.0]],
+                           dtype=torch.float64)
+#: channel counts of :func:`winograd_conv3_` are multiples of this (the kernels' vector length)
+WINOGRAD_CHANNELS = 16
+
+
+def winograd_weights(weight: torch.Tensor) -> torch.Tensor:
+    """A 3×3 conv's weight (Cout, Cin, 3, 3) → the transformed filters U (16, Cin, Cout), U[4a + b] = (G g Gᵀ)[a, b]
+    (computed in float64, returned in the weight's dtype)."""
+    if weight.dim() != 4 or tuple(weight.shape[2:]) != (3, 3):
+        raise ValueError(f"Winograd F(2x2, 3x3) takes 3x3 convolutions, got weight shape {tuple(weight.shape)}")
+    g = weight.detach().to(torch.float64)
+    u = torch.einsum("ak,oikl,bl->abio", _WINOGRAD_G, g, _WINOGRAD_G)  # (4, 4, Cin, Cout)
+    return u.reshape(16, *u.shape[2:]).to(weight.dtype).contiguous()
+
+
+def winograd_conv3_(x: torch.Tensor, U: torch.Tensor, bias: torch.Tensor | None, out: torch.Tensor) -> None:
+    """``out = conv2d(x, weight, bias, padding=1)`` by Winograd F(2×2, 3×3), for channels-last maps.
+
+    Args:
+        x: (1, Cin, h, w), out: (1, Cout, h, w): channels-last maps or channel slices of them
+            (:func:`_pixel_map`); Cin and Cout multiples of :data:`WINOGRAD_CHANNELS`.
+        U: (16, Cin, Cout) from :func:`winograd_weights`. bias: (Cout,) or None.
+    """
+    lib = _lib()
+    sfx = _suffix(x)
+    Cin, h, w = x.shape[1:]
+    Cout = out.shape[1]
+    if Cin % WINOGRAD_CHANNELS or Cout % WINOGRAD_CHANNELS:
+        raise ValueError(f"Winograd conv takes channel counts that are multiples of {WINOGRAD_CHANNELS}, "
+                         f"got {Cin} -> {Cout}")
+    if not (U.is_contiguous() and tuple(U.shape) == (16, Cin, Cout) and U.dtype == x.dtype):
+        raise ValueError(f"U must be a contiguous (16, {Cin}, {Cout}) {x.dtype} tensor, got {tuple(U.shape)}")
+    if bias is not None and not (bias.is_contiguous() and bias.numel() == Cout and bias.dtype == x.dtype):
+        raise ValueError(f"bias must hold {Cout} contiguous {x.dtype} values")
+    px, sx = _pixel_map(x, "x", Cin, x)
+    po, so = _pixel_map(out, "out", Cout, x)
+    getattr(lib, f"rmvsnet_winograd_conv3_{sfx}")(px, sx, w * sx, Cin, h, w, U.data_ptr(),
+                                                  None if bias is None else bias.data_ptr(), po, so, w * so, Cout,
+                                                  torch.get_num_threads())

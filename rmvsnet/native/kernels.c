@@ -10,6 +10,7 @@
 #include <math.h>
 #include <omp.h>
 #include <stdint.h>
+#include <stdlib.h>
 #include <string.h>
 
 /* ------------------------------------------------------------------------------------------------
@@ -214,3 +215,357 @@ DEFINE_GRU(f64, double)
 
 DEFINE_COPY(f32, float)
 DEFINE_COPY(f64, double)
+
+/* ------------------------------------------------------------------------------------------------
+ * Planar ConvGRU cells for narrow hidden widths (K <= 4: the paper's 4 and 1), where channels-last
+ * convolutions waste most of a vector: here the vectors run along the rows (VL pixels), so a 3x3
+ * convolution of any width is full-width FMAs, and the gates' and the blend's element-wise work rides
+ * on the convolution's rows.
+ *
+ * Planar padded maps: K channels are K planes, plane stride ps and row stride rs (elements); a pointer
+ * addresses pixel (0, 0) of its first plane. Rows -1 and h and columns -1 and [w, ceil64(w) + 1) read
+ * zeros: they are allocated zero and never written, or re-zeroed after each row (the callers allocate
+ * rs >= ceil64(w) + 32 with 16 zero columns before x = 0).
+ * ------------------------------------------------------------------------------------------------ */
+#define VL 16
+typedef float v_f32 __attribute__((vector_size(VL * sizeof(float))));
+typedef float u_f32 __attribute__((vector_size(VL * sizeof(float)), aligned(sizeof(float))));
+typedef double v_f64 __attribute__((vector_size(VL * sizeof(double))));
+typedef double u_f64 __attribute__((vector_size(VL * sizeof(double)), aligned(sizeof(double))));
+
+/* vectors per step for CO outputs: enough independent accumulators to cover the FMA latency */
+#ifndef NV_OF
+#define NV_OF(CO) ((CO) <= 2 ? 4 : 2)
+#endif
+#define CEIL(a, b) (((a) + (b) - 1) / (b) * (b))
+
+
+/* acc[n][co], output pixels off + n*VL + [0, VL) (off = y*rs + x0): bias + 3x3 cross-correlation of CI
+   input planes in[ci], weights Wt laid out (ci, ky, kx, co) */
+#define DEFINE_CONV3(SFX, T, CO)                                                                       \
+    static inline void conv3_##SFX##_##CO(const T *const *in, int64_t CI, int64_t off, int64_t rs,    \
+                                          const T *Wt, const T *bias, v_##SFX acc[NV_OF(CO)][CO])     \
+    {                                                                                                  \
+        enum { NV = NV_OF(CO) };                                                                       \
+        for (int n = 0; n < NV; ++n)                                                                   \
+            for (int co = 0; co < CO; ++co) acc[n][co] = (v_##SFX){0} + bias[co];                      \
+        for (int64_t ci = 0; ci < CI; ++ci) {                                                          \
+            const T *p = in[ci] + off, *wc = Wt + ci * 9 * CO;                                         \
+            _Pragma("GCC unroll 3")                                                                    \
+            for (int dy = 0; dy < 3; ++dy) {                                                           \
+                _Pragma("GCC unroll 3")                                                                \
+                for (int dx = 0; dx < 3; ++dx) {                                                       \
+                    const T *q = p + (dy - 1) * rs + (dx - 1);                                         \
+                    v_##SFX x[NV];                                                                     \
+                    _Pragma("GCC unroll 4")                                                            \
+                    for (int n = 0; n < NV; ++n) x[n] = *(const u_##SFX *)(q + n * VL);                \
+                    _Pragma("GCC unroll 8")                                                            \
+                    for (int co = 0; co < CO; ++co) {                                                  \
+                        const T wv = wc[(dy * 3 + dx) * CO + co];                                      \
+                        _Pragma("GCC unroll 4")                                                        \
+                        for (int n = 0; n < NV; ++n) acc[n][co] += wv * x[n];                          \
+                    }                                                                                  \
+                }                                                                                      \
+            }                                                                                          \
+        }                                                                                              \
+    }
+
+#define DEFINE_CONV3_ALL(SFX, T)                                                                       \
+    DEFINE_CONV3(SFX, T, 1) DEFINE_CONV3(SFX, T, 2) DEFINE_CONV3(SFX, T, 3) DEFINE_CONV3(SFX, T, 4)    \
+    DEFINE_CONV3(SFX, T, 6) DEFINE_CONV3(SFX, T, 8)
+DEFINE_CONV3_ALL(f32, float)
+DEFINE_CONV3_ALL(f64, double)
+
+/* one cell (hidden width KK, a compile-time constant) on one plane:
+   gates: r, u = sigmoid(conv([x, h])); rh = r * h; then h <- u * h + (1 - u) * tanh(conv([x, rh])) */
+#define PLANAR_CELL_BODY(SFX, T, KK)                                                                   \
+    {                                                                                                  \
+        enum { NG = NV_OF(2 * KK) * VL, NC = NV_OF(KK) * VL };                                         \
+        const int64_t CI = X + KK, wg = CEIL(w, NG), wc = CEIL(w, NC);                                 \
+        _Pragma("omp parallel num_threads(nthreads)")                                                  \
+        {                                                                                              \
+            const T *in[CI];                                                                           \
+            for (int64_t i = 0; i < X; ++i) in[i] = x + i * ps;                                        \
+            for (int64_t k = 0; k < KK; ++k) in[X + k] = h + k * ps;                                   \
+            _Pragma("omp for schedule(static)")                                                        \
+            for (int64_t y = 0; y < hgt; ++y) {                                                        \
+                for (int64_t x0 = 0; x0 < wg; x0 += NG) {                                              \
+                    v_##SFX acc[NV_OF(2 * KK)][2 * KK];                                                \
+                    conv3_##SFX##_##KK##x2(in, CI, y * rs + x0, rs, Wg, bg, acc);                     \
+                    T a[2 * KK][NG] __attribute__((aligned(64)));                                      \
+                    for (int n = 0; n < NV_OF(2 * KK); ++n)                                            \
+                        for (int k = 0; k < 2 * KK; ++k) *(v_##SFX *)(a[k] + n * VL) = acc[n][k];      \
+                    for (int k = 0; k < KK; ++k) {                                                     \
+                        const int64_t o = k * ps + y * rs + x0;                                        \
+                        _Pragma("omp simd")                                                            \
+                        for (int l = 0; l < NG; ++l) {                                                 \
+                            rh[o + l] = sigmoid_##SFX(a[k][l]) * h[o + l];                             \
+                            u[o + l] = sigmoid_##SFX(a[KK + k][l]);                                    \
+                        }                                                                              \
+                    }                                                                                  \
+                }                                                                                      \
+                for (int k = 0; k < KK; ++k)                                                           \
+                    for (int64_t i = w; i < wg; ++i) rh[k * ps + y * rs + i] = 0;                      \
+            }                                                                                          \
+            for (int64_t k = 0; k < KK; ++k) in[X + k] = rh + k * ps;                                  \
+            _Pragma("omp for schedule(static)")                                                        \
+            for (int64_t y = 0; y < hgt; ++y) {                                                        \
+                for (int64_t x0 = 0; x0 < wc; x0 += NC) {                                              \
+                    v_##SFX acc[NV_OF(KK)][KK];                                                        \
+                    conv3_##SFX##_##KK(in, CI, y * rs + x0, rs, Wc, bc, acc);                          \
+                    T a[KK][NC] __attribute__((aligned(64)));                                          \
+                    for (int n = 0; n < NV_OF(KK); ++n)                                                \
+                        for (int k = 0; k < KK; ++k) *(v_##SFX *)(a[k] + n * VL) = acc[n][k];          \
+                    for (int k = 0; k < KK; ++k) {                                                     \
+                        const int64_t o = k * ps + y * rs + x0;                                        \
+                        _Pragma("omp simd")                                                            \
+                        for (int l = 0; l < NC; ++l) {                                                 \
+                            const T uu = u[o + l];                                                     \
+                            h[o + l] = uu * h[o + l] + (1 - uu) * tanh_##SFX(a[k][l]);                 \
+                        }                                                                              \
+                    }                                                                                  \
+                }                                                                                      \
+                for (int k = 0; k < KK; ++k)                                                           \
+                    for (int64_t i = w; i < wc; ++i) h[k * ps + y * rs + i] = 0;                       \
+            }                                                                                          \
+        }                                                                                              \
+    }
+
+/* the gates' convolution has 2K outputs: name its instantiation by K */
+#define conv3_f32_1x2 conv3_f32_2
+#define conv3_f32_2x2 conv3_f32_4
+#define conv3_f32_3x2 conv3_f32_6
+#define conv3_f32_4x2 conv3_f32_8
+#define conv3_f64_1x2 conv3_f64_2
+#define conv3_f64_2x2 conv3_f64_4
+#define conv3_f64_3x2 conv3_f64_6
+#define conv3_f64_4x2 conv3_f64_8
+
+/* x: X input planes; h, rh, u: K planes each (h updated in place); Wg (X+K, 3, 3, 2K), bg (2K),
+   Wc (X+K, 3, 3, K), bc (K); all maps share ps and rs. Returns 1 for an unsupported K. */
+#define DEFINE_PLANAR_CELL(SFX, T)                                                                     \
+    int rmvsnet_planar_cell_##SFX(const T *x, int64_t X, T *h, T *rh, T *u, int64_t K, const T *Wg,   \
+                                  const T *bg, const T *Wc, const T *bc, int64_t hgt, int64_t w,       \
+                                  int64_t ps, int64_t rs, int nthreads)                                \
+    {                                                                                                  \
+        switch (K) {                                                                                   \
+        case 1: PLANAR_CELL_BODY(SFX, T, 1) return 0;                                                  \
+        case 2: PLANAR_CELL_BODY(SFX, T, 2) return 0;                                                  \
+        case 3: PLANAR_CELL_BODY(SFX, T, 3) return 0;                                                  \
+        case 4: PLANAR_CELL_BODY(SFX, T, 4) return 0;                                                  \
+        default: return 1;                                                                             \
+        }                                                                                              \
+    }
+
+DEFINE_PLANAR_CELL(f32, float)
+DEFINE_PLANAR_CELL(f64, double)
+
+/* out (hgt, w), row stride ors = bias + 3x3 conv of K planar planes (weights (K, 3, 3), one output) */
+#define DEFINE_PLANAR_SCORE(SFX, T)                                                                    \
+    void rmvsnet_planar_score_##SFX(const T *x, int64_t K, const T *Wt, const T *b, T *out,           \
+                                    int64_t ors, int64_t hgt, int64_t w, int64_t ps, int64_t rs,       \
+                                    int nthreads)                                                      \
+    {                                                                                                  \
+        enum { NS = NV_OF(1) * VL };                                                                   \
+        _Pragma("omp parallel num_threads(nthreads)")                                                  \
+        {                                                                                              \
+            const T *in[K];                                                                            \
+            for (int64_t i = 0; i < K; ++i) in[i] = x + i * ps;                                        \
+            _Pragma("omp for schedule(static)")                                                        \
+            for (int64_t y = 0; y < hgt; ++y)                                                          \
+                for (int64_t x0 = 0; x0 < w; x0 += NS) {                                               \
+                    v_##SFX acc[NV_OF(1)][1];                                                          \
+                    conv3_##SFX##_1(in, K, y * rs + x0, rs, Wt, b, acc);                               \
+                    T a[NS] __attribute__((aligned(64)));                                              \
+                    for (int n = 0; n < NV_OF(1); ++n) *(v_##SFX *)(a + n * VL) = acc[n][0];           \
+                    const int64_t m = w - x0 < NS ? w - x0 : NS;                                       \
+                    memcpy(out + y * ors + x0, a, sizeof(T) * (size_t)m);                              \
+                }                                                                                      \
+        }                                                                                              \
+    }
+
+DEFINE_PLANAR_SCORE(f32, float)
+DEFINE_PLANAR_SCORE(f64, double)
+
+/* d[c * ds + i] = s[i * 16 + c] for a 16 x 16 block, in registers: four butterfly stages, each swapping
+   one bit of the row index with the same bit of the column index */
+typedef int32_t v_i32 __attribute__((vector_size(VL * sizeof(int32_t))));
+static inline void transpose16_f32(const float *s, float *d, int64_t ds)
+{
+    v_f32 r[VL];
+    _Pragma("GCC unroll 16")
+    for (int i = 0; i < VL; ++i) r[i] = *(const u_f32 *)(s + VL * i);
+    _Pragma("GCC unroll 4")
+    for (int b = VL / 2; b >= 1; b >>= 1) {
+        v_i32 lo, hi;
+        for (int l = 0; l < VL; ++l) {
+            lo[l] = (l & b) ? VL + l - b : l;
+            hi[l] = (l & b) ? VL + l : l + b;
+        }
+        _Pragma("GCC unroll 16")
+        for (int i = 0; i < VL; ++i)
+            if (!(i & b)) {
+                const v_f32 x = r[i], y = r[i + b];
+                r[i] = __builtin_shuffle(x, y, lo);
+                r[i + b] = __builtin_shuffle(x, y, hi);
+            }
+    }
+    _Pragma("GCC unroll 16")
+    for (int i = 0; i < VL; ++i) *(u_f32 *)(d + i * ds) = r[i];
+}
+
+/* dst planes (C of them, ps, rs; pixel (0, 0) of plane 0) <- src (hgt, w, C) channels-last, row stride
+   srs and pixel stride spx */
+#define DEFINE_TO_PLANAR(SFX, T)                                                                       \
+    void rmvsnet_to_planar_##SFX(const T *src, int64_t srs, int64_t spx, int64_t C, int64_t hgt,      \
+                                 int64_t w, T *dst, int64_t ps, int64_t rs, int nthreads)              \
+    {                                                                                                  \
+        _Pragma("omp parallel for schedule(static) num_threads(nthreads)")                             \
+        for (int64_t y = 0; y < hgt; ++y) {                                                            \
+            int64_t x0 = 0;                                                                            \
+            if (C == VL && spx == VL && sizeof(T) == sizeof(float)) /* the paper's width */            \
+                for (; x0 + VL <= w; x0 += VL)                                                         \
+                    transpose16_f32((const float *)(src + y * srs + x0 * VL), (float *)(dst + y * rs + x0), ps); \
+            for (int64_t c = 0; c < C; ++c) {                                                          \
+                const T *s = src + y * srs + c;                                                        \
+                T *d = dst + c * ps + y * rs;                                                          \
+                for (int64_t i = x0; i < w; ++i) d[i] = s[i * spx];                                    \
+            }                                                                                          \
+        }                                                                                              \
+    }
+
+DEFINE_TO_PLANAR(f32, float)
+DEFINE_TO_PLANAR(f64, double)
+
+/* ------------------------------------------------------------------------------------------------
+ * 3x3 convolution (zero padding 1, stride 1) of channels-last maps by Winograd's F(2x2, 3x3): each 2x2
+ * output tile is A^T [ (G g G^T) . (B^T d B) ] A over its 4x4 input patch d, so the multiplies are 16
+ * per tile and channel pair instead of 36 (2.25x fewer). The transforms are additions along channel
+ * vectors (channels-last keeps them contiguous); the 16 products are GEMMs over the channels. The work
+ * goes by strips of two output rows: all tiles of a strip are transformed into V (16, tiles, Cin), each
+ * of the 16 GEMMs runs over the whole strip with its filters in L1, and M (16, tiles, Cout) is
+ * transformed back (V and M stay in L2). Cin and Cout are multiples of VL.
+ *
+ * x: (hgt, w, Cin), pixel stride sxp, row stride sxr. U: (16, Cin, Cout) = G g G^T per tap pair
+ * (computed by the caller). bias: (Cout) or NULL. y: (hgt, w, Cout), pixel stride syp, row stride syr.
+ * ------------------------------------------------------------------------------------------------ */
+
+/* M rows [t0, t0 + RB) += V rows @ Ux, for NOV output vectors at ov (RB * NOV accumulators) */
+#define WINO_GEMM_BLOCK(SFX, T, RB, NOV)                                                               \
+    {                                                                                                  \
+        v_##SFX acc[RB][NOV];                                                                          \
+        _Pragma("GCC unroll 16")                                                                       \
+        for (int r = 0; r < RB; ++r)                                                                   \
+            for (int o = 0; o < NOV; ++o) acc[r][o] = zero;                                            \
+        const T *vr = Vx + t0 * Cin;                                                                   \
+        for (int64_t c = 0; c < Cin; ++c) {                                                            \
+            v_##SFX u[NOV];                                                                            \
+            for (int o = 0; o < NOV; ++o) u[o] = *(const v_##SFX *)(Ux + c * Cout + (ov + o) * VL);    \
+            _Pragma("GCC unroll 16")                                                                   \
+            for (int r = 0; r < RB; ++r) {                                                             \
+                const T b = vr[r * Cin + c];                                                           \
+                for (int o = 0; o < NOV; ++o) acc[r][o] += b * u[o];                                   \
+            }                                                                                          \
+        }                                                                                              \
+        _Pragma("GCC unroll 16")                                                                       \
+        for (int r = 0; r < RB; ++r)                                                                   \
+            for (int o = 0; o < NOV; ++o) *(v_##SFX *)(Mx + (t0 + r) * Cout + (ov + o) * VL) = acc[r][o]; \
+    }
+
+/* e[0..3] = B^T d for input column xx of the strip (rows[] NULL above or below the map: zeros) */
+#define WINO_COLUMN(SFX, XX, E)                                                                        \
+    {                                                                                                  \
+        const int64_t xx = (XX);                                                                       \
+        v_##SFX d[4];                                                                                  \
+        for (int i = 0; i < 4; ++i)                                                                    \
+            d[i] = (rows[i] && xx < w) ? *(const u_##SFX *)(rows[i] + xx * sxp + cv * VL) : zero;      \
+        E[0] = d[0] - d[2];                                                                            \
+        E[1] = d[1] + d[2];                                                                            \
+        E[2] = d[2] - d[1];                                                                            \
+        E[3] = d[1] - d[3];                                                                            \
+    }
+
+#define DEFINE_WINOGRAD(SFX, T)                                                                        \
+    void rmvsnet_winograd_conv3_##SFX(const T *x, int64_t sxp, int64_t sxr, int64_t Cin, int64_t hgt,  \
+                                      int64_t w, const T *U, const T *bias, T *y, int64_t syp,         \
+                                      int64_t syr, int64_t Cout, int nthreads)                         \
+    {                                                                                                  \
+        const int64_t nt = (w + 1) / 2, ntp = CEIL(nt, 16), strips = (hgt + 1) / 2;                    \
+        const int64_t NI = Cin / VL, NO = Cout / VL;                                                   \
+        /* the 16 planes of V and M lie an odd number of cache lines apart (no 4K aliasing between them) */ \
+        const int64_t sv = ntp * Cin + (ntp * Cin * (int64_t)sizeof(T) / 64 % 2 ? 0 : 64 / sizeof(T));  \
+        const int64_t sm = ntp * Cout + (ntp * Cout * (int64_t)sizeof(T) / 64 % 2 ? 0 : 64 / sizeof(T)); \
+        _Pragma("omp parallel num_threads(nthreads)")                                                  \
+        {                                                                                              \
+            T *V = aligned_alloc(64, sizeof(T) * 16 * (size_t)sv);                                     \
+            T *M = aligned_alloc(64, sizeof(T) * 16 * (size_t)sm);                                     \
+            const v_##SFX zero = {0};                                                                  \
+            memset(V, 0, sizeof(T) * 16 * (size_t)sv); /* the padding tiles stay zero */               \
+            _Pragma("omp for schedule(static)")                                                        \
+            for (int64_t s = 0; s < strips; ++s) {                                                     \
+                /* input transform: V[xi][t][c] = (B^T d B)[xi] of tile t. B^T d runs down each input     \
+                   column once (e[x][0..3]); tile t combines columns 2t-1 .. 2t+2 and hands the last two   \
+                   on to tile t + 1 */                                                                 \
+                const int64_t y0 = 2 * s - 1, st = sv;                                                 \
+                const T *rows[4];                                                                      \
+                for (int i = 0; i < 4; ++i)                                                            \
+                    rows[i] = (y0 + i >= 0 && y0 + i < hgt) ? x + (y0 + i) * sxr : NULL;               \
+                for (int64_t cv = 0; cv < NI; ++cv) {                                                  \
+                    v_##SFX e[4][4]; /* [column of the patch][row of B^T d] */                         \
+                    for (int i = 0; i < 4; ++i) e[0][i] = zero; /* column -1 */                        \
+                    WINO_COLUMN(SFX, 0, e[1])                                                          \
+                    for (int64_t t = 0; t < nt; ++t) {                                                 \
+                        WINO_COLUMN(SFX, 2 * t + 1, e[2])                                              \
+                        WINO_COLUMN(SFX, 2 * t + 2, e[3])                                              \
+                        T *o = V + t * Cin + cv * VL;                                                  \
+                        for (int i = 0; i < 4; ++i) {                                                  \
+                            *(v_##SFX *)(o + (4 * i) * st) = e[0][i] - e[2][i];                        \
+                            *(v_##SFX *)(o + (4 * i + 1) * st) = e[1][i] + e[2][i];                    \
+                            *(v_##SFX *)(o + (4 * i + 2) * st) = e[2][i] - e[1][i];                    \
+                            *(v_##SFX *)(o + (4 * i + 3) * st) = e[1][i] - e[3][i];                    \
+                        }                                                                              \
+                        for (int i = 0; i < 4; ++i) { e[0][i] = e[2][i]; e[1][i] = e[3][i]; }          \
+                    }                                                                                  \
+                }                                                                                      \
+                /* products: M[xi] = V[xi] @ U[xi], the strip's tiles in blocks (padding tiles too) */ \
+                for (int xi = 0; xi < 16; ++xi) {                                                      \
+                    const T *Vx = V + xi * sv, *Ux = U + xi * Cin * Cout;                              \
+                    T *Mx = M + xi * sm;                                                               \
+                    int64_t ov = 0;                                                                    \
+                    for (; ov + 2 <= NO; ov += 2)                                                      \
+                        for (int64_t t0 = 0; t0 < ntp; t0 += 8) WINO_GEMM_BLOCK(SFX, T, 8, 2)          \
+                    for (; ov < NO; ++ov)                                                              \
+                        for (int64_t t0 = 0; t0 < ntp; t0 += 16) WINO_GEMM_BLOCK(SFX, T, 16, 1)        \
+                }                                                                                      \
+                /* output transform: the 2x2 tile A^T m A (+ bias) */                                  \
+                const int64_t yo = 2 * s;                                                              \
+                for (int64_t t = 0; t < nt; ++t) {                                                     \
+                    const int64_t xo = 2 * t;                                                          \
+                    for (int64_t ov = 0; ov < NO; ++ov) {                                              \
+                        const int64_t st = sm;                                                         \
+                        const T *mp = M + t * Cout + ov * VL;                                          \
+                        v_##SFX q[2][4];                                                               \
+                        for (int j = 0; j < 4; ++j) {                                                  \
+                            const v_##SFX m0 = *(const v_##SFX *)(mp + j * st);                        \
+                            const v_##SFX m1 = *(const v_##SFX *)(mp + (4 + j) * st);                  \
+                            const v_##SFX m2 = *(const v_##SFX *)(mp + (8 + j) * st);                  \
+                            const v_##SFX m3 = *(const v_##SFX *)(mp + (12 + j) * st);                 \
+                            q[0][j] = m0 + m1 + m2;                                                    \
+                            q[1][j] = m1 - m2 - m3;                                                    \
+                        }                                                                              \
+                        const v_##SFX b = bias ? *(const u_##SFX *)(bias + ov * VL) : zero;            \
+                        for (int i = 0; i < 2 && yo + i < hgt; ++i) {                                  \
+                            T *o = y + (yo + i) * syr + xo * syp + ov * VL;                            \
+                            *(u_##SFX *)o = q[i][0] + q[i][1] + q[i][2] + b;                           \
+                            if (xo + 1 < w) *(u_##SFX *)(o + syp) = q[i][1] - q[i][2] - q[i][3] + b;   \
+                        }                                                                              \
+                    }                                                                                  \
+                }                                                                                      \
+            }                                                                                          \
+            free(V);                                                                                   \
+            free(M);                                                                                   \
+        }                                                                                              \
+    }
+
+DEFINE_WINOGRAD(f32, float)
+DEFINE_WINOGRAD(f64, double)

@@ -71,12 +71,18 @@ class NativeGRUStep:
     buffer that both its convolutions read; the fused kernels write r ⊙ h into it after the gates' conv and
     the new state after the candidate's (the next plane's [x, h]). Narrower cells (16 + 4, 4 + 1), where
     oneDNN is slow on the odd widths, convolve x and h apart (x's gates and candidate in one conv) and the
-    kernels add the parts. The score conv runs once per chunk on the last cell's states.
+    kernels add the parts. The narrowest trailing cells (hidden width ≤ 4: the paper's 4 and 1) and the
+    score run on planar maps instead (:func:`rmvsnet.native.planar_cell_`: vectors along the rows, where
+    channels-last convolutions of 4 or 1 channels waste most of each vector); otherwise the score conv runs
+    once per chunk on the last cell's states.
 
     Args:
         reg: the model's :class:`GRURegularizer` (weights are read once, per sweep).
         height, width: the swept crop (feature pixels). dtype: float32 or float64.
         chunk: most planes per call. split: per cell, force the split (True) or concatenated (False) form.
+        planar: run the narrow trailing cells on planar maps (None: where they qualify; False: never).
+        winograd: run the 3×3 convs whose widths are multiples of 16 by Winograd F(2×2, 3×3) (None: yes;
+            False: oneDNN's direct convs throughout).
 
     Example:
         >>> reg = GRURegularizer().eval()
@@ -89,45 +95,61 @@ class NativeGRUStep:
     """
 
     def __init__(self, reg: GRURegularizer, height: int, width: int, dtype: torch.dtype, chunk: int = 4,
-                 split: list[bool] | None = None):
+                 split: list[bool] | None = None, planar: bool | None = None, winograd: bool | None = None):
         like = dict(dtype=dtype, device="cpu")
-
-        def cl(t: torch.Tensor) -> torch.Tensor:
-            return t.detach().to(**like).contiguous(memory_format=CL)
 
         def zeros(channels: int, batch: int = 1) -> torch.Tensor:
             return torch.zeros(batch, channels, height, width, **like).contiguous(memory_format=CL)
 
-        self.reduce = (cl(-reg.reduce.weight), reg.reduce.bias.detach().to(**like), reg.reduce.padding)
+        def conv(weight, bias, padding, buffers: int = 1) -> _Conv:
+            return _Conv(weight, bias, padding, zeros, like, winograd is not False, buffers)
+
+        # two output buffers: the next plane's reduced cost is computed while this plane's is in use
+        self.reduce = conv(-reg.reduce.weight, reg.reduce.bias, reg.reduce.padding, buffers=2)
+        first_planar = len(reg.cells)
+        if planar is not False and _three_by_three(reg.score):
+            while first_planar > 0 and _planar_cell(reg.cells[first_planar - 1]):
+                first_planar -= 1
         self.cells = []
         X = reg.reduce.out_channels
-        for i, cell in enumerate(reg.cells):
+        for i, cell in enumerate(reg.cells[:first_planar]):
             K = cell.hidden_channels
             Wg, Wc = cell.gates.weight.detach(), cell.candidate.weight.detach()
-            bg, bc = cell.gates.bias.detach().to(**like), cell.candidate.bias.detach().to(**like)
+            bg, bc = cell.gates.bias.detach(), cell.candidate.bias.detach()
             pad = cell.gates.padding
             sp = (X + K) % 16 != 0 if split is None else split[i]
             c = dict(K=K, X=X, split=sp, h=zeros(K))
             if sp:  # x's gates and candidate in one conv (no bias on the h parts)
-                c.update(x_conv=(cl(torch.cat([Wg[:, :X], Wc[:, :X]])), torch.cat([bg, bc]), pad),
-                         gh_conv=(cl(Wg[:, X:]), None, pad), ch_conv=(cl(Wc[:, X:]), None, pad), rh=zeros(K))
+                c.update(x_conv=conv(torch.cat([Wg[:, :X], Wc[:, :X]]), torch.cat([bg, bc]), pad),
+                         gh_conv=conv(Wg[:, X:], None, pad), ch_conv=conv(Wc[:, X:], None, pad), rh=zeros(K))
             else:
-                c.update(gates=(cl(Wg), bg, pad), candidate=(cl(Wc), bc, pad), xh=zeros(X + K))
+                c.update(gates=conv(Wg, bg, pad), candidate=conv(Wc, bc, pad), xh=zeros(X + K))
             self.cells.append(c)
             X = K
-        self.history = zeros(X, chunk)  # the last cell's states of a chunk, for one score conv
-        self.score = (cl(reg.score.weight), reg.score.bias.detach().to(**like), reg.score.padding)
-        self.chunk = chunk
+        # planar cells: their input (the last channels-last map, transposed), then per cell h, r ⊙ h, u
+        tail = reg.cells[first_planar:]
+        maps = native.planar_maps(X + 3 * sum(cell.hidden_channels for cell in tail), height, width, dtype)
+        self.planar_input, self.planar, o = maps[:X], [], X
+        for cell in tail:
+            K = cell.hidden_channels
+            self.planar.append(dict(
+                h=maps[o : o + K], rh=maps[o + K : o + 2 * K], u=maps[o + 2 * K : o + 3 * K],
+                gates=native.planar_weights(cell.gates.weight.to(**like), cell.gates.bias.to(**like)),
+                candidate=native.planar_weights(cell.candidate.weight.to(**like), cell.candidate.bias.to(**like))))
+            o += 3 * K
+            X = K
+        if self.planar:
+            self.history = None
+            self.score = native.planar_weights(reg.score.weight.to(**like), reg.score.bias.to(**like))
+        else:
+            self.history = zeros(X, chunk)  # the last cell's states of a chunk, for one score conv
+            self.score = _Conv(reg.score.weight, reg.score.bias, reg.score.padding, zeros, like, False)
+        self.chunk, self.dtype = chunk, dtype
 
-    @staticmethod
-    def _conv(x: torch.Tensor, params) -> torch.Tensor:
-        weight, bias, padding = params
-        y = F.conv2d(x, weight, bias, padding=padding)
-        return y if y.is_contiguous(memory_format=CL) else y.contiguous(memory_format=CL)
-
-    def _plane(self, x: torch.Tensor, j: int, x_next: torch.Tensor | None) -> None:
+    def _plane(self, x: torch.Tensor, j: int, x_next: torch.Tensor | None, scores: torch.Tensor) -> None:
         """Plane j from its reduced cost x (1, X, h, w); ``x_next``, the next plane's, goes into the first
-        cell's [x, h] buffer in the same pass as the first cell's blend (when that cell concatenates)."""
+        cell's [x, h] buffer in the same pass as the first cell's blend (when that cell concatenates); the
+        planar cells write the plane's scores into ``scores[j]`` (h, w)."""
         cells = self.cells
         for k, c in enumerate(cells):
             K, X, h = c["K"], c["X"], c["h"]
@@ -135,41 +157,93 @@ class NativeGRUStep:
                 outs = [cells[k + 1]["xh"][:, :K]]  # the next cell's input slots
             else:
                 outs = []
-            if k + 1 == len(cells):
+            if k + 1 == len(cells) and not self.planar:
                 outs.append(self.history[j : j + 1])
             if c["split"]:
                 xin = x if k == 0 else cells[k - 1]["h"]
-                xg = self._conv(xin, c["x_conv"])  # (1, 3K): x's [r, u, candidate]
-                gh = self._conv(h, c["gh_conv"])  # (1, 2K)
+                xg = c["x_conv"](xin)  # (1, 3K): x's [r, u, candidate]
+                gh = c["gh_conv"](h)  # (1, 2K)
                 native.gru_gates_(xg[:, : 2 * K], h, c["rh"], gh[:, K:], g2=gh)
-                ch = self._conv(c["rh"], c["ch_conv"])
+                ch = c["ch_conv"](c["rh"])
                 native.gru_blend_(xg[:, 2 * K :], gh[:, K:], h, tuple(outs), c2=ch)
             else:
                 xh = c["xh"]
-                g = self._conv(xh, c["gates"])
+                g = c["gates"](xh)
                 native.gru_gates_(g, h, xh[:, X:], g[:, K:])
-                cand = self._conv(xh, c["candidate"])
+                cand = c["candidate"](xh)
                 copy = (xh[:, :X], x_next) if k == 0 and x_next is not None else None
                 native.gru_blend_(cand, g[:, K:], h, (xh[:, X:], *outs), copy=copy)
+        if self.planar:
+            native.to_planar_(self.planar_input, cells[-1]["h"] if cells else x)
+            xin = self.planar_input
+            for c in self.planar:
+                native.planar_cell_(xin, c["h"], c["rh"], c["u"], c["gates"], c["candidate"])
+                xin = c["h"]
+            native.planar_score(xin, self.score, scores[j])
 
     def __call__(self, cost: torch.Tensor) -> torch.Tensor:
         """c ≤ chunk planes: cost (c, C, h, w) channels-last → scores (1, c, h, w); the state advances."""
         c = cost.shape[0]
         if c > self.chunk:
             raise ValueError(f"at most {self.chunk} planes per call, got {c}")
-        first = self.cells[0]
-        x = self._conv(cost[:1], self.reduce)  # (1, X, h, w)
-        if not first["split"]:
+        first = self.cells[0] if self.cells else None
+        x = self.reduce(cost[:1])  # (1, X, h, w)
+        if first is not None and not first["split"]:
             native.copy_channels_(first["xh"][:, : first["X"]], x)
+        scores = torch.empty(c, *cost.shape[2:], dtype=self.dtype) if self.planar else None
         for j in range(c):
             # the next plane's reduce conv does not depend on the state: run it now, so its copy into the
             # [x, h] buffer rides on this plane's blend
-            x_next = self._conv(cost[j + 1 : j + 2], self.reduce) if j + 1 < c else None
-            self._plane(x, j, x_next)
+            x_next = self.reduce(cost[j + 1 : j + 2]) if j + 1 < c else None
+            self._plane(x, j, x_next, scores)
             x = x_next
-        return self._conv(self.history[:c], self.score)[:, 0][None]
+        if self.planar:
+            return scores[None]
+        return self.score(self.history[:c])[:, 0][None]
 
     @property
     def state(self) -> list[torch.Tensor]:
-        """The hidden states (1, K, h, w), channels-last (the buffers themselves)."""
-        return [cell["h"] for cell in self.cells]
+        """The hidden states (1, K, h, w): channels-last, then the planar cells' (the buffers themselves)."""
+        return [cell["h"] for cell in self.cells] + [cell["h"][None] for cell in self.planar]
+
+
+class _Conv:
+    """One convolution of the step, channels-last in and out: Winograd F(2×2, 3×3)
+    (:func:`rmvsnet.native.winograd_conv3_`, 2.25× fewer multiplies than a direct conv) into buffers it owns
+    (``buffers`` of them, used in turn) where it qualifies (3×3, padding 1, channel counts multiples of 16),
+    else oneDNN's direct conv (``F.conv2d``, a fresh output)."""
+
+    def __init__(self, weight: torch.Tensor, bias: torch.Tensor | None, padding, zeros, like: dict,
+                 winograd: bool, buffers: int = 1):
+        weight = weight.detach().to(**like)
+        self.bias = None if bias is None else bias.detach().to(**like).contiguous()
+        self.padding = padding
+        cout, cin = weight.shape[:2]
+        self.winograd = (winograd and tuple(weight.shape[2:]) == (3, 3) and tuple(padding) == (1, 1)
+                         and cin % native.WINOGRAD_CHANNELS == 0 and cout % native.WINOGRAD_CHANNELS == 0)
+        if self.winograd:
+            self.U = native.winograd_weights(weight)
+            self.outs, self.turn = [zeros(cout) for _ in range(buffers)], 0
+        else:
+            self.weight = weight.contiguous(memory_format=CL)
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        """x (B, Cin, h, w) channels-last (B = 1 for Winograd) → (B, Cout, h, w) channels-last."""
+        if not self.winograd:
+            y = F.conv2d(x, self.weight, self.bias, padding=self.padding)
+            return y if y.is_contiguous(memory_format=CL) else y.contiguous(memory_format=CL)
+        out = self.outs[self.turn]
+        self.turn = (self.turn + 1) % len(self.outs)
+        native.winograd_conv3_(x, self.U, self.bias, out)
+        return out
+
+
+def _three_by_three(conv: torch.nn.Conv2d) -> bool:
+    return tuple(conv.kernel_size) == (3, 3) and tuple(conv.padding) == (1, 1) and tuple(conv.stride) == (1, 1) \
+        and tuple(conv.dilation) == (1, 1) and conv.groups == 1
+
+
+def _planar_cell(cell) -> bool:
+    """Whether a ConvGRU cell runs on the planar kernels (narrow, 3×3 convolutions)."""
+    return cell.hidden_channels <= native.PLANAR_MAX_HIDDEN and _three_by_three(cell.gates) \
+        and _three_by_three(cell.candidate)
