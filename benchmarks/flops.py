@@ -16,10 +16,13 @@
    :func:`rmvsnet.pipeline.tiling.gru_step_chunk` (reduce conv batched over the chunk, negation folded
    into its weights, channels_last; the torch path's default), with its cells compiled by ``torch.compile``,
    on channels-last features, and on the native CPU kernels (:mod:`rmvsnet.pipeline.native_sweep`: the
-   fused C warp + variance and :class:`NativeGRUStep`; the default wherever they build), each step alone
-   and end to end through :func:`rmvsnet.pipeline.tiling.tiled_infer` (features, sweep, winner-take-all).
-   Time per view = features + D × per-plane time; floor = conv FLOPs / the best sustained conv rate
-   (planar or channels-last, whichever is faster). Times are
+   fused C warp + variance and :class:`NativeGRUStep`; the default wherever they build: with oneDNN's
+   direct convs throughout, with the narrow cells on planar kernels, and the default, which also runs the
+   16-multiple convs by Winograd F(2×2, 3×3) with the GRU's element-wise work in their output transforms),
+   each step alone and end to end through :func:`rmvsnet.pipeline.tiling.tiled_infer` (features, sweep,
+   winner-take-all). Time per view = features + D × per-plane time; floor = conv FLOPs (direct
+   convolution's count, whatever algorithm runs) / the best sustained conv rate (planar or channels-last,
+   whichever is faster): Winograd multiplies 2.25× less than that count, so it can beat the floor. Times are
    process CPU seconds (fair on a shared machine; wall in brackets); throughput and the model are
    measured in the same run and the load average is printed before and after.
 4. ``--repeats R`` (default 5): the headline ratio, measured interleaved on a machine whose speed drifts
@@ -101,6 +104,25 @@ def regularizer_flops(model: RMVSNet, h: int, w: int) -> tuple[int, int]:
     convs = sum(conv_flops(m, h, w) for m in reg.modules() if isinstance(m, nn.Conv2d))
     hidden = sum(getattr(c, "hidden_channels", 0) for c in getattr(reg, "cells", []))
     return convs, GRU_ELEMENTWISE_FLOPS * hidden * h * w
+
+
+def winograd_multiply_flops(model: RMVSNet, h: int, w: int) -> int:
+    """The regularizer's conv FLOPs as the native path executes them: 2 per multiply-accumulate of the
+    Winograd F(2×2, 3×3) products (16 per 2×2 tile and channel pair, instead of 36) for the 3×3 convs
+    whose widths are multiples of 16 (:mod:`rmvsnet.native`), direct for the rest; the transforms'
+    additions are not counted."""
+    from rmvsnet import native
+
+    total = 0
+    for m in model.regularizer.modules():
+        if not isinstance(m, nn.Conv2d):
+            continue
+        if (tuple(m.kernel_size) == (3, 3) and tuple(m.padding) == (1, 1) and m.groups == 1
+                and m.in_channels % native.WINOGRAD_CHANNELS == 0 and m.out_channels % native.WINOGRAD_CHANNELS == 0):
+            total += 2 * m.in_channels * m.out_channels * 16 * ((h + 1) // 2) * ((w + 1) // 2)
+        else:
+            total += conv_flops(m, h, w)
+    return total
 
 
 def cost_flops(model: RMVSNet, h: int, w: int, N: int) -> int:
@@ -226,7 +248,9 @@ def native_breakdown(model: RMVSNet, feats: torch.Tensor, K_feat: torch.Tensor, 
     spent: dict[str, float] = collections.defaultdict(float)
     patched = [(native_sweep.F, "conv2d"), (native_sweep, "plane_sweep_homographies"),
                (tiling.StreamingWinnerTakeAll, "update")]
-    patched += [(native, n) for n in ("variance_cost_nhwc", "gru_gates_", "gru_blend_", "copy_channels_")]
+    patched += [(native, n) for n in ("variance_cost_nhwc", "gru_gates_", "gru_blend_", "copy_channels_",
+                                      "winograd_conv3_", "winograd_gru_gates_", "winograd_gru_blend_", "to_planar_",
+                                      "planar_cell_", "planar_score")]
     saved = [(obj, name, getattr(obj, name)) for obj, name in patched]
 
     def timed(name, fn):
@@ -286,6 +310,8 @@ def main(argv: list[str] | None = None) -> int:
     print("|---|---:|---|---|")
     print(f"| feature net convs | {f_feat / 1e9:.2f} | view | {c_feat} counted vs {a_feat} analytic |")
     print(f"| regularizer convs | {f_reg / 1e9:.2f} | plane | {c_reg} counted vs {a_reg} analytic |")
+    print(f"| regularizer convs as the native path multiplies (Winograd F(2x2,3x3) where it applies) | "
+          f"{winograd_multiply_flops(model, h, w) / 1e9:.2f} | plane | - |")
     print(f"| GRU elementwise | {f_elem / 1e9:.3f} | plane | - |")
     print(f"| warp + variance | {f_cost / 1e9:.3f} | plane | - |")
     total = N * f_feat + D * (f_reg + f_elem + f_cost)
@@ -363,8 +389,8 @@ def main(argv: list[str] | None = None) -> int:
                            [K_feat[v] for v in range(1, N)], [E[0, v] for v in range(1, N)], depths[0, s : s + c],
                            buf, BEHIND_CAMERA_EPS)
 
-    def native_step() -> callable:
-        gru = NativeGRUStep(reg, h, w, torch.float32, args.chunk)
+    def native_step(**kw) -> callable:
+        gru = NativeGRUStep(reg, h, w, torch.float32, args.chunk, **kw)
 
         def step(s: int, c: int) -> None:
             gru(native_cost_fn(s, c))
@@ -401,8 +427,12 @@ def main(argv: list[str] | None = None) -> int:
             variants[name] = (*time_planes(make_step(cost_fn, step_fn), args.planes, args.chunk),
                               t_feat_cl if "channels-last" in name else t_feat)
         if use_native:
-            variants["native: fused C cost + NativeGRUStep"] = (*time_planes(native_step(), args.planes, args.chunk),
-                                                               t_feat_cl)
+            variants["native: C cost + NativeGRUStep, oneDNN convs (the previous default)"] = (
+                *time_planes(native_step(planar=False, winograd=False), args.planes, args.chunk), t_feat_cl)
+            variants["native: C cost + NativeGRUStep, planar narrow cells, oneDNN convs"] = (
+                *time_planes(native_step(winograd=False), args.planes, args.chunk), t_feat_cl)
+            variants["native: C cost + NativeGRUStep, planar narrow cells, Winograd + fused GRU [default]"] = (
+                *time_planes(native_step(), args.planes, args.chunk), t_feat_cl)
         variants["tiled_infer end to end, torch path"] = end_to_end(False)
         if use_native:
             variants["tiled_infer end to end, native [default]"] = end_to_end(True)

@@ -27,12 +27,12 @@ from pathlib import Path
 import torch
 
 __all__ = ["available", "copy_channels_", "disabled_reason", "gru_blend_", "gru_gates_", "library_path",
-           "planar_cell_", "planar_maps", "planar_score", "planar_weights", "to_planar_", "variance_cost_nhwc",
-           "winograd_conv3_", "winograd_weights"]
+           "planar_cell_", "planar_maps", "planar_maps_shape", "planar_score", "planar_weights", "to_planar_", "variance_cost_nhwc",
+           "winograd_conv3_", "winograd_gru_blend_", "winograd_gru_gates_", "winograd_weights"]
 
 _SOURCE = Path(__file__).with_name("kernels.c")
-_FLAGS = ["-O3", "-march=native", "-fno-math-errno", "-ffp-contract=fast", "-fopenmp", "-shared", "-fPIC",
-          "-std=gnu11"]
+_FLAGS = ["-O3", "-march=native", "-mprefer-vector-width=512", "-fno-math-errno", "-ffp-contract=fast", "-fopenmp",
+          "-shared", "-fPIC", "-std=gnu11"]
 _state: dict[str, object] = {}
 
 
@@ -87,7 +87,7 @@ def _declare(lib: ctypes.CDLL) -> None:
         getattr(lib, f"rmvsnet_planar_score_{suffix}").argtypes = [p, i64, p, p, p, i64, i64, i64, i64, i64, i32]
         getattr(lib, f"rmvsnet_to_planar_{suffix}").argtypes = [p, i64, i64, i64, i64, i64, p, i64, i64, i32]
         getattr(lib, f"rmvsnet_winograd_conv3_{suffix}").argtypes = [p, i64, i64, i64, i64, i64, p, p, p, i64, i64,
-                                                                     i64, i32]
+                                                                     i64, ctypes.POINTER(_Epilogue), i32]
 
 
 def _load() -> ctypes.CDLL | None:
@@ -188,14 +188,16 @@ def _pixel_map(t: torch.Tensor | None, name: str, channels: int, ref: torch.Tens
     channels are contiguous (a channels-last tensor or a channel slice of one); (None, 0) for None."""
     if t is None:
         return None, 0
-    ok = (t.dim() == 4 and t.shape[0] == 1 and t.shape[1] == channels and t.shape[2:] == ref.shape[2:]
-          and t.dtype == ref.dtype and t.device.type == "cpu"
-          and (t.stride(1) == 1 or channels == 1) and t.stride(3) >= channels
-          and (t.shape[2] == 1 or t.stride(2) == t.shape[3] * t.stride(3)))
+    ok = t.dim() == 4 and t.shape[0] == 1 and t.shape[1] == channels and t.shape[2:] == ref.shape[2:]
+    if ok:  # torch's strides of a size-1 dimension are arbitrary: the pixel stride is the next one up
+        H, W = t.shape[2:]
+        ps = t.stride(3) if W > 1 else t.stride(2) if H > 1 else channels
+        ok = (t.dtype == ref.dtype and t.device.type == "cpu" and (t.stride(1) == 1 or channels == 1)
+              and ps >= channels and (H == 1 or t.stride(2) == W * ps))
     if not ok:
         raise ValueError(f"{name} must be a (1, {channels}, {ref.shape[2]}, {ref.shape[3]}) {ref.dtype} channels-last "
                          f"map (or a channel slice of one), got shape {tuple(t.shape)} strides {t.stride()}")
-    return t.data_ptr(), t.stride(3)
+    return t.data_ptr(), ps
 
 
 def _hidden(h: torch.Tensor) -> int:
@@ -273,11 +275,15 @@ def _planar_row_stride(w: int) -> int:
     return -(-w // 64) * 64 + 2 * _PLANAR_LEFT
 
 
+def planar_maps_shape(n: int, height: int, width: int) -> tuple[int, int, int]:
+    """The shape of the tensor that :func:`planar_maps` allocates."""
+    return n, height + 2, _planar_row_stride(width)
+
+
 def planar_maps(n: int, height: int, width: int, dtype: torch.dtype) -> torch.Tensor:
     """n zeroed planar maps in the padded layout the planar kernels read: an (n, height, width) view of an
     (n, height + 2, ceil64(width) + 32) tensor (a zero row above and below, zero columns on both sides)."""
-    rs = _planar_row_stride(width)
-    base = torch.zeros(n, height + 2, rs, dtype=dtype)
+    base = torch.zeros(planar_maps_shape(n, height, width), dtype=dtype)
     return base[:, 1 : height + 1, _PLANAR_LEFT : _PLANAR_LEFT + width]
 
 
@@ -388,18 +394,20 @@ def winograd_weights(weight: torch.Tensor) -> torch.Tensor:
     return u.reshape(16, *u.shape[2:]).to(weight.dtype).contiguous()
 
 
-def winograd_conv3_(x: torch.Tensor, U: torch.Tensor, bias: torch.Tensor | None, out: torch.Tensor) -> None:
-    """``out = conv2d(x, weight, bias, padding=1)`` by Winograd F(2×2, 3×3), for channels-last maps.
+class _Epilogue(ctypes.Structure):
+    """kernels.c's ``wino_epilogue``: what the Winograd output transform does with each output vector."""
 
-    Args:
-        x: (1, Cin, h, w), out: (1, Cout, h, w): channels-last maps or channel slices of them
-            (:func:`_pixel_map`); Cin and Cout multiples of :data:`WINOGRAD_CHANNELS`.
-        U: (16, Cin, Cout) from :func:`winograd_weights`. bias: (Cout,) or None.
-    """
+    _fields_ = [("mode", ctypes.c_int64), ("K", ctypes.c_int64), ("h", ctypes.c_void_p), ("sh", ctypes.c_int64),
+                ("u", ctypes.c_void_p), ("su", ctypes.c_int64), ("o1", ctypes.c_void_p), ("so1", ctypes.c_int64),
+                ("o2", ctypes.c_void_p), ("so2", ctypes.c_int64), ("xs", ctypes.c_void_p), ("sxs", ctypes.c_int64),
+                ("xd", ctypes.c_void_p), ("sxd", ctypes.c_int64), ("XC", ctypes.c_int64)]
+
+
+def _winograd(x: torch.Tensor, U: torch.Tensor, bias: torch.Tensor | None, Cout: int,
+              out: tuple[int | None, int], ep: _Epilogue | None) -> None:
     lib = _lib()
     sfx = _suffix(x)
     Cin, h, w = x.shape[1:]
-    Cout = out.shape[1]
     if Cin % WINOGRAD_CHANNELS or Cout % WINOGRAD_CHANNELS:
         raise ValueError(f"Winograd conv takes channel counts that are multiples of {WINOGRAD_CHANNELS}, "
                          f"got {Cin} -> {Cout}")
@@ -408,7 +416,63 @@ def winograd_conv3_(x: torch.Tensor, U: torch.Tensor, bias: torch.Tensor | None,
     if bias is not None and not (bias.is_contiguous() and bias.numel() == Cout and bias.dtype == x.dtype):
         raise ValueError(f"bias must hold {Cout} contiguous {x.dtype} values")
     px, sx = _pixel_map(x, "x", Cin, x)
-    po, so = _pixel_map(out, "out", Cout, x)
+    po, so = out
     getattr(lib, f"rmvsnet_winograd_conv3_{sfx}")(px, sx, w * sx, Cin, h, w, U.data_ptr(),
                                                   None if bias is None else bias.data_ptr(), po, so, w * so, Cout,
-                                                  torch.get_num_threads())
+                                                  None if ep is None else ctypes.byref(ep), torch.get_num_threads())
+
+
+def winograd_conv3_(x: torch.Tensor, U: torch.Tensor, bias: torch.Tensor | None, out: torch.Tensor) -> None:
+    """``out = conv2d(x, weight, bias, padding=1)`` by Winograd F(2×2, 3×3), for channels-last maps.
+
+    Args:
+        x: (1, Cin, h, w), out: (1, Cout, h, w): channels-last maps or channel slices of them
+            (:func:`_pixel_map`), not overlapping; Cin and Cout multiples of :data:`WINOGRAD_CHANNELS`.
+        U: (16, Cin, Cout) from :func:`winograd_weights`. bias: (Cout,) or None.
+    """
+    _winograd(x, U, bias, out.shape[1], _pixel_map(out, "out", out.shape[1], x), None)
+
+
+def winograd_gru_gates_(x: torch.Tensor, U: torch.Tensor, bias: torch.Tensor | None, h: torch.Tensor,
+                        rh: torch.Tensor, u: torch.Tensor,
+                        copy: tuple[torch.Tensor, torch.Tensor] | None = None) -> None:
+    """A ConvGRU cell's gates, the conv and the activations in one pass: ``g = conv2d(x, weight, bias, 1)``,
+    ``rh = σ(g[:, :K]) · h``, ``u = σ(g[:, K:])`` (:func:`gru_gates_`), and ``copy[0].copy_(copy[1])``.
+
+    Args:
+        x: (1, X + K, h, w) the cell's [x, h] input; U: (16, X + K, 2K), bias (2K,) (:func:`winograd_weights`).
+        h: (1, K, h, w) the state, channels-last contiguous; rh, u: (1, K, h, w) outputs.
+        copy: (dst, src) (1, XC, h, w) maps, copied pixel by pixel in the same pass.
+        The outputs must not overlap x (the conv reads its neighbours after they are written). Channel
+        counts multiples of :data:`WINOGRAD_CHANNELS`; maps as :func:`_pixel_map`.
+    """
+    K = _hidden(h)
+    ep = _Epilogue(mode=1, K=K, h=h.data_ptr(), sh=K)
+    ep.o1, ep.so1 = _pixel_map(rh, "rh", K, h)
+    ep.u, ep.su = _pixel_map(u, "u", K, h)
+    if copy is not None:
+        XC = copy[1].shape[1]
+        (ep.xs, ep.sxs), (ep.xd, ep.sxd), ep.XC = _pixel_map(copy[1], "copy src", XC, h), \
+            _pixel_map(copy[0], "copy dst", XC, h), XC
+    _winograd(x, U, bias, 2 * K, (None, 0), ep)
+
+
+def winograd_gru_blend_(x: torch.Tensor, U: torch.Tensor, bias: torch.Tensor | None, u: torch.Tensor,
+                        h: torch.Tensor, outs: tuple[torch.Tensor, ...]) -> None:
+    """A ConvGRU cell's candidate and blend in one pass: ``h = u·h + (1 − u)·tanh(conv2d(x, weight, bias, 1))``,
+    copied into each of ``outs`` (1 or 2 maps; :func:`gru_blend_`).
+
+    Args:
+        x: (1, X + K, h, w) the cell's [x, r ⊙ h] input; U: (16, X + K, K), bias (K,).
+        u: (1, K, h, w) the update gate; h: (1, K, h, w) the state (updated), channels-last contiguous.
+        outs: (1, K, h, w) maps. Nothing written may overlap x.
+    """
+    K = _hidden(h)
+    if not 1 <= len(outs) <= 2:
+        raise ValueError("winograd_gru_blend_ copies the state into 1 or 2 maps")
+    ep = _Epilogue(mode=2, K=K, h=h.data_ptr(), sh=K)
+    ep.u, ep.su = _pixel_map(u, "u", K, h)
+    ep.o1, ep.so1 = _pixel_map(outs[0], "outs[0]", K, h)
+    if len(outs) == 2:
+        ep.o2, ep.so2 = _pixel_map(outs[1], "outs[1]", K, h)
+    _winograd(x, U, bias, K, (None, 0), ep)

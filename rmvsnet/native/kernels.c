@@ -442,13 +442,16 @@ DEFINE_TO_PLANAR(f64, double)
  * output tile is A^T [ (G g G^T) . (B^T d B) ] A over its 4x4 input patch d, so the multiplies are 16
  * per tile and channel pair instead of 36 (2.25x fewer). The transforms are additions along channel
  * vectors (channels-last keeps them contiguous); the 16 products are GEMMs over the channels. The work
- * goes by strips of two output rows: all tiles of a strip are transformed into V (16, tiles, Cin), each
- * of the 16 GEMMs runs over the whole strip with its filters in L1, and M (16, tiles, Cout) is
+ * goes by up to WINO_TILES tiles of a strip of two output rows: they are transformed into V (16, tiles,
+ * Cin), each of the 16 GEMMs runs over them with its filters in L1, and M (16, tiles, Cout) is
  * transformed back (V and M stay in L2). Cin and Cout are multiples of VL.
  *
  * x: (hgt, w, Cin), pixel stride sxp, row stride sxr. U: (16, Cin, Cout) = G g G^T per tap pair
  * (computed by the caller). bias: (Cout) or NULL. y: (hgt, w, Cout), pixel stride syp, row stride syr.
  * ------------------------------------------------------------------------------------------------ */
+
+/* tiles per job: V and M (16 x tiles x channels each) stay in L2 even when a hyperthread sibling shares it */
+#define WINO_TILES 64
 
 /* M rows [t0, t0 + RB) += V rows @ Ux, for NOV output vectors at ov (RB * NOV accumulators) */
 #define WINO_GEMM_BLOCK(SFX, T, RB, NOV)                                                               \
@@ -478,23 +481,82 @@ DEFINE_TO_PLANAR(f64, double)
         const int64_t xx = (XX);                                                                       \
         v_##SFX d[4];                                                                                  \
         for (int i = 0; i < 4; ++i)                                                                    \
-            d[i] = (rows[i] && xx < w) ? *(const u_##SFX *)(rows[i] + xx * sxp + cv * VL) : zero;      \
+            d[i] = (rows[i] && xx >= 0 && xx < w) ? *(const u_##SFX *)(rows[i] + xx * sxp + cv * VL) : zero; \
         E[0] = d[0] - d[2];                                                                            \
         E[1] = d[1] + d[2];                                                                            \
         E[2] = d[2] - d[1];                                                                            \
         E[3] = d[1] - d[3];                                                                            \
     }
 
+/* What the output transform does with each output vector (16 channels ov*VL.. of pixel p = yy*w + xx):
+   mode 0: y = conv + bias.
+   mode 1, the ConvGRU gates (Cout = 2K): r = sigmoid(.) for ov < K/VL, o1 = r * h; u = sigmoid(.) for the
+           rest; and a copy of XC channels xs -> xd per pixel (the input's x half into the next buffer).
+   mode 2, the ConvGRU blend (Cout = K): h <- u * h + (1 - u) * tanh(.), copied into o1 (and o2 if set).
+   Maps: pixel strides s*, rows contiguous (w pixels); none of them may be the conv's input. */
+typedef struct {
+    int64_t mode, K;
+    void *h;
+    int64_t sh;
+    void *u;
+    int64_t su;
+    void *o1;
+    int64_t so1;
+    void *o2;
+    int64_t so2;
+    const void *xs;
+    int64_t sxs;
+    void *xd;
+    int64_t sxd, XC;
+} wino_epilogue;
+
+#define WINO_STORE(SFX, T, YY, XX, VAL)                                                                \
+    {                                                                                                  \
+        const int64_t p_ = (YY) * w + (XX);                                                            \
+        const v_##SFX val_ = (VAL);                                                                    \
+        if (mode == 0) {                                                                               \
+            *(u_##SFX *)(y + (YY) * syr + (XX) * syp + ov * VL) = val_;                                \
+        } else if (mode == 1) {                                                                        \
+            T a_[VL] __attribute__((aligned(64)));                                                     \
+            *(v_##SFX *)a_ = val_;                                                                     \
+            if (ov < KV) {                                                                             \
+                const T *hp = (const T *)ep->h + p_ * ep->sh + ov * VL;                                \
+                T *o = (T *)ep->o1 + p_ * ep->so1 + ov * VL;                                           \
+                _Pragma("omp simd")                                                                    \
+                for (int l = 0; l < VL; ++l) o[l] = sigmoid_##SFX(a_[l]) * hp[l];                      \
+            } else {                                                                                   \
+                T *o = (T *)ep->u + p_ * ep->su + (ov - KV) * VL;                                      \
+                _Pragma("omp simd")                                                                    \
+                for (int l = 0; l < VL; ++l) o[l] = sigmoid_##SFX(a_[l]);                              \
+            }                                                                                          \
+            if (ov == 0 && ep->xs)                                                                     \
+                memcpy((T *)ep->xd + p_ * ep->sxd, (const T *)ep->xs + p_ * ep->sxs, sizeof(T) * (size_t)ep->XC); \
+        } else {                                                                                       \
+            T a_[VL] __attribute__((aligned(64)));                                                     \
+            *(v_##SFX *)a_ = val_;                                                                     \
+            const T *up = (const T *)ep->u + p_ * ep->su + ov * VL;                                    \
+            T *hp = (T *)ep->h + p_ * ep->sh + ov * VL, *o = (T *)ep->o1 + p_ * ep->so1 + ov * VL;     \
+            _Pragma("omp simd")                                                                        \
+            for (int l = 0; l < VL; ++l) {                                                             \
+                const T hn = up[l] * hp[l] + (1 - up[l]) * tanh_##SFX(a_[l]);                          \
+                hp[l] = hn;                                                                            \
+                o[l] = hn;                                                                             \
+            }                                                                                          \
+            if (ep->o2) memcpy((T *)ep->o2 + p_ * ep->so2 + ov * VL, hp, sizeof(T) * VL);              \
+        }                                                                                              \
+    }
+
 #define DEFINE_WINOGRAD(SFX, T)                                                                        \
     void rmvsnet_winograd_conv3_##SFX(const T *x, int64_t sxp, int64_t sxr, int64_t Cin, int64_t hgt,  \
                                       int64_t w, const T *U, const T *bias, T *y, int64_t syp,         \
-                                      int64_t syr, int64_t Cout, int nthreads)                         \
+                                      int64_t syr, int64_t Cout, const wino_epilogue *ep, int nthreads) \
     {                                                                                                  \
-        const int64_t nt = (w + 1) / 2, ntp = CEIL(nt, 16), strips = (hgt + 1) / 2;                    \
+        const int64_t mode = ep ? ep->mode : 0, KV = ep ? ep->K / VL : 0;                              \
+        const int64_t nt = (w + 1) / 2, strips = (hgt + 1) / 2, chunks = (nt + WINO_TILES - 1) / WINO_TILES; \
         const int64_t NI = Cin / VL, NO = Cout / VL;                                                   \
         /* the 16 planes of V and M lie an odd number of cache lines apart (no 4K aliasing between them) */ \
-        const int64_t sv = ntp * Cin + (ntp * Cin * (int64_t)sizeof(T) / 64 % 2 ? 0 : 64 / sizeof(T));  \
-        const int64_t sm = ntp * Cout + (ntp * Cout * (int64_t)sizeof(T) / 64 % 2 ? 0 : 64 / sizeof(T)); \
+        const int64_t sv = WINO_TILES * Cin + (WINO_TILES * Cin * (int64_t)sizeof(T) / 64 % 2 ? 0 : 64 / sizeof(T)); \
+        const int64_t sm = WINO_TILES * Cout + (WINO_TILES * Cout * (int64_t)sizeof(T) / 64 % 2 ? 0 : 64 / sizeof(T)); \
         _Pragma("omp parallel num_threads(nthreads)")                                                  \
         {                                                                                              \
             T *V = aligned_alloc(64, sizeof(T) * 16 * (size_t)sv);                                     \
@@ -502,22 +564,24 @@ DEFINE_TO_PLANAR(f64, double)
             const v_##SFX zero = {0};                                                                  \
             memset(V, 0, sizeof(T) * 16 * (size_t)sv); /* the padding tiles stay zero */               \
             _Pragma("omp for schedule(static)")                                                        \
-            for (int64_t s = 0; s < strips; ++s) {                                                     \
-                /* input transform: V[xi][t][c] = (B^T d B)[xi] of tile t. B^T d runs down each input     \
-                   column once (e[x][0..3]); tile t combines columns 2t-1 .. 2t+2 and hands the last two   \
-                   on to tile t + 1 */                                                                 \
+            for (int64_t job = 0; job < strips * chunks; ++job) {                                      \
+                const int64_t s = job / chunks, tc = job % chunks * WINO_TILES;                        \
+                const int64_t ntc = nt - tc < WINO_TILES ? nt - tc : WINO_TILES, ntp = CEIL(ntc, 16);  \
+                /* input transform: V[xi][t - tc][c] = (B^T d B)[xi] of tile t. B^T d runs down each      \
+                   input column once (e[x][0..3]); tile t combines columns 2t-1 .. 2t+2 and hands the      \
+                   last two on to tile t + 1 */                                                        \
                 const int64_t y0 = 2 * s - 1, st = sv;                                                 \
                 const T *rows[4];                                                                      \
                 for (int i = 0; i < 4; ++i)                                                            \
                     rows[i] = (y0 + i >= 0 && y0 + i < hgt) ? x + (y0 + i) * sxr : NULL;               \
                 for (int64_t cv = 0; cv < NI; ++cv) {                                                  \
                     v_##SFX e[4][4]; /* [column of the patch][row of B^T d] */                         \
-                    for (int i = 0; i < 4; ++i) e[0][i] = zero; /* column -1 */                        \
-                    WINO_COLUMN(SFX, 0, e[1])                                                          \
-                    for (int64_t t = 0; t < nt; ++t) {                                                 \
+                    WINO_COLUMN(SFX, 2 * tc - 1, e[0])                                                 \
+                    WINO_COLUMN(SFX, 2 * tc, e[1])                                                     \
+                    for (int64_t t = tc; t < tc + ntc; ++t) {                                          \
                         WINO_COLUMN(SFX, 2 * t + 1, e[2])                                              \
                         WINO_COLUMN(SFX, 2 * t + 2, e[3])                                              \
-                        T *o = V + t * Cin + cv * VL;                                                  \
+                        T *o = V + (t - tc) * Cin + cv * VL;                                           \
                         for (int i = 0; i < 4; ++i) {                                                  \
                             *(v_##SFX *)(o + (4 * i) * st) = e[0][i] - e[2][i];                        \
                             *(v_##SFX *)(o + (4 * i + 1) * st) = e[1][i] + e[2][i];                    \
@@ -527,7 +591,7 @@ DEFINE_TO_PLANAR(f64, double)
                         for (int i = 0; i < 4; ++i) { e[0][i] = e[2][i]; e[1][i] = e[3][i]; }          \
                     }                                                                                  \
                 }                                                                                      \
-                /* products: M[xi] = V[xi] @ U[xi], the strip's tiles in blocks (padding tiles too) */ \
+                /* products: M[xi] = V[xi] @ U[xi], the chunk's tiles in blocks (padding tiles too) */ \
                 for (int xi = 0; xi < 16; ++xi) {                                                      \
                     const T *Vx = V + xi * sv, *Ux = U + xi * Cin * Cout;                              \
                     T *Mx = M + xi * sm;                                                               \
@@ -539,11 +603,11 @@ DEFINE_TO_PLANAR(f64, double)
                 }                                                                                      \
                 /* output transform: the 2x2 tile A^T m A (+ bias) */                                  \
                 const int64_t yo = 2 * s;                                                              \
-                for (int64_t t = 0; t < nt; ++t) {                                                     \
+                for (int64_t t = tc; t < tc + ntc; ++t) {                                              \
                     const int64_t xo = 2 * t;                                                          \
                     for (int64_t ov = 0; ov < NO; ++ov) {                                              \
                         const int64_t st = sm;                                                         \
-                        const T *mp = M + t * Cout + ov * VL;                                          \
+                        const T *mp = M + (t - tc) * Cout + ov * VL;                                   \
                         v_##SFX q[2][4];                                                               \
                         for (int j = 0; j < 4; ++j) {                                                  \
                             const v_##SFX m0 = *(const v_##SFX *)(mp + j * st);                        \
@@ -555,9 +619,8 @@ DEFINE_TO_PLANAR(f64, double)
                         }                                                                              \
                         const v_##SFX b = bias ? *(const u_##SFX *)(bias + ov * VL) : zero;            \
                         for (int i = 0; i < 2 && yo + i < hgt; ++i) {                                  \
-                            T *o = y + (yo + i) * syr + xo * syp + ov * VL;                            \
-                            *(u_##SFX *)o = q[i][0] + q[i][1] + q[i][2] + b;                           \
-                            if (xo + 1 < w) *(u_##SFX *)(o + syp) = q[i][1] - q[i][2] - q[i][3] + b;   \
+                            WINO_STORE(SFX, T, yo + i, xo, q[i][0] + q[i][1] + q[i][2] + b)            \
+                            if (xo + 1 < w) WINO_STORE(SFX, T, yo + i, xo + 1, q[i][1] - q[i][2] - q[i][3] + b) \
                         }                                                                              \
                     }                                                                                  \
                 }                                                                                      \

@@ -83,6 +83,8 @@ class NativeGRUStep:
         planar: run the narrow trailing cells on planar maps (None: where they qualify; False: never).
         winograd: run the 3×3 convs whose widths are multiples of 16 by Winograd F(2×2, 3×3) (None: yes;
             False: oneDNN's direct convs throughout).
+        fuse: a concatenating cell whose widths are multiples of 16 applies its gates and blend in its
+            Winograd convs' output transforms (None: yes; False: separate passes).
 
     Example:
         >>> reg = GRURegularizer().eval()
@@ -95,7 +97,8 @@ class NativeGRUStep:
     """
 
     def __init__(self, reg: GRURegularizer, height: int, width: int, dtype: torch.dtype, chunk: int = 4,
-                 split: list[bool] | None = None, planar: bool | None = None, winograd: bool | None = None):
+                 split: list[bool] | None = None, planar: bool | None = None, winograd: bool | None = None,
+                 fuse: bool | None = None):
         like = dict(dtype=dtype, device="cpu")
 
         def zeros(channels: int, batch: int = 1) -> torch.Tensor:
@@ -118,10 +121,17 @@ class NativeGRUStep:
             bg, bc = cell.gates.bias.detach(), cell.candidate.bias.detach()
             pad = cell.gates.padding
             sp = (X + K) % 16 != 0 if split is None else split[i]
-            c = dict(K=K, X=X, split=sp, h=zeros(K))
+            fused = (not sp and winograd is not False and fuse is not False and (X + K) % native.WINOGRAD_CHANNELS == 0
+                     and K % native.WINOGRAD_CHANNELS == 0 and _three_by_three(cell.gates)
+                     and _three_by_three(cell.candidate))
+            c = dict(K=K, X=X, split=sp, fused=fused, h=zeros(K))
             if sp:  # x's gates and candidate in one conv (no bias on the h parts)
                 c.update(x_conv=conv(torch.cat([Wg[:, :X], Wc[:, :X]]), torch.cat([bg, bc]), pad),
                          gh_conv=conv(Wg[:, X:], None, pad), ch_conv=conv(Wc[:, X:], None, pad), rh=zeros(K))
+            elif fused:  # Winograd convs whose output transforms apply the gates and the blend
+                c.update(gates=(native.winograd_weights(Wg.to(**like)), bg.to(**like).contiguous()),
+                         candidate=(native.winograd_weights(Wc.to(**like)), bc.to(**like).contiguous()),
+                         xh=zeros(X + K), xh2=zeros(X + K), u=zeros(K))
             else:
                 c.update(gates=conv(Wg, bg, pad), candidate=conv(Wc, bc, pad), xh=zeros(X + K))
             self.cells.append(c)
@@ -159,7 +169,13 @@ class NativeGRUStep:
                 outs = []
             if k + 1 == len(cells) and not self.planar:
                 outs.append(self.history[j : j + 1])
-            if c["split"]:
+            if c["fused"]:
+                # [x, h] → gates → [x, r ⊙ h] in the second buffer → candidate → new state, which goes
+                # into the first buffer (the next plane's [x, h]); no conv writes its own input
+                xh, xh2 = c["xh"], c["xh2"]
+                native.winograd_gru_gates_(xh, *c["gates"], h, xh2[:, X:], c["u"], copy=(xh2[:, :X], xh[:, :X]))
+                native.winograd_gru_blend_(xh2, *c["candidate"], c["u"], h, (xh[:, X:], *outs))
+            elif c["split"]:
                 xin = x if k == 0 else cells[k - 1]["h"]
                 xg = c["x_conv"](xin)  # (1, 3K): x's [r, u, candidate]
                 gh = c["gh_conv"](h)  # (1, 2K)
@@ -187,10 +203,15 @@ class NativeGRUStep:
         if c > self.chunk:
             raise ValueError(f"at most {self.chunk} planes per call, got {c}")
         first = self.cells[0] if self.cells else None
+        scores = torch.empty(c, *cost.shape[2:], dtype=self.dtype) if self.planar else None
+        if first is not None and first["fused"]:  # the reduced cost goes straight into the [x, h] buffer
+            for j in range(c):
+                self.reduce.into(cost[j : j + 1], first["xh"][:, : first["X"]])
+                self._plane(None, j, None, scores)
+            return scores[None] if self.planar else self.score(self.history[:c])[:, 0][None]
         x = self.reduce(cost[:1])  # (1, X, h, w)
         if first is not None and not first["split"]:
             native.copy_channels_(first["xh"][:, : first["X"]], x)
-        scores = torch.empty(c, *cost.shape[2:], dtype=self.dtype) if self.planar else None
         for j in range(c):
             # the next plane's reduce conv does not depend on the state: run it now, so its copy into the
             # [x, h] buffer rides on this plane's blend
@@ -200,6 +221,30 @@ class NativeGRUStep:
         if self.planar:
             return scores[None]
         return self.score(self.history[:c])[:, 0][None]
+
+    @staticmethod
+    def buffer_elements(input_channels: int, hidden_channels: tuple[int, ...], chunk: int, height: int,
+                        width: int) -> int:
+        """Elements of the maps a step holds at its peak, for a regularizer of 3×3 convolutions with these
+        widths on an (height, width) crop (its own buffers and the conv outputs alive together; the
+        memory model of :func:`rmvsnet.pipeline.tiling.estimate_memory_bytes`)."""
+        n = len(hidden_channels)
+        first_planar = n
+        while first_planar > 0 and hidden_channels[first_planar - 1] <= native.PLANAR_MAX_HIDDEN:
+            first_planar -= 1
+        per_pixel, x = 2 * input_channels, input_channels  # the reduced cost of this plane and the next
+        for k in hidden_channels[:first_planar]:
+            concat = (x + k) % 16 == 0
+            per_pixel += k + (x + k + 3 * k if concat else k + 6 * k)  # state, [x, h] or r ⊙ h, conv outputs
+            x = k
+        planar = 0
+        if first_planar < n:
+            rows = native.planar_maps_shape(1, height, width)
+            planar = (x + 3 * sum(hidden_channels[first_planar:])) * rows[1] * rows[2]
+            per_pixel += chunk  # the scores of a chunk
+        else:
+            per_pixel += 2 * chunk * hidden_channels[-1]  # the last states of a chunk and their scores
+        return per_pixel * height * width + planar
 
     @property
     def state(self) -> list[torch.Tensor]:
@@ -223,7 +268,8 @@ class _Conv:
                          and cin % native.WINOGRAD_CHANNELS == 0 and cout % native.WINOGRAD_CHANNELS == 0)
         if self.winograd:
             self.U = native.winograd_weights(weight)
-            self.outs, self.turn = [zeros(cout) for _ in range(buffers)], 0
+            self.outs, self.turn = None, 0  # allocated on the first call (``into`` needs none)
+            self._new_outs = lambda: [zeros(cout) for _ in range(buffers)]
         else:
             self.weight = weight.contiguous(memory_format=CL)
 
@@ -232,10 +278,19 @@ class _Conv:
         if not self.winograd:
             y = F.conv2d(x, self.weight, self.bias, padding=self.padding)
             return y if y.is_contiguous(memory_format=CL) else y.contiguous(memory_format=CL)
+        if self.outs is None:
+            self.outs = self._new_outs()
         out = self.outs[self.turn]
         self.turn = (self.turn + 1) % len(self.outs)
         native.winograd_conv3_(x, self.U, self.bias, out)
         return out
+
+    def into(self, x: torch.Tensor, out: torch.Tensor) -> None:
+        """The conv of x (1, Cin, h, w) written into out (1, Cout, h, w), a channels-last map or channel slice."""
+        if self.winograd:
+            native.winograd_conv3_(x, self.U, self.bias, out)
+        else:
+            native.copy_channels_(out, self(x))
 
 
 def _three_by_three(conv: torch.nn.Conv2d) -> bool:

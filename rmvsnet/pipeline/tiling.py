@@ -624,9 +624,9 @@ class MemoryModel:
 
     The native path (``native=True``) holds less: its feature stage (channels-last, BatchNorm folded, ReLU
     in place) ``feature_stage_native`` per input pixel (23 measured, 1 view at 1600×1200); its sweep the
-    reused cost buffer (chunk · C), the GRU's buffers (per cell the state, and its [x, h] buffer or its
-    r ⊙ h map; the last cell's states of a chunk) and, at the peak, the reduce conv's output and the
-    widest cell's conv outputs (3 K concatenated, 6 K split), plus ``fixed_per_pixel``.
+    reused cost buffer (chunk · C) and the GRU step's maps (:meth:`NativeGRUStep.buffer_elements`: the
+    reduced costs, per channels-last cell its state, [x, h] buffer or r ⊙ h map and conv outputs, the
+    planar cells' padded maps, a chunk's scores), plus ``fixed_per_pixel``.
     """
 
     feature_stage: float = 54.0
@@ -694,13 +694,8 @@ def estimate_memory_bytes(
     ft += 2 * _round_up(FEATURE_RADIUS, s)
     feature_stage = min(ft, H) * min(ft, W) * (mm.feature_stage_native if native else mm.feature_stage) * element_size
     if native:
-        persistent, widest, x = chunk * hidden_channels[-1], 0, input_channels
-        for k in hidden_channels:
-            concat = (x + k) % 16 == 0  # NativeGRUStep's rule
-            persistent += k + (x + k if concat else k)
-            widest = max(widest, 3 * k if concat else 6 * k)
-            x = k
-        per_pixel = chunk * channels + persistent + input_channels + widest + chunk + mm.fixed_per_pixel
+        step = NativeGRUStep.buffer_elements(input_channels, tuple(hidden_channels), chunk, ch, cw)
+        per_pixel = chunk * channels + step / (ch * cw) + mm.fixed_per_pixel
     else:
         cost_stage = chunk * (3 * channels + mm.grid_per_plane)
         regularizer_stage = chunk * (2 * channels + input_channels) + mm.cell_maps * hidden_channels[0]
