@@ -86,8 +86,9 @@ def _declare(lib: ctypes.CDLL) -> None:
                                                                   i32]
         getattr(lib, f"rmvsnet_planar_score_{suffix}").argtypes = [p, i64, p, p, p, i64, i64, i64, i64, i64, i32]
         getattr(lib, f"rmvsnet_to_planar_{suffix}").argtypes = [p, i64, i64, i64, i64, i64, p, i64, i64, i32]
-        getattr(lib, f"rmvsnet_winograd_conv3_{suffix}").argtypes = [p, i64, i64, i64, i64, i64, p, p, p, i64, i64,
-                                                                     i64, ctypes.POINTER(_Epilogue), i32]
+        for name in ("winograd_conv3", "winograd4_conv3"):
+            getattr(lib, f"rmvsnet_{name}_{suffix}").argtypes = [p, i64, i64, i64, i64, i64, p, p, p, i64, i64, i64,
+                                                                 ctypes.POINTER(_Epilogue), i32]
 
 
 def _load() -> ctypes.CDLL | None:
@@ -377,21 +378,28 @@ def planar_score(x: torch.Tensor, conv: tuple[torch.Tensor, torch.Tensor], out: 
 
 
 # ------------------------------------------------------------------------------------------------ Winograd
-#: Winograd F(2x2, 3x3)'s filter transform G (the input and output transforms live in kernels.c)
-_WINOGRAD_G = torch.tensor([[1.0, 0.0, 0.0], [0.5, 0.5, 0.5], [0.5, -0.5, 0.5], [0.0, 0.0, 1.0]],
-                           dtype=torch.float64)
+#: Winograd F(2x2, 3x3)'s and F(4x4, 3x3)'s filter transforms G, by output tile side (the input and output
+#: transforms live in kernels.c)
+_WINOGRAD_G = {
+    2: torch.tensor([[1.0, 0.0, 0.0], [0.5, 0.5, 0.5], [0.5, -0.5, 0.5], [0.0, 0.0, 1.0]], dtype=torch.float64),
+    4: torch.tensor([[1 / 4, 0, 0], [-1 / 6, -1 / 6, -1 / 6], [-1 / 6, 1 / 6, -1 / 6], [1 / 24, 1 / 12, 1 / 6],
+                     [1 / 24, -1 / 12, 1 / 6], [0, 0, 1]], dtype=torch.float64),
+}
 #: channel counts of :func:`winograd_conv3_` are multiples of this (the kernels' vector length)
 WINOGRAD_CHANNELS = 16
 
 
-def winograd_weights(weight: torch.Tensor) -> torch.Tensor:
-    """A 3×3 conv's weight (Cout, Cin, 3, 3) → the transformed filters U (16, Cin, Cout), U[4a + b] = (G g Gᵀ)[a, b]
-    (computed in float64, returned in the weight's dtype)."""
+def winograd_weights(weight: torch.Tensor, tile: int = 4) -> torch.Tensor:
+    """A 3×3 conv's weight (Cout, Cin, 3, 3) → the transformed filters of Winograd F(tile×tile, 3×3):
+    U (n², Cin, Cout) with n = tile + 2, U[n·a + b] = (G g Gᵀ)[a, b] (computed in float64, returned in the
+    weight's dtype). tile 2 (16 products per 2×2 tile) or 4 (36 per 4×4 tile)."""
     if weight.dim() != 4 or tuple(weight.shape[2:]) != (3, 3):
-        raise ValueError(f"Winograd F(2x2, 3x3) takes 3x3 convolutions, got weight shape {tuple(weight.shape)}")
-    g = weight.detach().to(torch.float64)
-    u = torch.einsum("ak,oikl,bl->abio", _WINOGRAD_G, g, _WINOGRAD_G)  # (4, 4, Cin, Cout)
-    return u.reshape(16, *u.shape[2:]).to(weight.dtype).contiguous()
+        raise ValueError(f"Winograd F(m x m, 3x3) takes 3x3 convolutions, got weight shape {tuple(weight.shape)}")
+    if tile not in _WINOGRAD_G:
+        raise ValueError(f"Winograd output tiles are 2 or 4 pixels wide, got {tile}")
+    G = _WINOGRAD_G[tile]
+    u = torch.einsum("ak,oikl,bl->abio", G, weight.detach().to(torch.float64), G)  # (n, n, Cin, Cout)
+    return u.reshape(G.shape[0] ** 2, *u.shape[2:]).to(weight.dtype).contiguous()
 
 
 class _Epilogue(ctypes.Structure):
@@ -411,24 +419,27 @@ def _winograd(x: torch.Tensor, U: torch.Tensor, bias: torch.Tensor | None, Cout:
     if Cin % WINOGRAD_CHANNELS or Cout % WINOGRAD_CHANNELS:
         raise ValueError(f"Winograd conv takes channel counts that are multiples of {WINOGRAD_CHANNELS}, "
                          f"got {Cin} -> {Cout}")
-    if not (U.is_contiguous() and tuple(U.shape) == (16, Cin, Cout) and U.dtype == x.dtype):
-        raise ValueError(f"U must be a contiguous (16, {Cin}, {Cout}) {x.dtype} tensor, got {tuple(U.shape)}")
+    if not (U.is_contiguous() and tuple(U.shape) in ((16, Cin, Cout), (36, Cin, Cout)) and U.dtype == x.dtype):
+        raise ValueError(f"U must be a contiguous (16 or 36, {Cin}, {Cout}) {x.dtype} tensor from winograd_weights, "
+                         f"got {tuple(U.shape)}")
     if bias is not None and not (bias.is_contiguous() and bias.numel() == Cout and bias.dtype == x.dtype):
         raise ValueError(f"bias must hold {Cout} contiguous {x.dtype} values")
     px, sx = _pixel_map(x, "x", Cin, x)
     po, so = out
-    getattr(lib, f"rmvsnet_winograd_conv3_{sfx}")(px, sx, w * sx, Cin, h, w, U.data_ptr(),
+    name = "winograd_conv3" if U.shape[0] == 16 else "winograd4_conv3"
+    getattr(lib, f"rmvsnet_{name}_{sfx}")(px, sx, w * sx, Cin, h, w, U.data_ptr(),
                                                   None if bias is None else bias.data_ptr(), po, so, w * so, Cout,
                                                   None if ep is None else ctypes.byref(ep), torch.get_num_threads())
 
 
 def winograd_conv3_(x: torch.Tensor, U: torch.Tensor, bias: torch.Tensor | None, out: torch.Tensor) -> None:
-    """``out = conv2d(x, weight, bias, padding=1)`` by Winograd F(2×2, 3×3), for channels-last maps.
+    """``out = conv2d(x, weight, bias, padding=1)`` by Winograd F(2×2, 3×3) or F(4×4, 3×3) (as U was made), for
+    channels-last maps.
 
     Args:
         x: (1, Cin, h, w), out: (1, Cout, h, w): channels-last maps or channel slices of them
             (:func:`_pixel_map`), not overlapping; Cin and Cout multiples of :data:`WINOGRAD_CHANNELS`.
-        U: (16, Cin, Cout) from :func:`winograd_weights`. bias: (Cout,) or None.
+        U: (16 or 36, Cin, Cout) from :func:`winograd_weights`. bias: (Cout,) or None.
     """
     _winograd(x, U, bias, out.shape[1], _pixel_map(out, "out", out.shape[1], x), None)
 
@@ -440,7 +451,7 @@ def winograd_gru_gates_(x: torch.Tensor, U: torch.Tensor, bias: torch.Tensor | N
     ``rh = σ(g[:, :K]) · h``, ``u = σ(g[:, K:])`` (:func:`gru_gates_`), and ``copy[0].copy_(copy[1])``.
 
     Args:
-        x: (1, X + K, h, w) the cell's [x, h] input; U: (16, X + K, 2K), bias (2K,) (:func:`winograd_weights`).
+        x: (1, X + K, h, w) the cell's [x, h] input; U: (16 or 36, X + K, 2K), bias (2K,) (:func:`winograd_weights`).
         h: (1, K, h, w) the state, channels-last contiguous; rh, u: (1, K, h, w) outputs.
         copy: (dst, src) (1, XC, h, w) maps, copied pixel by pixel in the same pass.
         The outputs must not overlap x (the conv reads its neighbours after they are written). Channel
@@ -463,7 +474,7 @@ def winograd_gru_blend_(x: torch.Tensor, U: torch.Tensor, bias: torch.Tensor | N
     copied into each of ``outs`` (1 or 2 maps; :func:`gru_blend_`).
 
     Args:
-        x: (1, X + K, h, w) the cell's [x, r ⊙ h] input; U: (16, X + K, K), bias (K,).
+        x: (1, X + K, h, w) the cell's [x, r ⊙ h] input; U: (16 or 36, X + K, K), bias (K,).
         u: (1, K, h, w) the update gate; h: (1, K, h, w) the state (updated), channels-last contiguous.
         outs: (1, K, h, w) maps. Nothing written may overlap x.
     """

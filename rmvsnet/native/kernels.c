@@ -632,3 +632,125 @@ typedef struct {
 
 DEFINE_WINOGRAD(f32, float)
 DEFINE_WINOGRAD(f64, double)
+
+/* ------------------------------------------------------------------------------------------------
+ * The same convolution by Winograd's F(4x4, 3x3): 4x4 output tiles from 6x6 input patches, 36
+ * products per tile and channel pair instead of 144 (4x fewer multiplies, for a few ulps more rounding
+ * error: the transforms' coefficients reach 8). Same arguments, layout and epilogues as
+ * rmvsnet_winograd_conv3_*; U is (36, Cin, Cout) = G g G^T.
+ *
+ * B^T = [4 0 -5 0 1 0; 0 -4 -4 1 1 0; 0 4 -4 -1 1 0; 0 -2 -1 2 1 0; 0 2 -1 -2 1 0; 0 4 0 -5 0 1]
+ * A^T = [1 1 1 1 1 0; 0 1 -1 2 -2 0; 0 1 1 4 4 0; 0 1 -1 8 -8 1]
+ * ------------------------------------------------------------------------------------------------ */
+#define WINO4_TILES 32
+
+/* E[0..5] = B^T D for six vectors D[0..5] */
+#define WINO4_BT(T, E, D)                                                                                 \
+    {                                                                                                  \
+        E[0] = (T)4 * D[0] - (T)5 * D[2] + D[4];                                                             \
+        E[1] = D[3] + D[4] - (T)4 * (D[1] + D[2]);                                                        \
+        E[2] = D[4] - D[3] + (T)4 * (D[1] - D[2]);                                                        \
+        E[3] = D[4] - D[2] + (T)2 * (D[3] - D[1]);                                                        \
+        E[4] = D[4] - D[2] + (T)2 * (D[1] - D[3]);                                                        \
+        E[5] = (T)4 * D[1] - (T)5 * D[3] + D[5];                                                             \
+    }
+
+/* E[0..3] = A^T M for six vectors M[0..5] */
+#define WINO4_AT(SFX, T, E, M)                                                                                 \
+    {                                                                                                  \
+        const v_##SFX s12 = M[1] + M[2], d12 = M[1] - M[2], s34 = M[3] + M[4], d34 = M[3] - M[4];      \
+        E[0] = M[0] + s12 + s34;                                                                       \
+        E[1] = d12 + (T)2 * d34;                                                                          \
+        E[2] = s12 + (T)4 * s34;                                                                          \
+        E[3] = d12 + (T)8 * d34 + M[5];                                                                   \
+    }
+
+/* E[0..5] = B^T d down input column xx of the strip (rows[] NULL outside the map: zeros) */
+#define WINO4_COLUMN(SFX, T, XX, E)                                                                       \
+    {                                                                                                  \
+        const int64_t xx = (XX);                                                                       \
+        v_##SFX d[6];                                                                                  \
+        for (int i = 0; i < 6; ++i)                                                                    \
+            d[i] = (rows[i] && xx >= 0 && xx < w) ? *(const u_##SFX *)(rows[i] + xx * sxp + cv * VL) : zero; \
+        WINO4_BT(T, E, d)                                                                                 \
+    }
+
+#define DEFINE_WINOGRAD4(SFX, T)                                                                       \
+    void rmvsnet_winograd4_conv3_##SFX(const T *x, int64_t sxp, int64_t sxr, int64_t Cin, int64_t hgt, \
+                                       int64_t w, const T *U, const T *bias, T *y, int64_t syp,        \
+                                       int64_t syr, int64_t Cout, const wino_epilogue *ep, int nthreads) \
+    {                                                                                                  \
+        const int64_t mode = ep ? ep->mode : 0, KV = ep ? ep->K / VL : 0;                              \
+        const int64_t nt = (w + 3) / 4, strips = (hgt + 3) / 4, chunks = (nt + WINO4_TILES - 1) / WINO4_TILES; \
+        const int64_t NI = Cin / VL, NO = Cout / VL;                                                   \
+        const int64_t sv = WINO4_TILES * Cin + (WINO4_TILES * Cin * (int64_t)sizeof(T) / 64 % 2 ? 0 : 64 / sizeof(T)); \
+        const int64_t sm = WINO4_TILES * Cout + (WINO4_TILES * Cout * (int64_t)sizeof(T) / 64 % 2 ? 0 : 64 / sizeof(T)); \
+        _Pragma("omp parallel num_threads(nthreads)")                                                  \
+        {                                                                                              \
+            T *V = aligned_alloc(64, sizeof(T) * 36 * (size_t)sv);                                     \
+            T *M = aligned_alloc(64, sizeof(T) * 36 * (size_t)sm);                                     \
+            const v_##SFX zero = {0};                                                                  \
+            memset(V, 0, sizeof(T) * 36 * (size_t)sv);                                                 \
+            _Pragma("omp for schedule(static)")                                                        \
+            for (int64_t job = 0; job < strips * chunks; ++job) {                                      \
+                const int64_t s = job / chunks, tc = job % chunks * WINO4_TILES;                       \
+                const int64_t ntc = nt - tc < WINO4_TILES ? nt - tc : WINO4_TILES, ntp = CEIL(ntc, 16); \
+                const int64_t y0 = 4 * s - 1;                                                          \
+                const T *rows[6];                                                                      \
+                for (int i = 0; i < 6; ++i)                                                            \
+                    rows[i] = (y0 + i >= 0 && y0 + i < hgt) ? x + (y0 + i) * sxr : NULL;               \
+                /* input transform: columns 4t-1 .. 4t+4 of tile t; the last two carry to tile t + 1 */ \
+                for (int64_t cv = 0; cv < NI; ++cv) {                                                  \
+                    v_##SFX e[6][6]; /* [column of the patch][row of B^T d] */                         \
+                    WINO4_COLUMN(SFX, T, 4 * tc - 1, e[4])                                                \
+                    WINO4_COLUMN(SFX, T, 4 * tc, e[5])                                                    \
+                    for (int64_t t = tc; t < tc + ntc; ++t) {                                          \
+                        for (int i = 0; i < 6; ++i) { e[0][i] = e[4][i]; e[1][i] = e[5][i]; }          \
+                        for (int j = 2; j < 6; ++j) WINO4_COLUMN(SFX, T, 4 * t - 1 + j, e[j])             \
+                        T *o = V + (t - tc) * Cin + cv * VL;                                           \
+                        for (int k = 0; k < 6; ++k) {                                                  \
+                            v_##SFX row[6], r[6];                                                      \
+                            for (int j = 0; j < 6; ++j) row[j] = e[j][k];                              \
+                            WINO4_BT(T, r, row)                                                           \
+                            for (int l = 0; l < 6; ++l) *(v_##SFX *)(o + (6 * k + l) * sv) = r[l];     \
+                        }                                                                              \
+                    }                                                                                  \
+                }                                                                                      \
+                for (int xi = 0; xi < 36; ++xi) {                                                      \
+                    const T *Vx = V + xi * sv, *Ux = U + xi * Cin * Cout;                              \
+                    T *Mx = M + xi * sm;                                                               \
+                    int64_t ov = 0;                                                                    \
+                    for (; ov + 2 <= NO; ov += 2)                                                      \
+                        for (int64_t t0 = 0; t0 < ntp; t0 += 8) WINO_GEMM_BLOCK(SFX, T, 8, 2)          \
+                    for (; ov < NO; ++ov)                                                              \
+                        for (int64_t t0 = 0; t0 < ntp; t0 += 16) WINO_GEMM_BLOCK(SFX, T, 16, 1)        \
+                }                                                                                      \
+                /* output transform: the 4x4 tile A^T m A (+ bias) */                                  \
+                const int64_t yo = 4 * s;                                                              \
+                for (int64_t t = tc; t < tc + ntc; ++t) {                                              \
+                    const int64_t xo = 4 * t;                                                          \
+                    for (int64_t ov = 0; ov < NO; ++ov) {                                              \
+                        const T *mp = M + (t - tc) * Cout + ov * VL;                                   \
+                        v_##SFX q[4][6]; /* [output row][column of m] */                               \
+                        for (int l = 0; l < 6; ++l) {                                                  \
+                            v_##SFX col[6], r[4];                                                      \
+                            for (int k = 0; k < 6; ++k) col[k] = *(const v_##SFX *)(mp + (6 * k + l) * sm); \
+                            WINO4_AT(SFX, T, r, col)                                                           \
+                            for (int i = 0; i < 4; ++i) q[i][l] = r[i];                                \
+                        }                                                                              \
+                        const v_##SFX b = bias ? *(const u_##SFX *)(bias + ov * VL) : zero;            \
+                        for (int i = 0; i < 4 && yo + i < hgt; ++i) {                                  \
+                            v_##SFX r[4];                                                              \
+                            WINO4_AT(SFX, T, r, q[i])                                                          \
+                            for (int j = 0; j < 4 && xo + j < w; ++j) WINO_STORE(SFX, T, yo + i, xo + j, r[j] + b) \
+                        }                                                                              \
+                    }                                                                                  \
+                }                                                                                      \
+            }                                                                                          \
+            free(V);                                                                                   \
+            free(M);                                                                                   \
+        }                                                                                              \
+    }
+
+DEFINE_WINOGRAD4(f32, float)
+DEFINE_WINOGRAD4(f64, double)

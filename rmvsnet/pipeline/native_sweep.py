@@ -24,6 +24,9 @@ from rmvsnet.models.gru import GRURegularizer
 __all__ = ["NativeGRUStep", "channels_last_view", "native_cost", "native_usable"]
 
 CL = torch.channels_last
+#: output tile side of the Winograd convolutions: F(4×4, 3×3) multiplies 4× less than a direct conv (F(2×2,
+#: 3×3) 2.25×) for a float32 rounding error of a few 1e-6 of the output's magnitude (tests/pipeline)
+WINOGRAD_TILE = 4
 
 
 def native_usable(feats: torch.Tensor) -> bool:
@@ -81,7 +84,7 @@ class NativeGRUStep:
         height, width: the swept crop (feature pixels). dtype: float32 or float64.
         chunk: most planes per call. split: per cell, force the split (True) or concatenated (False) form.
         planar: run the narrow trailing cells on planar maps (None: where they qualify; False: never).
-        winograd: run the 3×3 convs whose widths are multiples of 16 by Winograd F(2×2, 3×3) (None: yes;
+        winograd: run the 3×3 convs whose widths are multiples of 16 by Winograd F(4×4, 3×3) (None: yes;
             False: oneDNN's direct convs throughout).
         fuse: a concatenating cell whose widths are multiples of 16 applies its gates and blend in its
             Winograd convs' output transforms (None: yes; False: separate passes).
@@ -129,8 +132,8 @@ class NativeGRUStep:
                 c.update(x_conv=conv(torch.cat([Wg[:, :X], Wc[:, :X]]), torch.cat([bg, bc]), pad),
                          gh_conv=conv(Wg[:, X:], None, pad), ch_conv=conv(Wc[:, X:], None, pad), rh=zeros(K))
             elif fused:  # Winograd convs whose output transforms apply the gates and the blend
-                c.update(gates=(native.winograd_weights(Wg.to(**like)), bg.to(**like).contiguous()),
-                         candidate=(native.winograd_weights(Wc.to(**like)), bc.to(**like).contiguous()),
+                c.update(gates=(native.winograd_weights(Wg.to(**like), WINOGRAD_TILE), bg.to(**like).contiguous()),
+                         candidate=(native.winograd_weights(Wc.to(**like), WINOGRAD_TILE), bc.to(**like).contiguous()),
                          xh=zeros(X + K), xh2=zeros(X + K), u=zeros(K))
             else:
                 c.update(gates=conv(Wg, bg, pad), candidate=conv(Wc, bc, pad), xh=zeros(X + K))
@@ -253,8 +256,8 @@ class NativeGRUStep:
 
 
 class _Conv:
-    """One convolution of the step, channels-last in and out: Winograd F(2×2, 3×3)
-    (:func:`rmvsnet.native.winograd_conv3_`, 2.25× fewer multiplies than a direct conv) into buffers it owns
+    """One convolution of the step, channels-last in and out: Winograd F(m×m, 3×3), m = :data:`WINOGRAD_TILE`
+    (:func:`rmvsnet.native.winograd_conv3_`, 4× fewer multiplies than a direct conv for m = 4) into buffers it owns
     (``buffers`` of them, used in turn) where it qualifies (3×3, padding 1, channel counts multiples of 16),
     else oneDNN's direct conv (``F.conv2d``, a fresh output)."""
 
@@ -267,7 +270,7 @@ class _Conv:
         self.winograd = (winograd and tuple(weight.shape[2:]) == (3, 3) and tuple(padding) == (1, 1)
                          and cin % native.WINOGRAD_CHANNELS == 0 and cout % native.WINOGRAD_CHANNELS == 0)
         if self.winograd:
-            self.U = native.winograd_weights(weight)
+            self.U = native.winograd_weights(weight, WINOGRAD_TILE)
             self.outs, self.turn = None, 0  # allocated on the first call (``into`` needs none)
             self._new_outs = lambda: [zeros(cout) for _ in range(buffers)]
         else:

@@ -227,31 +227,46 @@ def test_planar_score_rejects_wrong_out():
 
 
 # ------------------------------------------------------------------------------------------------ Winograd
-def test_winograd_weights_satisfy_the_f2x2_3x3_identity():
-    """winograd_weights: U (16, Cin, Cout) with Aᵀ[U ⊙ (Bᵀ d B)]A = the 2x2 cross-correlation of any 4x4 patch d."""
-    BT = torch.tensor([[1, 0, -1, 0], [0, 1, 1, 0], [0, -1, 1, 0], [0, 1, 0, -1]], dtype=torch.float64)
-    AT = torch.tensor([[1, 1, 1, 0], [0, 1, -1, -1]], dtype=torch.float64)
+WINOGRAD_MATRICES = {  # (Bᵀ, G, Aᵀ) of F(2x2, 3x3) and F(4x4, 3x3) (Lavin & Gray), written out independently
+    2: ([[1, 0, -1, 0], [0, 1, 1, 0], [0, -1, 1, 0], [0, 1, 0, -1]],
+        [[1, 0, 0], [0.5, 0.5, 0.5], [0.5, -0.5, 0.5], [0, 0, 1]],
+        [[1, 1, 1, 0], [0, 1, -1, -1]]),
+    4: ([[4, 0, -5, 0, 1, 0], [0, -4, -4, 1, 1, 0], [0, 4, -4, -1, 1, 0], [0, -2, -1, 2, 1, 0], [0, 2, -1, -2, 1, 0],
+         [0, 4, 0, -5, 0, 1]],
+        [[1 / 4, 0, 0], [-1 / 6, -1 / 6, -1 / 6], [-1 / 6, 1 / 6, -1 / 6], [1 / 24, 1 / 12, 1 / 6],
+         [1 / 24, -1 / 12, 1 / 6], [0, 0, 1]],
+        [[1, 1, 1, 1, 1, 0], [0, 1, -1, 2, -2, 0], [0, 1, 1, 4, 4, 0], [0, 1, -1, 8, -8, 1]]),
+}
+
+
+@pytest.mark.parametrize("tile", [2, 4])
+def test_winograd_weights_satisfy_the_winograd_identity(tile):
+    """winograd_weights: U (n², Cin, Cout), n = tile + 2, with Aᵀ[U ⊙ (Bᵀ d B)]A = the tile×tile cross-correlation
+    of any n×n patch d."""
+    BT, G, AT = (torch.tensor(m, dtype=torch.float64) for m in WINOGRAD_MATRICES[tile])
+    n = tile + 2
     torch.manual_seed(0)
     w = torch.randn(3, 2, 3, 3, dtype=torch.float64)  # (Cout, Cin, 3, 3)
-    U = native.winograd_weights(w)
-    assert U.shape == (16, 2, 3) and U.dtype == torch.float64 and U.is_contiguous()
-    d = torch.randn(2, 4, 4, dtype=torch.float64)  # (Cin, 4, 4)
-    V = BT @ d @ BT.T  # (Cin, 4, 4)
-    M = torch.einsum("abio,iab->oab", U.reshape(4, 4, 2, 3), V)  # summed over Cin
-    got = AT @ M @ AT.T  # (Cout, 2, 2)
-    want = F.conv2d(d[None], w)[0]  # valid cross-correlation: (Cout, 2, 2)
+    U = native.winograd_weights(w, tile)
+    assert U.shape == (n * n, 2, 3) and U.dtype == torch.float64 and U.is_contiguous()
+    d = torch.randn(2, n, n, dtype=torch.float64)  # (Cin, n, n)
+    V = BT @ d @ BT.T  # (Cin, n, n)
+    M = torch.einsum("abio,iab->oab", U.reshape(n, n, 2, 3), V)  # summed over Cin
+    got = AT @ M @ AT.T  # (Cout, tile, tile)
+    want = F.conv2d(d[None], w)[0]  # valid cross-correlation: (Cout, tile, tile)
     assert torch.allclose(got, want, rtol=0, atol=1e-12)
-    # a single tap (o, i, ky, kx) = 1: U[4a + b, i, o] = G[a, ky] G[b, kx], zero for the other channel pairs
-    G = torch.tensor([[1, 0, 0], [0.5, 0.5, 0.5], [0.5, -0.5, 0.5], [0, 0, 1]], dtype=torch.float64)
+    # a single tap (o, i, ky, kx) = 1: U[n a + b, i, o] = G[a, ky] G[b, kx], zero for the other channel pairs
     one = torch.zeros(3, 2, 3, 3)
     one[2, 1, 0, 2] = 1
-    U1 = native.winograd_weights(one)
+    U1 = native.winograd_weights(one, tile)
     assert U1.dtype == torch.float32
-    want1 = torch.zeros(16, 2, 3)
-    want1[:, 1, 2] = torch.outer(G[:, 0], G[:, 2]).reshape(16).float()
+    want1 = torch.zeros(n * n, 2, 3)
+    want1[:, 1, 2] = torch.outer(G[:, 0], G[:, 2]).reshape(n * n).float()
     assert torch.equal(U1, want1)
     with pytest.raises(ValueError, match="3x3"):
-        native.winograd_weights(torch.zeros(4, 4, 5, 5))
+        native.winograd_weights(torch.zeros(4, 4, 5, 5), tile)
+    with pytest.raises(ValueError, match="2 or 4"):
+        native.winograd_weights(w, 3)
 
 
 def winograd_case(cin: int, cout: int, H: int, W: int, dtype, bias: bool, seed: int):
@@ -266,21 +281,24 @@ def winograd_case(cin: int, cout: int, H: int, W: int, dtype, bias: bool, seed: 
 WINO_SIZES = [(1, 5), (2, 3), (7, 9), (13, 2), (11, 14), (33, 70), (1, 1), (4, 33)]
 
 
+@pytest.mark.parametrize("tile", [2, 4])
 @pytest.mark.parametrize("dtype,rtol", [(torch.float64, 1e-12), (torch.float32, 1e-5)])
 @pytest.mark.parametrize("cin,cout", [(16, 16), (32, 16), (32, 32), (16, 48), (64, 16)])
-def test_winograd_conv3_equals_conv2d(cin, cout, dtype, rtol):
-    """winograd_conv3_ = F.conv2d(x, W, bias, padding=1) for channels-last maps, with and without a bias."""
+def test_winograd_conv3_equals_conv2d(cin, cout, dtype, rtol, tile):
+    """winograd_conv3_ (F(2x2, 3x3) and F(4x4, 3x3)) = F.conv2d(x, W, bias, padding=1) for channels-last maps,
+    with and without a bias."""
     for i, (H, W) in enumerate(WINO_SIZES):
         for bias in (True, False):
             x, w, b, want = winograd_case(cin, cout, H, W, dtype, bias, seed=100 * i + cin + cout + bias)
             out = channels_last(torch.full((1, cout, H, W), float("nan"), dtype=dtype))
-            native.winograd_conv3_(x, native.winograd_weights(w), b, out)
+            native.winograd_conv3_(x, native.winograd_weights(w, tile), b, out)
             err = (out.double() - want).abs().max()
             assert err <= rtol * float(want.abs().max()), f"{H}x{W} bias={bias}: {err}"
 
 
+@pytest.mark.parametrize("tile", [2, 4])
 @pytest.mark.parametrize("dtype,rtol", [(torch.float64, 1e-12), (torch.float32, 1e-5)])
-def test_winograd_conv3_on_channel_slices(dtype, rtol):
+def test_winograd_conv3_on_channel_slices(dtype, rtol, tile):
     """winograd_conv3_ reads x = big[:, :32] / big[:, 16:] of a 48-channel map into an out slice; the rest is untouched."""
     g = torch.Generator().manual_seed(5)
     for H, W in ((7, 9), (12, 37)):
@@ -292,7 +310,7 @@ def test_winograd_conv3_on_channel_slices(dtype, rtol):
             want = F.conv2d(big[:, xs], w, b, padding=1)
             dst = channels_last(torch.randn(1, 48, H, W, generator=g, dtype=dtype))
             before = dst.clone()
-            native.winograd_conv3_(x, native.winograd_weights(w.to(dtype)), b.to(dtype), dst[:, 16:32])
+            native.winograd_conv3_(x, native.winograd_weights(w.to(dtype), tile), b.to(dtype), dst[:, 16:32])
             err = (dst[:, 16:32].double() - want).abs().max()
             assert err <= rtol * float(want.abs().max()), (H, W, xs)
             assert torch.equal(dst[:, :16], before[:, :16]) and torch.equal(dst[:, 32:], before[:, 32:])
