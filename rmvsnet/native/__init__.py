@@ -86,9 +86,9 @@ def _declare(lib: ctypes.CDLL) -> None:
                                                                   i32]
         getattr(lib, f"rmvsnet_planar_score_{suffix}").argtypes = [p, i64, p, p, p, i64, i64, i64, i64, i64, i32]
         getattr(lib, f"rmvsnet_to_planar_{suffix}").argtypes = [p, i64, i64, i64, i64, i64, p, i64, i64, i32]
-        for name in ("winograd_conv3", "winograd4_conv3"):
-            getattr(lib, f"rmvsnet_{name}_{suffix}").argtypes = [p, i64, i64, i64, i64, i64, p, p, p, i64, i64, i64,
-                                                                 ctypes.POINTER(_Epilogue), i32]
+        getattr(lib, f"rmvsnet_winograd_conv3_{suffix}").argtypes = [p, i64, i64, i64, p, i64, i64, i64, i64, i64,
+                                                                     p, p, p, i64, i64, i64,
+                                                                     ctypes.POINTER(_Epilogue), i32]
 
 
 def _load() -> ctypes.CDLL | None:
@@ -378,28 +378,21 @@ def planar_score(x: torch.Tensor, conv: tuple[torch.Tensor, torch.Tensor], out: 
 
 
 # ------------------------------------------------------------------------------------------------ Winograd
-#: Winograd F(2x2, 3x3)'s and F(4x4, 3x3)'s filter transforms G, by output tile side (the input and output
-#: transforms live in kernels.c)
-_WINOGRAD_G = {
-    2: torch.tensor([[1.0, 0.0, 0.0], [0.5, 0.5, 0.5], [0.5, -0.5, 0.5], [0.0, 0.0, 1.0]], dtype=torch.float64),
-    4: torch.tensor([[1 / 4, 0, 0], [-1 / 6, -1 / 6, -1 / 6], [-1 / 6, 1 / 6, -1 / 6], [1 / 24, 1 / 12, 1 / 6],
-                     [1 / 24, -1 / 12, 1 / 6], [0, 0, 1]], dtype=torch.float64),
-}
-#: channel counts of :func:`winograd_conv3_` are multiples of this (the kernels' vector length)
+#: Winograd F(4x4, 3x3)'s filter transform G (the input and output transforms live in kernels.c)
+_WINOGRAD_G = torch.tensor([[1 / 4, 0, 0], [-1 / 6, -1 / 6, -1 / 6], [-1 / 6, 1 / 6, -1 / 6],
+                            [1 / 24, 1 / 12, 1 / 6], [1 / 24, -1 / 12, 1 / 6], [0, 0, 1]], dtype=torch.float64)
+#: channel counts of the Winograd convolutions are multiples of this (the kernels' vector length)
 WINOGRAD_CHANNELS = 16
 
 
-def winograd_weights(weight: torch.Tensor, tile: int = 4) -> torch.Tensor:
-    """A 3×3 conv's weight (Cout, Cin, 3, 3) → the transformed filters of Winograd F(tile×tile, 3×3):
-    U (n², Cin, Cout) with n = tile + 2, U[n·a + b] = (G g Gᵀ)[a, b] (computed in float64, returned in the
-    weight's dtype). tile 2 (16 products per 2×2 tile) or 4 (36 per 4×4 tile)."""
+def winograd_weights(weight: torch.Tensor) -> torch.Tensor:
+    """A 3×3 conv's weight (Cout, Cin, 3, 3) → Winograd F(4×4, 3×3)'s transformed filters U (36, Cin, Cout),
+    U[6a + b] = (G g Gᵀ)[a, b] (computed in float64, returned in the weight's dtype)."""
     if weight.dim() != 4 or tuple(weight.shape[2:]) != (3, 3):
-        raise ValueError(f"Winograd F(m x m, 3x3) takes 3x3 convolutions, got weight shape {tuple(weight.shape)}")
-    if tile not in _WINOGRAD_G:
-        raise ValueError(f"Winograd output tiles are 2 or 4 pixels wide, got {tile}")
-    G = _WINOGRAD_G[tile]
-    u = torch.einsum("ak,oikl,bl->abio", G, weight.detach().to(torch.float64), G)  # (n, n, Cin, Cout)
-    return u.reshape(G.shape[0] ** 2, *u.shape[2:]).to(weight.dtype).contiguous()
+        raise ValueError(f"Winograd F(4x4, 3x3) takes 3x3 convolutions, got weight shape {tuple(weight.shape)}")
+    G = _WINOGRAD_G
+    u = torch.einsum("ak,oikl,bl->abio", G, weight.detach().to(torch.float64), G)  # (6, 6, Cin, Cout)
+    return u.reshape(36, *u.shape[2:]).to(weight.dtype).contiguous()
 
 
 class _Epilogue(ctypes.Structure):
@@ -407,83 +400,80 @@ class _Epilogue(ctypes.Structure):
 
     _fields_ = [("mode", ctypes.c_int64), ("K", ctypes.c_int64), ("h", ctypes.c_void_p), ("sh", ctypes.c_int64),
                 ("u", ctypes.c_void_p), ("su", ctypes.c_int64), ("o1", ctypes.c_void_p), ("so1", ctypes.c_int64),
-                ("o2", ctypes.c_void_p), ("so2", ctypes.c_int64), ("xs", ctypes.c_void_p), ("sxs", ctypes.c_int64),
-                ("xd", ctypes.c_void_p), ("sxd", ctypes.c_int64), ("XC", ctypes.c_int64)]
+                ("o2", ctypes.c_void_p), ("so2", ctypes.c_int64)]
 
 
-def _winograd(x: torch.Tensor, U: torch.Tensor, bias: torch.Tensor | None, Cout: int,
-              out: tuple[int | None, int], ep: _Epilogue | None) -> None:
+def _winograd(x: torch.Tensor, x2: torch.Tensor | None, U: torch.Tensor, bias: torch.Tensor | None, Cout: int,
+              out: tuple[int | None, int], ep: _Epilogue) -> None:
     lib = _lib()
     sfx = _suffix(x)
-    Cin, h, w = x.shape[1:]
-    if Cin % WINOGRAD_CHANNELS or Cout % WINOGRAD_CHANNELS:
+    C1, h, w = x.shape[1:]
+    C2 = 0 if x2 is None else x2.shape[1]
+    if C1 % WINOGRAD_CHANNELS or C2 % WINOGRAD_CHANNELS or Cout % WINOGRAD_CHANNELS:
         raise ValueError(f"Winograd conv takes channel counts that are multiples of {WINOGRAD_CHANNELS}, "
-                         f"got {Cin} -> {Cout}")
-    if not (U.is_contiguous() and tuple(U.shape) in ((16, Cin, Cout), (36, Cin, Cout)) and U.dtype == x.dtype):
-        raise ValueError(f"U must be a contiguous (16 or 36, {Cin}, {Cout}) {x.dtype} tensor from winograd_weights, "
+                         f"got {C1}{f' + {C2}' if C2 else ''} -> {Cout}")
+    if not (U.is_contiguous() and tuple(U.shape) == (36, C1 + C2, Cout) and U.dtype == x.dtype):
+        raise ValueError(f"U must be a contiguous (36, {C1 + C2}, {Cout}) {x.dtype} tensor from winograd_weights, "
                          f"got {tuple(U.shape)}")
     if bias is not None and not (bias.is_contiguous() and bias.numel() == Cout and bias.dtype == x.dtype):
         raise ValueError(f"bias must hold {Cout} contiguous {x.dtype} values")
-    px, sx = _pixel_map(x, "x", Cin, x)
+    px, sx = _pixel_map(x, "x", C1, x)
+    px2, sx2 = _pixel_map(x2, "x2", C2, x)
     po, so = out
-    name = "winograd_conv3" if U.shape[0] == 16 else "winograd4_conv3"
-    getattr(lib, f"rmvsnet_{name}_{sfx}")(px, sx, w * sx, Cin, h, w, U.data_ptr(),
+    getattr(lib, f"rmvsnet_winograd_conv3_{sfx}")(px, sx, w * sx, C1, px2, sx2, w * sx2, C2, h, w, U.data_ptr(),
                                                   None if bias is None else bias.data_ptr(), po, so, w * so, Cout,
-                                                  None if ep is None else ctypes.byref(ep), torch.get_num_threads())
+                                                  ctypes.byref(ep), torch.get_num_threads())
 
 
-def winograd_conv3_(x: torch.Tensor, U: torch.Tensor, bias: torch.Tensor | None, out: torch.Tensor) -> None:
-    """``out = conv2d(x, weight, bias, padding=1)`` by Winograd F(2×2, 3×3) or F(4×4, 3×3) (as U was made), for
-    channels-last maps.
+def winograd_conv3_(x: torch.Tensor, U: torch.Tensor, bias: torch.Tensor | None, out: torch.Tensor,
+                    x2: torch.Tensor | None = None, relu: bool = False) -> None:
+    """``out = conv2d(cat([x, x2]), weight, bias, padding=1)`` (then ReLU'd if ``relu``) by Winograd F(4×4, 3×3),
+    for channels-last maps.
 
     Args:
-        x: (1, Cin, h, w), out: (1, Cout, h, w): channels-last maps or channel slices of them
-            (:func:`_pixel_map`), not overlapping; Cin and Cout multiples of :data:`WINOGRAD_CHANNELS`.
-        U: (16 or 36, Cin, Cout) from :func:`winograd_weights`. bias: (Cout,) or None.
+        x: (1, C1, h, w), x2: (1, C2, h, w) or None, out: (1, Cout, h, w): channels-last maps or channel slices
+            of them (:func:`_pixel_map`), out not overlapping the inputs; channel counts multiples of
+            :data:`WINOGRAD_CHANNELS`.
+        U: (36, C1 + C2, Cout) from :func:`winograd_weights`. bias: (Cout,) or None.
     """
-    _winograd(x, U, bias, out.shape[1], _pixel_map(out, "out", out.shape[1], x), None)
+    _winograd(x, x2, U, bias, out.shape[1], _pixel_map(out, "out", out.shape[1], x),
+              _Epilogue(mode=3 if relu else 0))
 
 
 def winograd_gru_gates_(x: torch.Tensor, U: torch.Tensor, bias: torch.Tensor | None, h: torch.Tensor,
-                        rh: torch.Tensor, u: torch.Tensor,
-                        copy: tuple[torch.Tensor, torch.Tensor] | None = None) -> None:
-    """A ConvGRU cell's gates, the conv and the activations in one pass: ``g = conv2d(x, weight, bias, 1)``,
-    ``rh = σ(g[:, :K]) · h``, ``u = σ(g[:, K:])`` (:func:`gru_gates_`), and ``copy[0].copy_(copy[1])``.
+                        rh: torch.Tensor, u: torch.Tensor) -> None:
+    """A ConvGRU cell's gates, the conv and the activations in one pass: ``g = conv2d(cat([x, h]), weight, bias,
+    padding=1)``, ``rh = σ(g[:, :K]) · h``, ``u = σ(g[:, K:])`` (:func:`gru_gates_`).
 
     Args:
-        x: (1, X + K, h, w) the cell's [x, h] input; U: (16 or 36, X + K, 2K), bias (2K,) (:func:`winograd_weights`).
-        h: (1, K, h, w) the state, channels-last contiguous; rh, u: (1, K, h, w) outputs.
-        copy: (dst, src) (1, XC, h, w) maps, copied pixel by pixel in the same pass.
-        The outputs must not overlap x (the conv reads its neighbours after they are written). Channel
-        counts multiples of :data:`WINOGRAD_CHANNELS`; maps as :func:`_pixel_map`.
+        x: (1, X, h, w) the cell's input; h: (1, K, h, w) the state, channels-last contiguous.
+        U: (36, X + K, 2K), bias (2K,) (:func:`winograd_weights`). rh, u: (1, K, h, w) outputs, overlapping
+            neither x nor h. Channel counts multiples of :data:`WINOGRAD_CHANNELS`; maps as :func:`_pixel_map`.
     """
     K = _hidden(h)
     ep = _Epilogue(mode=1, K=K, h=h.data_ptr(), sh=K)
     ep.o1, ep.so1 = _pixel_map(rh, "rh", K, h)
     ep.u, ep.su = _pixel_map(u, "u", K, h)
-    if copy is not None:
-        XC = copy[1].shape[1]
-        (ep.xs, ep.sxs), (ep.xd, ep.sxd), ep.XC = _pixel_map(copy[1], "copy src", XC, h), \
-            _pixel_map(copy[0], "copy dst", XC, h), XC
-    _winograd(x, U, bias, 2 * K, (None, 0), ep)
+    _winograd(x, h, U, bias, 2 * K, (None, 0), ep)
 
 
-def winograd_gru_blend_(x: torch.Tensor, U: torch.Tensor, bias: torch.Tensor | None, u: torch.Tensor,
-                        h: torch.Tensor, outs: tuple[torch.Tensor, ...]) -> None:
-    """A ConvGRU cell's candidate and blend in one pass: ``h = u·h + (1 − u)·tanh(conv2d(x, weight, bias, 1))``,
-    copied into each of ``outs`` (1 or 2 maps; :func:`gru_blend_`).
+def winograd_gru_blend_(x: torch.Tensor, rh: torch.Tensor, U: torch.Tensor, bias: torch.Tensor | None,
+                        u: torch.Tensor, h: torch.Tensor, outs: tuple[torch.Tensor, ...] = ()) -> None:
+    """A ConvGRU cell's candidate and blend in one pass: ``h = u·h + (1 − u)·tanh(conv2d(cat([x, rh]), weight, bias,
+    padding=1))``, copied into each of ``outs`` (at most 2; :func:`gru_blend_`).
 
     Args:
-        x: (1, X + K, h, w) the cell's [x, r ⊙ h] input; U: (16 or 36, X + K, K), bias (K,).
-        u: (1, K, h, w) the update gate; h: (1, K, h, w) the state (updated), channels-last contiguous.
-        outs: (1, K, h, w) maps. Nothing written may overlap x.
+        x: (1, X, h, w) the cell's input; rh: (1, K, h, w) r ⊙ h (:func:`winograd_gru_gates_`).
+        U: (36, X + K, K), bias (K,). u: (1, K, h, w) the update gate; h: (1, K, h, w) the state (updated),
+            channels-last contiguous. outs: (1, K, h, w) maps. Nothing written may overlap x or rh.
     """
     K = _hidden(h)
-    if not 1 <= len(outs) <= 2:
-        raise ValueError("winograd_gru_blend_ copies the state into 1 or 2 maps")
+    if len(outs) > 2:
+        raise ValueError("winograd_gru_blend_ copies the state into at most 2 maps")
     ep = _Epilogue(mode=2, K=K, h=h.data_ptr(), sh=K)
     ep.u, ep.su = _pixel_map(u, "u", K, h)
-    ep.o1, ep.so1 = _pixel_map(outs[0], "outs[0]", K, h)
+    if outs:
+        ep.o1, ep.so1 = _pixel_map(outs[0], "outs[0]", K, h)
     if len(outs) == 2:
         ep.o2, ep.so2 = _pixel_map(outs[1], "outs[1]", K, h)
-    _winograd(x, U, bias, K, (None, 0), ep)
+    _winograd(x, rh, U, bias, K, (None, 0), ep)

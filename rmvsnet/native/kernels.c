@@ -437,22 +437,25 @@ static inline void transpose16_f32(const float *s, float *d, int64_t ds)
 DEFINE_TO_PLANAR(f32, float)
 DEFINE_TO_PLANAR(f64, double)
 
+
 /* ------------------------------------------------------------------------------------------------
- * 3x3 convolution (zero padding 1, stride 1) of channels-last maps by Winograd's F(2x2, 3x3): each 2x2
- * output tile is A^T [ (G g G^T) . (B^T d B) ] A over its 4x4 input patch d, so the multiplies are 16
- * per tile and channel pair instead of 36 (2.25x fewer). The transforms are additions along channel
- * vectors (channels-last keeps them contiguous); the 16 products are GEMMs over the channels. The work
- * goes by up to WINO_TILES tiles of a strip of two output rows: they are transformed into V (16, tiles,
- * Cin), each of the 16 GEMMs runs over them with its filters in L1, and M (16, tiles, Cout) is
- * transformed back (V and M stay in L2). Cin and Cout are multiples of VL.
+ * 3x3 convolution (zero padding 1, stride 1) of channels-last maps by Winograd's F(4x4, 3x3): each 4x4
+ * output tile is A^T [ (G g G^T) . (B^T d B) ] A over its 6x6 input patch d, so the multiplies are 36
+ * per tile and channel pair instead of 144 (4x fewer; the transforms' coefficients, up to 8, cost a few
+ * ulps of rounding). The transforms are additions along channel vectors (channels-last keeps them
+ * contiguous); the 36 products are GEMMs over the channels. The work goes by up to WINO4_TILES tiles of
+ * a strip of four output rows: they are transformed into V (36, tiles, Cin), each GEMM runs over them
+ * with its filters in L1, and M (36, tiles, Cout) is transformed back through an epilogue (below); V
+ * and M stay in L2.
  *
- * x: (hgt, w, Cin), pixel stride sxp, row stride sxr. U: (16, Cin, Cout) = G g G^T per tap pair
- * (computed by the caller). bias: (Cout) or NULL. y: (hgt, w, Cout), pixel stride syp, row stride syr.
+ * The input is the channel concatenation of two maps: x (hgt, w, C1), pixel stride sxp, row stride sxr,
+ * and x2 (C2 channels, strides sxp2, sxr2; NULL when C2 = 0). U: (36, C1 + C2, Cout) = G g G^T per tap
+ * pair (computed by the caller). bias: (Cout) or NULL. y: (hgt, w, Cout), pixel stride syp, row stride
+ * syr (mode 0 and 3). C1, C2 and Cout are multiples of VL.
+ *
+ * B^T = [4 0 -5 0 1 0; 0 -4 -4 1 1 0; 0 4 -4 -1 1 0; 0 -2 -1 2 1 0; 0 2 -1 -2 1 0; 0 4 0 -5 0 1]
+ * A^T = [1 1 1 1 1 0; 0 1 -1 2 -2 0; 0 1 1 4 4 0; 0 1 -1 8 -8 1]
  * ------------------------------------------------------------------------------------------------ */
-
-/* tiles per job: V and M (16 x tiles x channels each) stay in L2 even when a hyperthread sibling shares it */
-#define WINO_TILES 64
-
 /* M rows [t0, t0 + RB) += V rows @ Ux, for NOV output vectors at ov (RB * NOV accumulators) */
 #define WINO_GEMM_BLOCK(SFX, T, RB, NOV)                                                               \
     {                                                                                                  \
@@ -475,25 +478,12 @@ DEFINE_TO_PLANAR(f64, double)
             for (int o = 0; o < NOV; ++o) *(v_##SFX *)(Mx + (t0 + r) * Cout + (ov + o) * VL) = acc[r][o]; \
     }
 
-/* e[0..3] = B^T d for input column xx of the strip (rows[] NULL above or below the map: zeros) */
-#define WINO_COLUMN(SFX, XX, E)                                                                        \
-    {                                                                                                  \
-        const int64_t xx = (XX);                                                                       \
-        v_##SFX d[4];                                                                                  \
-        for (int i = 0; i < 4; ++i)                                                                    \
-            d[i] = (rows[i] && xx >= 0 && xx < w) ? *(const u_##SFX *)(rows[i] + xx * sxp + cv * VL) : zero; \
-        E[0] = d[0] - d[2];                                                                            \
-        E[1] = d[1] + d[2];                                                                            \
-        E[2] = d[2] - d[1];                                                                            \
-        E[3] = d[1] - d[3];                                                                            \
-    }
-
 /* What the output transform does with each output vector (16 channels ov*VL.. of pixel p = yy*w + xx):
-   mode 0: y = conv + bias.
+   mode 0: y = conv + bias; mode 3: y = relu(conv + bias).
    mode 1, the ConvGRU gates (Cout = 2K): r = sigmoid(.) for ov < K/VL, o1 = r * h; u = sigmoid(.) for the
-           rest; and a copy of XC channels xs -> xd per pixel (the input's x half into the next buffer).
-   mode 2, the ConvGRU blend (Cout = K): h <- u * h + (1 - u) * tanh(.), copied into o1 (and o2 if set).
-   Maps: pixel strides s*, rows contiguous (w pixels); none of them may be the conv's input. */
+           rest.
+   mode 2, the ConvGRU blend (Cout = K): h <- u * h + (1 - u) * tanh(.), copied into o1 and o2 if set.
+   Maps: pixel strides s*, rows contiguous (w pixels); none of those written may be the conv's input. */
 typedef struct {
     int64_t mode, K;
     void *h;
@@ -504,10 +494,6 @@ typedef struct {
     int64_t so1;
     void *o2;
     int64_t so2;
-    const void *xs;
-    int64_t sxs;
-    void *xd;
-    int64_t sxd, XC;
 } wino_epilogue;
 
 #define WINO_STORE(SFX, T, YY, XX, VAL)                                                                \
@@ -516,132 +502,33 @@ typedef struct {
         const v_##SFX val_ = (VAL);                                                                    \
         if (mode == 0) {                                                                               \
             *(u_##SFX *)(y + (YY) * syr + (XX) * syp + ov * VL) = val_;                                \
-        } else if (mode == 1) {                                                                        \
+        } else {                                                                                       \
             T a_[VL] __attribute__((aligned(64)));                                                     \
             *(v_##SFX *)a_ = val_;                                                                     \
-            if (ov < KV) {                                                                             \
+            if (mode == 3) {                                                                           \
+                T *o = y + (YY) * syr + (XX) * syp + ov * VL;                                          \
+                _Pragma("omp simd")                                                                    \
+                for (int l = 0; l < VL; ++l) o[l] = a_[l] > 0 ? a_[l] : 0;                             \
+            } else if (mode == 1 && ov < KV) {                                                         \
                 const T *hp = (const T *)ep->h + p_ * ep->sh + ov * VL;                                \
                 T *o = (T *)ep->o1 + p_ * ep->so1 + ov * VL;                                           \
                 _Pragma("omp simd")                                                                    \
                 for (int l = 0; l < VL; ++l) o[l] = sigmoid_##SFX(a_[l]) * hp[l];                      \
-            } else {                                                                                   \
+            } else if (mode == 1) {                                                                    \
                 T *o = (T *)ep->u + p_ * ep->su + (ov - KV) * VL;                                      \
                 _Pragma("omp simd")                                                                    \
                 for (int l = 0; l < VL; ++l) o[l] = sigmoid_##SFX(a_[l]);                              \
+            } else {                                                                                   \
+                const T *up = (const T *)ep->u + p_ * ep->su + ov * VL;                                \
+                T *hp = (T *)ep->h + p_ * ep->sh + ov * VL;                                            \
+                _Pragma("omp simd")                                                                    \
+                for (int l = 0; l < VL; ++l) hp[l] = up[l] * hp[l] + (1 - up[l]) * tanh_##SFX(a_[l]);  \
+                if (ep->o1) memcpy((T *)ep->o1 + p_ * ep->so1 + ov * VL, hp, sizeof(T) * VL);          \
+                if (ep->o2) memcpy((T *)ep->o2 + p_ * ep->so2 + ov * VL, hp, sizeof(T) * VL);          \
             }                                                                                          \
-            if (ov == 0 && ep->xs)                                                                     \
-                memcpy((T *)ep->xd + p_ * ep->sxd, (const T *)ep->xs + p_ * ep->sxs, sizeof(T) * (size_t)ep->XC); \
-        } else {                                                                                       \
-            T a_[VL] __attribute__((aligned(64)));                                                     \
-            *(v_##SFX *)a_ = val_;                                                                     \
-            const T *up = (const T *)ep->u + p_ * ep->su + ov * VL;                                    \
-            T *hp = (T *)ep->h + p_ * ep->sh + ov * VL, *o = (T *)ep->o1 + p_ * ep->so1 + ov * VL;     \
-            _Pragma("omp simd")                                                                        \
-            for (int l = 0; l < VL; ++l) {                                                             \
-                const T hn = up[l] * hp[l] + (1 - up[l]) * tanh_##SFX(a_[l]);                          \
-                hp[l] = hn;                                                                            \
-                o[l] = hn;                                                                             \
-            }                                                                                          \
-            if (ep->o2) memcpy((T *)ep->o2 + p_ * ep->so2 + ov * VL, hp, sizeof(T) * VL);              \
         }                                                                                              \
     }
 
-#define DEFINE_WINOGRAD(SFX, T)                                                                        \
-    void rmvsnet_winograd_conv3_##SFX(const T *x, int64_t sxp, int64_t sxr, int64_t Cin, int64_t hgt,  \
-                                      int64_t w, const T *U, const T *bias, T *y, int64_t syp,         \
-                                      int64_t syr, int64_t Cout, const wino_epilogue *ep, int nthreads) \
-    {                                                                                                  \
-        const int64_t mode = ep ? ep->mode : 0, KV = ep ? ep->K / VL : 0;                              \
-        const int64_t nt = (w + 1) / 2, strips = (hgt + 1) / 2, chunks = (nt + WINO_TILES - 1) / WINO_TILES; \
-        const int64_t NI = Cin / VL, NO = Cout / VL;                                                   \
-        /* the 16 planes of V and M lie an odd number of cache lines apart (no 4K aliasing between them) */ \
-        const int64_t sv = WINO_TILES * Cin + (WINO_TILES * Cin * (int64_t)sizeof(T) / 64 % 2 ? 0 : 64 / sizeof(T)); \
-        const int64_t sm = WINO_TILES * Cout + (WINO_TILES * Cout * (int64_t)sizeof(T) / 64 % 2 ? 0 : 64 / sizeof(T)); \
-        _Pragma("omp parallel num_threads(nthreads)")                                                  \
-        {                                                                                              \
-            T *V = aligned_alloc(64, sizeof(T) * 16 * (size_t)sv);                                     \
-            T *M = aligned_alloc(64, sizeof(T) * 16 * (size_t)sm);                                     \
-            const v_##SFX zero = {0};                                                                  \
-            memset(V, 0, sizeof(T) * 16 * (size_t)sv); /* the padding tiles stay zero */               \
-            _Pragma("omp for schedule(static)")                                                        \
-            for (int64_t job = 0; job < strips * chunks; ++job) {                                      \
-                const int64_t s = job / chunks, tc = job % chunks * WINO_TILES;                        \
-                const int64_t ntc = nt - tc < WINO_TILES ? nt - tc : WINO_TILES, ntp = CEIL(ntc, 16);  \
-                /* input transform: V[xi][t - tc][c] = (B^T d B)[xi] of tile t. B^T d runs down each      \
-                   input column once (e[x][0..3]); tile t combines columns 2t-1 .. 2t+2 and hands the      \
-                   last two on to tile t + 1 */                                                        \
-                const int64_t y0 = 2 * s - 1, st = sv;                                                 \
-                const T *rows[4];                                                                      \
-                for (int i = 0; i < 4; ++i)                                                            \
-                    rows[i] = (y0 + i >= 0 && y0 + i < hgt) ? x + (y0 + i) * sxr : NULL;               \
-                for (int64_t cv = 0; cv < NI; ++cv) {                                                  \
-                    v_##SFX e[4][4]; /* [column of the patch][row of B^T d] */                         \
-                    WINO_COLUMN(SFX, 2 * tc - 1, e[0])                                                 \
-                    WINO_COLUMN(SFX, 2 * tc, e[1])                                                     \
-                    for (int64_t t = tc; t < tc + ntc; ++t) {                                          \
-                        WINO_COLUMN(SFX, 2 * t + 1, e[2])                                              \
-                        WINO_COLUMN(SFX, 2 * t + 2, e[3])                                              \
-                        T *o = V + (t - tc) * Cin + cv * VL;                                           \
-                        for (int i = 0; i < 4; ++i) {                                                  \
-                            *(v_##SFX *)(o + (4 * i) * st) = e[0][i] - e[2][i];                        \
-                            *(v_##SFX *)(o + (4 * i + 1) * st) = e[1][i] + e[2][i];                    \
-                            *(v_##SFX *)(o + (4 * i + 2) * st) = e[2][i] - e[1][i];                    \
-                            *(v_##SFX *)(o + (4 * i + 3) * st) = e[1][i] - e[3][i];                    \
-                        }                                                                              \
-                        for (int i = 0; i < 4; ++i) { e[0][i] = e[2][i]; e[1][i] = e[3][i]; }          \
-                    }                                                                                  \
-                }                                                                                      \
-                /* products: M[xi] = V[xi] @ U[xi], the chunk's tiles in blocks (padding tiles too) */ \
-                for (int xi = 0; xi < 16; ++xi) {                                                      \
-                    const T *Vx = V + xi * sv, *Ux = U + xi * Cin * Cout;                              \
-                    T *Mx = M + xi * sm;                                                               \
-                    int64_t ov = 0;                                                                    \
-                    for (; ov + 2 <= NO; ov += 2)                                                      \
-                        for (int64_t t0 = 0; t0 < ntp; t0 += 8) WINO_GEMM_BLOCK(SFX, T, 8, 2)          \
-                    for (; ov < NO; ++ov)                                                              \
-                        for (int64_t t0 = 0; t0 < ntp; t0 += 16) WINO_GEMM_BLOCK(SFX, T, 16, 1)        \
-                }                                                                                      \
-                /* output transform: the 2x2 tile A^T m A (+ bias) */                                  \
-                const int64_t yo = 2 * s;                                                              \
-                for (int64_t t = tc; t < tc + ntc; ++t) {                                              \
-                    const int64_t xo = 2 * t;                                                          \
-                    for (int64_t ov = 0; ov < NO; ++ov) {                                              \
-                        const int64_t st = sm;                                                         \
-                        const T *mp = M + (t - tc) * Cout + ov * VL;                                   \
-                        v_##SFX q[2][4];                                                               \
-                        for (int j = 0; j < 4; ++j) {                                                  \
-                            const v_##SFX m0 = *(const v_##SFX *)(mp + j * st);                        \
-                            const v_##SFX m1 = *(const v_##SFX *)(mp + (4 + j) * st);                  \
-                            const v_##SFX m2 = *(const v_##SFX *)(mp + (8 + j) * st);                  \
-                            const v_##SFX m3 = *(const v_##SFX *)(mp + (12 + j) * st);                 \
-                            q[0][j] = m0 + m1 + m2;                                                    \
-                            q[1][j] = m1 - m2 - m3;                                                    \
-                        }                                                                              \
-                        const v_##SFX b = bias ? *(const u_##SFX *)(bias + ov * VL) : zero;            \
-                        for (int i = 0; i < 2 && yo + i < hgt; ++i) {                                  \
-                            WINO_STORE(SFX, T, yo + i, xo, q[i][0] + q[i][1] + q[i][2] + b)            \
-                            if (xo + 1 < w) WINO_STORE(SFX, T, yo + i, xo + 1, q[i][1] - q[i][2] - q[i][3] + b) \
-                        }                                                                              \
-                    }                                                                                  \
-                }                                                                                      \
-            }                                                                                          \
-            free(V);                                                                                   \
-            free(M);                                                                                   \
-        }                                                                                              \
-    }
-
-DEFINE_WINOGRAD(f32, float)
-DEFINE_WINOGRAD(f64, double)
-
-/* ------------------------------------------------------------------------------------------------
- * The same convolution by Winograd's F(4x4, 3x3): 4x4 output tiles from 6x6 input patches, 36
- * products per tile and channel pair instead of 144 (4x fewer multiplies, for a few ulps more rounding
- * error: the transforms' coefficients reach 8). Same arguments, layout and epilogues as
- * rmvsnet_winograd_conv3_*; U is (36, Cin, Cout) = G g G^T.
- *
- * B^T = [4 0 -5 0 1 0; 0 -4 -4 1 1 0; 0 4 -4 -1 1 0; 0 -2 -1 2 1 0; 0 2 -1 -2 1 0; 0 4 0 -5 0 1]
- * A^T = [1 1 1 1 1 0; 0 1 -1 2 -2 0; 0 1 1 4 4 0; 0 1 -1 8 -8 1]
- * ------------------------------------------------------------------------------------------------ */
 #define WINO4_TILES 32
 
 /* E[0..5] = B^T D for six vectors D[0..5] */
@@ -665,21 +552,24 @@ DEFINE_WINOGRAD(f64, double)
         E[3] = d12 + (T)8 * d34 + M[5];                                                                   \
     }
 
-/* E[0..5] = B^T d down input column xx of the strip (rows[] NULL outside the map: zeros) */
-#define WINO4_COLUMN(SFX, T, XX, E)                                                                       \
+/* E[0..5] = B^T d down input column xx of the strip: rows rw[] (NULL outside the map: zeros), pixel
+   stride px, the channel vector at cofs */
+#define WINO4_COLUMN(SFX, T, XX, E)                                                                    \
     {                                                                                                  \
         const int64_t xx = (XX);                                                                       \
         v_##SFX d[6];                                                                                  \
         for (int i = 0; i < 6; ++i)                                                                    \
-            d[i] = (rows[i] && xx >= 0 && xx < w) ? *(const u_##SFX *)(rows[i] + xx * sxp + cv * VL) : zero; \
-        WINO4_BT(T, E, d)                                                                                 \
+            d[i] = (rw[i] && xx >= 0 && xx < w) ? *(const u_##SFX *)(rw[i] + xx * px + cofs) : zero;    \
+        WINO4_BT(T, E, d)                                                                              \
     }
 
-#define DEFINE_WINOGRAD4(SFX, T)                                                                       \
-    void rmvsnet_winograd4_conv3_##SFX(const T *x, int64_t sxp, int64_t sxr, int64_t Cin, int64_t hgt, \
-                                       int64_t w, const T *U, const T *bias, T *y, int64_t syp,        \
-                                       int64_t syr, int64_t Cout, const wino_epilogue *ep, int nthreads) \
+#define DEFINE_WINOGRAD(SFX, T)                                                                       \
+    void rmvsnet_winograd_conv3_##SFX(const T *x, int64_t sxp, int64_t sxr, int64_t C1, const T *x2,   \
+                                      int64_t sxp2, int64_t sxr2, int64_t C2, int64_t hgt, int64_t w,  \
+                                      const T *U, const T *bias, T *y, int64_t syp, int64_t syr,       \
+                                      int64_t Cout, const wino_epilogue *ep, int nthreads)             \
     {                                                                                                  \
+        const int64_t Cin = C1 + C2, NI1 = C1 / VL;                                                    \
         const int64_t mode = ep ? ep->mode : 0, KV = ep ? ep->K / VL : 0;                              \
         const int64_t nt = (w + 3) / 4, strips = (hgt + 3) / 4, chunks = (nt + WINO4_TILES - 1) / WINO4_TILES; \
         const int64_t NI = Cin / VL, NO = Cout / VL;                                                   \
@@ -696,11 +586,16 @@ DEFINE_WINOGRAD(f64, double)
                 const int64_t s = job / chunks, tc = job % chunks * WINO4_TILES;                       \
                 const int64_t ntc = nt - tc < WINO4_TILES ? nt - tc : WINO4_TILES, ntp = CEIL(ntc, 16); \
                 const int64_t y0 = 4 * s - 1;                                                          \
-                const T *rows[6];                                                                      \
-                for (int i = 0; i < 6; ++i)                                                            \
-                    rows[i] = (y0 + i >= 0 && y0 + i < hgt) ? x + (y0 + i) * sxr : NULL;               \
+                const T *rows[6], *rows2[6];                                                           \
+                for (int i = 0; i < 6; ++i) {                                                          \
+                    const int in = y0 + i >= 0 && y0 + i < hgt;                                        \
+                    rows[i] = in ? x + (y0 + i) * sxr : NULL;                                          \
+                    rows2[i] = in && x2 ? x2 + (y0 + i) * sxr2 : NULL;                                 \
+                }                                                                                      \
                 /* input transform: columns 4t-1 .. 4t+4 of tile t; the last two carry to tile t + 1 */ \
                 for (int64_t cv = 0; cv < NI; ++cv) {                                                  \
+                    const T *const *rw = cv < NI1 ? rows : rows2;                                      \
+                    const int64_t px = cv < NI1 ? sxp : sxp2, cofs = (cv < NI1 ? cv : cv - NI1) * VL;  \
                     v_##SFX e[6][6]; /* [column of the patch][row of B^T d] */                         \
                     WINO4_COLUMN(SFX, T, 4 * tc - 1, e[4])                                                \
                     WINO4_COLUMN(SFX, T, 4 * tc, e[5])                                                    \
@@ -752,5 +647,5 @@ DEFINE_WINOGRAD(f64, double)
         }                                                                                              \
     }
 
-DEFINE_WINOGRAD4(f32, float)
-DEFINE_WINOGRAD4(f64, double)
+DEFINE_WINOGRAD(f32, float)
+DEFINE_WINOGRAD(f64, double)

@@ -5,9 +5,9 @@ for a CPU (measured in ``benchmarks/flops.py``; compared with the torch path in 
 * Cost: :func:`native_cost` warps, samples and reduces the sources in one pass over channels-last
   features into a reused (c, h, w, C) buffer, which is the reduce conv's channels-last input as it is.
 * ConvGRU: :class:`NativeGRUStep` runs the convolutions plane by plane (batch 1 runs faster per plane than
-  a batch of planes here) in channels_last, oneDNN's native layout, with the cost's negation folded into
-  the reduce weights; the gates' and the state update's element-wise work is two fused kernels per cell,
-  which also write the new state where the next convolutions read it (nothing is concatenated).
+  a batch of planes here), channels-last, with the cost's negation folded into the reduce weights: the
+  wide ones by Winograd F(4×4, 3×3) with the gates' and the blend's element-wise work in their output
+  transforms, the narrow cells on planar maps.
 
 Convention: the CPU only, float32 or float64, no gradients (inference).
 """
@@ -24,9 +24,6 @@ from rmvsnet.models.gru import GRURegularizer
 __all__ = ["NativeGRUStep", "channels_last_view", "native_cost", "native_usable"]
 
 CL = torch.channels_last
-#: output tile side of the Winograd convolutions: F(4×4, 3×3) multiplies 4× less than a direct conv (F(2×2,
-#: 3×3) 2.25×) for a float32 rounding error of a few 1e-6 of the output's magnitude (tests/pipeline)
-WINOGRAD_TILE = 4
 
 
 def native_usable(feats: torch.Tensor) -> bool:
@@ -68,16 +65,22 @@ def native_cost(
 
 
 class NativeGRUStep:
-    """The ConvGRU regularizer of one sweep on channels-last buffers it owns (its state), plane by plane.
+    """The ConvGRU regularizer of one sweep on buffers it owns (its state), plane by plane, in one of four
+    forms per cell:
 
-    A cell whose input and state widths add up to a multiple of 16 (the first: 16 + 16) keeps one [x, h]
-    buffer that both its convolutions read; the fused kernels write r ⊙ h into it after the gates' conv and
-    the new state after the candidate's (the next plane's [x, h]). Narrower cells (16 + 4, 4 + 1), where
-    oneDNN is slow on the odd widths, convolve x and h apart (x's gates and candidate in one conv) and the
-    kernels add the parts. The narrowest trailing cells (hidden width ≤ 4: the paper's 4 and 1) and the
-    score run on planar maps instead (:func:`rmvsnet.native.planar_cell_`: vectors along the rows, where
-    channels-last convolutions of 4 or 1 channels waste most of each vector); otherwise the score conv runs
-    once per chunk on the last cell's states.
+    * fused (input and state widths multiples of 16: the paper's first cell, 16 + 16): two Winograd F(4×4,
+      3×3) convolutions (:func:`rmvsnet.native.winograd_conv3_`) that read x and h (then x and r ⊙ h) where
+      they lie, their output transforms applying the gates (writing r ⊙ h and u) and the blend (the new
+      state, in place): nothing is concatenated or copied;
+    * concatenated (the same widths, ``fuse=False``): one [x, h] buffer that both convolutions read; fused
+      kernels write r ⊙ h into it after the gates' conv and the new state after the candidate's;
+    * split (other widths, where oneDNN is slow): x and h convolved apart (x's gates and candidate in one
+      conv), the kernels adding the parts;
+    * planar (the trailing cells of hidden width ≤ 4: the paper's 4 and 1), with the score conv:
+      :func:`rmvsnet.native.planar_cell_`, vectors along the rows, where channels-last convolutions of 4 or 1
+      channels waste most of each vector. Without planar cells the score conv runs once per chunk.
+
+    The reduce conv (32 → 16) is Winograd too; ``winograd=False`` runs every conv on oneDNN.
 
     Args:
         reg: the model's :class:`GRURegularizer` (weights are read once, per sweep).
@@ -86,8 +89,9 @@ class NativeGRUStep:
         planar: run the narrow trailing cells on planar maps (None: where they qualify; False: never).
         winograd: run the 3×3 convs whose widths are multiples of 16 by Winograd F(4×4, 3×3) (None: yes;
             False: oneDNN's direct convs throughout).
-        fuse: a concatenating cell whose widths are multiples of 16 applies its gates and blend in its
-            Winograd convs' output transforms (None: yes; False: separate passes).
+        fuse: a cell whose widths are multiples of 16 (the first: 16 + 16) reads x and h where they are and
+            applies its gates and blend in its Winograd convs' output transforms (None: yes; False: the
+            [x, h] buffer and separate passes).
 
     Example:
         >>> reg = GRURegularizer().eval()
@@ -131,10 +135,12 @@ class NativeGRUStep:
             if sp:  # x's gates and candidate in one conv (no bias on the h parts)
                 c.update(x_conv=conv(torch.cat([Wg[:, :X], Wc[:, :X]]), torch.cat([bg, bc]), pad),
                          gh_conv=conv(Wg[:, X:], None, pad), ch_conv=conv(Wc[:, X:], None, pad), rh=zeros(K))
-            elif fused:  # Winograd convs whose output transforms apply the gates and the blend
-                c.update(gates=(native.winograd_weights(Wg.to(**like), WINOGRAD_TILE), bg.to(**like).contiguous()),
-                         candidate=(native.winograd_weights(Wc.to(**like), WINOGRAD_TILE), bc.to(**like).contiguous()),
-                         xh=zeros(X + K), xh2=zeros(X + K), u=zeros(K))
+            elif fused:  # Winograd convs of [x, h] and [x, r ⊙ h] whose output transforms apply the gates, the blend
+                c.update(gates=(native.winograd_weights(Wg.to(**like)), bg.to(**like).contiguous()),
+                         candidate=(native.winograd_weights(Wc.to(**like)), bc.to(**like).contiguous()),
+                         rh=zeros(K), u=zeros(K))
+                if i == 0:
+                    self.x = zeros(X)  # the reduced cost of the plane
             else:
                 c.update(gates=conv(Wg, bg, pad), candidate=conv(Wc, bc, pad), xh=zeros(X + K))
             self.cells.append(c)
@@ -166,18 +172,16 @@ class NativeGRUStep:
         cells = self.cells
         for k, c in enumerate(cells):
             K, X, h = c["K"], c["X"], c["h"]
-            if k + 1 < len(cells) and not cells[k + 1]["split"]:
+            if k + 1 < len(cells) and not cells[k + 1]["split"] and not cells[k + 1]["fused"]:
                 outs = [cells[k + 1]["xh"][:, :K]]  # the next cell's input slots
             else:
                 outs = []
             if k + 1 == len(cells) and not self.planar:
                 outs.append(self.history[j : j + 1])
-            if c["fused"]:
-                # [x, h] → gates → [x, r ⊙ h] in the second buffer → candidate → new state, which goes
-                # into the first buffer (the next plane's [x, h]); no conv writes its own input
-                xh, xh2 = c["xh"], c["xh2"]
-                native.winograd_gru_gates_(xh, *c["gates"], h, xh2[:, X:], c["u"], copy=(xh2[:, :X], xh[:, :X]))
-                native.winograd_gru_blend_(xh2, *c["candidate"], c["u"], h, (xh[:, X:], *outs))
+            if c["fused"]:  # conv([x, h]) → r ⊙ h, u; conv([x, r ⊙ h]) → the new state, in place
+                xin = x if k == 0 else cells[k - 1]["h"]
+                native.winograd_gru_gates_(xin, *c["gates"], h, c["rh"], c["u"])
+                native.winograd_gru_blend_(xin, c["rh"], *c["candidate"], c["u"], h, tuple(outs))
             elif c["split"]:
                 xin = x if k == 0 else cells[k - 1]["h"]
                 xg = c["x_conv"](xin)  # (1, 3K): x's [r, u, candidate]
@@ -207,10 +211,10 @@ class NativeGRUStep:
             raise ValueError(f"at most {self.chunk} planes per call, got {c}")
         first = self.cells[0] if self.cells else None
         scores = torch.empty(c, *cost.shape[2:], dtype=self.dtype) if self.planar else None
-        if first is not None and first["fused"]:  # the reduced cost goes straight into the [x, h] buffer
+        if first is not None and first["fused"]:
             for j in range(c):
-                self.reduce.into(cost[j : j + 1], first["xh"][:, : first["X"]])
-                self._plane(None, j, None, scores)
+                self.reduce.into(cost[j : j + 1], self.x)
+                self._plane(self.x, j, None, scores)
             return scores[None] if self.planar else self.score(self.history[:c])[:, 0][None]
         x = self.reduce(cost[:1])  # (1, X, h, w)
         if first is not None and not first["split"]:
@@ -256,8 +260,8 @@ class NativeGRUStep:
 
 
 class _Conv:
-    """One convolution of the step, channels-last in and out: Winograd F(m×m, 3×3), m = :data:`WINOGRAD_TILE`
-    (:func:`rmvsnet.native.winograd_conv3_`, 4× fewer multiplies than a direct conv for m = 4) into buffers it owns
+    """One convolution of the step, channels-last in and out: Winograd F(4×4, 3×3)
+    (:func:`rmvsnet.native.winograd_conv3_`, 4× fewer multiplies than a direct conv) into buffers it owns
     (``buffers`` of them, used in turn) where it qualifies (3×3, padding 1, channel counts multiples of 16),
     else oneDNN's direct conv (``F.conv2d``, a fresh output)."""
 
@@ -270,7 +274,7 @@ class _Conv:
         self.winograd = (winograd and tuple(weight.shape[2:]) == (3, 3) and tuple(padding) == (1, 1)
                          and cin % native.WINOGRAD_CHANNELS == 0 and cout % native.WINOGRAD_CHANNELS == 0)
         if self.winograd:
-            self.U = native.winograd_weights(weight, WINOGRAD_TILE)
+            self.U = native.winograd_weights(weight)
             self.outs, self.turn = None, 0  # allocated on the first call (``into`` needs none)
             self._new_outs = lambda: [zeros(cout) for _ in range(buffers)]
         else:

@@ -227,46 +227,37 @@ def test_planar_score_rejects_wrong_out():
 
 
 # ------------------------------------------------------------------------------------------------ Winograd
-WINOGRAD_MATRICES = {  # (Bᵀ, G, Aᵀ) of F(2x2, 3x3) and F(4x4, 3x3) (Lavin & Gray), written out independently
-    2: ([[1, 0, -1, 0], [0, 1, 1, 0], [0, -1, 1, 0], [0, 1, 0, -1]],
-        [[1, 0, 0], [0.5, 0.5, 0.5], [0.5, -0.5, 0.5], [0, 0, 1]],
-        [[1, 1, 1, 0], [0, 1, -1, -1]]),
-    4: ([[4, 0, -5, 0, 1, 0], [0, -4, -4, 1, 1, 0], [0, 4, -4, -1, 1, 0], [0, -2, -1, 2, 1, 0], [0, 2, -1, -2, 1, 0],
-         [0, 4, 0, -5, 0, 1]],
-        [[1 / 4, 0, 0], [-1 / 6, -1 / 6, -1 / 6], [-1 / 6, 1 / 6, -1 / 6], [1 / 24, 1 / 12, 1 / 6],
-         [1 / 24, -1 / 12, 1 / 6], [0, 0, 1]],
-        [[1, 1, 1, 1, 1, 0], [0, 1, -1, 2, -2, 0], [0, 1, 1, 4, 4, 0], [0, 1, -1, 8, -8, 1]]),
-}
+# Bᵀ, G, Aᵀ of Winograd F(4x4, 3x3) (Lavin & Gray), written out independently of the package
+WINO_BT = [[4, 0, -5, 0, 1, 0], [0, -4, -4, 1, 1, 0], [0, 4, -4, -1, 1, 0], [0, -2, -1, 2, 1, 0], [0, 2, -1, -2, 1, 0],
+           [0, 4, 0, -5, 0, 1]]
+WINO_G = [[1 / 4, 0, 0], [-1 / 6, -1 / 6, -1 / 6], [-1 / 6, 1 / 6, -1 / 6], [1 / 24, 1 / 12, 1 / 6],
+          [1 / 24, -1 / 12, 1 / 6], [0, 0, 1]]
+WINO_AT = [[1, 1, 1, 1, 1, 0], [0, 1, -1, 2, -2, 0], [0, 1, 1, 4, 4, 0], [0, 1, -1, 8, -8, 1]]
 
 
-@pytest.mark.parametrize("tile", [2, 4])
-def test_winograd_weights_satisfy_the_winograd_identity(tile):
-    """winograd_weights: U (n², Cin, Cout), n = tile + 2, with Aᵀ[U ⊙ (Bᵀ d B)]A = the tile×tile cross-correlation
-    of any n×n patch d."""
-    BT, G, AT = (torch.tensor(m, dtype=torch.float64) for m in WINOGRAD_MATRICES[tile])
-    n = tile + 2
+def test_winograd_weights_satisfy_the_winograd_identity():
+    """winograd_weights: U (36, Cin, Cout) with Aᵀ[U ⊙ (Bᵀ d B)]A = the 4x4 cross-correlation of any 6x6 patch d."""
+    BT, G, AT = (torch.tensor(m, dtype=torch.float64) for m in (WINO_BT, WINO_G, WINO_AT))
     torch.manual_seed(0)
     w = torch.randn(3, 2, 3, 3, dtype=torch.float64)  # (Cout, Cin, 3, 3)
-    U = native.winograd_weights(w, tile)
-    assert U.shape == (n * n, 2, 3) and U.dtype == torch.float64 and U.is_contiguous()
-    d = torch.randn(2, n, n, dtype=torch.float64)  # (Cin, n, n)
-    V = BT @ d @ BT.T  # (Cin, n, n)
-    M = torch.einsum("abio,iab->oab", U.reshape(n, n, 2, 3), V)  # summed over Cin
-    got = AT @ M @ AT.T  # (Cout, tile, tile)
-    want = F.conv2d(d[None], w)[0]  # valid cross-correlation: (Cout, tile, tile)
+    U = native.winograd_weights(w)
+    assert U.shape == (36, 2, 3) and U.dtype == torch.float64 and U.is_contiguous()
+    d = torch.randn(2, 6, 6, dtype=torch.float64)  # (Cin, 6, 6)
+    V = BT @ d @ BT.T  # (Cin, 6, 6)
+    M = torch.einsum("abio,iab->oab", U.reshape(6, 6, 2, 3), V)  # summed over Cin
+    got = AT @ M @ AT.T  # (Cout, 4, 4)
+    want = F.conv2d(d[None], w)[0]  # valid cross-correlation: (Cout, 4, 4)
     assert torch.allclose(got, want, rtol=0, atol=1e-12)
-    # a single tap (o, i, ky, kx) = 1: U[n a + b, i, o] = G[a, ky] G[b, kx], zero for the other channel pairs
+    # a single tap (o, i, ky, kx) = 1: U[6a + b, i, o] = G[a, ky] G[b, kx], zero for the other channel pairs
     one = torch.zeros(3, 2, 3, 3)
     one[2, 1, 0, 2] = 1
-    U1 = native.winograd_weights(one, tile)
+    U1 = native.winograd_weights(one)
     assert U1.dtype == torch.float32
-    want1 = torch.zeros(n * n, 2, 3)
-    want1[:, 1, 2] = torch.outer(G[:, 0], G[:, 2]).reshape(n * n).float()
+    want1 = torch.zeros(36, 2, 3)
+    want1[:, 1, 2] = torch.outer(G[:, 0], G[:, 2]).reshape(36).float()
     assert torch.equal(U1, want1)
     with pytest.raises(ValueError, match="3x3"):
-        native.winograd_weights(torch.zeros(4, 4, 5, 5), tile)
-    with pytest.raises(ValueError, match="2 or 4"):
-        native.winograd_weights(w, 3)
+        native.winograd_weights(torch.zeros(4, 4, 5, 5))
 
 
 def winograd_case(cin: int, cout: int, H: int, W: int, dtype, bias: bool, seed: int):
@@ -281,24 +272,21 @@ def winograd_case(cin: int, cout: int, H: int, W: int, dtype, bias: bool, seed: 
 WINO_SIZES = [(1, 5), (2, 3), (7, 9), (13, 2), (11, 14), (33, 70), (1, 1), (4, 33)]
 
 
-@pytest.mark.parametrize("tile", [2, 4])
 @pytest.mark.parametrize("dtype,rtol", [(torch.float64, 1e-12), (torch.float32, 1e-5)])
 @pytest.mark.parametrize("cin,cout", [(16, 16), (32, 16), (32, 32), (16, 48), (64, 16)])
-def test_winograd_conv3_equals_conv2d(cin, cout, dtype, rtol, tile):
-    """winograd_conv3_ (F(2x2, 3x3) and F(4x4, 3x3)) = F.conv2d(x, W, bias, padding=1) for channels-last maps,
-    with and without a bias."""
+def test_winograd_conv3_equals_conv2d(cin, cout, dtype, rtol):
+    """winograd_conv3_ = F.conv2d(x, W, bias, padding=1) for channels-last maps, with and without a bias."""
     for i, (H, W) in enumerate(WINO_SIZES):
         for bias in (True, False):
             x, w, b, want = winograd_case(cin, cout, H, W, dtype, bias, seed=100 * i + cin + cout + bias)
             out = channels_last(torch.full((1, cout, H, W), float("nan"), dtype=dtype))
-            native.winograd_conv3_(x, native.winograd_weights(w, tile), b, out)
+            native.winograd_conv3_(x, native.winograd_weights(w), b, out)
             err = (out.double() - want).abs().max()
             assert err <= rtol * float(want.abs().max()), f"{H}x{W} bias={bias}: {err}"
 
 
-@pytest.mark.parametrize("tile", [2, 4])
 @pytest.mark.parametrize("dtype,rtol", [(torch.float64, 1e-12), (torch.float32, 1e-5)])
-def test_winograd_conv3_on_channel_slices(dtype, rtol, tile):
+def test_winograd_conv3_on_channel_slices(dtype, rtol):
     """winograd_conv3_ reads x = big[:, :32] / big[:, 16:] of a 48-channel map into an out slice; the rest is untouched."""
     g = torch.Generator().manual_seed(5)
     for H, W in ((7, 9), (12, 37)):
@@ -310,7 +298,7 @@ def test_winograd_conv3_on_channel_slices(dtype, rtol, tile):
             want = F.conv2d(big[:, xs], w, b, padding=1)
             dst = channels_last(torch.randn(1, 48, H, W, generator=g, dtype=dtype))
             before = dst.clone()
-            native.winograd_conv3_(x, native.winograd_weights(w.to(dtype), tile), b.to(dtype), dst[:, 16:32])
+            native.winograd_conv3_(x, native.winograd_weights(w.to(dtype)), b.to(dtype), dst[:, 16:32])
             err = (dst[:, 16:32].double() - want).abs().max()
             assert err <= rtol * float(want.abs().max()), (H, W, xs)
             assert torch.equal(dst[:, :16], before[:, :16]) and torch.equal(dst[:, 32:], before[:, 32:])
@@ -336,6 +324,59 @@ def test_winograd_conv3_rejects_wrong_channels_and_weights():
     with pytest.raises(ValueError, match="channels-last"):
         native.winograd_conv3_(torch.randn(1, 16, 5, 6), native.winograd_weights(torch.randn(16, 16, 3, 3)),
                                None, out16)
+
+
+@pytest.mark.parametrize("dtype,rtol", [(torch.float64, 1e-12), (torch.float32, 1e-5)])
+def test_winograd_conv3_of_two_maps_and_relu(dtype, rtol):
+    """winograd_conv3_(x, x2=...) = the conv of the channel concatenation [x, x2] (x2 a slice of another map);
+    relu=True = its ReLU, exactly zero where the conv is negative."""
+    g = torch.Generator().manual_seed(11)
+    for H, W in ((5, 7), (9, 33)):
+        a = torch.randn(1, 16, H, W, generator=g, dtype=torch.float64)
+        b2 = torch.randn(1, 48, H, W, generator=g, dtype=torch.float64)
+        w = torch.randn(32, 48, 3, 3, generator=g, dtype=torch.float64) / 20
+        bias = torch.randn(32, generator=g, dtype=torch.float64)
+        want = F.conv2d(torch.cat([a, b2[:, 16:48]], 1), w, bias, padding=1)
+        U = native.winograd_weights(w.to(dtype))
+        x, x2 = channels_last(a.to(dtype)), channels_last(b2.to(dtype))[:, 16:48]
+        for relu in (False, True):
+            out = channels_last(torch.full((1, 32, H, W), float("nan"), dtype=dtype))
+            native.winograd_conv3_(x, U, bias.to(dtype), out, x2=x2, relu=relu)
+            ref = want.relu() if relu else want
+            assert (out.double() - ref).abs().max() <= rtol * float(want.abs().max())
+            if relu:
+                assert bool((out[want < -1e-3] == 0).all()) and bool((out >= 0).all())
+
+
+@pytest.mark.parametrize("dtype,atol", [(torch.float64, 1e-12), (torch.float32, 2e-5)])
+def test_winograd_gru_gates_and_blend_equal_a_conv_gru_cell(dtype, atol):
+    """winograd_gru_gates_ then winograd_gru_blend_ = ConvGRUCell(16, 16)(x, h), in place on h, with r ⊙ h and u
+    as written out, and the new state copied into the outs (the other channels of those maps untouched)."""
+    for H, W, seed in ((6, 9, 0), (13, 37, 1)):
+        cell = random_cell(16, 16, torch.float64, seed=seed)
+        g = torch.Generator().manual_seed(seed)
+        x = torch.randn(1, 16, H, W, generator=g, dtype=torch.float64)
+        h0 = torch.randn(1, 16, H, W, generator=g, dtype=torch.float64)
+        with torch.no_grad():
+            want = cell(x, h0)
+            gates = F.conv2d(torch.cat([x, h0], 1), cell.gates.weight, cell.gates.bias, padding=1)
+        r, u_want = torch.sigmoid(gates[:, :16]), torch.sigmoid(gates[:, 16:])
+        c = cell.to(dtype)
+        xd, h = channels_last(x.to(dtype)), channels_last(h0.to(dtype))
+        rh, u = channels_last(torch.zeros(1, 16, H, W, dtype=dtype)), channels_last(torch.zeros(1, 16, H, W, dtype=dtype))
+        native.winograd_gru_gates_(xd, native.winograd_weights(c.gates.weight), c.gates.bias.detach(), h, rh, u)
+        assert torch.allclose(rh.double(), r * h0, rtol=0, atol=atol)
+        assert torch.allclose(u.double(), u_want, rtol=0, atol=atol)
+        wide = channels_last(torch.randn(1, 48, H, W, generator=g, dtype=torch.float64).to(dtype))
+        before = wide.clone()
+        native.winograd_gru_blend_(xd, rh, native.winograd_weights(c.candidate.weight), c.candidate.bias.detach(),
+                                   u, h, (wide[:, 16:32], wide[:, 32:]))
+        assert torch.allclose(h.double(), want, rtol=0, atol=atol)
+        assert torch.equal(wide[:, 16:32], h) and torch.equal(wide[:, 32:], h)
+        assert torch.equal(wide[:, :16], before[:, :16])
+        with pytest.raises(ValueError, match="at most 2"):
+            native.winograd_gru_blend_(xd, rh, native.winograd_weights(c.candidate.weight), c.candidate.bias.detach(),
+                                       u, h, (wide[:, 16:32],) * 3)
 
 
 def test_kernels_do_not_depend_on_the_thread_count():
