@@ -239,10 +239,18 @@ class NativeGRUStep:
         first_planar = n
         while first_planar > 0 and hidden_channels[first_planar - 1] <= native.PLANAR_MAX_HIDDEN:
             first_planar -= 1
-        per_pixel, x = 2 * input_channels, input_channels  # the reduced cost of this plane and the next
-        for k in hidden_channels[:first_planar]:
-            concat = (x + k) % 16 == 0
-            per_pixel += k + (x + k + 3 * k if concat else k + 6 * k)  # state, [x, h] or r ⊙ h, conv outputs
+        wide = native.WINOGRAD_CHANNELS
+        fused = [(x + k) % wide == 0 and k % wide == 0
+                 for x, k in zip((input_channels, *hidden_channels), hidden_channels[:first_planar])]
+        # the reduced cost: one map in place for a fused first cell, else this plane's and the next
+        per_pixel, x = (1 if fused and fused[0] else 2) * input_channels, input_channels
+        for k, f in zip(hidden_channels[:first_planar], fused):
+            if f:  # state, r ⊙ h, u
+                per_pixel += 3 * k
+            elif (x + k) % 16 == 0:  # state, [x, h], conv outputs
+                per_pixel += k + x + k + 3 * k
+            else:  # state, r ⊙ h, conv outputs
+                per_pixel += k + k + 6 * k
             x = k
         planar = 0
         if first_planar < n:
