@@ -18,11 +18,11 @@
    on channels-last features, and on the native CPU kernels (:mod:`rmvsnet.pipeline.native_sweep`: the
    fused C warp + variance and :class:`NativeGRUStep`; the default wherever they build: with oneDNN's
    direct convs throughout, with the narrow cells on planar kernels, and the default, which also runs the
-   16-multiple convs by Winograd F(2×2, 3×3) with the GRU's element-wise work in their output transforms),
+   16-multiple convs by Winograd F(4×4, 3×3) with the GRU's element-wise work in their output transforms),
    each step alone and end to end through :func:`rmvsnet.pipeline.tiling.tiled_infer` (features, sweep,
    winner-take-all). Time per view = features + D × per-plane time; floor = conv FLOPs (direct
    convolution's count, whatever algorithm runs) / the best sustained conv rate (planar or channels-last,
-   whichever is faster): Winograd multiplies 2.25× less than that count, so it can beat the floor. Times are
+   whichever is faster): Winograd multiplies 4× less than that count, so it can beat the floor. Times are
    process CPU seconds (fair on a shared machine; wall in brackets); throughput and the model are
    measured in the same run and the load average is printed before and after.
 4. ``--repeats R`` (default 5): the headline ratio, measured interleaved on a machine whose speed drifts
@@ -108,7 +108,7 @@ def regularizer_flops(model: RMVSNet, h: int, w: int) -> tuple[int, int]:
 
 def winograd_multiply_flops(model: RMVSNet, h: int, w: int) -> int:
     """The regularizer's conv FLOPs as the native path executes them: 2 per multiply-accumulate of the
-    Winograd F(2×2, 3×3) products (16 per 2×2 tile and channel pair, instead of 36) for the 3×3 convs
+    Winograd F(4×4, 3×3) products (36 per 4×4 tile and channel pair, instead of 144) for the 3×3 convs
     whose widths are multiples of 16 (:mod:`rmvsnet.native`), direct for the rest; the transforms'
     additions are not counted."""
     from rmvsnet import native
@@ -119,7 +119,7 @@ def winograd_multiply_flops(model: RMVSNet, h: int, w: int) -> int:
             continue
         if (tuple(m.kernel_size) == (3, 3) and tuple(m.padding) == (1, 1) and m.groups == 1
                 and m.in_channels % native.WINOGRAD_CHANNELS == 0 and m.out_channels % native.WINOGRAD_CHANNELS == 0):
-            total += 2 * m.in_channels * m.out_channels * 16 * ((h + 1) // 2) * ((w + 1) // 2)
+            total += 2 * m.in_channels * m.out_channels * 36 * ((h + 3) // 4) * ((w + 3) // 4)
         else:
             total += conv_flops(m, h, w)
     return total
@@ -310,7 +310,7 @@ def main(argv: list[str] | None = None) -> int:
     print("|---|---:|---|---|")
     print(f"| feature net convs | {f_feat / 1e9:.2f} | view | {c_feat} counted vs {a_feat} analytic |")
     print(f"| regularizer convs | {f_reg / 1e9:.2f} | plane | {c_reg} counted vs {a_reg} analytic |")
-    print(f"| regularizer convs as the native path multiplies (Winograd F(2x2,3x3) where it applies) | "
+    print(f"| regularizer convs as the native path multiplies (Winograd F(4x4,3x3) where it applies) | "
           f"{winograd_multiply_flops(model, h, w) / 1e9:.2f} | plane | - |")
     print(f"| GRU elementwise | {f_elem / 1e9:.3f} | plane | - |")
     print(f"| warp + variance | {f_cost / 1e9:.3f} | plane | - |")
