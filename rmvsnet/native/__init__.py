@@ -1,8 +1,9 @@
-"""Native CPU kernels of the streaming sweep: the fused plane-sweep variance cost and the ConvGRU's
-element-wise steps (inference only: no gradients).
+"""Native CPU kernels of the streaming sweep (inference only: no gradients): the fused plane-sweep variance
+cost, the ConvGRU's element-wise steps, planar ConvGRU cells for narrow hidden widths, and Winograd F(4×4, 3×3)
+convolutions of channels-last maps, whose output transforms can apply a ConvGRU cell's gates or blend.
 
 ``kernels.c`` (shipped with the package) is compiled on first use with the machine's C compiler
-(``$CC`` or ``cc``; ``-O3 -march=native -fopenmp``) into a per-user cache (``$RMVSNET_CACHE_DIR``, else
+(``$CC`` or ``cc``; ``-O3 -march=native -fopenmp``, 4–8 CPU s, once) into a per-user cache (``$RMVSNET_CACHE_DIR``, else
 ``~/.cache/rmvsnet``), keyed by the source, the compiler, the flags and the CPU, written atomically
 (temp file + rename), and loaded with ctypes. Where there is no compiler, or ``RMVSNET_NATIVE=0``,
 :func:`available` is False and callers use their pure-torch path (same equations; the tests compare
@@ -26,9 +27,11 @@ from pathlib import Path
 
 import torch
 
-__all__ = ["available", "copy_channels_", "disabled_reason", "gru_blend_", "gru_gates_", "library_path",
-           "planar_cell_", "planar_maps", "planar_maps_shape", "planar_score", "planar_weights", "to_planar_", "variance_cost_nhwc",
-           "winograd_conv3_", "winograd_gru_blend_", "winograd_gru_gates_", "winograd_weights"]
+__all__ = [
+    "available", "copy_channels_", "disabled_reason", "gru_blend_", "gru_gates_", "library_path", "planar_cell_",
+    "planar_maps", "planar_maps_shape", "planar_score", "planar_weights", "to_planar_", "variance_cost_nhwc",
+    "winograd_conv3_", "winograd_gru_blend_", "winograd_gru_gates_", "winograd_weights"
+]
 
 _SOURCE = Path(__file__).with_name("kernels.c")
 _FLAGS = ["-O3", "-march=native", "-mprefer-vector-width=512", "-fno-math-errno", "-ffp-contract=fast", "-fopenmp",

@@ -5,7 +5,11 @@
  * the tests compare it with; see the Python wrappers for shapes and checks.
  *
  * Layouts are channels-last: a map of P pixels and K channels is P*K elements, pixel p's channel k at
- * p*K + k (rows of a window may be further apart: row_stride elements).
+ * p*K + k (rows of a window may be further apart: row_stride elements), except the planar kernels'
+ * maps (one plane per channel, padded: see their section).
+ *
+ * Sections: the variance cost; the ConvGRU's element-wise steps; planar ConvGRU cells for narrow widths;
+ * the channels-last -> planar transposition; Winograd F(4x4, 3x3) convolution with ConvGRU epilogues.
  */
 #include <math.h>
 #include <omp.h>
@@ -228,6 +232,10 @@ DEFINE_COPY(f64, double)
  * rs >= ceil64(w) + 32 with 16 zero columns before x = 0).
  * ------------------------------------------------------------------------------------------------ */
 #define VL 16
+/* the float64 instantiations exist for the tests' exactness checks: built at -O1, they cost a third of
+   the compile time they would at -O3 */
+#define OPT_f32
+#define OPT_f64 __attribute__((optimize("O1")))
 typedef float v_f32 __attribute__((vector_size(VL * sizeof(float))));
 typedef float u_f32 __attribute__((vector_size(VL * sizeof(float)), aligned(sizeof(float))));
 typedef double v_f64 __attribute__((vector_size(VL * sizeof(double))));
@@ -243,7 +251,7 @@ typedef double u_f64 __attribute__((vector_size(VL * sizeof(double)), aligned(si
 /* acc[n][co], output pixels off + n*VL + [0, VL) (off = y*rs + x0): bias + 3x3 cross-correlation of CI
    input planes in[ci], weights Wt laid out (ci, ky, kx, co) */
 #define DEFINE_CONV3(SFX, T, CO)                                                                       \
-    static inline void conv3_##SFX##_##CO(const T *const *in, int64_t CI, int64_t off, int64_t rs,    \
+    OPT_##SFX static inline void conv3_##SFX##_##CO(const T *const *in, int64_t CI, int64_t off, int64_t rs,    \
                                           const T *Wt, const T *bias, v_##SFX acc[NV_OF(CO)][CO])     \
     {                                                                                                  \
         enum { NV = NV_OF(CO) };                                                                       \
@@ -344,7 +352,7 @@ DEFINE_CONV3_ALL(f64, double)
 /* x: X input planes; h, rh, u: K planes each (h updated in place); Wg (X+K, 3, 3, 2K), bg (2K),
    Wc (X+K, 3, 3, K), bc (K); all maps share ps and rs. Returns 1 for an unsupported K. */
 #define DEFINE_PLANAR_CELL(SFX, T)                                                                     \
-    int rmvsnet_planar_cell_##SFX(const T *x, int64_t X, T *h, T *rh, T *u, int64_t K, const T *Wg,   \
+    OPT_##SFX int rmvsnet_planar_cell_##SFX(const T *x, int64_t X, T *h, T *rh, T *u, int64_t K, const T *Wg,   \
                                   const T *bg, const T *Wc, const T *bc, int64_t hgt, int64_t w,       \
                                   int64_t ps, int64_t rs, int nthreads)                                \
     {                                                                                                  \
@@ -362,7 +370,7 @@ DEFINE_PLANAR_CELL(f64, double)
 
 /* out (hgt, w), row stride ors = bias + 3x3 conv of K planar planes (weights (K, 3, 3), one output) */
 #define DEFINE_PLANAR_SCORE(SFX, T)                                                                    \
-    void rmvsnet_planar_score_##SFX(const T *x, int64_t K, const T *Wt, const T *b, T *out,           \
+    OPT_##SFX void rmvsnet_planar_score_##SFX(const T *x, int64_t K, const T *Wt, const T *b, T *out,           \
                                     int64_t ors, int64_t hgt, int64_t w, int64_t ps, int64_t rs,       \
                                     int nthreads)                                                      \
     {                                                                                                  \
@@ -564,7 +572,7 @@ typedef struct {
     }
 
 #define DEFINE_WINOGRAD(SFX, T)                                                                       \
-    void rmvsnet_winograd_conv3_##SFX(const T *x, int64_t sxp, int64_t sxr, int64_t C1, const T *x2,   \
+    OPT_##SFX void rmvsnet_winograd_conv3_##SFX(const T *x, int64_t sxp, int64_t sxr, int64_t C1, const T *x2,   \
                                       int64_t sxp2, int64_t sxr2, int64_t C2, int64_t hgt, int64_t w,  \
                                       const T *U, const T *bias, T *y, int64_t syp, int64_t syr,       \
                                       int64_t Cout, const wino_epilogue *ep, int nthreads)             \

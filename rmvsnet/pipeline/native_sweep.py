@@ -128,9 +128,9 @@ class NativeGRUStep:
             bg, bc = cell.gates.bias.detach(), cell.candidate.bias.detach()
             pad = cell.gates.padding
             sp = (X + K) % 16 != 0 if split is None else split[i]
-            fused = (not sp and winograd is not False and fuse is not False and (X + K) % native.WINOGRAD_CHANNELS == 0
-                     and K % native.WINOGRAD_CHANNELS == 0 and _three_by_three(cell.gates)
-                     and _three_by_three(cell.candidate))
+            fused = (not sp and winograd is not False and fuse is not False
+                     and (X + K) % native.WINOGRAD_CHANNELS == 0 and K % native.WINOGRAD_CHANNELS == 0
+                     and _three_by_three(cell.gates) and _three_by_three(cell.candidate))
             c = dict(K=K, X=X, split=sp, fused=fused, h=zeros(K))
             if sp:  # x's gates and candidate in one conv (no bias on the h parts)
                 c.update(x_conv=conv(torch.cat([Wg[:, :X], Wc[:, :X]]), torch.cat([bg, bc]), pad),
@@ -241,10 +241,10 @@ class NativeGRUStep:
             first_planar -= 1
         wide = native.WINOGRAD_CHANNELS
         fused = [(x + k) % wide == 0 and k % wide == 0
-                 for x, k in zip((input_channels, *hidden_channels), hidden_channels[:first_planar])]
+                 for x, k in zip((input_channels, *hidden_channels), hidden_channels[:first_planar], strict=False)]
         # the reduced cost: one map in place for a fused first cell, else this plane's and the next
         per_pixel, x = (1 if fused and fused[0] else 2) * input_channels, input_channels
-        for k, f in zip(hidden_channels[:first_planar], fused):
+        for k, f in zip(hidden_channels[:first_planar], fused, strict=True):
             if f:  # state, r ⊙ h, u
                 per_pixel += 3 * k
             elif (x + k) % 16 == 0:  # state, [x, h], conv outputs

@@ -1,7 +1,8 @@
-"""The planar ConvGRU kernels and the Winograd F(2x2, 3x3) convolution of ``rmvsnet.native`` against torch:
+"""The planar ConvGRU kernels and the Winograd F(4x4, 3x3) convolutions of ``rmvsnet.native`` against torch:
 ``to_planar_`` (exact copies, the padding left zero), ``planar_cell_`` against ``ConvGRUCell``,
-``planar_score`` against ``Conv2d``, ``winograd_conv3_`` against ``F.conv2d`` (float64: to 1e-12; float32:
-against the float64 reference), and ``NativeGRUStep``'s planar / Winograd options against
+``planar_score`` against ``Conv2d``, ``winograd_conv3_`` (one or two input maps, ReLU) against ``F.conv2d``,
+``winograd_gru_gates_`` / ``winograd_gru_blend_`` against ``ConvGRUCell`` (float64: to 1e-12; float32:
+against the float64 reference), and ``NativeGRUStep``'s planar / Winograd / fused options against
 ``GRURegularizer.step_chunk``."""
 
 from __future__ import annotations
@@ -192,7 +193,8 @@ def test_planar_cell_rejects_wide_states_and_wrong_maps():
 # ------------------------------------------------------------------------------------------------ planar score
 @pytest.mark.parametrize("K", [1, 2, 4, 7])
 def test_planar_score_equals_conv2d(K):
-    """planar_score = Conv2d(K, 1, 3, padding=1) in float64 to 1e-12, into out rows of a wider tensor (rest untouched)."""
+    """planar_score = Conv2d(K, 1, 3, padding=1) in float64 to 1e-12, into out rows of a wider tensor (the rest
+    untouched)."""
     torch.manual_seed(K)
     conv = torch.nn.Conv2d(K, 1, 3, padding=1).double()
     wts = native.planar_weights(conv.weight, conv.bias)
@@ -287,7 +289,8 @@ def test_winograd_conv3_equals_conv2d(cin, cout, dtype, rtol):
 
 @pytest.mark.parametrize("dtype,rtol", [(torch.float64, 1e-12), (torch.float32, 1e-5)])
 def test_winograd_conv3_on_channel_slices(dtype, rtol):
-    """winograd_conv3_ reads x = big[:, :32] / big[:, 16:] of a 48-channel map into an out slice; the rest is untouched."""
+    """winograd_conv3_ reads x = big[:, :32] / big[:, 16:] of a 48-channel map into an out slice; the rest is
+    untouched."""
     g = torch.Generator().manual_seed(5)
     for H, W in ((7, 9), (12, 37)):
         big = channels_last(torch.randn(1, 48, H, W, generator=g, dtype=torch.float64))
@@ -363,7 +366,8 @@ def test_winograd_gru_gates_and_blend_equal_a_conv_gru_cell(dtype, atol):
         r, u_want = torch.sigmoid(gates[:, :16]), torch.sigmoid(gates[:, 16:])
         c = cell.to(dtype)
         xd, h = channels_last(x.to(dtype)), channels_last(h0.to(dtype))
-        rh, u = channels_last(torch.zeros(1, 16, H, W, dtype=dtype)), channels_last(torch.zeros(1, 16, H, W, dtype=dtype))
+        rh = channels_last(torch.zeros(1, 16, H, W, dtype=dtype))
+        u = channels_last(torch.zeros(1, 16, H, W, dtype=dtype))
         native.winograd_gru_gates_(xd, native.winograd_weights(c.gates.weight), c.gates.bias.detach(), h, rh, u)
         assert torch.allclose(rh.double(), r * h0, rtol=0, atol=atol)
         assert torch.allclose(u.double(), u_want, rtol=0, atol=atol)
