@@ -47,7 +47,7 @@
             const int64_t dx = x0 + 1 < W_ ? C : 0, dy = y0 + 1 < H_ ? rs[s] : 0; /* weight 0 there */ \
             const T fx = (T)(u - (double)x0), fy = (T)(v - (double)y0);                                \
             const T w00 = (1 - fx) * (1 - fy), w01 = fx * (1 - fy), w10 = (1 - fx) * fy, w11 = fx * fy; \
-            const T *a = srcs[s] + y0 * rs[s] + x0 * C, *b = a + dx, *c_ = a + dy, *d = c_ + dx;        \
+            const T *a = srcs[s] + y0 * rs[s] + x0 * C, *b = a + dx, *c_ = a + dy, *d = c_ + dx;       \
             _Pragma("omp simd")                                                                        \
             for (int64_t c = 0; c < C; ++c) {                                                          \
                 const T val = w00 * a[c] + w01 * b[c] + w10 * c_[c] + w11 * d[c];                      \
@@ -252,7 +252,7 @@ typedef double u_f64 __attribute__((vector_size(VL * sizeof(double)), aligned(si
    input planes in[ci], weights Wt laid out (ci, ky, kx, co) */
 #define DEFINE_CONV3(SFX, T, CO)                                                                       \
     OPT_##SFX static inline void conv3_##SFX##_##CO(const T *const *in, int64_t CI, int64_t off, int64_t rs,    \
-                                          const T *Wt, const T *bias, v_##SFX acc[NV_OF(CO)][CO])     \
+                                          const T *Wt, const T *bias, v_##SFX acc[NV_OF(CO)][CO])      \
     {                                                                                                  \
         enum { NV = NV_OF(CO) };                                                                       \
         for (int n = 0; n < NV; ++n)                                                                   \
@@ -299,7 +299,7 @@ DEFINE_CONV3_ALL(f64, double)
             for (int64_t y = 0; y < hgt; ++y) {                                                        \
                 for (int64_t x0 = 0; x0 < wg; x0 += NG) {                                              \
                     v_##SFX acc[NV_OF(2 * KK)][2 * KK];                                                \
-                    conv3_##SFX##_##KK##x2(in, CI, y * rs + x0, rs, Wg, bg, acc);                     \
+                    conv3_##SFX##_##KK##x2(in, CI, y * rs + x0, rs, Wg, bg, acc);                      \
                     T a[2 * KK][NG] __attribute__((aligned(64)));                                      \
                     for (int n = 0; n < NV_OF(2 * KK); ++n)                                            \
                         for (int k = 0; k < 2 * KK; ++k) *(v_##SFX *)(a[k] + n * VL) = acc[n][k];      \
@@ -370,7 +370,7 @@ DEFINE_PLANAR_CELL(f64, double)
 
 /* out (hgt, w), row stride ors = bias + 3x3 conv of K planar planes (weights (K, 3, 3), one output) */
 #define DEFINE_PLANAR_SCORE(SFX, T)                                                                    \
-    OPT_##SFX void rmvsnet_planar_score_##SFX(const T *x, int64_t K, const T *Wt, const T *b, T *out,           \
+    OPT_##SFX void rmvsnet_planar_score_##SFX(const T *x, int64_t K, const T *Wt, const T *b, T *out,  \
                                     int64_t ors, int64_t hgt, int64_t w, int64_t ps, int64_t rs,       \
                                     int nthreads)                                                      \
     {                                                                                                  \
@@ -425,7 +425,7 @@ static inline void transpose16_f32(const float *s, float *d, int64_t ds)
 /* dst planes (C of them, ps, rs; pixel (0, 0) of plane 0) <- src (hgt, w, C) channels-last, row stride
    srs and pixel stride spx */
 #define DEFINE_TO_PLANAR(SFX, T)                                                                       \
-    void rmvsnet_to_planar_##SFX(const T *src, int64_t srs, int64_t spx, int64_t C, int64_t hgt,      \
+    void rmvsnet_to_planar_##SFX(const T *src, int64_t srs, int64_t spx, int64_t C, int64_t hgt,       \
                                  int64_t w, T *dst, int64_t ps, int64_t rs, int nthreads)              \
     {                                                                                                  \
         _Pragma("omp parallel for schedule(static) num_threads(nthreads)")                             \
@@ -540,24 +540,24 @@ typedef struct {
 #define WINO4_TILES 32
 
 /* E[0..5] = B^T D for six vectors D[0..5] */
-#define WINO4_BT(T, E, D)                                                                                 \
+#define WINO4_BT(T, E, D)                                                                              \
     {                                                                                                  \
-        E[0] = (T)4 * D[0] - (T)5 * D[2] + D[4];                                                             \
-        E[1] = D[3] + D[4] - (T)4 * (D[1] + D[2]);                                                        \
-        E[2] = D[4] - D[3] + (T)4 * (D[1] - D[2]);                                                        \
-        E[3] = D[4] - D[2] + (T)2 * (D[3] - D[1]);                                                        \
-        E[4] = D[4] - D[2] + (T)2 * (D[1] - D[3]);                                                        \
-        E[5] = (T)4 * D[1] - (T)5 * D[3] + D[5];                                                             \
+        E[0] = (T)4 * D[0] - (T)5 * D[2] + D[4];                                                       \
+        E[1] = D[3] + D[4] - (T)4 * (D[1] + D[2]);                                                     \
+        E[2] = D[4] - D[3] + (T)4 * (D[1] - D[2]);                                                     \
+        E[3] = D[4] - D[2] + (T)2 * (D[3] - D[1]);                                                     \
+        E[4] = D[4] - D[2] + (T)2 * (D[1] - D[3]);                                                     \
+        E[5] = (T)4 * D[1] - (T)5 * D[3] + D[5];                                                       \
     }
 
 /* E[0..3] = A^T M for six vectors M[0..5] */
-#define WINO4_AT(SFX, T, E, M)                                                                                 \
+#define WINO4_AT(SFX, T, E, M)                                                                         \
     {                                                                                                  \
         const v_##SFX s12 = M[1] + M[2], d12 = M[1] - M[2], s34 = M[3] + M[4], d34 = M[3] - M[4];      \
         E[0] = M[0] + s12 + s34;                                                                       \
-        E[1] = d12 + (T)2 * d34;                                                                          \
-        E[2] = s12 + (T)4 * s34;                                                                          \
-        E[3] = d12 + (T)8 * d34 + M[5];                                                                   \
+        E[1] = d12 + (T)2 * d34;                                                                       \
+        E[2] = s12 + (T)4 * s34;                                                                       \
+        E[3] = d12 + (T)8 * d34 + M[5];                                                                \
     }
 
 /* E[0..5] = B^T d down input column xx of the strip: rows rw[] (NULL outside the map: zeros), pixel
@@ -567,11 +567,11 @@ typedef struct {
         const int64_t xx = (XX);                                                                       \
         v_##SFX d[6];                                                                                  \
         for (int i = 0; i < 6; ++i)                                                                    \
-            d[i] = (rw[i] && xx >= 0 && xx < w) ? *(const u_##SFX *)(rw[i] + xx * px + cofs) : zero;    \
+            d[i] = (rw[i] && xx >= 0 && xx < w) ? *(const u_##SFX *)(rw[i] + xx * px + cofs) : zero;   \
         WINO4_BT(T, E, d)                                                                              \
     }
 
-#define DEFINE_WINOGRAD(SFX, T)                                                                       \
+#define DEFINE_WINOGRAD(SFX, T)                                                                        \
     OPT_##SFX void rmvsnet_winograd_conv3_##SFX(const T *x, int64_t sxp, int64_t sxr, int64_t C1, const T *x2,   \
                                       int64_t sxp2, int64_t sxr2, int64_t C2, int64_t hgt, int64_t w,  \
                                       const T *U, const T *bias, T *y, int64_t syp, int64_t syr,       \
@@ -605,16 +605,16 @@ typedef struct {
                     const T *const *rw = cv < NI1 ? rows : rows2;                                      \
                     const int64_t px = cv < NI1 ? sxp : sxp2, cofs = (cv < NI1 ? cv : cv - NI1) * VL;  \
                     v_##SFX e[6][6]; /* [column of the patch][row of B^T d] */                         \
-                    WINO4_COLUMN(SFX, T, 4 * tc - 1, e[4])                                                \
-                    WINO4_COLUMN(SFX, T, 4 * tc, e[5])                                                    \
+                    WINO4_COLUMN(SFX, T, 4 * tc - 1, e[4])                                             \
+                    WINO4_COLUMN(SFX, T, 4 * tc, e[5])                                                 \
                     for (int64_t t = tc; t < tc + ntc; ++t) {                                          \
                         for (int i = 0; i < 6; ++i) { e[0][i] = e[4][i]; e[1][i] = e[5][i]; }          \
-                        for (int j = 2; j < 6; ++j) WINO4_COLUMN(SFX, T, 4 * t - 1 + j, e[j])             \
+                        for (int j = 2; j < 6; ++j) WINO4_COLUMN(SFX, T, 4 * t - 1 + j, e[j])          \
                         T *o = V + (t - tc) * Cin + cv * VL;                                           \
                         for (int k = 0; k < 6; ++k) {                                                  \
                             v_##SFX row[6], r[6];                                                      \
                             for (int j = 0; j < 6; ++j) row[j] = e[j][k];                              \
-                            WINO4_BT(T, r, row)                                                           \
+                            WINO4_BT(T, r, row)                                                        \
                             for (int l = 0; l < 6; ++l) *(v_##SFX *)(o + (6 * k + l) * sv) = r[l];     \
                         }                                                                              \
                     }                                                                                  \
@@ -638,13 +638,13 @@ typedef struct {
                         for (int l = 0; l < 6; ++l) {                                                  \
                             v_##SFX col[6], r[4];                                                      \
                             for (int k = 0; k < 6; ++k) col[k] = *(const v_##SFX *)(mp + (6 * k + l) * sm); \
-                            WINO4_AT(SFX, T, r, col)                                                           \
+                            WINO4_AT(SFX, T, r, col)                                                   \
                             for (int i = 0; i < 4; ++i) q[i][l] = r[i];                                \
                         }                                                                              \
                         const v_##SFX b = bias ? *(const u_##SFX *)(bias + ov * VL) : zero;            \
                         for (int i = 0; i < 4 && yo + i < hgt; ++i) {                                  \
                             v_##SFX r[4];                                                              \
-                            WINO4_AT(SFX, T, r, q[i])                                                          \
+                            WINO4_AT(SFX, T, r, q[i])                                                  \
                             for (int j = 0; j < 4 && xo + j < w; ++j) WINO_STORE(SFX, T, yo + i, xo + j, r[j] + b) \
                         }                                                                              \
                     }                                                                                  \
