@@ -20,6 +20,7 @@ import os
 import sys
 from collections.abc import Callable
 
+from rmvsnet.configs import available as available_configs
 from rmvsnet.errors import InputError, is_out_of_memory, memory_error_message
 
 # subcommand -> module; the Lightning subcommands are handed to LightningCLI untouched.
@@ -66,8 +67,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="rmvsnet",
         description="R-MVSNet multi-view stereo: depth maps, refinement, fusion, evaluation, training.",
-        epilog="Training: rmvsnet fit|validate|test|predict --config configs/synthetic.yaml (LightningCLI). "
-        "Add --debug to any command for tracebacks.",
+        epilog="Training: rmvsnet fit|validate|test|predict --config synthetic (LightningCLI; --config takes a YAML "
+        f"file or a packaged config: {', '.join(available_configs())}). Add --debug to any command for tracebacks.",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     modules = {}

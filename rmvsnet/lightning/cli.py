@@ -1,9 +1,10 @@
 """``rmvsnet fit|validate|test|predict``: LightningCLI over :class:`RMVSNetModule` and
-:class:`MVSDataModule`, configured by YAML (``--config configs/synthetic.yaml``).
+:class:`MVSDataModule`, configured by YAML: ``--config synthetic`` names a config shipped in the package
+(``rmvsnet/configs/``, see :mod:`rmvsnet.configs`), ``--config path.yaml`` any file.
 
 ``predict`` estimates the depth of every reference view of ``--data.predict_scene`` into
 ``--data.predict_out`` (``rmvsnet depth``'s layout, so ``rmvsnet reconstruct`` can fuse it), sharding
-the views across processes with DDP and writing each exactly once (``configs/predict.yaml``).
+the views across processes with DDP and writing each exactly once (``--config predict``).
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import pytorch_lightning as pl
 from pytorch_lightning.callbacks import BasePredictionWriter
 from pytorch_lightning.cli import LightningCLI, SaveConfigCallback
 
+from rmvsnet.configs import resolve_args
 from rmvsnet.lightning.data import MVSDataModule
 from rmvsnet.lightning.module import RMVSNetModule
 from rmvsnet.lightning.predict import DepthPredictionWriter
@@ -24,6 +26,7 @@ __all__ = ["RMVSNetCLI", "run_lightning_cli"]
 
 
 def run_lightning_cli(argv: list[str]) -> int:
+    argv = resolve_args(argv)  # `--config synthetic` -> the packaged file
     # LightningCLI reads `args`, not sys.argv; but DDP starts its other processes by re-running
     # sys.argv, so sys.argv must be this very command while it runs
     saved, sys.argv = sys.argv, sys.argv[:1] + list(argv)

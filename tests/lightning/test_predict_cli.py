@@ -18,7 +18,7 @@ from rmvsnet.lightning.predict import DepthPredictionWriter
 from rmvsnet.pipeline.depth import read_view_depth, view_outputs
 
 NUM_VIEWS = 5
-CONFIG = Path(__file__).parents[2] / "configs" / "predict.yaml"
+CONFIG = Path(__file__).parents[2] / "rmvsnet" / "configs" / "predict.yaml"
 
 
 def _rmvsnet_command() -> list[str]:

@@ -1,7 +1,7 @@
 # Depth maps of every reference view of a scene with the shipped R-MVSNet weights, the views sharded
 # across processes (DDP) and each written exactly once, in `rmvsnet depth`'s layout (OUT/depths/,
 # OUT/cams/; no refinement), so `rmvsnet reconstruct` can fuse them. A re-run skips complete views.
-#   rmvsnet predict --config configs/predict.yaml --data.predict_scene SCENE --data.predict_out OUT \
+#   rmvsnet predict --config predict --data.predict_scene SCENE --data.predict_out OUT \
 #       --trainer.devices 2 --trainer.strategy ddp
 # One process per GPU: --trainer.accelerator gpu --trainer.devices 4 --trainer.strategy ddp.
 # Trained weights: --model.init_weights runs/synthetic_gru/checkpoints/last.ckpt (or --ckpt_path).

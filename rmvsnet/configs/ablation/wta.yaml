@@ -1,6 +1,6 @@
 # Network ablation (issue #9): the wta regularizer trained with the shipped GRU's budget
 # (2800 steps of batch 4 on the same scenes, crops and D). Layer it over the synthetic config:
-#   rmvsnet fit --config configs/synthetic.yaml --config configs/ablation/wta.yaml
+#   rmvsnet fit --config synthetic --config ablation/wta
 #   python scripts/export_weights.py runs/synthetic_wta/checkpoints/last.ckpt rmvsnet/weights/rmvsnet_wta.pt
 # Forward sweeps only: a wta regularizer does not depend on the plane order, so the backward sweep
 # would repeat the same loss at twice the cost.

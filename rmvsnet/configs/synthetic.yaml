@@ -1,7 +1,7 @@
 # R-MVSNet on generated synthetic scenes: trains on a 2-core CPU.
-#   rmvsnet fit --config configs/synthetic.yaml                      # start (generates scenes on first run)
-#   rmvsnet fit --config configs/synthetic.yaml --ckpt_path runs/synthetic_gru/checkpoints/last.ckpt   # resume
-#   rmvsnet test --config configs/synthetic.yaml --ckpt_path runs/synthetic_gru/checkpoints/last.ckpt
+#   rmvsnet fit --config synthetic          # start (generates scenes on first run)
+#   rmvsnet fit --config synthetic --ckpt_path runs/synthetic_gru/checkpoints/last.ckpt   # resume
+#   rmvsnet test --config synthetic --ckpt_path runs/synthetic_gru/checkpoints/last.ckpt
 # Random 128x96 crops at D=32 in training (160x128, D=48 at validation): small crops at modest D (the GRU and the features are resolution-agnostic); both sweep directions
 # in every step. Inverse-depth hypotheses in training as at test time: synthetic walk-through scenes
 # span a wide depth range, where uniform planes would be far too coarse near the camera.

@@ -1,19 +1,20 @@
-# Network ablation (issue #9): the cnn3d regularizer trained with the shipped GRU's budget
+# Network ablation (issue #9): the spatial regularizer trained with the shipped GRU's budget
 # (2800 steps of batch 4 on the same scenes, crops and D). Layer it over the synthetic config:
-#   rmvsnet fit --config configs/synthetic.yaml --config configs/ablation/cnn3d.yaml
-#   python scripts/export_weights.py runs/synthetic_cnn3d/checkpoints/last.ckpt rmvsnet/weights/rmvsnet_cnn3d.pt
-# Forward sweeps only, as MVSNet trains its 3D U-Net (the backward order would be the same volume flipped).
+#   rmvsnet fit --config synthetic --config ablation/spatial
+#   python scripts/export_weights.py runs/synthetic_spatial/checkpoints/last.ckpt rmvsnet/weights/rmvsnet_spatial.pt
+# Forward sweeps only: a spatial regularizer does not depend on the plane order, so the backward sweep
+# would repeat the same loss at twice the cost.
 trainer:
   max_steps: 2800
   logger:
     class_path: pytorch_lightning.loggers.TensorBoardLogger
     init_args:
       save_dir: runs
-      name: synthetic_cnn3d
+      name: synthetic_spatial
   callbacks:
   - class_path: pytorch_lightning.callbacks.ModelCheckpoint
     init_args:
-      dirpath: runs/synthetic_cnn3d/checkpoints
+      dirpath: runs/synthetic_spatial/checkpoints
       save_last: true
       every_n_train_steps: 100
       save_top_k: 1
@@ -23,5 +24,5 @@ trainer:
     init_args:
       logging_interval: step
 model:
-  regularizer: cnn3d
+  regularizer: spatial
   bidirectional: false

@@ -1,0 +1,62 @@
+# Fine-tune the shipped GRU weights at the test regime on scenes generated on the fly (issue #15).
+#   rmvsnet fit --config rmvsnet/configs/finetune_gru.yaml                       # start from the shipped weights
+#   rmvsnet fit --config rmvsnet/configs/finetune_gru.yaml --ckpt_path runs/finetune_gru/checkpoints/last.ckpt
+# scripts/train_background.sh runs this niced in the background and resumes from training/finetune_gru/last.ckpt.
+# Test regime: whole 320x256 images (80x64 feature maps), D = 128 inverse planes, N = 3, both sweep directions;
+# a fresh scene every 4 samples (seeds 0-39999), so no scene repeats. Validation: tuning seeds 40000+ at
+# 320x256, D = 128, 5 views (never the benchmark's held-out seeds >= 50000).
+seed_everything: 0
+trainer:
+  accelerator: cpu
+  devices: 1
+  max_steps: 100000
+  val_check_interval: 100
+  check_val_every_n_epoch: null
+  limit_val_batches: 8
+  log_every_n_steps: 5
+  gradient_clip_val: 5.0
+  num_sanity_val_steps: 0
+  logger:
+    class_path: pytorch_lightning.loggers.TensorBoardLogger
+    init_args:
+      save_dir: runs
+      name: finetune_gru
+  callbacks:
+  - class_path: pytorch_lightning.callbacks.ModelCheckpoint
+    init_args:
+      dirpath: runs/finetune_gru/checkpoints
+      save_last: true
+      every_n_train_steps: 20
+      save_top_k: 1
+      monitor: val/within_1pct_range
+      mode: max
+  - class_path: pytorch_lightning.callbacks.LearningRateMonitor
+    init_args:
+      logging_interval: step
+model:
+  regularizer: gru
+  inverse_depth: true
+  bidirectional: true
+  lr: 0.0002
+  lr_decay: 0.9
+  lr_decay_steps: 10000
+  init_weights: shipped
+data:
+  synthetic_dir: data/synthetic
+  synthetic_stream:
+    size: [320, 256]
+    samples_per_scene: 4
+    seed_low: 0
+    seed_high: 40000
+  synthetic_val:
+  - {seed: 40000, kind: ring, views: 6, size: [320, 256], gt_points: 5000}
+  - {seed: 40001, kind: walk, views: 6, size: [320, 256], gt_points: 5000}
+  - {seed: 40002, kind: ring, views: 6, size: [320, 256], gt_points: 5000}
+  - {seed: 40003, kind: walk, views: 6, size: [320, 256], gt_points: 5000}
+  num_views: 3
+  test_num_views: 5
+  num_depth: 128
+  test_num_depth: 128
+  inverse_depth: true
+  batch_size: 1
+  num_workers: 1
