@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytorch_lightning as pl
 import torch
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import DataLoader, Dataset, IterableDataset
 
 from rmvsnet.data.scene import Scene
 from rmvsnet.errors import InputError
@@ -147,6 +147,9 @@ class MVSDataModule(pl.LightningDataModule):
         synthetic_train / synthetic_val / synthetic_test: lists of ``{"seed", "kind", "views", "size"}``
         dicts describing scenes to generate (seeds of val/test must differ from train); other keys are
         passed to :func:`rmvsnet.data.synthetic.generate_scene` as options (e.g. ``gt_points``).
+        synthetic_stream: train on scenes generated on the fly instead of fixed ones: keyword arguments of
+            :class:`~rmvsnet.lightning.generated.GeneratedSceneStream` (``size``, ``samples_per_scene``,
+            ``seed_low``/``seed_high``, ...); N, D, crop and inverse_depth come from this module's options.
         num_views / test_num_views: N in training (3) and at validation/test (5).
         num_depth, inverse_depth, scale, crop: see :class:`MVSDataset`.
         predict_scene: the scene folder ``rmvsnet predict`` estimates depth for (test_num_views views per
@@ -172,6 +175,7 @@ class MVSDataModule(pl.LightningDataModule):
         synthetic_train: list[dict] | None = None,
         synthetic_val: list[dict] | None = None,
         synthetic_test: list[dict] | None = None,
+        synthetic_stream: dict | None = None,
         num_views: int = 3,
         test_num_views: int = 5,
         num_depth: int = 48,
@@ -227,11 +231,16 @@ class MVSDataModule(pl.LightningDataModule):
         return list(plain) + synth + dtu
 
     def _dataset(self, stage: str) -> Dataset | None:
+        h = self.hparams
+        train = stage == "train"
+        if train and h.synthetic_stream:
+            from rmvsnet.lightning.generated import GeneratedSceneStream
+
+            return GeneratedSceneStream(**dict(h.synthetic_stream), num_views=h.num_views, num_depth=h.num_depth,
+                                        inverse_depth=h.inverse_depth, crop=tuple(h.crop) if h.crop else None)
         specs = self._specs(stage)
         if not specs:
             return None
-        h = self.hparams
-        train = stage == "train"
         return MVSDataset(
             specs,
             num_views=h.num_views if train else h.test_num_views,
@@ -278,7 +287,10 @@ class MVSDataModule(pl.LightningDataModule):
         if ds is None:
             raise InputError("no scenes configured for this stage "
                              "(data.init_args: train_scenes / synthetic_train / ...)")
-        return DataLoader(ds, batch_size=self.hparams.batch_size if shuffle else 1, shuffle=shuffle,
+        batch_size = self.hparams.batch_size if shuffle else 1
+        if isinstance(ds, IterableDataset):  # generated on the fly: already random, endless
+            shuffle = False
+        return DataLoader(ds, batch_size=batch_size, shuffle=shuffle,
                           num_workers=self.hparams.num_workers, persistent_workers=self.hparams.num_workers > 0)
 
     def train_dataloader(self) -> DataLoader:

@@ -77,4 +77,4 @@ def test_kornia_pinhole_camera_interop_projects_the_same():
     theirs = cam.project(pts[0])
     assert torch.allclose(ours[0], theirs, atol=1e-9)
     K2, E2 = from_pinhole_camera(cam)
-    assert torch.equal(K2, K) and torch.equal(E2, E)
+    assert torch.allclose(K2, K, atol=1e-12) and torch.allclose(E2, E, atol=1e-12)

@@ -39,9 +39,16 @@ def test_batched_and_single_depth_warps_agree(two_cameras):
     depths = torch.tensor([[4.0, 4.5, 5.0, 6.0]])
     vol, mask = warp_to_planes(src, K_ref, E_ref, K_src, E_src, depths)
     assert vol.shape == (1, 4, 4, 48, 64) and mask.shape == (1, 4, 48, 64)
+    # two float32 code paths: masks may differ only on the border (sample coordinates within rounding of
+    # the image edge); where both are valid the values agree to the coordinates' float32 rounding
+    # (~1e-5 px at 64 px) times the texture's gradient (up to 1 per px for uniform noise): 1e-4
     for i in range(4):
         one, m1 = warp_to_plane(src, K_ref, E_ref, K_src, E_src, depths[:, i])
-        assert torch.equal(one, vol[:, :, i]) and torch.equal(m1, mask[:, i])
+        both = m1 & mask[:, i]
+        diff = (one - vol[:, :, i]).abs().amax(1)[both].max().item()
+        flipped = (m1 != mask[:, i]).float().mean().item()
+        print(f"plane {i}: max |single - batched| = {diff:.2e}, mask disagreement {flipped:.2e}")
+        assert diff < 1e-4 and flipped <= 1e-3
     # out-of-view samples are exactly zero
     assert (vol.abs().sum(1)[~mask] == 0).all()
     assert 0.2 < mask.float().mean() < 1.0

@@ -32,8 +32,12 @@ def test_nearest_index_recovers_each_hypothesis(inverse):
     d = torch.rand(1, 5, 7, dtype=torch.float64) * 8 + 2
     idx, _ = nearest_hypothesis_index(d, 2.0, 10.0, 33, inverse=inverse)
     f = (lambda x: 1 / x) if inverse else (lambda x: x)
-    brute = (f(d)[..., None] - f(hyp[0])).abs().argmin(-1)
-    assert torch.equal(idx, brute)
+    dist = (f(d)[..., None] - f(hyp[0])).abs()  # (1, 5, 7, 33)
+    brute = dist.argmin(-1)
+    # the same index, or a tie: both candidates equally near within float64 rounding
+    gap = (dist.gather(-1, idx[..., None]) - dist.gather(-1, brute[..., None])).abs().max().item()
+    print(f"index mismatches {(idx != brute).sum().item()}, largest distance gap {gap:.1e}")
+    assert gap < 1e-12
 
 
 def test_nearest_index_masks_out_of_range_and_missing():

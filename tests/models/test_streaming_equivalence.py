@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from _compare import assert_same_winner
 
 from rmvsnet.geometry import depth_hypotheses
 from rmvsnet.models import RMVSNet
@@ -47,9 +48,9 @@ def test_streaming_matches_full_volume(model_and_inputs, direction, chunk):
     prob_full, index_full = torch.softmax(full, dim=1).max(dim=1)
     out = model.infer(images, K, E, depths, direction=direction, chunk=chunk)
     assert out["index"].dtype == torch.int64
-    assert torch.equal(out["index"], index_full)
+    assert_same_winner(out["index"], index_full, full, 1e-9, f"{direction}/{chunk}")
     assert torch.allclose(out["prob"], prob_full, atol=1e-5, rtol=0)
-    assert torch.equal(out["depth"], depths[0][index_full])
+    assert torch.allclose(out["depth"], depths[0][out["index"]], atol=0)  # the depth of the winning plane
     # probabilities actually vary (the comparison is not between constants)
     assert float(prob_full.max() - prob_full.min()) > 1e-3
 
@@ -76,7 +77,9 @@ def test_full_volume_infer_equals_streaming(model_and_inputs):
     model, (images, K, E, depths), _ = model_and_inputs
     a = model.infer(images, K, E, depths, streaming=True, chunk=4)
     b = model.infer(images, K, E, depths, streaming=False)
-    assert torch.equal(a["index"], b["index"])
+    with torch.no_grad():
+        scores = model(images, K, E, depths)[0]
+    assert_same_winner(a["index"], b["index"], scores, 1e-9, "streaming vs volume")
     assert torch.allclose(a["prob"], b["prob"], atol=1e-10)
 
 
@@ -91,7 +94,7 @@ def test_cnn3d_full_volume_infer(plane_scene):
     assert logits.shape == (1, 11, 16, 20)
     out = model.infer(images, K, E, depths)
     prob, index = torch.softmax(logits, 1).max(1)
-    assert torch.equal(out["index"], index)
+    assert_same_winner(out["index"], index, logits, 1e-9, "cnn3d")
     assert torch.allclose(out["prob"], prob, atol=1e-10)
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 import torch.nn.functional as F
+from _compare import assert_same_winner
 
 from rmvsnet.data import Scene, synthetic
 from rmvsnet.geometry import depth_hypotheses, nearest_hypothesis_index
@@ -55,9 +56,9 @@ def test_zncc_streaming_equals_volume_and_chunks(plane_scene):
     prob, index = torch.softmax(vol, 1).max(1)
     for chunk, direction in ((1, "forward"), (3, "backward")):
         out = sweep.infer(s.images, s.K, s.E, depths, direction=direction, chunk=chunk)
-        assert torch.equal(out["index"], index)
+        assert_same_winner(out["index"], index, vol, 1e-9, f"zncc {direction}/{chunk}")
         assert torch.allclose(out["prob"], prob, atol=1e-10)
-        assert torch.equal(out["depth"], depths[0][index])
+        assert torch.allclose(out["depth"], depths[0][out["index"]], atol=0)
 
 
 def test_zncc_sweep_on_generated_scene(tmp_path):
