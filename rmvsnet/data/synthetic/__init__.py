@@ -1,11 +1,15 @@
 """Synthetic multi-view scenes with exact ground truth (depth, masks, point cloud, view pairs).
 
-Scenes of three kinds — ``ring`` (DTU-like inward ring), ``walk`` (street walk-through with a wide
-depth range) and ``stereo`` (rectified small-baseline views, Middlebury-like) — are raycast on the CPU
-with Open3D (Embree). Appearance is view-consistent: solid procedural textures and photographs
-projected onto the surfaces, Lambertian shading with cast shadows from one light, a background at
-infinity. Per-view photometric variation (exposure, gamma, white balance, noise, blur, JPEG) imitates
-real cameras.
+Scenes of several kinds — ``ring`` (DTU-like inward ring), ``walk`` (street walk-through with a wide
+depth range), ``stereo`` (rectified small-baseline views, Middlebury-like) and the families
+``objects``, ``wide``, ``lowtex``, ``repeat`` (:mod:`.families`, :mod:`.scenes`) — are raycast on the
+CPU with Open3D (Embree). Appearance is view-consistent: solid procedural textures and photo-like
+procedural images projected onto the surfaces (no optional package or download changes them),
+Lambertian shading with cast shadows from one light, a background at infinity. Per-view photometric
+variation (exposure, gamma, white balance, noise, blur, JPEG) imitates real cameras.
+
+Seeds: training ``0..39999`` (:func:`training_scene_options` draws one training scene per seed),
+tuning ``40000..49999``, held-out benchmark scenes ``>= 50000``.
 
 Entry points: :func:`generate_scene` writes the plain scene layout (:mod:`rmvsnet.data.scene`);
 :func:`build_scene` / :func:`build_scene_meshes` give the meshes for independent checks;
@@ -14,6 +18,13 @@ Entry points: :func:`generate_scene` writes the plain scene layout (:mod:`rmvsne
 Convention: the project's (world→camera E, pixel centres at integers, z-depth, 0 = no surface).
 """
 
+from rmvsnet.data.synthetic.families import (
+    FAMILIES,
+    HELDOUT_SEED_START,
+    TRAINING_FAMILIES,
+    TUNING_SEEDS,
+    training_scene_options,
+)
 from rmvsnet.data.synthetic.generate import (
     DEFAULTS,
     depth_range,
@@ -49,7 +60,11 @@ def build_scene_meshes(seed: int = 0, kind: str = "ring", unit_scale: float = 1.
 
 __all__ = [
     "DEFAULTS",
+    "FAMILIES",
+    "HELDOUT_SEED_START",
     "KINDS",
+    "TRAINING_FAMILIES",
+    "TUNING_SEEDS",
     "Material",
     "PhotometricParams",
     "RenderedView",
@@ -71,4 +86,5 @@ __all__ = [
     "sample_photometric",
     "shade_points",
     "surface_samples",
+    "training_scene_options",
 ]

@@ -40,6 +40,8 @@ DEFAULTS = {
     "depth_quantile": 0.0005,  # depth range from these GT-depth quantiles (each tail) ...
     "depth_margin": 0.02,  # ... widened by this relative margin
     "unit_scale": 1.0,  # multiply every length (e.g. 1000 for millimetres)
+    "texture_scale": 1.0,  # multiply every texture's wavelength (appearance only)
+    "baseline_scale": 1.0,  # multiply the spacing of neighbouring cameras
 }
 _VIS_EPS = 1e-3  # relative slack at the end of a visibility ray (the sample lies on the surface it ends on)
 
@@ -149,6 +151,18 @@ def depth_range(depth: np.ndarray, quantile: float = 0.0005, margin: float = 0.0
     return float(lo * (1 - margin)), float(hi * (1 + margin))
 
 
+def _write_image(path: Path, img: np.ndarray, quality: int) -> None:
+    """PNG at zlib level 1 (several times faster to encode than the default, same pixels) or JPEG."""
+    if path.suffix != ".png":
+        write_image(path, img, quality=quality)
+        return
+    from PIL import Image
+
+    a = img if img.dtype == np.uint8 else (np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8)
+    with atomic_path(path) as tmp:
+        Image.fromarray(a).save(tmp, format="PNG", compress_level=1)
+
+
 def _options(options: dict) -> dict:
     unknown = sorted(set(options) - set(DEFAULTS))
     if unknown:
@@ -165,8 +179,9 @@ def _options(options: dict) -> dict:
         raise InputError(f"supersample must be >= 1, got {opt['supersample']}")
     if int(opt["gt_points"]) < 1 or int(opt["gt_samples"]) < 1:
         raise InputError(f"gt_points and gt_samples must be >= 1, got {opt['gt_points']}, {opt['gt_samples']}")
-    if not float(opt["unit_scale"]) > 0:
-        raise InputError(f"unit_scale must be > 0, got {opt['unit_scale']}")
+    for key in ("unit_scale", "texture_scale", "baseline_scale"):
+        if not float(opt[key]) > 0:
+            raise InputError(f"{key} must be > 0, got {opt[key]}")
     return opt
 
 
@@ -197,8 +212,9 @@ def generate_scene(
             separate streams of it.
         num_views: number of views (>= 2).
         size: (W, H) in pixels.
-        kind: ``"ring"`` (DTU-like inward ring), ``"walk"`` (street walk-through, wide depth range) or
-            ``"stereo"`` (rectified sideways-translated cameras, small baseline).
+        kind: ``"ring"`` (DTU-like inward ring), ``"walk"`` (street walk-through, wide depth range),
+            ``"stereo"`` (rectified sideways-translated cameras, small baseline), or one of the families
+            ``"objects"``, ``"wide"``, ``"lowtex"``, ``"repeat"`` (:mod:`rmvsnet.data.synthetic.scenes`).
         num_depth: DEPTH_NUM written into the cams.
         **options: see :data:`DEFAULTS` (``photometric_jitter``, ``image_format``, ``supersample``, ...).
 
@@ -229,9 +245,10 @@ def generate_scene(
     out = Path(out)
     V = int(num_views)
 
-    scene = build_scene(int(seed), kind, unit_scale=float(opt["unit_scale"]))
+    scene = build_scene(int(seed), kind, unit_scale=float(opt["unit_scale"]),
+                        texture_scale=float(opt["texture_scale"]))
     rc = scene.raycasting_scene()
-    K, E = make_cameras(scene, V, (W, H))
+    K, E = make_cameras(scene, V, (W, H), baseline_scale=float(opt["baseline_scale"]))
     prng = scene_rng(int(seed), kind, STREAM_PHOTOMETRIC)
     ext = opt["image_format"]
 
@@ -241,9 +258,9 @@ def generate_scene(
         params = sample_photometric(prng, opt["photometric_jitter"])
         img = apply_photometric(r.image, params, prng)
         stem = f"{v:08d}"
-        write_image(out / "images" / f"{stem}.{ext}", img, quality=int(opt["jpeg_quality"]))
+        _write_image(out / "images" / f"{stem}.{ext}", img, int(opt["jpeg_quality"]))
         write_pfm(out / "depths" / f"{stem}.pfm", r.depth)
-        write_image(out / "masks" / f"{stem}.png", (r.mask * 255).astype(np.uint8))
+        _write_image(out / "masks" / f"{stem}.png", (r.mask * 255).astype(np.uint8), 0)
         ranges.append(depth_range(r.depth, float(opt["depth_quantile"]), float(opt["depth_margin"])))
 
     # views that see no surface get the range of the scene's bounding box

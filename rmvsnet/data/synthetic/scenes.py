@@ -9,7 +9,13 @@ Kinds:
   depth range about 1.5–2.5×);
 * ``walk``: a street between buildings with objects, cameras walking along it (depths ~2–40);
 * ``stereo``: objects in front of a back wall, cameras translated sideways with one orientation
-  (rectified, small baseline, Middlebury-like).
+  (rectified, small baseline, Middlebury-like);
+* ``objects``: the ring rig around a table of objects of many sizes and texture scales, with thin
+  rods, wires and hoops and an occluder in front;
+* ``wide``: objects along a long ground strip seen from one end (depths ~2–60, wide depth range);
+* ``lowtex``: floor, wall and objects mostly in flat or weakly textured materials;
+* ``repeat``: tiled floor and wall, stripes, grids and checkers on the objects (repeated patterns),
+  cameras translated along the wall.
 """
 
 from __future__ import annotations
@@ -23,7 +29,7 @@ from rmvsnet.data.synthetic.textures import Material, ValueNoise, random_materia
 
 __all__ = ["SceneObject", "Background", "SyntheticScene", "build_scene", "make_cameras", "look_at", "KINDS"]
 
-KINDS = ("ring", "walk", "stereo")
+KINDS = ("ring", "walk", "stereo", "objects", "wide", "lowtex", "repeat")
 _KIND_CODE = {k: i for i, k in enumerate(KINDS)}
 # Streams of the per-scene random generator (separate so that, e.g., more views do not change the meshes).
 STREAM_LAYOUT, STREAM_CAMERAS, STREAM_PHOTOMETRIC, STREAM_GT = 0, 1, 2, 3
@@ -426,6 +432,144 @@ def _layout_walk(rng):
     return objects, {"half_width": half, "path_length": path_len, "end_y": end_y}, fs
 
 
+def _thin_structures(rng, fs, n, area, height, objects, ground=0.0):
+    """``n`` thin rods, wires and hoops inside ``area`` ((x0, x1), (y0, y1)); radius 0.3–2 % of ``fs``."""
+    for i in range(n):
+        u = rng.random()
+        x, y = rng.uniform(*area[0]), rng.uniform(*area[1])
+        r = fs * rng.uniform(0.003, 0.02)
+        mat = random_material(rng, fs, weights=(0.3, 0.2, 0.0, 0.0, 0.5))
+        if u < 0.5:  # standing rod
+            h = height * rng.uniform(0.4, 1.0)
+            objects.append(_place("cylinder", (r, h), _rot_x(rng.normal(0, 0.08)), (x, y, 0), mat, f"rod{i}",
+                                  rest_on=ground))
+        elif u < 0.8:  # a wire stretched across, at some height
+            L = fs * rng.uniform(0.8, 2.0)
+            R = _rot_z(rng.uniform(0, np.pi)) @ _rot_x(np.pi / 2)
+            objects.append(_place("cylinder", (r, L), R, (x, y, ground + height * rng.uniform(0.2, 0.9)), mat,
+                                  f"wire{i}"))
+        else:  # a thin hoop standing on its rim
+            r0 = fs * rng.uniform(0.08, 0.25)
+            R = _rot_z(rng.uniform(0, np.pi)) @ _rot_x(np.pi / 2)
+            objects.append(_place("torus", (r0, r * 1.5), R, (x, y, 0), mat, f"hoop{i}", rest_on=ground))
+
+
+def _scale_spread(rng, lo=0.25, hi=4.0):
+    """A log-uniform texture scale factor: textures at many scales across objects."""
+    return float(np.exp(rng.uniform(np.log(lo), np.log(hi))))
+
+
+def _layout_objects(rng):
+    fs = 1.0
+    objects = []
+    table_r = rng.uniform(0.95, 1.25)
+    s = 2 * table_r * 0.9
+    objects.append(_place("box", (s, s, 0.1), _rot_z(rng.uniform(0, np.pi / 2)), (0, 0, -0.05),
+                          random_material(rng, fs * _scale_spread(rng), weights=(0.3, 0.1, 0.15, 0.35, 0.0, 0.1)),
+                          "table"))
+    n = int(rng.integers(6, 15))
+    specs = [_random_object(rng, fs, float(np.exp(rng.uniform(np.log(0.12), np.log(0.7))))) for _ in range(n)]
+    area = 0.75 * table_r
+
+    def sample_xy(r):
+        xy = rng.uniform(-area, area, 2)
+        return xy if np.hypot(*xy) + r < area + 0.1 else None
+
+    spots = _scatter(rng, n, sample_xy, [q[3] for q in specs])
+    weights = (0.28, 0.12, 0.1, 0.3, 0.1, 0.05, 0.05)
+    for i, ((shape, dims, R, _), xy) in enumerate(zip(specs, spots, strict=True)):
+        if xy is None:
+            continue
+        lift = 0.0 if rng.random() < 0.85 else rng.uniform(0.05, 0.3)  # a few float (hidden stands)
+        objects.append(_place(shape, dims, R, (xy[0], xy[1], 0), random_material(rng, fs * _scale_spread(rng),
+                                                                                  weights=weights),
+                              f"{shape}{i}", rest_on=lift))
+    _thin_structures(rng, 0.6, int(rng.integers(2, 6)), ((-area, area), (-area, area)), 0.6, objects)
+    if rng.random() < 0.6:  # an occluder on the table's edge, between some cameras and the objects
+        a = rng.uniform(0, 2 * np.pi)
+        c = 0.85 * table_r * np.array([np.cos(a), np.sin(a)])
+        dims = (rng.uniform(0.05, 0.15), rng.uniform(0.3, 0.6), rng.uniform(0.4, 0.9))
+        objects.append(_place("box", dims, _rot_z(a), (c[0], c[1], 0), random_material(rng, fs), "occluder",
+                              rest_on=0.0))
+    return objects, {"target": np.array([0.0, 0.0, 0.12]), "table_radius": table_r}, fs
+
+
+def _layout_wide(rng):
+    fs = 3.0
+    objects = []
+    half = rng.uniform(2.0, 5.0)
+    length = rng.uniform(45.0, 70.0)
+    objects.append(_place("box", (2 * half, length + 6.0, 0.2), np.eye(3), (0, length / 2 - 3.0, -0.1),
+                          random_material(rng, fs * _scale_spread(rng, 0.3, 2.0),
+                                          weights=(0.35, 0.1, 0.1, 0.35, 0.0, 0.1)), "strip"))
+    if rng.random() < 0.6:  # a far wall closes the strip (else the sky is behind the far end)
+        h = rng.uniform(4.0, 15.0)
+        objects.append(_place("box", (2 * half + 10, 1.0, h), np.eye(3), (0, length - 2.5, h / 2),
+                              random_material(rng, fs * 2), "far_wall"))
+    n = int(rng.integers(14, 28))
+    specs, ys = [], []
+    for _ in range(n):
+        y = float(np.exp(rng.uniform(np.log(3.0), np.log(length - 4.0))))  # as many near as far objects
+        size = rng.uniform(0.6, 1.6) * (1.0 + 0.06 * y)  # far objects larger, so they stay visible
+        specs.append(_random_object(rng, fs, size))
+        ys.append(y)
+    for i, ((shape, dims, R, rad), y) in enumerate(zip(specs, ys, strict=True)):
+        x = rng.uniform(-half + rad, half - rad) if half > rad else 0.0
+        objects.append(_place(shape, dims, R, (x, y, 0), random_material(rng, fs * _scale_spread(rng)),
+                              f"{shape}{i}", rest_on=0.0))
+    # fence posts and wires: thin, repeated, at all distances
+    if rng.random() < 0.7:
+        side = rng.choice([-1, 1])
+        y0, gap = rng.uniform(3.0, 8.0), rng.uniform(1.0, 3.0)
+        mat = random_material(rng, fs, weights=(0.4, 0.0, 0.0, 0.0, 0.6))
+        r = rng.uniform(0.03, 0.08)
+        for k, y in enumerate(np.arange(y0, length - 4, gap)):
+            objects.append(_place("cylinder", (r, 1.2), np.eye(3), (side * (half - 0.2), y, 0), mat, f"post{k}",
+                                  rest_on=0.0))
+    _thin_structures(rng, 3.0, int(rng.integers(1, 4)), ((-half, half), (4.0, 20.0)), 3.0, objects)
+    return objects, {"half_width": half, "length": length}, fs
+
+
+def _layout_flat(rng, weights, floor_weights, wall_weights, fs):
+    """Floor, back wall and objects between them (the ``lowtex`` and ``repeat`` families)."""
+    objects = []
+    wall_y = rng.uniform(5.0, 8.0)
+    objects.append(_place("box", (24.0, wall_y + 4.0, 0.2), np.eye(3), (0, (wall_y - 4.0) / 2, -0.1),
+                          random_material(rng, fs * _scale_spread(rng, 0.5, 2.0), weights=floor_weights), "floor"))
+    objects.append(_place("box", (24.0, 0.4, 9.0), np.eye(3), (0, wall_y + 0.2, 4.5),
+                          random_material(rng, fs * _scale_spread(rng, 0.5, 2.0), weights=wall_weights), "wall"))
+    n = int(rng.integers(5, 11))
+    specs = [_random_object(rng, fs, rng.uniform(0.5, 1.4)) for _ in range(n)]
+
+    def sample_xy(r):
+        y = rng.uniform(2.0, wall_y - 0.5 - r)
+        return np.array([rng.uniform(-0.6, 0.6) * y, y])
+
+    spots = _scatter(rng, n, sample_xy, [q[3] for q in specs], min_gap=0.05)
+    for i, ((shape, dims, R, _), xy) in enumerate(zip(specs, spots, strict=True)):
+        if xy is None:
+            continue
+        lift = 0.0 if rng.random() < 0.75 else rng.uniform(0.3, 1.2)
+        objects.append(_place(shape, dims, R, (xy[0], xy[1], 0), random_material(rng, fs * _scale_spread(rng, 0.5, 2),
+                                                                                  weights=weights),
+                              f"{shape}{i}", rest_on=lift))
+    _thin_structures(rng, 2.0, int(rng.integers(0, 3)), ((-2.0, 2.0), (2.0, wall_y - 1.0)), 2.0, objects)
+    return objects, {"wall_y": wall_y}, fs
+
+
+def _layout_lowtex(rng):
+    # mostly constant and low-contrast materials; a little texture remains (as on real walls and tables)
+    return _layout_flat(rng, weights=(0.1, 0.0, 0.0, 0.05, 0.45, 0.0, 0.0, 0.4),
+                        floor_weights=(0.1, 0.0, 0.0, 0.0, 0.4, 0.0, 0.0, 0.5),
+                        wall_weights=(0.0, 0.0, 0.0, 0.0, 0.6, 0.0, 0.05, 0.35), fs=2.0)
+
+
+def _layout_repeat(rng):
+    return _layout_flat(rng, weights=(0.05, 0.35, 0.2, 0.05, 0.0, 0.2, 0.15),
+                        floor_weights=(0.0, 0.1, 0.3, 0.0, 0.0, 0.4, 0.2),
+                        wall_weights=(0.0, 0.25, 0.1, 0.0, 0.0, 0.45, 0.2), fs=2.0)
+
+
 def _layout_stereo(rng):
     fs = 2.0
     objects = []
@@ -455,11 +599,15 @@ def _layout_stereo(rng):
     return objects, {"wall_y": wall_y}, fs
 
 
-_LAYOUTS = {"ring": _layout_ring, "walk": _layout_walk, "stereo": _layout_stereo}
+_LAYOUTS = {"ring": _layout_ring, "walk": _layout_walk, "stereo": _layout_stereo, "objects": _layout_objects,
+            "wide": _layout_wide, "lowtex": _layout_lowtex, "repeat": _layout_repeat}
 
 
-def build_scene(seed: int = 0, kind: str = "ring", unit_scale: float = 1.0) -> SyntheticScene:
+def build_scene(seed: int = 0, kind: str = "ring", unit_scale: float = 1.0,
+                texture_scale: float = 1.0) -> SyntheticScene:
     """Build the meshes, materials, light and background of scene ``(seed, kind)``.
+
+    ``texture_scale`` multiplies every material's texture wavelength (appearance only, not geometry).
 
     The layout does not depend on the number of views or the image size, so tests can rebuild it
     and raycast against exactly the surfaces :func:`rmvsnet.data.synthetic.generate_scene` rendered.
@@ -474,12 +622,15 @@ def build_scene(seed: int = 0, kind: str = "ring", unit_scale: float = 1.0) -> S
     rng = scene_rng(seed, kind, STREAM_LAYOUT)
     noise = ValueNoise(rng)
     objects, layout, fs = _LAYOUTS[kind](rng)
-    light = _light(rng, (35, 75) if kind == "walk" else (25, 70))
+    light = _light(rng, (35, 75) if kind in ("walk", "wide") else (25, 70))
     ambient = float(rng.uniform(0.25, 0.5))
     light_color = rng.uniform(0.9, 1.1, 3) * rng.uniform(0.9, 1.15)
     bg = _background(rng, fs)
-    if kind == "walk":
+    if kind in ("walk", "wide"):
         bg.kind = "sky"
+    if texture_scale != 1.0:
+        for o in objects:
+            o.material.period *= float(texture_scale)
     if unit_scale != 1.0:
         for o in objects:
             o.mesh.scale(unit_scale, center=(0, 0, 0))
@@ -528,10 +679,12 @@ def _intrinsics(rng, size, hfov_range):
     return K
 
 
-def make_cameras(scene: SyntheticScene, num_views: int, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+def make_cameras(scene: SyntheticScene, num_views: int, size: tuple[int, int],
+                 baseline_scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """Intrinsics K (3, 3) (shared by all views) and world→camera extrinsics E (V, 4, 4).
 
-    Deterministic in ``(scene.seed, scene.kind, num_views, size)``.
+    Deterministic in ``(scene.seed, scene.kind, num_views, size, baseline_scale)``; ``baseline_scale``
+    multiplies the spacing of neighbouring cameras (angle steps on rings and arcs, translations elsewhere).
 
     Example:
         >>> K, E = make_cameras(build_scene(0, "stereo"), 3, (64, 48))
@@ -542,13 +695,14 @@ def make_cameras(scene: SyntheticScene, num_views: int, size: tuple[int, int]) -
     s = scene.unit_scale
     L = scene.layout
     V = int(num_views)
+    bs = float(baseline_scale)
     Es = []
-    if scene.kind == "ring":
+    if scene.kind in ("ring", "objects"):
         K = _intrinsics(rng, size, (38, 50))
         radius = rng.uniform(2.3, 2.8)
         per_row = max(2, min(V, int(rng.integers(7, 13))))
         rows = int(np.ceil(V / per_row))
-        step = np.deg2rad(rng.uniform(9.0, 16.0))
+        step = np.deg2rad(rng.uniform(9.0, 16.0)) * bs
         az0 = rng.uniform(0, 2 * np.pi)
         el0 = rng.uniform(25.0, 45.0) if rows == 1 else rng.uniform(20.0, 30.0)
         el_step = rng.uniform(8.0, 12.0)
@@ -563,7 +717,7 @@ def make_cameras(scene: SyntheticScene, num_views: int, size: tuple[int, int]) -
             Es.append(look_at(c * s, tgt * s, roll=np.deg2rad(rng.normal(0, 2.0))))
     elif scene.kind == "walk":
         K = _intrinsics(rng, size, (60, 75))
-        step = min(rng.uniform(0.4, 0.8), L["path_length"] / s / max(V - 1, 1))
+        step = min(rng.uniform(0.4, 0.8) * bs, L["path_length"] / s / max(V - 1, 1))
         phase = rng.uniform(0, 2 * np.pi, 3)
         yaw_amp = np.deg2rad(rng.uniform(5, 20))
         pitch = np.deg2rad(rng.uniform(-10, -2))
@@ -576,9 +730,48 @@ def make_cameras(scene: SyntheticScene, num_views: int, size: tuple[int, int]) -
             c = np.array([x, y, height + 0.03 * np.sin(phase[2] + 3 * y)])
             fwd = np.array([np.sin(yaw) * np.cos(p), np.cos(yaw) * np.cos(p), np.sin(p)])
             Es.append(look_at(c * s, (c + fwd) * s, roll=np.deg2rad(rng.normal(0, 1.0))))
+    elif scene.kind == "wide":  # near one end of the strip, looking down it; sideways and forward steps
+        K = _intrinsics(rng, size, (50, 70))
+        spacing = rng.uniform(0.12, 0.4) * bs
+        heading = rng.uniform(-0.7, 0.7)  # direction of the steps: 0 = sideways, ±0.7 rad towards forward
+        height = rng.uniform(1.2, 2.2)
+        pitch = np.deg2rad(rng.uniform(-12, -3))
+        for v in range(V):
+            k = v - (V - 1) / 2
+            c = np.array([k * spacing * np.cos(heading), 1.0 + k * spacing * np.sin(heading),
+                          height + rng.normal(0, 0.02)])
+            yaw = np.deg2rad(rng.normal(0, 2.0))
+            p = pitch + np.deg2rad(rng.normal(0, 1.0))
+            fwd = np.array([np.sin(yaw) * np.cos(p), np.cos(yaw) * np.cos(p), np.sin(p)])
+            Es.append(look_at(c * s, (c + fwd) * s, roll=np.deg2rad(rng.normal(0, 1.0))))
+    elif scene.kind == "lowtex":  # an arc of cameras converging on the middle of the scene, two heights
+        K = _intrinsics(rng, size, (45, 60))
+        wall_y = L["wall_y"] / s
+        target = np.array([rng.uniform(-0.5, 0.5), wall_y * rng.uniform(0.55, 0.75), rng.uniform(0.4, 1.0)])
+        radius = rng.uniform(4.0, 6.0)
+        step = np.deg2rad(rng.uniform(2.5, 5.0)) * bs
+        el = np.deg2rad(rng.uniform(8, 20))
+        dz = rng.uniform(0.1, 0.3) * bs
+        for v in range(V):
+            az = -np.pi / 2 + (v - (V - 1) / 2) * step
+            c = target + radius * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+            c[2] += dz * (v % 2)
+            Es.append(look_at(c * s, (target + rng.normal(0, 0.05, 3)) * s, roll=np.deg2rad(rng.normal(0, 1.5))))
+    elif scene.kind == "repeat":  # translated along the wall (along the patterns), small rotations
+        K = _intrinsics(rng, size, (45, 60))
+        baseline = rng.uniform(0.12, 0.35) * bs
+        height = rng.uniform(1.0, 1.8)
+        pitch = np.deg2rad(rng.uniform(-14, -4))
+        yaw0 = np.deg2rad(rng.uniform(-10, 10))
+        for v in range(V):
+            c = np.array([(v - (V - 1) / 2) * baseline, rng.normal(0, 0.02), height + rng.normal(0, 0.02)])
+            yaw = yaw0 + np.deg2rad(rng.normal(0, 1.5))
+            p = pitch + np.deg2rad(rng.normal(0, 1.0))
+            fwd = np.array([np.sin(yaw) * np.cos(p), np.cos(yaw) * np.cos(p), np.sin(p)])
+            Es.append(look_at(c * s, (c + fwd) * s, roll=np.deg2rad(rng.normal(0, 1.0))))
     else:  # stereo: one orientation, sideways translation
         K = _intrinsics(rng, size, (45, 60))
-        baseline = rng.uniform(0.08, 0.2)
+        baseline = rng.uniform(0.08, 0.2) * bs
         height = rng.uniform(0.8, 1.6)
         pitch = np.deg2rad(rng.uniform(-15, -5))
         yaw = np.deg2rad(rng.uniform(-8, 8))

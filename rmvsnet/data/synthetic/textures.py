@@ -7,9 +7,13 @@ the same albedo in every view. Kinds:
 * ``noise``: multi-octave value noise (fBm) between two colours, at a random base frequency;
 * ``stripes``: sine stripes along a random direction, optionally warped by noise (repetitive);
 * ``checker``: a 3D checkerboard (repetitive, strong corners);
-* ``photo``: a photograph shipped with scikit-image used as a texture map by triplanar projection
-  (exact planar mapping on box faces); falls back to ``noise`` when scikit-image is missing;
-* ``constant``: one colour (textureless).
+* ``photo``: a photo-like image (bricks, gravel, wood, text, foliage, ...; :mod:`.photos`, made by
+  procedural synthesis from fixed seeds, so identical whatever is installed) used as a texture map by
+  triplanar projection (exact planar mapping on box faces);
+* ``constant``: one colour (textureless);
+* ``tiles``: square or running-bond tiles with grout lines, per-tile colour jitter (repetitive);
+* ``grid``: thin lines of a regular grid on a flat or faintly noisy ground (repetitive, sparse);
+* ``lowcontrast``: noise with two nearly equal colours (a few percent apart: weak texture).
 """
 
 from __future__ import annotations
@@ -18,6 +22,8 @@ import functools
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from rmvsnet.data.synthetic.photos import PHOTO_NAMES, procedural_photo
 
 __all__ = [
     "ValueNoise",
@@ -31,15 +37,10 @@ __all__ = [
     "MATERIAL_KINDS",
 ]
 
-# Photographs bundled with scikit-image (no download needed).
-PHOTO_NAMES = (
-    "astronaut", "coffee", "chelsea", "rocket", "immunohistochemistry", "hubble_deep_field", "colorwheel",
-    "camera", "brick", "grass", "gravel", "coins", "moon", "page", "text", "clock",
-)
-MATERIAL_KINDS = ("noise", "stripes", "checker", "photo", "constant")
-# Default sampling weights of the material kinds (photo and noise dominate, as real scenes are mostly textured).
+MATERIAL_KINDS = ("noise", "stripes", "checker", "photo", "constant", "tiles", "grid", "lowcontrast")
+# Default sampling weights of the material kinds (photo and noise dominate, as real scenes are mostly textured);
+# weights shorter than MATERIAL_KINDS leave the remaining kinds out.
 MATERIAL_WEIGHTS = (0.3, 0.12, 0.1, 0.3, 0.18)
-_PHOTO_MAX_SIDE = 512  # larger photos are downsampled once on load
 _HASH_BITS = 16
 # Large odd constants for the lattice hash (any distinct odd 64-bit numbers work).
 _HASH_MULT = np.array([0x9E3779B97F4A7C15, 0xC2B2AE3D27D4EB4F, 0x165667B19E3779F9], dtype=np.uint64)
@@ -125,34 +126,16 @@ def lod_fade(footprint: np.ndarray | float | None, cell: float) -> np.ndarray | 
 
 @functools.cache
 def photo_texture(name: str) -> np.ndarray | None:
-    """A scikit-image photograph as (H, W, 3) float32 in [0, 1], or None when unavailable.
+    """The photo-like image ``name`` (one of :data:`PHOTO_NAMES`) as (H, W, 3) float32 in [0, 1].
 
     Example:
-        >>> t = photo_texture("coffee")
-        >>> t is None or (t.ndim == 3 and t.shape[2] == 3 and max(t.shape[:2]) <= 512)
-        True
+        >>> t = photo_texture("bricks")
+        >>> t.ndim, t.shape[2], float(t.min()) >= 0, float(t.max()) <= 1
+        (3, 3, True, True)
     """
-    try:
-        import skimage.data
-    except ImportError:  # scikit-image is optional; procedural textures remain
+    if name not in PHOTO_NAMES:
         return None
-    try:
-        img = np.asarray(getattr(skimage.data, name)())
-    except Exception:  # a data file that this scikit-image build would have to download
-        return None
-    if img.dtype == bool:
-        img = img.astype(np.float32)
-    img = img.astype(np.float32)
-    if img.max() > 1.0:
-        img = img / 255.0
-    if img.ndim == 2:
-        img = np.repeat(img[..., None], 3, axis=2)
-    img = img[..., :3]
-    step = int(np.ceil(max(img.shape[:2]) / _PHOTO_MAX_SIDE))
-    if step > 1:  # box-downsample so the texture itself is not aliased
-        H, W = (img.shape[0] // step) * step, (img.shape[1] // step) * step
-        img = img[:H, :W].reshape(H // step, step, W // step, step, 3).mean(axis=(1, 3))
-    return np.ascontiguousarray(img, dtype=np.float32)
+    return procedural_photo(name)
 
 
 @functools.cache
@@ -269,10 +252,46 @@ class Material:
             t = 0.15 + 0.7 * t + 0.15 * noise.fbm(p * 4.0, 1, None if w is None else w * 4.0)
         elif self.kind == "photo":
             return self._photo(q, n, noise, footprint)
+        elif self.kind == "lowcontrast":
+            t = noise.fbm(p, self.octaves, w)
+        elif self.kind in ("tiles", "grid"):
+            t = self._tiles(p, n, noise, w)
         else:
             raise ValueError(f"unknown material kind {self.kind!r}")
         t = np.asarray(t, dtype=np.float32)[:, None]
         return c0 * (1 - t) + c1 * t
+
+    def _tiles(self, p: np.ndarray, n: np.ndarray, noise: ValueNoise, w: np.ndarray | None) -> np.ndarray:
+        """Blend weight (N,) of ``tiles`` (per-tile jitter, grout of width ``warp`` cells; ``sharpness``
+        > 0 staggers alternate rows by half a tile, a running bond) or ``grid`` (lines of width ``warp``).
+
+        The tiling plane is the one across the normal's dominant axis (exact on box faces). Lines and
+        tile jitter finer than the pixel footprint ``w`` fade to their area mean, like the checker.
+        """
+        ax = np.argmax(np.abs(n), axis=1)
+        x = np.where(ax == 0, p[:, 1], p[:, 0])
+        y = np.where(ax == 2, p[:, 1], p[:, 2])
+        row = np.floor(y)
+        if self.sharpness > 0:
+            x = x + 0.5 * (row.astype(np.int64) % 2)
+        col = np.floor(x)
+        fx, fy = x - col, y - row
+        g = float(self.warp)
+        dist = np.minimum(np.minimum(fx, 1 - fx), np.minimum(fy, 1 - fy))  # to the nearest cell edge
+        line = (dist < g / 2).astype(np.float32)
+        if w is not None:  # lines thinner than a pixel blend to their area fraction
+            fade = lod_fade(w, g)
+            line = fade * line + (1 - fade) * (1 - (1 - g) ** 2)
+        if self.kind == "grid":
+            faint = noise.fbm(p * 0.5, 2, None if w is None else w * 0.5)
+            return (line + (1 - line) * 0.12 * faint).astype(np.float32)
+        lattice = np.stack([col, row, ax.astype(np.float64) * 7.0], 1)
+        jitter = noise(lattice)  # at lattice points the noise is the lattice value: one value per tile
+        if w is not None:
+            fade = lod_fade(w, 1.0)
+            jitter = 0.5 + fade * (jitter - 0.5)
+        fine = noise.fbm(p * 5.0, 2, None if w is None else w * 5.0)
+        return ((1 - line) * (0.25 + 0.75 * (0.7 * jitter + 0.3 * fine))).astype(np.float32)
 
     def _photo(self, q: np.ndarray, n: np.ndarray, noise: ValueNoise, footprint: np.ndarray | None) -> np.ndarray:
         levels = photo_pyramid(self.photo) if self.photo else None
@@ -322,7 +341,10 @@ def random_material(
         >>> m.kind, m.colors.shape
         ('stripes', (2, 3))
     """
-    kind = kind or MATERIAL_KINDS[rng.choice(len(MATERIAL_KINDS), p=np.asarray(weights) / np.sum(weights))]
+    if kind is None:
+        wts = np.zeros(len(MATERIAL_KINDS))
+        wts[: len(weights)] = weights  # trailing zero weights leave the draw of shorter weight tuples unchanged
+        kind = MATERIAL_KINDS[rng.choice(len(MATERIAL_KINDS), p=wts / wts.sum())]
     c0 = _random_color(rng)
     c1 = _random_color(rng)
     if np.abs(c0 - c1).sum() < 0.4:  # keep scalar textures visible
@@ -346,4 +368,12 @@ def random_material(
         m.offset = rng.uniform(0, 1, 3)
         m.detail = rng.choice([0.0, rng.uniform(0.05, 0.2)])
         m.octaves = 4
+    elif kind in ("tiles", "grid"):
+        m.period = feature_scale * rng.uniform(0.04, 0.25)
+        m.warp = rng.uniform(0.04, 0.12) if kind == "tiles" else rng.uniform(0.03, 0.1)
+        m.sharpness = float(rng.random() < 0.5)  # running bond or aligned rows
+    elif kind == "lowcontrast":
+        m.period = feature_scale * rng.uniform(0.1, 0.6)
+        m.octaves = int(rng.integers(2, 4))
+        m.colors = np.stack([c0, np.clip(c0 * rng.uniform(1.02, 1.06), 0, 1)])  # a few percent apart
     return m
