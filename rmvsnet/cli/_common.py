@@ -36,7 +36,8 @@ def add_depth_arguments(p: argparse.ArgumentParser, upsample: int = 1) -> None:
     g.add_argument("--auto-depth", action="store_true", help="D from the image resolution (paper supplementary)")
     p.add_argument("--uniform-depth", action="store_true", help="uniform instead of inverse-depth hypotheses")
     p.add_argument("--regularizer", choices=REGULARIZERS, default="gru", help="cost regularizer (default gru)")
-    p.add_argument("--weights", help="weights file (.pt or Lightning .ckpt); default: the shipped ones")
+    p.add_argument("--weights", help="weights file (.pt or Lightning .ckpt), or 'authors-dtu' (the R-MVSNet "
+                   "authors' DTU-trained network, shipped); default: the shipped ones of --regularizer")
     p.add_argument("--refine", action=argparse.BooleanOptionalAction, default=True,
                    help="variational depth refinement (default on)")
     p.add_argument("--upsample", type=positive_int, default=upsample,
@@ -77,6 +78,6 @@ def depth_options(args: argparse.Namespace):
 
 
 def load_model(regularizer: str, weights: str | None):
-    from rmvsnet.weights import load_pretrained
+    from rmvsnet.weights import load_weights_option
 
-    return load_pretrained(regularizer, weights)
+    return load_weights_option(regularizer, weights)

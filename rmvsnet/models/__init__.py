@@ -1,5 +1,6 @@
 """Networks (nn.Modules only; no file access): R-MVSNet with its ConvGRU regularizer, the paper's
-ablation regularizers (per-depth 2D CNN, WTA, MVSNet's 3D U-Net) and the classical ZNCC plane sweep.
+ablation regularizers (per-depth 2D CNN, WTA, MVSNet's 3D U-Net), the classical ZNCC plane sweep and
+the authors' released architecture (``"authors-dtu"``, :mod:`rmvsnet.models.authors`).
 Device and dtype follow the inputs (the module must be moved/cast to match)."""
 
 from __future__ import annotations
@@ -7,6 +8,7 @@ from __future__ import annotations
 from torch import nn
 
 from rmvsnet.errors import InputError
+from rmvsnet.models.authors import AuthorsRMVSNet
 from rmvsnet.models.cnn3d import CostVolumeUNet3D
 from rmvsnet.models.cost import variance_cost
 from rmvsnet.models.features import FeatureNet, standardize_images
@@ -18,6 +20,7 @@ from rmvsnet.models.zncc_sweep import ZNCCSweep
 
 __all__ = [
     "MODEL_NAMES",
+    "AuthorsRMVSNet",
     "ConvGRUCell",
     "CostVolumeUNet3D",
     "DIRECTIONS",
@@ -37,11 +40,12 @@ __all__ = [
     "variance_cost",
 ]
 
-MODEL_NAMES = (*REGULARIZERS, "zncc")
+MODEL_NAMES = (*REGULARIZERS, "zncc", AuthorsRMVSNet.regularizer_name)
 
 
 def build_model(regularizer: str = "gru", **kw) -> nn.Module:
-    """``RMVSNet(regularizer, **kw)`` for the learned variants, ``ZNCCSweep(**kw)`` for ``"zncc"``.
+    """``RMVSNet(regularizer, **kw)`` for the learned variants, ``ZNCCSweep(**kw)`` for ``"zncc"``,
+    ``AuthorsRMVSNet(**kw)`` for ``"authors-dtu"``.
 
     Example:
         >>> type(build_model("zncc")).__name__, build_model("wta").regularizer_name
@@ -49,6 +53,8 @@ def build_model(regularizer: str = "gru", **kw) -> nn.Module:
     """
     if regularizer == "zncc":
         return ZNCCSweep(**kw)
+    if regularizer == AuthorsRMVSNet.regularizer_name:
+        return AuthorsRMVSNet(**kw)
     if regularizer not in REGULARIZERS:
         raise InputError(f"model must be one of {MODEL_NAMES}, got {regularizer!r}")
     return RMVSNet(regularizer=regularizer, **kw)
