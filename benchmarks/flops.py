@@ -11,15 +11,15 @@
 3. The streaming step at ``--size`` (default 1600×1200), ``--planes`` planes after a warm-up,
    extrapolated linearly to D: ``RMVSNet.infer``'s per-plane path (variance_cost with the sources
    replicated per plane), the same with the proposed ``variance_cost`` (:func:`variance_cost_proposed`),
-   the tiled sweep's fused cost (:mod:`rmvsnet.pipeline.tiling`: each source sampled once for all planes
+   the tiled sweep's fused cost (:mod:`rmvsnet.inference`: each source sampled once for all planes
    of a chunk, mask through the grid, sums in place) with the model's GRU step, with
-   :func:`rmvsnet.pipeline.tiling.gru_step_chunk` (reduce conv batched over the chunk, negation folded
+   :meth:`rmvsnet.models.gru.GRURegularizer.step_chunk` (reduce conv batched over the chunk, negation folded
    into its weights, channels_last; the torch path's default), with its cells compiled by ``torch.compile``,
-   on channels-last features, and on the native CPU kernels (:mod:`rmvsnet.pipeline.native_sweep`: the
+   on channels-last features, and on the native CPU kernels (:mod:`rmvsnet.inference.native_step`: the
    fused C warp + variance and :class:`NativeGRUStep`; the default wherever they build: with oneDNN's
    direct convs throughout, with the narrow cells on planar kernels, and the default, which also runs the
    16-multiple convs by Winograd F(4×4, 3×3) with the GRU's element-wise work in their output transforms),
-   each step alone and end to end through :func:`rmvsnet.pipeline.tiling.tiled_infer` (features, sweep,
+   each step alone and end to end through :func:`rmvsnet.inference.infer` (features, sweep,
    winner-take-all). Time per view = features + D × per-plane time; floor = conv FLOPs (direct
    convolution's count, whatever algorithm runs) / the best sustained conv rate (planar or channels-last,
    whichever is faster): Winograd multiplies 4× less than that count, so it can beat the floor. Times are
@@ -28,7 +28,7 @@
 4. ``--repeats R`` (default 5): the headline ratio, measured interleaved on a machine whose speed drifts
    (a shared VM: the sustained rate moved by ±20 % between runs here): R times, the best sustained conv
    rate (channels-last 64 and 128 channels, 1 CPU s each) and then the default path end to end
-   (:func:`rmvsnet.pipeline.tiling.tiled_infer` over ``--planes`` planes); each repeat's achieved / floor
+   (:func:`rmvsnet.inference.infer` over ``--planes`` planes); each repeat's achieved / floor
    uses its own rate; the median and the range are reported.
 5. ``--profile``: where the time of one chunk goes (torch.profiler, top operators) for the torch paths,
    and per kind of call (process CPU time around each) for the native sweep.
@@ -61,17 +61,38 @@ from rmvsnet.geometry import (  # noqa: E402
     intrinsics_scale,
     plane_sweep_homographies,
 )
+from rmvsnet.inference import CropViews, NativeBackend, infer, sweep_features, tiled_features  # noqa: E402
+from rmvsnet.inference.backends import compiled_advance, torch_crop_cost  # noqa: E402
+from rmvsnet.inference.native_step import NativeGRUStep, native_cost, native_usable  # noqa: E402
+from rmvsnet.inference.tiles import BEHIND_CAMERA_EPS  # noqa: E402
 from rmvsnet.models import RMVSNet  # noqa: E402
 from rmvsnet.models.cost import variance_cost  # noqa: E402
-from rmvsnet.pipeline.native_sweep import NativeGRUStep, native_cost, native_usable  # noqa: E402
-from rmvsnet.pipeline.tiling import (  # noqa: E402
-    BEHIND_CAMERA_EPS,
-    _tile_cost,
-    compiled_cells_step,
-    gru_step_chunk,
-    tiled_features,
-    tiled_infer,
-)
+
+
+def _tile_cost(ref, sources, K_ref, E_ref, K_srcs, E_srcs, depths):
+    """The torch backend's cost of one crop (:func:`rmvsnet.inference.backends.torch_crop_cost`)."""
+    return torch_crop_cost(CropViews(ref, tuple(sources), K_ref, E_ref, tuple(K_srcs), tuple(E_srcs)), depths)
+
+
+def gru_step_chunk(reg, cost, state, advance=None):
+    """The torch backend's ConvGRU step on a chunk: the model's ``step_chunk``, or with ``advance`` (the
+    compiled cells, :func:`rmvsnet.inference.backends.compiled_advance`) its reduce conv + that step."""
+    if advance is None:
+        return reg.step_chunk(cost, state)
+    x_all = reg.reduce_planes(cost)
+    state = [s.contiguous(memory_format=torch.channels_last) for s in state]
+    scores = []
+    for j in range(x_all.shape[1]):
+        score, state = advance(x_all[:, j], state)
+        scores.append(score)
+    return torch.stack(scores, 1), state
+
+
+def tiled_infer(model, images, K, E, depths, native=None, **kw):
+    """The engine (:func:`rmvsnet.inference.infer`) on the native (True) or torch (False) backend, or
+    the backend ``auto`` picks (None)."""
+    return infer(model, images, K, E, depths, backend="auto" if native is None else "native" if native else "torch",
+                 **kw)
 
 #: FLOPs of one bilinear sample per channel (4 products and 3 sums of the taps) and of the variance
 #: accumulation per warped value (mask product, sum, square, sum).
@@ -243,11 +264,11 @@ def native_breakdown(model: RMVSNet, feats: torch.Tensor, K_feat: torch.Tensor, 
     import collections
 
     from rmvsnet import native
-    from rmvsnet.pipeline import native_sweep, tiling
+    from rmvsnet.inference import engine, native_step
 
     spent: dict[str, float] = collections.defaultdict(float)
-    patched = [(native_sweep.F, "conv2d"), (native_sweep, "plane_sweep_homographies"),
-               (tiling.StreamingWinnerTakeAll, "update")]
+    patched = [(native_step.F, "conv2d"), (native_step, "plane_sweep_homographies"),
+               (engine.StreamingWinnerTakeAll, "update")]
     patched += [(native, n) for n in ("variance_cost_nhwc", "gru_gates_", "gru_blend_", "copy_channels_",
                                       "winograd_conv3_", "winograd_gru_gates_", "winograd_gru_blend_", "to_planar_",
                                       "planar_cell_", "planar_score")]
@@ -262,12 +283,12 @@ def native_breakdown(model: RMVSNet, feats: torch.Tensor, K_feat: torch.Tensor, 
         return wrapper
 
     with torch.no_grad():
-        tiling.sweep_features(model, feats, K_feat, E, depths, chunk=chunk, max_planes=chunk, native=True)
+        sweep_features(model, feats, K_feat, E, depths, NativeBackend(), chunk=chunk, max_planes=chunk)
         try:
             for obj, name, fn in saved:
                 setattr(obj, name, timed(name, fn))
             clock = Clock()
-            tiling.sweep_features(model, feats, K_feat, E, depths, chunk=chunk, max_planes=planes, native=True)
+            sweep_features(model, feats, K_feat, E, depths, NativeBackend(), chunk=chunk, max_planes=planes)
             total = clock.read()[1]
         finally:
             for obj, name, fn in saved:
@@ -381,7 +402,7 @@ def main(argv: list[str] | None = None) -> int:
         return gru_step_chunk(reg, cost, state)
 
     def compiled_step(cost, state):
-        return gru_step_chunk(reg, cost, state, compiled_cells_step(reg))
+        return gru_step_chunk(reg, cost, state, compiled_advance(reg))
 
     def native_cost_fn(s: int, c: int, box: dict = {}) -> torch.Tensor:  # noqa: B006 - the reused buffer
         buf = box.setdefault("buf", torch.empty(args.chunk, h, w, feats_cl.shape[1]))

@@ -6,7 +6,8 @@ Every configuration runs in a FRESH Python subprocess, which reports its peak re
 takes (``N`` views in, one depth map out; CPU seconds are the fairer speed measure on a shared
 machine). Paths compared:
 
-* ``stream``: the ConvGRU regularizer swept plane by plane (:meth:`RMVSNet.infer`), O(h·w) state;
+* ``stream``: the ConvGRU regularizer swept plane by plane by the depth engine (:func:`rmvsnet.inference.infer`),
+  O(h·w) state;
 * ``full``:   the same network, full cost volume then the GRU (``infer(streaming=False)``), memory ∝ D;
 * ``cnn3d``:  MVSNet's 3D U-Net on the full volume, memory ∝ D.
 
@@ -99,7 +100,12 @@ def child(cfg: dict) -> dict:
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)
     t0, c0 = time.perf_counter(), time.process_time()
-    out = model.infer(images, K, E, depths, chunk=cfg["chunk"], streaming=cfg["path"] == "stream")
+    if cfg["path"] == "stream":  # the depth engine, as rmvsnet depth runs it (backend: auto, or --backend)
+        from rmvsnet.inference import infer
+
+        out = infer(model, images, K, E, depths, chunk=cfg["chunk"], backend=cfg.get("backend", "auto"))
+    else:  # the full-volume baseline (cnn3d, or the GRU after the whole volume): the model's own infer
+        out = model.infer(images, K, E, depths, chunk=cfg["chunk"], streaming=False)
     if device.type == "cuda":
         torch.cuda.synchronize(device)
     seconds, cpu_seconds = time.perf_counter() - t0, time.process_time() - c0

@@ -1,10 +1,10 @@
 """Any image size in bounded memory: tiled streaming inference at scale, and the overlap it needs.
 
-Rows (``--rows``): each configuration runs :func:`rmvsnet.pipeline.tiling.tiled_infer` in a FRESH
+Rows (``--rows``): each configuration runs :func:`rmvsnet.inference.infer` in a FRESH
 Python subprocess (random weights, random images, a DTU-like 5-view rig; float32, CPU) and reports
 its peak resident set size (``VmHWM``), the RSS of the interpreter + torch + model before the inputs
 exist ("base"), the tile the memory budget chose, the memory model's estimate
-(:func:`rmvsnet.pipeline.tiling.estimate_memory_bytes`; compare it with peak − base) and the wall and
+(:func:`rmvsnet.inference.estimate_memory_bytes`; compare it with peak − base) and the wall and
 CPU seconds. A run that would take too long on this CPU is cut after ``P`` planes of the sweep
 (``--max-planes P1,P2``): the time per view is then extrapolated linearly in D, ``t(D) = t_features +
 D · t_sweep(P) / P`` (the stages are timed separately, in process CPU seconds, which a shared machine
@@ -53,9 +53,8 @@ def child(cfg: dict) -> dict:
 
     torch.set_num_threads(cfg["threads"])
     from rmvsnet.geometry import depth_hypotheses
+    from rmvsnet.inference import choose_backend, choose_tile, estimate_memory_bytes, infer
     from rmvsnet.models import RMVSNet
-    from rmvsnet.pipeline.native_sweep import native_usable
-    from rmvsnet.pipeline.tiling import choose_tile, estimate_memory_bytes, tiled_infer
 
     torch.manual_seed(0)
     model = RMVSNet().eval()
@@ -64,13 +63,14 @@ def child(cfg: dict) -> dict:
     images, K, E = synthetic_rig(N, W, H)
     depths = depth_hypotheses(425.0, 935.0, D).float()
     tile = cfg.get("tile")
-    native = native_usable(images)  # tiled_infer's default: the native kernels where they build
+    backend = cfg.get("backend", "auto")
+    native = choose_backend(model, images.device, images.dtype, backend) == "native"  # as rmvsnet depth chooses
     if tile is None and cfg.get("budget_gb") is not None:
         tile = choose_tile(H, W, N, D, cfg["chunk"], cfg["budget_gb"], native=native)
     t0, c0 = time.perf_counter(), time.process_time()
     timings: dict[str, float] = {}
-    out = tiled_infer(model, images, K, E, depths, tile=tile, chunk=cfg["chunk"], max_planes=cfg.get("max_planes"),
-                      timings=timings)
+    out = infer(model, images, K, E, depths, tile=tile, chunk=cfg["chunk"], max_planes=cfg.get("max_planes"),
+                backend=backend, timings=timings)
     seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
     return {
         "peak_mb": peak_rss_mb(), "base_mb": base, "seconds": seconds, "cpu_seconds": cpu, "tile": tile,
@@ -176,8 +176,8 @@ def decay(args: argparse.Namespace) -> None:
     import torch
 
     from rmvsnet.geometry import depth_hypotheses, intrinsics_scale
+    from rmvsnet.inference import choose_backend, make_backend, sweep_features
     from rmvsnet.models import RMVSNet
-    from rmvsnet.pipeline.tiling import sweep_features, tiled_features
 
     torch.set_num_threads(args.threads)
     W, H = (int(x) for x in args.size.lower().split("x"))
@@ -205,17 +205,18 @@ def decay(args: argparse.Namespace) -> None:
         with torch.no_grad():
             for p in model.regularizer.parameters():
                 p.mul_(gain)
-            feats = tiled_features(model, images)[0]
+            backend = make_backend(choose_backend(model, "cpu", images.dtype))
+            feats = backend.features(model, images, None)[0]
             K_feat = intrinsics_scale(K[0], 0.25)
             h, w = feats.shape[-2:]
             t0 = time.process_time()
-            best, idx, lse = sweep_features(model, feats, K_feat, E[0], depths)
+            best, idx, lse = sweep_features(model, feats, K_feat, E[0], depths, backend)
             prob = torch.exp(best - lse)
             t_full = time.process_time() - t0
             cy, cx = h // 2, w // 2
             f2 = feats.clone()
             f2[0, :, cy, cx] += 3 * feats[0].std()
-            b2, i2, l2 = sweep_features(model, f2, K_feat, E[0], depths)
+            b2, i2, l2 = sweep_features(model, f2, K_feat, E[0], depths, backend)
             p2 = torch.exp(b2 - l2)
             yy, xx = torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij")
             r = torch.maximum((yy - cy).abs(), (xx - cx).abs())
@@ -235,7 +236,7 @@ def decay(args: argparse.Namespace) -> None:
             y0, x0 = cy - T // 2, cx - T // 2
             for o in DECAY_OVERLAPS:
                 crop = (max(0, y0 - o), min(h, y0 + T + o), max(0, x0 - o), min(w, x0 + T + o))
-                bc, ic, lc = sweep_features(model, feats, K_feat, E[0], depths, crop=crop)
+                bc, ic, lc = sweep_features(model, feats, K_feat, E[0], depths, backend, crop=crop)
                 ky, kx = y0 - crop[0], x0 - crop[2]
                 pc = torch.exp(bc - lc)[ky : ky + T, kx : kx + T]
                 ic = ic[ky : ky + T, kx : kx + T]

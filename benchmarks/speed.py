@@ -1,7 +1,8 @@
 """Speed of the R-MVSNet entry points (in-process, warm, median of repeats).
 
-Inference rows: every model variant through ``infer`` (streaming where it can, with ``chunk``
-planes warped per step) and the ConvGRU model's full-volume path (``infer(streaming=False)``).
+Inference rows: every model variant through the depth engine (:func:`rmvsnet.inference.infer`, the
+backend ``auto`` picks or ``--backend``; streaming where the model can, with ``chunk`` planes warped per
+step) and the ConvGRU model's full-volume path (the model's ``infer(streaming=False)``).
 Training rows: one forward + backward pass of the ConvGRU model over both sweep directions, stacked
 in the batch (what the LightningModule does) versus two separate passes. Wall-clock and CPU seconds
 (the process's CPU time, fairer on a shared machine). Random weights.
@@ -27,6 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from memory import synthetic_rig  # noqa: E402
 
 from rmvsnet.geometry import depth_hypotheses  # noqa: E402
+from rmvsnet.inference import infer  # noqa: E402
 from rmvsnet.models import build_model  # noqa: E402
 
 
@@ -51,6 +53,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--chunks", default="1,8", help="streaming chunk sizes to time")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--backend", choices=("auto", "torch", "native"), default="auto", help="depth engine backend")
     ap.add_argument("--no-train", action="store_true", help="skip the training rows")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -64,11 +67,18 @@ def main(argv: list[str] | None = None) -> int:
         torch.manual_seed(0)
         model = build_model(name).eval()
         streaming = name != "cnn3d"
-        runs = [(f"infer chunk={c}", dict(chunk=c)) for c in chunks] if streaming else [("infer full volume", {})]
+        runs = ([(f"engine chunk={c}", dict(chunk=c, backend=args.backend)) for c in chunks] if streaming
+                else [("infer full volume", {})])
         if name == "gru":
             runs.append(("infer full volume", dict(streaming=False)))
+
+        def run(kw: dict, model=model):
+            if "backend" in kw:
+                return infer(model, images, K, E, depths, **kw)
+            return model.infer(images, K, E, depths, **kw)
+
         for label, kw in runs:
-            wall, cpu = timed(lambda kw=kw, model=model: model.infer(images, K, E, depths, **kw), args.repeats)
+            wall, cpu = timed(lambda kw=kw: run(kw), args.repeats)
             print(f"{name:>8} {label:>22} {wall:8.2f} {cpu:8.2f}", flush=True)
     if not args.no_train:
         torch.manual_seed(0)

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import json
 
+from rmvsnet.cli._engine import add_engine_arguments, engine_device
+
 
 def add_parser(sub) -> None:
     p = sub.add_parser("demo", help="generate a synthetic scene, reconstruct it, evaluate against its GT")
@@ -14,12 +16,16 @@ def add_parser(sub) -> None:
     p.add_argument("--weights", help="weights file (default: shipped)")
     p.add_argument("--no-refine", action="store_true", help="skip the variational refinement")
     p.add_argument("--json", action="store_true", help="print the metrics as one JSON line")
+    add_engine_arguments(p)
 
 
 def run(args: argparse.Namespace) -> int:
     from rmvsnet.pipeline.demo import DemoConfig, run_demo
 
-    r = run_demo(args.out, DemoConfig(seed=args.seed, kind=args.kind, refine=not args.no_refine), args.weights)
+    engine_device(args)  # --device cuda without CUDA fails before the scene is generated
+    cfg = DemoConfig(seed=args.seed, kind=args.kind, refine=not args.no_refine, backend=args.backend,
+                     device=args.device)
+    r = run_demo(args.out, cfg, args.weights)
     c, d = r["cloud"], r["depth"]
     if args.json:
         print(json.dumps({**c, "depth": d, "ply": r["ply"]}))

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 
 from rmvsnet.cli._common import add_depth_arguments, depth_options, load_model
+from rmvsnet.cli._engine import add_engine_arguments, apply_engine_options
 
 
 def add_parser(sub) -> None:
@@ -14,6 +15,7 @@ def add_parser(sub) -> None:
     p.add_argument("-o", "--out", required=True, help="output folder")
     p.add_argument("--ref", type=int, nargs="+", help="reference view ids (default: all)")
     add_depth_arguments(p)
+    add_engine_arguments(p)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -21,6 +23,7 @@ def run(args: argparse.Namespace) -> int:
     from rmvsnet.pipeline.depth import run_depth
 
     opts = depth_options(args)
+    apply_engine_options(args, opts)
     scene = Scene.from_folder(args.scene)
     model = load_model(args.regularizer, args.weights)
     done = run_depth(scene, args.out, args.ref, model, opts)

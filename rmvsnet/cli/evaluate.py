@@ -7,6 +7,7 @@ import argparse
 import json
 import math
 
+from rmvsnet.cli._engine import add_engine_arguments, engine_device
 from rmvsnet.errors import InputError
 
 CLOUD_KEYS = ("fscore", "precision", "recall", "accuracy", "completeness", "overall")
@@ -42,6 +43,7 @@ def add_parser(sub) -> None:
     p.add_argument("--depths", default=None, metavar="OUT/depths",
                    help="depth folder of a run ({id:08d}_refined.pfm or _init.pfm); needs --scene")
     p.add_argument("--scene", default=None, help="scene folder with ground-truth depths/{id:08d}.pfm")
+    add_engine_arguments(p, backend=False)
 
 
 def _clean(x):
@@ -71,6 +73,7 @@ def run(args: argparse.Namespace) -> int:
     )
     from rmvsnet.pipeline.pointcloud import read_ply
 
+    engine_device(args)  # the distances run on the CPU (open3d's KD-tree); a --device cuda without CUDA still fails
     if (args.depths is None) != (args.scene is None):
         raise InputError("--depths and --scene go together (the run's depth folder and the scene with GT depths)")
     downsample, max_dist = args.downsample, args.max_dist

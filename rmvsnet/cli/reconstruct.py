@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 
 from rmvsnet.cli._common import add_depth_arguments, depth_options, load_model, positive_int
+from rmvsnet.cli._engine import add_engine_arguments, apply_engine_options
 
 
 def add_parser(sub) -> None:
@@ -14,6 +15,7 @@ def add_parser(sub) -> None:
     p.add_argument("scene", help="scene folder")
     p.add_argument("-o", "--out", required=True, help="output folder")
     add_depth_arguments(p, upsample=2)  # fused clouds from 1/4-resolution maps are too sparse
+    add_engine_arguments(p)
     p.add_argument("--prob-thresh", type=float,
                    help="photometric filter: min probability (default per model: gru/spatial/wta 0.3 as in the "
                    "paper, cnn3d 0.8 as MVSNet, zncc 0.1)")
@@ -30,8 +32,10 @@ def run(args: argparse.Namespace) -> int:
     from rmvsnet.data.scene import Scene
     from rmvsnet.pipeline.reconstruct import PROB_THRESHOLDS, ReconstructOptions, reconstruct
 
+    depth = depth_options(args)
+    apply_engine_options(args, depth)
     opts = ReconstructOptions(
-        depth=depth_options(args),
+        depth=depth,
         prob_thresh=args.prob_thresh if args.prob_thresh is not None else PROB_THRESHOLDS[args.regularizer],
         min_consistent=args.min_consistent,
         reproj_px=args.reproj_px, rel_depth=args.rel_depth, photometric_filter=not args.no_photometric,

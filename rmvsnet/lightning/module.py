@@ -1,6 +1,9 @@
 """LightningModule for R-MVSNet: forward + backward GRU training with masked cross-entropy, and
 streaming depth prediction over reference views (``predict_step``, ``rmvsnet predict``).
 
+Validation, test and prediction run the depth engine (:func:`rmvsnet.inference.infer`) with the same
+backend choice as ``rmvsnet depth``, so the figures that choose weights are measured on the shipped path.
+
 Both depth directions run in EVERY step: the features and the cost volume are computed once and
 the regularizer sweeps the forward (d_min → d_max) and backward (d_max → d_min) orders stacked in
 the batch dimension, so a step costs far less than two (DESIGN.md: 0.9 s vs 1.5 s per sample at
@@ -65,7 +68,9 @@ class RMVSNetModule(pl.LightningModule):
             (the weights shipped for ``regularizer``, :func:`rmvsnet.weights.shipped_path`).
         predict_chunk: depth planes per streaming step in ``predict_step`` (memory is independent of D).
         predict_tile, predict_max_memory_gb: tiled inference in ``predict_step`` (a tile size in pixels, or
-            a memory budget that picks it; :func:`rmvsnet.pipeline.tiling.tiled_infer`); None = whole images.
+            a memory budget that picks it; :func:`rmvsnet.inference.infer`); None = whole images.
+        backend: the engine's backend in validation, test and prediction: ``auto`` (as ``rmvsnet depth``
+            chooses it, :func:`rmvsnet.inference.choose_backend`), ``torch`` or ``native``.
     """
 
     def __init__(
@@ -81,6 +86,7 @@ class RMVSNetModule(pl.LightningModule):
         predict_chunk: int = 4,
         predict_tile: int | None = None,
         predict_max_memory_gb: float | None = None,
+        backend: str = "auto",
     ):
         super().__init__()
         self.save_hyperparameters()
@@ -92,7 +98,16 @@ class RMVSNetModule(pl.LightningModule):
             self.model.load_state_dict(load_state(path, regularizer))
 
     def forward(self, batch: dict, direction: str = "forward") -> dict:
-        return self.model.infer(batch["images"], batch["K"], batch["E"], batch["depths"], direction=direction)
+        """The engine's winner-take-all (``depth``, ``prob``, ``index``), as ``rmvsnet depth`` runs it; in
+        training mode (no engine: BatchNorm batch statistics) the model's own streaming ``infer``."""
+        if self.model.training:
+            return self.model.infer(batch["images"], batch["K"], batch["E"], batch["depths"], direction=direction)
+        from rmvsnet.inference import infer
+
+        with torch.no_grad():
+            return infer(self.model, batch["images"], batch["K"], batch["E"], batch["depths"],
+                         backend=self.hparams.get("backend", "auto"), chunk=self.hparams.predict_chunk,
+                         direction=direction)
 
     def _loss(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
         dirs = ("forward", "backward") if self.hparams.bidirectional else ("forward",)
@@ -133,7 +148,7 @@ class RMVSNetModule(pl.LightningModule):
         :class:`~rmvsnet.lightning.predict.DepthPredictionWriter` to write."""
         h = self.hparams
         return predict_views(self.model, batch, chunk=h.predict_chunk, tile=h.predict_tile,
-                             max_memory_gb=h.predict_max_memory_gb)
+                             max_memory_gb=h.predict_max_memory_gb, backend=h.get("backend", "auto"))
 
     def _log_images(self, batch: dict, out: dict) -> None:
         logger = getattr(self, "logger", None)

@@ -7,8 +7,8 @@
   exactly once, no padding. Lightning's default :class:`~torch.utils.data.DistributedSampler` pads
   the last round with duplicates (5 views on 2 ranks → 6 items), so run the Trainer with
   ``use_distributed_sampler=False``; :class:`DepthPredictionWriter` refuses to start otherwise.
-* :func:`predict_views`: what a LightningModule's ``predict_step`` calls: the model's streaming
-  inference (or :func:`rmvsnet.pipeline.tiling.tiled_infer` with a tile size or memory budget) →
+* :func:`predict_views`: what a LightningModule's ``predict_step`` calls: the depth engine
+  (:func:`rmvsnet.inference.infer`, the code ``rmvsnet depth`` runs, with the same backend choice) →
   one :class:`~rmvsnet.pipeline.depth.ViewDepth` per batch item.
 * :class:`DepthPredictionWriter`: writes each view's outputs with
   :func:`rmvsnet.pipeline.depth.write_view_depth` (every file atomic, the cam file last) as soon as
@@ -198,38 +198,32 @@ def predict_views(
     tile: int | None = None,
     overlap: int | None = None,
     max_memory_gb: float | None = None,
+    backend: str = "auto",
 ) -> list[ViewDepth]:
     """Depth and probability of each reference view in a batch (what ``predict_step`` returns).
 
     Args:
-        model: an inference model (``RMVSNet``, ``ZNCCSweep``), already in eval mode, on the batch's device.
+        model: an inference model (``RMVSNet``, ``ZNCCSweep``, ...), already in eval mode, on the batch's device.
         batch: a collated :class:`ViewPredictionDataset` batch (``images`` (B, N, 3, H, W), ``K``, ``E``,
             ``depths`` (B, D), ``view``, ``depth_min``, ``depth_max``).
-        chunk, direction: streaming options of ``infer``.
-        tile, overlap, max_memory_gb: when ``tile`` or ``max_memory_gb`` is given, run
-            :func:`rmvsnet.pipeline.tiling.tiled_infer` (an ``RMVSNet`` only). A streaming ``RMVSNet`` on
-            the CPU always runs through it (one tile without these), as ``rmvsnet depth`` does, so both
-            commands write the same maps (the native CPU kernels where they build).
+        chunk, direction, tile, overlap, max_memory_gb, backend: the engine's options
+            (:class:`rmvsnet.inference.EngineOptions`): the same engine and backend choice as ``rmvsnet depth``,
+            so both commands write the same maps.
 
     Returns:
         one :class:`ViewDepth` per batch item (numpy, float32 depth/prob at 1/4 resolution, K at that
         resolution, non-finite values zeroed, probability clipped to [0, 1]), as ``estimate_view_depth``.
     """
+    from rmvsnet.inference import EngineOptions, infer
+
     param = next(iter(model.parameters()), None)
     dtype = param.dtype if param is not None else torch.float32
     images = batch["images"].to(dtype)
     K, E, depths = batch["K"], batch["E"], batch["depths"]
-    from rmvsnet.models.rmvsnet import RMVSNet
-
-    streaming_cpu = isinstance(model, RMVSNet) and model.regularizer.streaming and images.device.type == "cpu"
+    opts = EngineOptions(backend=backend, chunk=chunk, direction=direction, tile=tile, overlap=overlap,
+                         max_memory_gb=max_memory_gb)
     with torch.no_grad():
-        if tile is not None or max_memory_gb is not None or streaming_cpu:
-            from rmvsnet.pipeline.tiling import tiled_infer
-
-            res = tiled_infer(model, images, K.to(dtype), E.to(dtype), depths.to(dtype), tile=tile, overlap=overlap,
-                              max_memory_gb=max_memory_gb, chunk=chunk, direction=direction)
-        else:
-            res = model.infer(images, K.to(dtype), E.to(dtype), depths.to(dtype), direction=direction, chunk=chunk)
+        res = infer(model, images, K.to(dtype), E.to(dtype), depths.to(dtype), opts)
     H, W = images.shape[-2:]
     h, w = res["depth"].shape[-2:]
 

@@ -10,12 +10,14 @@ H and W must be multiples of 4 ('same' padding then gives exactly H/4 × W/4).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 from torch import nn
 
 from rmvsnet.errors import InputError
 
-__all__ = ["ConvBR", "FeatureNet", "standardize_images"]
+__all__ = ["ConvBR", "FeatureNet", "FoldedConv", "standardize_images"]
 
 #: Down-sampling factor of the feature maps w.r.t. the input images.
 FEATURE_STRIDE = 4
@@ -38,6 +40,18 @@ def standardize_images(images: torch.Tensor, eps: float = 1e-5) -> torch.Tensor:
     mean = images.mean(dim=(-3, -2, -1), keepdim=True)
     var = images.var(dim=(-3, -2, -1), keepdim=True, unbiased=False)
     return (images - mean) / torch.sqrt(var + eps)
+
+
+@dataclass(frozen=True)
+class FoldedConv:
+    """One layer of an eval-mode feature net as a single convolution: ``relu(conv(x, weight) + bias)`` (no
+    ReLU when ``relu`` is False), its BatchNorm folded into ``weight`` and ``bias`` (detached copies)."""
+
+    weight: torch.Tensor  # (out, in, k, k)
+    bias: torch.Tensor | None  # (out,)
+    stride: tuple[int, int]
+    padding: tuple[int, int]
+    relu: bool
 
 
 class ConvBR(nn.Sequential):
@@ -88,6 +102,40 @@ class FeatureNet(nn.Module):
             nn.Conv2d(c2, out_channels, 3, padding=1),
         )
         self.out_channels = out_channels
+
+    def input_statistics(self, image: torch.Tensor, eps: float = 1e-5) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """(mean, 1/std) of one whole image (3, H, W), as :func:`standardize_images` uses them (None when the
+        net does not standardise): a crop standardised with these equals the crop of the standardised image."""
+        if not self.normalize_input:
+            return None
+        var, mean = torch.var_mean(image, dim=(-3, -2, -1), correction=0, keepdim=True)
+        return mean, torch.rsqrt(var + eps)
+
+    def forward_standardized(self, x: torch.Tensor) -> torch.Tensor:
+        """The convolutions alone on standardised input (B, 3, H, W) → (B, out_channels, H/4, W/4)
+        (any size: a crop of an image, for tiled features)."""
+        return self.layers(x)
+
+    def folded_layers(self) -> list[FoldedConv] | None:
+        """The layers as single convolutions with each eval-mode BatchNorm folded in (running statistics),
+        for a one-call-per-layer inference path; None for layers of another kind than ConvBR / Conv2d."""
+        out = []
+        for layer in self.layers:
+            if isinstance(layer, nn.Conv2d):
+                conv, bn, relu = layer, None, False
+            elif (isinstance(layer, nn.Sequential) and len(layer) == 3 and isinstance(layer[0], nn.Conv2d)
+                  and isinstance(layer[1], nn.BatchNorm2d) and isinstance(layer[2], nn.ReLU)):
+                conv, bn, relu = layer[0], layer[1], True
+            else:
+                return None
+            weight = conv.weight.detach()
+            bias = None if conv.bias is None else conv.bias.detach()
+            if bn is not None:
+                scale = bn.weight.detach() * torch.rsqrt(bn.running_var + bn.eps)
+                weight = weight * scale[:, None, None, None]
+                bias = bn.bias.detach() - bn.running_mean * scale + (0 if bias is None else bias * scale)
+            out.append(FoldedConv(weight, bias, tuple(conv.stride), tuple(conv.padding), relu))
+        return out
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         """(B, 3, H, W) images in [0, 1], H and W multiples of 4 → (B, out_channels, H/4, W/4)."""

@@ -12,12 +12,62 @@ with ``h = 0`` before the first plane.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from rmvsnet.models.regularizers import DepthRegularizer
 
-__all__ = ["ConvGRUCell", "GRURegularizer"]
+__all__ = ["CellWeights", "ConvGRUCell", "ConvWeights", "GRURegularizer", "GRUWeights"]
+
+
+@dataclass(frozen=True)
+class ConvWeights:
+    """A 2D convolution's parameters (detached): ``conv2d(x, weight, bias, stride, padding, dilation, groups)``."""
+
+    weight: torch.Tensor  # (out, in / groups, kh, kw)
+    bias: torch.Tensor | None
+    stride: tuple[int, int]
+    padding: tuple[int, int]
+    dilation: tuple[int, int]
+    groups: int
+
+    @classmethod
+    def of(cls, conv: nn.Conv2d) -> ConvWeights:
+        return cls(conv.weight.detach(), None if conv.bias is None else conv.bias.detach(), tuple(conv.stride),
+                   tuple(conv.padding), tuple(conv.dilation), conv.groups)
+
+    @property
+    def radius(self) -> int:
+        """Spatial radius of one output pixel's inputs (pixels)."""
+        return self.dilation[0] * (self.weight.shape[-1] - 1) // 2
+
+    @property
+    def is_plain_3x3(self) -> bool:
+        """3×3, stride 1, padding 1, no dilation, one group."""
+        return (tuple(self.weight.shape[2:]) == (3, 3) and self.padding == (1, 1) and self.stride == (1, 1)
+                and self.dilation == (1, 1) and self.groups == 1)
+
+
+@dataclass(frozen=True)
+class CellWeights:
+    """One ConvGRU cell: ``r, u = σ(gates([x, h]))``, ``c = tanh(candidate([x, r ⊙ h]))``."""
+
+    gates: ConvWeights
+    candidate: ConvWeights
+    hidden_channels: int
+
+
+@dataclass(frozen=True)
+class GRUWeights:
+    """The ConvGRU regularizer's convolutions in order: ``reduce`` (applied to the NEGATED cost), the cells,
+    ``score``; what an inference backend needs to run the same equations its own way."""
+
+    reduce: ConvWeights
+    cells: tuple[CellWeights, ...]
+    score: ConvWeights
 
 
 class ConvGRUCell(nn.Module):
@@ -90,8 +140,40 @@ class GRURegularizer(DepthRegularizer):
 
     def step(self, cost: torch.Tensor, state: list[torch.Tensor]) -> tuple[torch.Tensor, list[torch.Tensor]]:
         x = self.reduce(-cost)  # the reference code negates the variance: low cost → high score
+        return self.advance(x, state)
+
+    def advance(self, x: torch.Tensor, state: list[torch.Tensor]) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        """The recurrent part of one plane: the reduced cost x (B, input_channels, h, w) through the cells and
+        the score conv → score (B, h, w) and the new state."""
         new_state = []
         for cell, h in zip(self.cells, state, strict=True):
             x = cell(x, h)
             new_state.append(x)
         return self.score(x)[:, 0], new_state
+
+    def reduce_planes(self, cost: torch.Tensor) -> torch.Tensor:
+        """The reduce conv of c planes at once (it does not depend on the state): cost (B, C, c, h, w) →
+        (B, c, input_channels, h, w), channels_last, the negation folded into the weights
+        (``conv(−x, W) + b = conv(x, −W) + b``: no negated copy)."""
+        B, C, c, h, w = cost.shape
+        planes = cost.transpose(1, 2).reshape(B * c, C, h, w).contiguous(memory_format=torch.channels_last)
+        r = self.reduce
+        x = F.conv2d(planes, -r.weight, r.bias, r.stride, r.padding, r.dilation, r.groups)
+        return x.reshape(B, c, *x.shape[1:])
+
+    def step_chunk(self, cost: torch.Tensor, state: list[torch.Tensor]) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        """c planes in sweep order, same equations as :meth:`step` plane by plane: the reduce conv batched over
+        the chunk (:meth:`reduce_planes`) and every conv channels_last (oneDNN's layout on a CPU: no reorders)."""
+        x_all = self.reduce_planes(cost)
+        state = [s.contiguous(memory_format=torch.channels_last) for s in state]
+        scores = []
+        for j in range(cost.shape[2]):
+            score, state = self.advance(x_all[:, j], state)
+            scores.append(score)
+        return torch.stack(scores, 1), state
+
+    def conv_weights(self) -> GRUWeights:
+        """The convolutions' parameters (detached), for inference backends that run the cells their own way."""
+        cells = tuple(CellWeights(ConvWeights.of(c.gates), ConvWeights.of(c.candidate), c.hidden_channels)
+                      for c in self.cells)
+        return GRUWeights(ConvWeights.of(self.reduce), cells, ConvWeights.of(self.score))

@@ -100,6 +100,9 @@ class RMVSNet(nn.Module):
         (torch.Size([1, 4, 4]), torch.int64)
     """
 
+    #: the engine may sweep this model in tiles (its features and scores are local: BatchNorm in eval mode)
+    tileable: bool = True
+
     def __init__(
         self,
         regularizer: str = "gru",
@@ -129,6 +132,14 @@ class RMVSNet(nn.Module):
             self.regularizer = WTARegularizer(feature_channels)
         else:
             self.regularizer = CostVolumeUNet3D(feature_channels, cnn3d_base_channels)
+
+    @property
+    def native_ok(self) -> bool:
+        """Whether the native CPU kernels implement this network's equations: the paper's feature net (any
+        widths) and a ConvGRU, spatial or WTA regularizer of exactly these classes (a subclass may change
+        the equations)."""
+        return type(self.feature_net) is FeatureNet and type(self.regularizer) in (
+            GRURegularizer, SpatialRegularizer, WTARegularizer)
 
     # ------------------------------------------------------------------ building blocks
     def features(self, images: torch.Tensor) -> torch.Tensor:

@@ -28,9 +28,10 @@ from pathlib import Path
 import torch
 
 __all__ = [
-    "available", "copy_channels_", "disabled_reason", "gru_blend_", "gru_gates_", "library_path", "planar_cell_",
-    "planar_maps", "planar_maps_shape", "planar_score", "planar_weights", "to_planar_", "variance_cost_nhwc",
-    "winograd_conv3_", "winograd_gru_blend_", "winograd_gru_gates_", "winograd_weights"
+    "available", "cache_dir", "copy_channels_", "cpu_key", "disabled_reason", "gru_blend_", "gru_gates_",
+    "library_path", "planar_cell_", "planar_maps", "planar_maps_shape", "planar_score", "planar_weights",
+    "to_planar_", "variance_cost_nhwc", "winograd_conv3_", "winograd_gru_blend_", "winograd_gru_gates_",
+    "winograd_weights",
 ]
 
 _SOURCE = Path(__file__).with_name("kernels.c")
@@ -39,8 +40,9 @@ _FLAGS = ["-O3", "-march=native", "-mprefer-vector-width=512", "-fno-math-errno"
 _state: dict[str, object] = {}
 
 
-def _cpu_key() -> str:
-    """The CPU model and flags (a -march=native binary must not be reused on another CPU)."""
+def cpu_key() -> str:
+    """The CPU model and flags (a -march=native binary must not be reused on another CPU; a measured choice
+    of backend belongs to one CPU)."""
     try:
         text = Path("/proc/cpuinfo").read_text()
         lines = [ln for ln in text.splitlines() if ln.startswith(("model name", "flags"))][:2]
@@ -53,9 +55,14 @@ def library_path() -> Path:
     """Where the compiled library for this source, compiler and CPU lives (it may not exist yet)."""
     cc = os.environ.get("CC", "cc")
     key = hashlib.sha256(b"\0".join([_SOURCE.read_bytes(), cc.encode(), " ".join(_FLAGS).encode(),
-                                     _cpu_key().encode(), sys.platform.encode()])).hexdigest()[:16]
-    base = Path(os.environ.get("RMVSNET_CACHE_DIR") or Path.home() / ".cache" / "rmvsnet")
-    return base / "native" / f"kernels-{key}.so"
+                                     cpu_key().encode(), sys.platform.encode()])).hexdigest()[:16]
+    return cache_dir() / "native" / f"kernels-{key}.so"
+
+
+def cache_dir() -> Path:
+    """The per-user cache of compiled kernels and measured choices: ``$RMVSNET_CACHE_DIR``, else
+    ``~/.cache/rmvsnet`` (it may not exist yet)."""
+    return Path(os.environ.get("RMVSNET_CACHE_DIR") or Path.home() / ".cache" / "rmvsnet")
 
 
 def _build(target: Path) -> None:

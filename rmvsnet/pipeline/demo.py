@@ -26,6 +26,8 @@ class DemoConfig:
     num_depth: int = 96
     regularizer: str = "gru"
     refine: bool = True
+    backend: str = "auto"  # the depth engine's backend (DepthOptions.backend)
+    device: str = "auto"  # auto | cpu | cuda (DepthOptions.device)
 
 
 def run_demo(out: str | Path, cfg: DemoConfig | None = None, weights: str | None = None, progress: bool = True) -> dict:
@@ -45,7 +47,8 @@ def run_demo(out: str | Path, cfg: DemoConfig | None = None, weights: str | None
                        num_depth=cfg.num_depth)
     scene = Scene.from_folder(scene_dir)
     opts = ReconstructOptions(depth=DepthOptions(num_views=5, num_depth=cfg.num_depth, refine=cfg.refine,
-                                                 refinement=RefinementConfig(upsample=2)))
+                                                 refinement=RefinementConfig(upsample=2), backend=cfg.backend,
+                                                 device=cfg.device))
     rec_dir = out / "reconstruction"
     res = reconstruct(scene, rec_dir, model, opts, progress=progress)
     pred, _ = read_ply(res.ply)

@@ -38,9 +38,11 @@ class DepthOptions:
     scale: resize images by this factor before everything (K follows).
     refine / refinement: the variational refinement and its parameters (upsample in it).
     max_memory_gb: memory budget of the network's inference; the image is swept in overlapping tiles
-        whose size :func:`rmvsnet.pipeline.tiling.choose_tile` picks to fit (None: one tile, after a check
-        that the estimate fits the memory available). Streaming regularizers only (gru, spatial, wta).
+        whose size :func:`rmvsnet.inference.choose_tile` picks to fit (None: one tile, after a check
+        that the estimate fits the memory the device has). Streaming regularizers only (gru, spatial, wta).
     tile: tile side in full-resolution pixels (overrides ``max_memory_gb``).
+    backend: the engine's backend, ``auto`` | ``torch`` | ``native`` (:func:`rmvsnet.inference.choose_backend`).
+    device: ``auto`` (CUDA when available) | ``cpu`` | ``cuda``; the model is moved there.
     """
 
     num_views: int = 5
@@ -54,6 +56,8 @@ class DepthOptions:
     max_num_depth: int = 4096
     max_memory_gb: float | None = None
     tile: int | None = None
+    backend: str = "auto"
+    device: str = "auto"
 
 
 @dataclass
@@ -148,63 +152,61 @@ def estimate_view_depth(scene: Scene, ref: int, model: torch.nn.Module, opts: De
                      None if refined is None else clean(refined))
 
 
-def available_memory_bytes() -> int | None:
-    """``MemAvailable`` of /proc/meminfo (Linux), else None."""
-    try:
-        with open("/proc/meminfo") as f:
-            for line in f:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    return None
+def available_memory_bytes(device: torch.device | str = "cpu") -> int | None:
+    """Memory the device has free (:func:`rmvsnet.inference.device_memory_bytes`), None when unknown."""
+    from rmvsnet.inference import device_memory_bytes
+
+    return device_memory_bytes(device)
 
 
-def check_memory(H: int, W: int, N: int, D: int, opts: DepthOptions, where=None) -> None:
+def check_memory(H: int, W: int, N: int, D: int, opts: DepthOptions, where=None, model: torch.nn.Module | None = None,
+                 device: torch.device | str = "cpu") -> None:
     """Without a budget or tile, fail when one piece of H×W×N (streaming, D planes) is estimated to need
-    more than 90 % of the memory available, naming ``--max-memory`` (with a budget, tiling fits it)."""
-    from rmvsnet import native
-    from rmvsnet.pipeline.tiling import estimate_memory_bytes
+    more than 90 % of the memory the device has (CUDA's free memory, or the CPU's available memory), naming
+    ``--max-memory`` (with a budget, tiling fits it). The estimate is the backend's that will run."""
+    from rmvsnet.inference import choose_backend, estimate_memory_bytes
 
     if opts.tile is not None or opts.max_memory_gb is not None:
         return
-    need = estimate_memory_bytes(H, W, N, D, opts.chunk, native=native.available())
-    avail = available_memory_bytes()
+    native = model is not None and choose_backend(model, device, _dtype(model), opts.backend) == "native"
+    need = estimate_memory_bytes(H, W, N, D, opts.chunk, native=native)
+    avail = available_memory_bytes(device)
     if avail is not None and need > 0.9 * avail:
+        on = "" if torch.device(device).type == "cpu" else f" on {device}"
         raise InputError(
             f"{W}x{H} with {N} views needs about {need / 1e9:.1f} GB in one piece but {avail / 1e9:.1f} GB "
-            f"are available; pass --max-memory {max(0.5, int(avail * 0.8 / 1e8) / 10):g} to sweep it in tiles "
+            f"are available{on}; pass --max-memory {max(0.5, int(avail * 0.8 / 1e8) / 10):g} to sweep it in tiles "
             "(or reduce --scale / --views)", where)
 
 
-def _is_streaming(model: torch.nn.Module) -> bool:
-    from rmvsnet.models.rmvsnet import RMVSNet
+def _dtype(model: torch.nn.Module) -> torch.dtype:
+    param = next(iter(model.parameters()), None)
+    return param.dtype if param is not None else torch.float32
 
-    return isinstance(model, RMVSNet) and model.regularizer.streaming
+
+def _is_streaming(model: torch.nn.Module) -> bool:
+    from rmvsnet.inference import sweepable
+
+    return sweepable(model)
 
 
 def _infer(model: torch.nn.Module, imgs: torch.Tensor, K: torch.Tensor, E: torch.Tensor, hyp: torch.Tensor,
            opts: DepthOptions, where) -> dict[str, torch.Tensor]:
-    """The network's streaming inference, tiled when a budget or tile is given (streaming RMVSNet).
+    """The network's inference through the engine (:func:`rmvsnet.inference.infer`), tiled when a budget or
+    tile is given.
 
     Shapes: imgs (1, N, 3, H, W), K (1, N, 3, 3), E (1, N, 4, 4), hyp (1, D); returns depth/prob (1, H/4, W/4).
     Without a budget, a run whose estimated peak exceeds the memory available fails up front with a
     message naming ``--max-memory`` (the image would not fit in one piece) instead of being killed.
     """
-    from rmvsnet.pipeline.tiling import tiled_infer
+    from rmvsnet.inference import EngineOptions, infer
 
-    streaming = _is_streaming(model)
-    tiled = opts.tile is not None or opts.max_memory_gb is not None
-    if tiled and not streaming:
-        name = getattr(model, "regularizer_name", type(model).__name__)
-        raise InputError(f"--max-memory/--tile need a streaming regularizer (gru, spatial, wta), not {name}")
-    if not streaming or imgs.device.type != "cpu":
-        return model.infer(imgs, K, E, hyp, chunk=opts.chunk)
-    _, N, _, H, W = imgs.shape
-    check_memory(H, W, N, hyp.shape[1], opts, where)
+    if _is_streaming(model):
+        _, N, _, H, W = imgs.shape
+        check_memory(H, W, N, hyp.shape[1], opts, where, model, imgs.device)
+    engine = EngineOptions(backend=opts.backend, chunk=opts.chunk, tile=opts.tile, max_memory_gb=opts.max_memory_gb)
     try:
-        return tiled_infer(model, imgs, K, E, hyp, tile=opts.tile, max_memory_gb=opts.max_memory_gb,
-                           chunk=opts.chunk)
+        return infer(model, imgs, K, E, hyp, engine)
     except InputError as e:  # a budget too small even for the smallest tile: name the view it was for
         if e.path is None:
             raise InputError(f"{e.message}; raise --max-memory or reduce --scale / --views", where) from None
@@ -263,6 +265,10 @@ def run_depth(scene: Scene, out: str | Path, refs: list[int] | None, model: torc
                 scene.views[v].cam.depth_range(opts.num_depth)
             except InputError as e:
                 raise InputError(e.message, scene.views[v].cam_path) from None
+    from rmvsnet.inference import resolve_device
+
+    device = resolve_device(opts.device)
+    model.to(device)
     if _is_streaming(model):  # a view too large for memory fails now, naming --max-memory
         from rmvsnet.data.io import image_size
 
@@ -273,7 +279,7 @@ def run_depth(scene: Scene, out: str | Path, refs: list[int] | None, model: torc
             # D only adds its homographies (72 bytes a plane) to the streaming peak: 256 stands in for the
             # cam file's or the resolution formula's D, known only once the view is loaded
             check_memory(H0 - H0 % 4, W0 - W0 % 4, 1 + len(scene.source_ids(r, opts.num_views)),
-                         opts.num_depth or 256, opts, scene.views[r].image_path)
+                         opts.num_depth or 256, opts, scene.views[r].image_path, model, device)
     for sub in ("depths", "cams"):  # an unwritable output fails now, not after the first view
         prepare_output_folder(out / sub)
     done = []

@@ -10,9 +10,9 @@ from rmvsnet.data.io import read_pfm
 from rmvsnet.data.scene import Scene
 from rmvsnet.data.synthetic import generate_scene
 from rmvsnet.errors import InputError
+from rmvsnet.inference import estimate_memory_bytes
 from rmvsnet.models import build_model
 from rmvsnet.pipeline.depth import DepthOptions, estimate_view_depth
-from rmvsnet.pipeline.tiling import estimate_memory_bytes
 from rmvsnet.weights import load_pretrained
 
 
@@ -65,7 +65,8 @@ def test_budget_too_small_is_a_user_error(scene_dir, tmp_path, capsys):
 def test_one_piece_beyond_available_memory_names_the_tiling_option(scene_dir, tmp_path, capsys, monkeypatch):
     """A machine with less memory than one piece needs (available memory set below the estimate): the
     run stops before computing, naming --max-memory and the reference image."""
-    monkeypatch.setattr(depth_mod, "available_memory_bytes", lambda: estimate_memory_bytes(128, 192, 4, 24) // 2)
+    monkeypatch.setattr(depth_mod, "available_memory_bytes",
+                        lambda device="cpu": estimate_memory_bytes(128, 192, 4, 24) // 2)
     out = tmp_path / "out"
     capsys.readouterr()
     rc = main([str(a) for a in ["depth", scene_dir, "-o", out, "--ref", "0", "--views", "4", "--num-depth", "24",

@@ -12,9 +12,9 @@ import torch
 import torch.nn.functional as F
 
 from rmvsnet import native
+from rmvsnet.inference.native_step import NativeGRUStep
 from rmvsnet.models import GRURegularizer
 from rmvsnet.models.gru import ConvGRUCell
-from rmvsnet.pipeline.native_sweep import NativeGRUStep
 
 pytestmark = pytest.mark.skipif(not native.available(), reason=f"native kernels: {native.disabled_reason()}")
 

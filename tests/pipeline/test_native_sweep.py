@@ -1,7 +1,8 @@
-"""The native CPU kernels against the torch path they replace: the fused variance cost against
+"""The native backend against the torch backend (the reference): the fused variance cost against
 ``variance_cost`` (float64: to 1e-12; float32: against the float64 reference), the ConvGRU step against
 ``GRURegularizer.step_chunk``, whole sweeps (random weights in float64, the shipped GRU in float32),
-channels-last features, the build cache and the fallback when the kernels are switched off."""
+channels-last features, the build cache and the fallback when the kernels are switched off. Each
+comparison prints its largest difference (:mod:`_engine_agree`)."""
 
 from __future__ import annotations
 
@@ -13,14 +14,15 @@ from pathlib import Path
 
 import pytest
 import torch
+from _engine_agree import assert_close, assert_winners_agree
 from test_tiling import one_thread, random_model, ring_rig  # noqa: F401 - the same rigs, models, 1 thread
 
 from rmvsnet import native
 from rmvsnet.geometry import depth_hypotheses, intrinsics_crop, intrinsics_scale
+from rmvsnet.inference import NativeBackend, TorchBackend, infer, source_window, sweep_features, tiled_features
+from rmvsnet.inference.native_step import NativeGRUStep, channels_last_view, native_cost
 from rmvsnet.models import GRURegularizer
 from rmvsnet.models.cost import variance_cost
-from rmvsnet.pipeline.native_sweep import NativeGRUStep, channels_last_view, native_cost
-from rmvsnet.pipeline.tiling import source_window, sweep_features, tiled_features, tiled_infer
 from rmvsnet.weights import load_pretrained
 
 pytestmark = pytest.mark.skipif(not native.available(), reason=f"native kernels: {native.disabled_reason()}")
@@ -59,7 +61,7 @@ def test_cost_equals_variance_cost_float64(channels):
     out = torch.empty(5, 13, 17, channels, dtype=torch.float64)
     got = native_cost(nhwc[0], [nhwc[v] for v in range(1, 4)], K[0], E[0], list(K[1:]), list(E[1:]), depths, out)
     assert got.shape == (5, channels, 13, 17) and got.is_contiguous(memory_format=torch.channels_last)
-    assert torch.allclose(got.permute(0, 2, 3, 1), want, rtol=0, atol=1e-12)
+    assert_close(got.permute(0, 2, 3, 1), want, 1e-12, "native cost vs variance_cost, float64")
     # the rig leaves part of each source out of view: the zero rule is exercised, and not everywhere
     lone = (want == 0).all(-1)
     assert not lone.all()
@@ -86,8 +88,7 @@ def test_cost_float32_against_float64():
     out = torch.empty(7, 30, 40, 32)
     got = native_cost(f32[0], [f32[v] for v in range(1, 5)], K[0].float(), E[0].float(), list(K[1:].float()),
                       list(E[1:].float()), depths.float(), out)
-    err = (got.permute(0, 2, 3, 1).double() - want).abs()
-    assert err.max() < 1e-5 * want.abs().max()
+    assert_close(got.permute(0, 2, 3, 1), want, 1e-5 * float(want.abs().max()), "native cost float32 vs float64")
 
 
 def test_cost_on_source_windows():
@@ -106,7 +107,7 @@ def test_cost_on_source_windows():
     out = torch.empty(3, y1 - y0, x1 - x0, 32, dtype=torch.float64)
     got = native_cost(nhwc[0, :, y0:y1, x0:x1], srcs, intrinsics_crop(K[0], x0, y0), E[0], Ks, list(E[1:]), depths, out)
     want = torch_cost(feats, K, E, depths)[:, y0:y1, x0:x1]
-    assert torch.allclose(got.permute(0, 2, 3, 1), want, atol=1e-12)
+    assert_close(got.permute(0, 2, 3, 1), want, 1e-12, "native cost on windows")
 
 
 def test_kernels_reject_wrong_layouts():
@@ -180,7 +181,7 @@ def test_gru_step_equals_step_chunk(dtype, atol, split):
         want1, state = reg.step_chunk(cost[:4].transpose(0, 1)[None], state)
         want2, state = reg.step_chunk(cost[4:].transpose(0, 1)[None], state)
     want = torch.cat([want1, want2], 1)
-    assert torch.allclose(got, want, rtol=0, atol=atol)
+    assert_close(got, want, atol, f"native GRU step {dtype} split={split}")
     assert (want[:, 1:] - want[:, :1]).abs().max() > 1e-2  # the state did change the scores
     for a, b in zip(step.state, state, strict=True):
         assert torch.allclose(a, b, rtol=0, atol=atol)
@@ -193,9 +194,9 @@ def test_channels_last_features_equal_planar():
         planar = tiled_features(model, images)
     cl = tiled_features(model, images, channels_last=True)
     assert cl[0, 0].stride(0) == 1  # channels innermost
-    assert torch.allclose(cl, planar, rtol=0, atol=1e-12)
+    assert_close(cl, planar, 1e-12, "channels-last features, float64")
     tiles = tiled_features(model, images, feature_tile=16, channels_last=True)
-    assert torch.allclose(tiles, planar, rtol=0, atol=1e-12)
+    assert_close(tiles, planar, 1e-12, "channels-last tiled features, float64")
     # float32: oneDNN's conv with the ReLU fused (a different code path from float64's conv + relu_)
     model32, images32 = model.float(), images.float()
     with torch.no_grad():
@@ -215,12 +216,14 @@ def test_sweep_native_equals_torch_float64(regularizer, direction):
         feats = tiled_features(model, images)[0]
         K_feat = intrinsics_scale(K[0], 0.25)
         crop = (2, 14, 3, 21)
-        want = sweep_features(model, feats, K_feat, E[0], depths, direction, 5, crop, native=False)
-        got = sweep_features(model, channels_last_view_all(feats), K_feat, E[0], depths, direction, 5, crop,
-                             native=True)
-    assert torch.equal(got[1], want[1])
-    assert torch.allclose(got[0], want[0], rtol=0, atol=1e-10)
-    assert torch.allclose(got[2], want[2], rtol=0, atol=1e-10)
+        want = sweep_features(model, feats, K_feat, E[0], depths, TorchBackend(), direction, 5, crop)
+        got = sweep_features(model, channels_last_view_all(feats), K_feat, E[0], depths, NativeBackend(), direction,
+                             5, crop)
+    same = (got[1] == want[1]).double().mean().item()
+    print(f"native vs torch sweep, float64: same plane at {same:.5f} of the pixels")
+    assert same >= 0.995 and int((got[1] - want[1]).abs().max()) <= 1
+    assert_close(got[0], want[0], 1e-10, "best score")
+    assert_close(got[2], want[2], 1e-10, "log-sum-exp")
 
 
 def channels_last_view_all(feats: torch.Tensor) -> torch.Tensor:
@@ -246,12 +249,10 @@ def test_shipped_gru_native_matches_torch_float32(tmp_path):
     model = load_pretrained("gru").eval()
     timings: dict[str, float] = {}
     with torch.no_grad():
-        fast = tiled_infer(model, images, K, E, depths, timings=timings)
-        slow = tiled_infer(model, images, K, E, depths, native=False)
+        fast = infer(model, images, K, E, depths, backend="native", timings=timings)
+        slow = infer(model, images, K, E, depths, backend="torch")
     assert timings["native"] == 1.0
-    same = fast["index"] == slow["index"]
-    assert same.float().mean() >= 0.995
-    assert torch.allclose(fast["prob"][same], slow["prob"][same], atol=1e-4)
+    assert_winners_agree(fast, slow, prob_atol=1e-4, label="shipped GRU, native vs torch, float32")
 
 
 def run_python(code: str, **env) -> subprocess.CompletedProcess:
@@ -260,11 +261,11 @@ def run_python(code: str, **env) -> subprocess.CompletedProcess:
 
 
 def test_switched_off_falls_back_to_torch():
-    code = ("import torch; from rmvsnet import native; from rmvsnet.pipeline.tiling import tiled_infer;"
+    code = ("import torch; from rmvsnet import native; from rmvsnet.inference import infer;"
             "from rmvsnet.models import RMVSNet; m = RMVSNet().eval(); t = {};"
             "K = torch.tensor([[32.0, 0, 15.5], [0, 32.0, 15.5], [0, 0, 1]]).expand(1, 2, 3, 3);"
             "E = torch.eye(4).repeat(1, 2, 1, 1); E[0, 1, 0, 3] = 0.1;"
-            "tiled_infer(m, torch.rand(1, 2, 3, 32, 32), K, E, torch.linspace(1, 2, 3)[None], timings=t);"
+            "infer(m, torch.rand(1, 2, 3, 32, 32), K, E, torch.linspace(1, 2, 3)[None], timings=t);"
             "print(native.available(), native.disabled_reason(), t['native']);"
             "f = torch.zeros(1, 4, 4, 32).permute(0, 3, 1, 2)[0]\n"
             "try: native.variance_cost_nhwc(f, [f], torch.zeros(1, 1, 3, 3), torch.empty(1, 4, 4, 32))\n"

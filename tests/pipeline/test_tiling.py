@@ -1,5 +1,6 @@
-"""Tiled streaming inference against the untiled model, the receptive-field rule against brute force,
-the source windows against every sample, and the memory model's budget logic."""
+"""The engine's tiled streaming inference against the untiled model, the receptive-field rule against brute
+force, the source windows against every sample, and the memory model's budget logic. Results of different
+code paths are compared with stated tolerances (:mod:`_engine_agree`), each printing its largest difference."""
 
 from __future__ import annotations
 
@@ -7,22 +8,29 @@ import math
 
 import pytest
 import torch
+from _engine_agree import assert_close, assert_winners_agree
 
 from rmvsnet.errors import InputError
 from rmvsnet.geometry import depth_hypotheses, homography_source_coords, intrinsics_scale, plane_sweep_homographies
-from rmvsnet.models import GRURegularizer, RMVSNet
-from rmvsnet.pipeline.tiling import (
+from rmvsnet.inference import (
     choose_tile,
     estimate_memory_bytes,
     exact_overlap,
     feature_receptive_field,
-    gru_step_chunk,
+    infer,
     regularizer_receptive_radius,
     source_window,
     tile_grid,
     tiled_features,
-    tiled_infer,
 )
+from rmvsnet.models import GRURegularizer, RMVSNet
+
+
+def tiled_infer(model, images, K, E, depths, **kw):
+    """The engine on the torch backend (the reference backend; the native one is compared in
+    test_native_sweep.py)."""
+    kw.setdefault("backend", "torch")
+    return infer(model, images, K, E, depths, **kw)
 
 
 @pytest.fixture(autouse=True)
@@ -103,19 +111,28 @@ def test_regularizer_receptive_radius_is_tight(num_depth):
     assert reach == R
 
 
-def test_reorganised_gru_step_equals_model_step():
-    """Batched reduce conv with the negation folded in, channels_last: the model's own step_chunk, twice
-    in a row (the state carries over)."""
+def test_chunked_gru_step_equals_plane_steps():
+    """GRURegularizer.step_chunk (reduce conv batched over the chunk, the negation folded in, channels_last)
+    against the plain per-plane step, twice in a row (the state carries over), float64."""
     torch.manual_seed(2)
     reg = GRURegularizer().double().eval()
     cost = torch.rand(1, 32, 3, 9, 11, dtype=torch.float64)
+
+    def plane_steps(volume, state):
+        scores = []
+        for j in range(volume.shape[2]):
+            score, state = reg.step(volume[:, :, j], state)
+            scores.append(score)
+        return torch.stack(scores, 1), state
+
     with torch.no_grad():
         state = reg.initial_state(cost[:, :, 0])
-        want1, s1 = reg.step_chunk(cost, state)
-        want2, _ = reg.step_chunk(cost.flip(2), s1)
-        got1, t1 = gru_step_chunk(reg, cost, state)
-        got2, _ = gru_step_chunk(reg, cost.flip(2), t1)
-    assert torch.allclose(got1, want1, rtol=0, atol=1e-12) and torch.allclose(got2, want2, rtol=0, atol=1e-12)
+        want1, s1 = plane_steps(cost, state)
+        want2, _ = plane_steps(cost.flip(2), s1)
+        got1, t1 = reg.step_chunk(cost, state)
+        got2, _ = reg.step_chunk(cost.flip(2), t1)
+    assert_close(got1, want1, 1e-12, "first chunk")
+    assert_close(got2, want2, 1e-12, "second chunk")
 
 
 # ------------------------------------------------------------------------------------ features and windows
@@ -124,7 +141,7 @@ def test_tiled_features_equal_untiled():
     images, _, _ = ring_rig(2, 96, 72)
     full = model.features(images)
     for tile in (16, 28, 40):
-        assert torch.allclose(tiled_features(model, images, feature_tile=tile), full, rtol=0, atol=1e-12)
+        assert_close(tiled_features(model, images, feature_tile=tile), full, 1e-12, f"feature tile {tile}")
 
 
 def test_source_window_contains_every_valid_sample():
@@ -179,9 +196,7 @@ def test_tiled_equals_untiled_with_exact_overlap(direction):
     tiles = list(tile_grid(40, 48, 8, overlap // 4))
     assert any(t.cx0 > 0 and t.cx1 < 48 and t.cy0 > 0 and t.cy1 < 40 for t in tiles)  # some crops are interior
     out = tiled_infer(model, images, K, E, depths, tile=32, overlap=overlap, chunk=2, direction=direction)
-    assert torch.equal(out["index"], ref["index"])
-    assert torch.allclose(out["prob"], ref["prob"], rtol=0, atol=1e-12)
-    assert torch.allclose(out["depth"], ref["depth"], rtol=0, atol=0)
+    assert_winners_agree(out, ref, prob_atol=1e-12, label=f"tiled vs untiled, {direction}")
 
 
 def test_small_overlap_is_not_exact_and_default_is_close():
@@ -197,8 +212,7 @@ def test_small_overlap_is_not_exact_and_default_is_close():
     short = tiled_infer(model, images, K, E, depths, tile=32, overlap=exact_overlap(model, D) - 12)
     assert (short["prob"] - ref["prob"]).abs().max() > 1e-13
     near = tiled_infer(model, images, K, E, depths, tile=32, overlap=32)
-    assert (near["index"] == ref["index"]).double().mean() >= 0.999
-    assert (near["prob"] - ref["prob"]).abs().max() < 1e-4
+    assert_winners_agree(near, ref, prob_atol=1e-4, min_same=0.999, label="overlap 32")
 
 
 def test_one_tile_and_budget_paths_match_infer():
@@ -212,8 +226,7 @@ def test_one_tile_and_budget_paths_match_infer():
     assert choose_tile(48, 64, 2, 5, 4, budget, exact_overlap(model, 5), element_size=8) < 64
     for kw in ({}, {"max_memory_gb": budget}, {"tile": 16}):
         out = tiled_infer(model, images, K, E, depths, **kw)  # default overlap = exact for spatial (3 convs)
-        assert torch.equal(out["index"], ref["index"])
-        assert torch.allclose(out["prob"], ref["prob"], rtol=0, atol=1e-12)
+        assert_winners_agree(out, ref, prob_atol=1e-12, label=f"spatial {kw}")
 
 
 def test_bad_inputs():
@@ -226,7 +239,7 @@ def test_bad_inputs():
     with pytest.raises(InputError, match="multiples of 4"):
         tiled_infer(model, images[..., :46], K, E, depths)
     with pytest.raises(InputError, match="streaming"):
-        tiled_infer(RMVSNet(regularizer="cnn3d").eval(), images.float(), K, E, depths)
+        tiled_infer(RMVSNet(regularizer="cnn3d").eval(), images.float(), K, E, depths, tile=16)
     with pytest.raises(InputError, match="does not fit"):
         tiled_infer(model, images, K, E, depths, max_memory_gb=1e-6)
 
@@ -271,5 +284,4 @@ def test_compiled_step_matches_eager():
     depths = depth_hypotheses(0.8, 3.0, 6).float()
     eager = tiled_infer(model, images, K, E, depths)
     compiled = tiled_infer(model, images, K, E, depths, compile_step=True)
-    assert (compiled["index"] == eager["index"]).double().mean() >= 0.99
-    assert torch.allclose(compiled["prob"], eager["prob"], atol=1e-5)
+    assert_winners_agree(compiled, eager, prob_atol=1e-5, min_same=0.99, label="compiled vs eager")

@@ -1,13 +1,15 @@
-"""The streaming sweep's step on the native CPU kernels (:mod:`rmvsnet.native`): same equations as
-:meth:`rmvsnet.models.gru.GRURegularizer.step` and :func:`rmvsnet.models.cost.variance_cost`, reorganised
-for a CPU (measured in ``benchmarks/flops.py``; compared with the torch path in the tests).
+"""The native backend's pieces (:mod:`rmvsnet.native`): the fused plane-sweep cost and the ConvGRU step,
+the same equations as :meth:`rmvsnet.models.gru.GRURegularizer.step` and
+:func:`rmvsnet.models.cost.variance_cost`, reorganised for a CPU (measured in ``benchmarks/flops.py``;
+compared with the torch backend in the tests).
 
 * Cost: :func:`native_cost` warps, samples and reduces the sources in one pass over channels-last
   features into a reused (c, h, w, C) buffer, which is the reduce conv's channels-last input as it is.
 * ConvGRU: :class:`NativeGRUStep` runs the convolutions plane by plane (batch 1 runs faster per plane than
   a batch of planes here), channels-last, with the cost's negation folded into the reduce weights: the
   wide ones by Winograd F(4×4, 3×3) with the gates' and the blend's element-wise work in their output
-  transforms, the narrow cells on planar maps.
+  transforms, the narrow cells on planar maps. It reads the weights through
+  :meth:`rmvsnet.models.gru.GRURegularizer.conv_weights`.
 
 Convention: the CPU only, float32 or float64, no gradients (inference).
 """
@@ -19,7 +21,7 @@ import torch.nn.functional as F
 
 from rmvsnet import native
 from rmvsnet.geometry import plane_sweep_homographies
-from rmvsnet.models.gru import GRURegularizer
+from rmvsnet.models.gru import CellWeights, GRURegularizer, GRUWeights
 
 __all__ = ["NativeGRUStep", "channels_last_view", "native_cost", "native_usable"]
 
@@ -103,10 +105,11 @@ class NativeGRUStep:
         True
     """
 
-    def __init__(self, reg: GRURegularizer, height: int, width: int, dtype: torch.dtype, chunk: int = 4,
-                 split: list[bool] | None = None, planar: bool | None = None, winograd: bool | None = None,
-                 fuse: bool | None = None):
+    def __init__(self, reg: GRURegularizer | GRUWeights, height: int, width: int, dtype: torch.dtype,
+                 chunk: int = 4, split: list[bool] | None = None, planar: bool | None = None,
+                 winograd: bool | None = None, fuse: bool | None = None):
         like = dict(dtype=dtype, device="cpu")
+        reg = reg.conv_weights() if isinstance(reg, GRURegularizer) else reg
 
         def zeros(channels: int, batch: int = 1) -> torch.Tensor:
             return torch.zeros(batch, channels, height, width, **like).contiguous(memory_format=CL)
@@ -117,20 +120,20 @@ class NativeGRUStep:
         # two output buffers: the next plane's reduced cost is computed while this plane's is in use
         self.reduce = conv(-reg.reduce.weight, reg.reduce.bias, reg.reduce.padding, buffers=2)
         first_planar = len(reg.cells)
-        if planar is not False and _three_by_three(reg.score):
+        if planar is not False and reg.score.is_plain_3x3:
             while first_planar > 0 and _planar_cell(reg.cells[first_planar - 1]):
                 first_planar -= 1
         self.cells = []
-        X = reg.reduce.out_channels
+        X = reg.reduce.weight.shape[0]
         for i, cell in enumerate(reg.cells[:first_planar]):
             K = cell.hidden_channels
-            Wg, Wc = cell.gates.weight.detach(), cell.candidate.weight.detach()
-            bg, bc = cell.gates.bias.detach(), cell.candidate.bias.detach()
+            Wg, Wc = cell.gates.weight, cell.candidate.weight
+            bg, bc = cell.gates.bias, cell.candidate.bias
             pad = cell.gates.padding
             sp = (X + K) % 16 != 0 if split is None else split[i]
             fused = (not sp and winograd is not False and fuse is not False
                      and (X + K) % native.WINOGRAD_CHANNELS == 0 and K % native.WINOGRAD_CHANNELS == 0
-                     and _three_by_three(cell.gates) and _three_by_three(cell.candidate))
+                     and cell.gates.is_plain_3x3 and cell.candidate.is_plain_3x3)
             c = dict(K=K, X=X, split=sp, fused=fused, h=zeros(K))
             if sp:  # x's gates and candidate in one conv (no bias on the h parts)
                 c.update(x_conv=conv(torch.cat([Wg[:, :X], Wc[:, :X]]), torch.cat([bg, bc]), pad),
@@ -234,7 +237,7 @@ class NativeGRUStep:
                         width: int) -> int:
         """Elements of the maps a step holds at its peak, for a regularizer of 3×3 convolutions with these
         widths on an (height, width) crop (its own buffers and the conv outputs alive together; the
-        memory model of :func:`rmvsnet.pipeline.tiling.estimate_memory_bytes`)."""
+        memory model of :func:`rmvsnet.inference.memory.estimate_memory_bytes`)."""
         n = len(hidden_channels)
         first_planar = n
         while first_planar > 0 and hidden_channels[first_planar - 1] <= native.PLANAR_MAX_HIDDEN:
@@ -308,12 +311,7 @@ class _Conv:
             native.copy_channels_(out, self(x))
 
 
-def _three_by_three(conv: torch.nn.Conv2d) -> bool:
-    return tuple(conv.kernel_size) == (3, 3) and tuple(conv.padding) == (1, 1) and tuple(conv.stride) == (1, 1) \
-        and tuple(conv.dilation) == (1, 1) and conv.groups == 1
-
-
-def _planar_cell(cell) -> bool:
+def _planar_cell(cell: CellWeights) -> bool:
     """Whether a ConvGRU cell runs on the planar kernels (narrow, 3×3 convolutions)."""
-    return cell.hidden_channels <= native.PLANAR_MAX_HIDDEN and _three_by_three(cell.gates) \
-        and _three_by_three(cell.candidate)
+    return cell.hidden_channels <= native.PLANAR_MAX_HIDDEN and cell.gates.is_plain_3x3 \
+        and cell.candidate.is_plain_3x3

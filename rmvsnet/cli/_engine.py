@@ -1,0 +1,34 @@
+"""``--backend`` and ``--device``: the depth engine's options on ``depth``, ``reconstruct``, ``demo``
+(both) and ``evaluate`` (``--device``)."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_engine_arguments(p: argparse.ArgumentParser, backend: bool = True) -> None:
+    """Add ``--device`` (and ``--backend``) to a subcommand's parser (``backend=False``: evaluate, whose
+    distances run on the CPU whatever the device)."""
+    where = "where torch runs" if backend else "device check (the distances themselves run on the CPU)"
+    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto",
+                   help=f"{where}: auto = CUDA when available, else the CPU; cuda without CUDA is an error "
+                        "(default auto)")
+    if backend:
+        p.add_argument("--backend", choices=("auto", "torch", "native"), default="auto",
+                       help="depth engine backend: torch (the reference, any device), native (CPU kernels) or "
+                            "auto (the faster on this CPU, measured once and cached; default auto)")
+
+
+def engine_device(args: argparse.Namespace):
+    """The torch device ``--device`` names (a one-line InputError for ``cuda`` without CUDA)."""
+    from rmvsnet.inference import resolve_device
+
+    return resolve_device(args.device)
+
+
+def apply_engine_options(args: argparse.Namespace, opts) -> None:
+    """Copy ``--backend`` / ``--device`` into a :class:`~rmvsnet.pipeline.depth.DepthOptions`, checking the device
+    now (before anything is loaded)."""
+    engine_device(args)
+    opts.device = args.device
+    opts.backend = args.backend

@@ -1,0 +1,247 @@
+"""The depth engine: the one streaming sweep loop, over tiles of the reference view, on a backend.
+
+Every caller (``rmvsnet depth`` / ``reconstruct``, Lightning's ``predict_step`` and validation, the
+benchmarks) runs :func:`infer`, so the figures that choose weights are measured on the code users run:
+
+1. Features of every view once (:meth:`Backend.features`; tiled input crops with the feature net's
+   receptive margin: exactly the untiled features).
+2. Each reference tile (:mod:`rmvsnet.inference.tiles`) is swept over all D planes on its crop plus an
+   ``overlap`` border; only the centre is kept. Each source contributes only the window of its features
+   that the crop's plane-sweep projections can reach (:func:`~rmvsnet.inference.tiles.source_window`).
+3. Per tile, :func:`sweep_features` feeds ``chunk`` planes at a time through the backend's cost and
+   regularizer step into the streaming winner-take-all and online log-sum-exp
+   (:class:`~rmvsnet.models.streaming.StreamingWinnerTakeAll`), so the winner's softmax probability is
+   exact and memory does not grow with D.
+
+The backend (``torch``, the reference, or ``native``, the CPU speed path) is chosen in one place,
+:func:`rmvsnet.inference.select.choose_backend`. Models that cannot stream (``cnn3d``, the ZNCC sweep) run
+their own ``infer``; models whose ``tileable`` is False (whole-plane normalisations) run untiled on the
+torch backend. :meth:`rmvsnet.models.RMVSNet.infer` stays the plain, differentiable reference that the
+tests compare the engine with.
+
+Convention: images (B, N, 3, H, W) in [0, 1], view 0 the reference, H and W multiples of 4; K (B, N, 3, 3)
+at full resolution, E (B, N, 4, 4) world→camera, depths (B, D) ascending; ``tile`` and ``overlap`` in
+full-resolution pixels (rounded up to multiples of the feature stride, 4). Outputs at 1/4 resolution.
+The model must be in eval mode (BatchNorm with running statistics: training-mode statistics would differ
+per tile) and on the images' device and dtype.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from rmvsnet.errors import InputError
+from rmvsnet.geometry import intrinsics_crop, intrinsics_scale
+from rmvsnet.inference.backends import Backend, CropViews, make_backend
+from rmvsnet.inference.memory import MAX_FEATURE_TILE, choose_tile
+from rmvsnet.inference.tiles import DEFAULT_OVERLAP, exact_overlap, round_up, source_window, tile_grid
+from rmvsnet.models.features import FEATURE_STRIDE
+from rmvsnet.models.gru import GRURegularizer
+from rmvsnet.models.rmvsnet import DIRECTIONS, check_mvs_inputs
+from rmvsnet.models.streaming import StreamingWinnerTakeAll
+
+__all__ = ["EngineOptions", "crop_views", "infer", "sweepable", "sweep_features"]
+
+
+@dataclass
+class EngineOptions:
+    """How :func:`infer` sweeps.
+
+    backend: ``"auto"`` (:func:`~rmvsnet.inference.select.choose_backend` decides: device, model, a
+        measurement on this CPU), ``"torch"`` or ``"native"``.
+    chunk: planes per streaming step. direction: ``"forward"`` (d_min → d_max) or ``"backward"``.
+    tile: side of the kept tile centres, full-resolution pixels (None: from ``max_memory_gb`` if given,
+        else one tile). overlap: border swept around each centre and discarded (None:
+        :data:`~rmvsnet.inference.tiles.DEFAULT_OVERLAP`, or the exact receptive radius when smaller).
+    max_memory_gb: memory budget that picks the tile (:func:`~rmvsnet.inference.memory.choose_tile`;
+        ignored when ``tile`` is given).
+    feature_tile: input tile side of the feature stage (None: the sweep crop's side, at most
+        :data:`~rmvsnet.inference.memory.MAX_FEATURE_TILE`).
+    max_planes: sweep only the first P planes of the sweep order (benchmarks: time per plane).
+    compile_step: torch backend: compile the ConvGRU cells with ``torch.compile``.
+    """
+
+    backend: str = "auto"
+    chunk: int = 4
+    direction: str = "forward"
+    tile: int | None = None
+    overlap: int | None = None
+    max_memory_gb: float | None = None
+    feature_tile: int | None = None
+    max_planes: int | None = None
+    compile_step: bool = False
+
+
+def sweepable(model: nn.Module) -> bool:
+    """Whether the engine sweeps this model itself: a feature net and a streaming regularizer."""
+    reg = getattr(model, "regularizer", None)
+    return hasattr(model, "feature_net") and isinstance(reg, nn.Module) and bool(getattr(reg, "streaming", False))
+
+
+def crop_views(feats: torch.Tensor, K_feat: torch.Tensor, E: torch.Tensor, depths: torch.Tensor,
+               crop: tuple[int, int, int, int] | None = None) -> CropViews:
+    """The reference crop (y0, y1, x0, x1) of one sample's features (N, C, h, w) and each source's window
+    (views, not copies), with cropped feature-resolution intrinsics K_feat (N, 3, 3); E (N, 4, 4)."""
+    N, _, h, w = feats.shape
+    y0, y1, x0, x1 = (0, h, 0, w) if crop is None else crop
+    sources, K_srcs = [], []
+    for v in range(1, N):
+        sy0, sy1, sx0, sx1 = source_window(K_feat[0], E[0], K_feat[v], E[v], depths, (y0, y1, x0, x1), (h, w))
+        sources.append(feats[v, :, sy0:sy1, sx0:sx1])
+        K_srcs.append(intrinsics_crop(K_feat[v], sx0, sy0))
+    return CropViews(feats[0, :, y0:y1, x0:x1], tuple(sources), intrinsics_crop(K_feat[0], x0, y0), E[0],
+                     tuple(K_srcs), tuple(E[v] for v in range(1, N)))
+
+
+def sweep_features(
+    model: nn.Module, feats: torch.Tensor, K_feat: torch.Tensor, E: torch.Tensor, depths: torch.Tensor,
+    backend: Backend, direction: str = "forward", chunk: int = 4, crop: tuple[int, int, int, int] | None = None,
+    max_planes: int | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The sweep loop: one sample's crop over the planes, on precomputed features.
+
+    Args:
+        model: a :func:`sweepable` model. feats: (N, C, h, w) in the backend's layout (view 0 the reference).
+        K_feat: (N, 3, 3) feature-resolution intrinsics. E: (N, 4, 4). depths: (D,) ascending.
+        backend: :class:`~rmvsnet.inference.backends.TorchBackend` or ``NativeBackend``.
+        direction, chunk: sweep order and planes per step. crop: (y0, y1, x0, x1) feature pixels (all).
+        max_planes: stop after this many planes of the sweep order.
+
+    Returns:
+        (best score, best index (long), log-sum-exp), each (h_crop, w_crop).
+    """
+    if direction not in DIRECTIONS:
+        raise InputError(f"direction must be one of {DIRECTIONS}, got {direction!r}")
+    if chunk < 1:
+        raise InputError(f"chunk must be at least 1, got {chunk}")
+    order = torch.arange(depths.shape[0], device=feats.device)
+    if direction == "backward":
+        order = order.flip(0)
+    if max_planes is not None:
+        order = order[:max_planes]
+    sweep = backend.open(model, crop_views(feats, K_feat, E, depths, crop), min(chunk, max(1, order.shape[0])))
+    acc = StreamingWinnerTakeAll()
+    for s in range(0, order.shape[0], chunk):
+        idx = order[s : s + chunk]
+        acc.update(sweep.step(sweep.cost(depths[idx])), idx)
+    best, index, lse = acc.result()
+    return best[0], index[0], lse[0]
+
+
+def _memory_kw(model: nn.Module, images: torch.Tensor, feature_tile: int | None, native: bool) -> dict:
+    reg = model.regularizer
+    kw = dict(channels=model.feature_net.out_channels, element_size=images.element_size(), feature_tile=feature_tile,
+              native=native and isinstance(reg, GRURegularizer))
+    if isinstance(reg, GRURegularizer):
+        w = reg.conv_weights()
+        kw.update(input_channels=w.reduce.weight.shape[0], hidden_channels=tuple(c.hidden_channels for c in w.cells))
+    return kw
+
+
+def infer(
+    model: nn.Module, images: torch.Tensor, K: torch.Tensor, E: torch.Tensor, depths: torch.Tensor,
+    options: EngineOptions | None = None, *, timings: dict[str, float] | None = None, **overrides,
+) -> dict[str, torch.Tensor]:
+    """Winner-take-all depth and probability of each reference view, through the engine.
+
+    Args:
+        model: a model in eval mode: an :class:`~rmvsnet.models.RMVSNet` (streaming regularizers are swept
+            here; ``cnn3d`` runs its own ``infer``), any model with ``feature_net`` and a streaming
+            ``regularizer`` (``tileable`` False: untiled, torch backend), or one with an ``infer`` of
+            RMVSNet's signature (the ZNCC sweep).
+        images: (B, N, 3, H, W). K: (B, N, 3, 3) full resolution. E: (B, N, 4, 4). depths: (B, D) ascending.
+        options: :class:`EngineOptions`; ``overrides`` replace its fields (``infer(..., tile=256)``).
+        timings: if given, receives the process CPU seconds of the stages (``features_cpu_s``,
+            ``sweep_cpu_s``), their wall seconds (``features_s``, ``sweep_s``), the tile (``tile_px``,
+            0 = one tile), the number of tiles (``tiles``) and whether the native backend ran (``native``).
+
+    Returns:
+        dict with ``depth`` (B, h, w), ``prob`` (B, h, w) and ``index`` (B, h, w) int64, h = H/4, w = W/4.
+
+    Example:
+        >>> from rmvsnet.models import RMVSNet
+        >>> net = RMVSNet().eval()
+        >>> images = torch.rand(1, 2, 3, 32, 32)
+        >>> K = torch.tensor([[32.0, 0, 15.5], [0, 32.0, 15.5], [0, 0, 1]]).expand(1, 2, 3, 3)
+        >>> E = torch.eye(4).repeat(1, 2, 1, 1); E[0, 1, 0, 3] = 0.1
+        >>> depths = torch.linspace(1, 2, 3)[None]
+        >>> ref = net.infer(images, K, E, depths)
+        >>> out = infer(net, images, K, E, depths, backend="torch", tile=16, overlap=exact_overlap(net, 3))
+        >>> same = (out["index"] == ref["index"]).float().mean()
+        >>> bool(same > 0.99), float((out["prob"] - ref["prob"]).abs().max()) < 1e-4
+        (True, True)
+    """
+    from rmvsnet.inference.select import choose_backend
+
+    opts = dataclasses.replace(options or EngineOptions(), **overrides)
+    tiled = opts.tile is not None or opts.max_memory_gb is not None
+    if not sweepable(model):
+        if tiled:
+            name = getattr(model, "regularizer_name", type(model).__name__)
+            raise InputError(f"tiled inference (--max-memory/--tile) needs a streaming regularizer "
+                             f"(gru, spatial, wta), not {name}")
+        if timings is not None:
+            timings.update(native=0.0, tiles=1, tile_px=0)
+        return model.infer(images, K, E, depths, direction=opts.direction, chunk=opts.chunk)
+    if model.training:
+        raise InputError("call model.eval() before inference (BatchNorm statistics must not depend on the tile)")
+    K, E, depths = check_mvs_inputs(images, K, E, depths)
+    B, N, _, H, W = images.shape
+    D = depths.shape[1]
+    if H % FEATURE_STRIDE or W % FEATURE_STRIDE:
+        raise InputError(f"image height and width must be multiples of {FEATURE_STRIDE}, got {H}x{W}")
+    tileable = bool(getattr(model, "tileable", True))
+    if tiled and not tileable:
+        name = getattr(model, "regularizer_name", type(model).__name__)
+        raise InputError(f"the {name} model normalises over whole planes and cannot be tiled (--max-memory/--tile)")
+    requested = "torch" if opts.compile_step and opts.backend == "auto" else opts.backend
+    backend = make_backend(choose_backend(model, images.device, images.dtype, requested), opts.compile_step)
+    native = backend.name == "native"
+    h, w = H // FEATURE_STRIDE, W // FEATURE_STRIDE
+    if tileable:
+        overlap = min(DEFAULT_OVERLAP, exact_overlap(model, D)) if opts.overlap is None else opts.overlap
+        if overlap < 0:
+            raise InputError(f"overlap must be >= 0, got {overlap}")
+        tile = opts.tile
+        if tile is None and opts.max_memory_gb is not None:
+            tile = choose_tile(H, W, N, D, opts.chunk, opts.max_memory_gb, overlap,
+                               **_memory_kw(model, images, opts.feature_tile, native))
+        if tile is not None and tile < 1:
+            raise InputError(f"tile must be >= 1, got {tile}")
+        t = max(h, w) if tile is None else round_up(tile, FEATURE_STRIDE) // FEATURE_STRIDE
+        o = round_up(overlap, FEATURE_STRIDE) // FEATURE_STRIDE
+    else:
+        tile, t, o = None, max(h, w), 0
+    feature_tile = opts.feature_tile
+    if feature_tile is None:
+        feature_tile = min(MAX_FEATURE_TILE, FEATURE_STRIDE * min(max(h, w), t + 2 * o))
+    K_feat = intrinsics_scale(K, 1.0 / FEATURE_STRIDE)
+    clock = (time.perf_counter(), time.process_time())
+    with torch.no_grad():
+        feats = backend.features(model, images, feature_tile)  # (B, N, C, h, w)
+        after_features = (time.perf_counter(), time.process_time())
+        num_tiles = 0
+        depth = images.new_empty(B, h, w)
+        prob = images.new_empty(B, h, w)
+        index = torch.empty(B, h, w, dtype=torch.long, device=images.device)
+        for b in range(B):
+            for tl in tile_grid(h, w, t, o):
+                best, idx, lse = sweep_features(model, feats[b], K_feat[b], E[b], depths[b], backend, opts.direction,
+                                                opts.chunk, tl.crop, opts.max_planes)
+                keep = tl.keep
+                index[b, tl.y0 : tl.y1, tl.x0 : tl.x1] = idx[keep]
+                prob[b, tl.y0 : tl.y1, tl.x0 : tl.x1] = torch.exp(best[keep] - lse[keep])
+                depth[b, tl.y0 : tl.y1, tl.x0 : tl.x1] = depths[b][idx[keep]]
+                del best, idx, lse
+                num_tiles += 1
+    if timings is not None:
+        end = (time.perf_counter(), time.process_time())
+        timings.update(features_s=after_features[0] - clock[0], features_cpu_s=after_features[1] - clock[1],
+                       sweep_s=end[0] - after_features[0], sweep_cpu_s=end[1] - after_features[1],
+                       tile_px=0 if tile is None else FEATURE_STRIDE * t, tiles=num_tiles, native=float(native))
+    return {"depth": depth, "prob": prob, "index": index}
