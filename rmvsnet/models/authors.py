@@ -329,8 +329,9 @@ class AuthorsRMVSNet(nn.Module):
     The variance cost, the training pass and the streaming winner-take-all are
     :class:`~rmvsnet.models.rmvsnet.RMVSNet`'s, held in ``self.net`` with this feature net, regularizer
     and :func:`release_feature_intrinsics`; :meth:`forward` and :meth:`infer` take and return what
-    RMVSNet's do. It is not an ``RMVSNet`` itself, so callers that tile or use native kernels for the
-    paper's network call :meth:`infer` as for any other model.
+    RMVSNet's do. It is not an ``RMVSNet`` itself and exposes no ``feature_net``/``regularizer`` of its
+    own (they are ``net.feature_net``, ``net.regularizer``): callers that tile or sweep the paper's network
+    with other kernels call :meth:`infer`, which keeps the release's intrinsics rule.
 
     Args:
         volume_chunk: planes warped at once when a full cost volume is built (training pass).
@@ -355,14 +356,6 @@ class AuthorsRMVSNet(nn.Module):
     def __init__(self, volume_chunk: int = 16, bgr: bool = False):
         super().__init__()
         self.net = _ReleaseCore(volume_chunk, bgr)
-
-    @property
-    def feature_net(self) -> UNetFeatureNet:
-        return self.net.feature_net
-
-    @property
-    def regularizer(self) -> AuthorsGRURegularizer:
-        return self.net.regularizer
 
     def forward(self, images: torch.Tensor, K: torch.Tensor, E: torch.Tensor, depths: torch.Tensor,
                 directions: Sequence[str] = ("forward",)) -> torch.Tensor:
