@@ -15,11 +15,14 @@ from __future__ import annotations
 
 import argparse
 import errno
+import functools
 import importlib
+import importlib.metadata
 import os
 import sys
 from collections.abc import Callable
 
+from rmvsnet.cli._common import HelpFormatter
 from rmvsnet.configs import available as available_configs
 from rmvsnet.errors import InputError, is_out_of_memory, memory_error_message
 
@@ -36,6 +39,15 @@ COMMANDS = {
 }
 LIGHTNING_COMMANDS = ("fit", "validate", "test", "predict")
 EXIT_USER_ERROR = 2
+#: the optional dependencies (top-level module -> the extra that installs it): a command that needs a
+#: missing one says which ``pip install 'rmvsnet[EXTRA]'`` adds it
+EXTRA_OF_MODULE = {
+    "pytorch_lightning": "train", "lightning": "train", "lightning_fabric": "train", "torchmetrics": "train",
+    "jsonargparse": "train", "tensorboard": "train", "yaml": "train",
+    "pycolmap": "sfm",
+    "open3d": "pointcloud",
+    "skimage": "synthetic",
+}
 EXIT_INTERRUPTED = 130  # 128 + SIGINT, the shell convention
 
 # errno values that mean "the environment refused", not "the program is wrong"
@@ -66,11 +78,15 @@ def main(argv: list[str] | None = None) -> int:
         return _guard(lambda: _lightning(argv), debug)
     parser = argparse.ArgumentParser(
         prog="rmvsnet",
+        formatter_class=HelpFormatter,
         description="R-MVSNet multi-view stereo: depth maps, refinement, fusion, evaluation, training.",
         epilog="Training: rmvsnet fit|validate|test|predict --config synthetic (LightningCLI; --config takes a YAML "
         f"file or a packaged config: {', '.join(available_configs())}). Add --debug to any command for tracebacks.",
     )
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    parser.add_argument("--version", action="version", version=f"rmvsnet {package_version()}")
+    # one help formatter for every subcommand: each default shown once, as "(default: X)"
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND",
+                                parser_class=functools.partial(argparse.ArgumentParser, formatter_class=HelpFormatter))
     modules = {}
     for name, modname in COMMANDS.items():
         try:
@@ -93,6 +109,23 @@ def main(argv: list[str] | None = None) -> int:
     return _guard(lambda: modules[args.command].run(args), debug)
 
 
+def package_version() -> str:
+    """The installed distribution's version (package metadata), else ``rmvsnet.__version__`` (a source tree
+    on ``sys.path`` without an install).
+
+    Example:
+        >>> import rmvsnet
+        >>> package_version() == rmvsnet.__version__
+        True
+    """
+    try:
+        return importlib.metadata.version("rmvsnet")
+    except importlib.metadata.PackageNotFoundError:
+        from rmvsnet import __version__
+
+        return __version__
+
+
 def _exit_code(e: SystemExit) -> int:
     if e.code is None:
         return 0
@@ -110,11 +143,17 @@ def user_error_message(exc: BaseException) -> str | None:
         's/pair.txt: empty file; expected N'
         >>> user_error_message(FileNotFoundError(2, "No such file or directory", "s/a.ply"))
         's/a.ply: file not found'
+        >>> user_error_message(ModuleNotFoundError("No module named 'pycolmap'", name="pycolmap"))
+        "this command needs pycolmap, which is not installed; expected it from: pip install 'rmvsnet[sfm]'"
         >>> user_error_message(ZeroDivisionError("division by zero")) is None
         True
     """
     if isinstance(exc, InputError):
         return str(exc)
+    if isinstance(exc, ModuleNotFoundError) and (exc.name or "").split(".")[0] in EXTRA_OF_MODULE:
+        module = exc.name.split(".")[0]
+        return (f"this command needs {module}, which is not installed; expected it from: "
+                f"pip install 'rmvsnet[{EXTRA_OF_MODULE[module]}]'")
     if isinstance(exc, argparse.ArgumentError):  # jsonargparse with exit_on_error=False
         return f"{exc}; see --help"
     if is_out_of_memory(exc):

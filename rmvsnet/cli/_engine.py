@@ -11,12 +11,11 @@ def add_engine_arguments(p: argparse.ArgumentParser, backend: bool = True) -> No
     distances run on the CPU whatever the device)."""
     where = "where torch runs" if backend else "device check (the distances themselves run on the CPU)"
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto",
-                   help=f"{where}: auto = CUDA when available, else the CPU; cuda without CUDA is an error "
-                        "(default auto)")
+                   help=f"{where}: auto = CUDA when available, else the CPU; cuda without CUDA is an error")
     if backend:
         p.add_argument("--backend", choices=("auto", "torch", "native"), default="auto",
                        help="depth engine backend: torch (the reference, any device), native (CPU kernels) or "
-                            "auto (the faster on this CPU, measured once and cached; default auto)")
+                            "auto (the faster on this CPU, measured once and cached)")
 
 
 def engine_device(args: argparse.Namespace):

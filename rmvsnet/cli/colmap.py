@@ -20,7 +20,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("images", metavar="IMAGES_DIR", help="the images the model was built from")
     p.add_argument("-o", "--out", required=True, metavar="SCENE", help="scene folder to write")
     p.add_argument("--num-depth", type=positive_int, help="depth planes D for every view (default: from resolution)")
-    p.add_argument("--num-sources", type=positive_int, default=10, help="source views per view (default 10)")
+    p.add_argument("--num-sources", type=positive_int, default=10, help="source views per view")
     p.add_argument("--depth-margin", type=float,
                    help="widen each view's 1-99 %% sparse depth range by this fraction of its inverse-depth "
                         "range per side (default: rmvsnet.data.colmap.DEPTH_MARGIN, 0.25)")

@@ -10,10 +10,10 @@ from rmvsnet.cli._engine import add_engine_arguments, engine_device
 
 def add_parser(sub) -> None:
     p = sub.add_parser("demo", help="generate a synthetic scene, reconstruct it, evaluate against its GT")
-    p.add_argument("-o", "--out", default="demo_out", help="output folder (default demo_out)")
-    p.add_argument("--seed", type=int, default=7)
-    p.add_argument("--kind", choices=("ring", "walk"), default="ring")
-    p.add_argument("--weights", help="weights file (default: shipped)")
+    p.add_argument("-o", "--out", default="demo_out", help="output folder")
+    p.add_argument("--seed", type=int, default=7, help="scene seed")
+    p.add_argument("--kind", choices=("ring", "walk"), default="ring", help="scene kind (see rmvsnet synth --help)")
+    p.add_argument("--weights", help="weights file (default: the shipped ones)")
     p.add_argument("--no-refine", action="store_true", help="skip the variational refinement")
     p.add_argument("--json", action="store_true", help="print the metrics as one JSON line")
     add_engine_arguments(p)

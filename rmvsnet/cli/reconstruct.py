@@ -17,12 +17,12 @@ def add_parser(sub) -> None:
     add_depth_arguments(p, upsample=2)  # fused clouds from 1/4-resolution maps are too sparse
     add_engine_arguments(p)
     p.add_argument("--prob-thresh", type=float,
-                   help="photometric filter: min probability (default per model: gru/spatial/wta 0.3 as in the "
+                   help="photometric filter: min probability (default: by model, gru/spatial/wta 0.3 as in the "
                    "paper, cnn3d 0.8 as MVSNet, zncc 0.1)")
     p.add_argument("--min-consistent", type=positive_int, default=2,
-                   help="geometric filter: min consistent views (default 2; the paper's 3 is for DTU's 49 views)")
-    p.add_argument("--reproj-px", type=float, default=1.0, help="geometric filter: max reprojection error px (1)")
-    p.add_argument("--rel-depth", type=float, default=0.01, help="geometric filter: max relative depth diff (0.01)")
+                   help="geometric filter: min consistent views (the paper's 3 is for DTU's 49 views)")
+    p.add_argument("--reproj-px", type=float, default=1.0, help="geometric filter: max reprojection error px")
+    p.add_argument("--rel-depth", type=float, default=0.01, help="geometric filter: max relative depth diff")
     p.add_argument("--no-photometric", action="store_true", help="skip the photometric filter (ablation)")
     p.add_argument("--no-geometric", action="store_true", help="skip the geometric filter (ablation)")
     p.add_argument("--no-visibility", action="store_true", help="plain union instead of visibility fusion (ablation)")

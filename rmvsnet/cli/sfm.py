@@ -21,15 +21,15 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("images", metavar="IMAGES_DIR", help="folder of overlapping photos (PNG/JPEG/TIFF/BMP)")
     p.add_argument("-o", "--out", required=True, metavar="SCENE", help="scene folder to write")
     p.add_argument("--camera-model", choices=CAMERA_MODELS, default="SIMPLE_RADIAL",
-                   help="camera model estimated by SfM; undistortion makes it pinhole (default SIMPLE_RADIAL)")
+                   help="camera model estimated by SfM; undistortion makes it pinhole")
     p.add_argument("--per-image-camera", action="store_true",
                    help="one camera per photo (zoom, several devices); default: all photos share one camera")
     p.add_argument("--max-image-size", type=positive_int, default=3200,
-                   help="feature extraction downsizes larger photos to this (default 3200)")
-    p.add_argument("--work-dir", help="folder for COLMAP's files (default SCENE/colmap)")
+                   help="feature extraction downsizes larger photos to this")
+    p.add_argument("--work-dir", help="folder for COLMAP's files (default: SCENE/colmap)")
     p.add_argument("--num-depth", type=positive_int, help="depth planes D for every view (default: from resolution)")
-    p.add_argument("--num-sources", type=positive_int, default=10, help="source views per view (default 10)")
-    p.add_argument("--seed", type=int, default=0, help="COLMAP's random seed (default 0)")
+    p.add_argument("--num-sources", type=positive_int, default=10, help="source views per view")
+    p.add_argument("--seed", type=int, default=0, help="COLMAP's random seed")
     p.add_argument("--verbose", action="store_true", help="show COLMAP's own log")
     return p
 

@@ -33,19 +33,19 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         description="Render a synthetic multi-view scene with exact ground truth into OUT (plain scene layout).",
     )
     p.add_argument("out", metavar="OUT", help="output scene folder")
-    p.add_argument("--seed", type=int, default=0, help="scene seed (default 0)")
-    p.add_argument("--views", type=int, default=5, help="number of views (default 5)")
-    p.add_argument("--size", default="320x256", help="image size WxH (default 320x256)")
+    p.add_argument("--seed", type=int, default=0, help="scene seed")
+    p.add_argument("--views", type=int, default=5, help="number of views")
+    p.add_argument("--size", default="320x256", help="image size WxH")
     p.add_argument("--kind", choices=("ring", "walk", "stereo"), default="ring",
                    help="ring: DTU-like inward ring; walk: street walk-through (wide depth range); "
-                        "stereo: rectified small-baseline views (default ring)")
-    p.add_argument("--num-depth", type=int, default=128, help="DEPTH_NUM written into the cams (default 128)")
+                        "stereo: rectified small-baseline views")
+    p.add_argument("--num-depth", type=int, default=128, help="DEPTH_NUM written into the cams")
     p.add_argument("--jpg", action="store_true", help="write JPEG images instead of PNG")
     p.add_argument("--no-jitter", action="store_true", help="no per-view photometric variation")
-    p.add_argument("--supersample", type=int, default=2, help="sub-pixel rays per axis for colour (default 2)")
-    p.add_argument("--gt-points", type=int, default=100_000, help="points in gt.ply (default 100000)")
+    p.add_argument("--supersample", type=int, default=2, help="sub-pixel rays per axis for colour")
+    p.add_argument("--gt-points", type=int, default=100_000, help="points in gt.ply")
     p.add_argument("--unit-scale", type=float, default=1.0,
-                   help="multiply every length, e.g. 1000 for millimetre-like depth ranges (default 1)")
+                   help="multiply every length, e.g. 1000 for millimetre-like depth ranges")
     return p
 
 

@@ -33,7 +33,7 @@ def _looks_like_name(value: str) -> bool:
     return bool(value) and value.strip() == value and not any(c in value for c in ":{}[]\n")
 
 
-def resolve(value: str) -> str:
+def resolve(value):
     """``value`` itself when it is an existing file (or inline YAML), else the packaged config it names.
 
     Raises :class:`~rmvsnet.errors.InputError` for a name that is neither a file nor a packaged config.
@@ -44,8 +44,8 @@ def resolve(value: str) -> str:
         >>> resolve("configs/ablation/wta.yaml") == str(CONFIG_DIR / "ablation" / "wta.yaml")
         True
     """
-    if os.path.isfile(value) or not _looks_like_name(value):
-        return value
+    if not isinstance(value, str) or os.path.isfile(value) or not _looks_like_name(value):
+        return value  # a Path object is a path: jsonargparse reports it if it is missing
     name = value.replace(os.sep, "/")
     for prefix in ("./", "configs/"):
         name = name.removeprefix(prefix)
@@ -58,7 +58,7 @@ def resolve(value: str) -> str:
                      f"{', '.join(available())}", path=value)
 
 
-def resolve_args(argv: list[str]) -> list[str]:
+def resolve_args(argv: list) -> list:
     """``argv`` with the value of every ``--config`` / ``-c`` passed through :func:`resolve`.
 
     Example:
