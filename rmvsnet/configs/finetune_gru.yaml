@@ -22,14 +22,20 @@ trainer:
       save_dir: runs
       name: finetune_gru
   callbacks:
-  - class_path: pytorch_lightning.callbacks.ModelCheckpoint
+  - class_path: pytorch_lightning.callbacks.ModelCheckpoint  # last.ckpt every 20 steps, for resuming
     init_args:
       dirpath: runs/finetune_gru/checkpoints
+      filename: latest-{step}
       save_last: true
       every_n_train_steps: 20
       save_top_k: 1
+  - class_path: pytorch_lightning.callbacks.ModelCheckpoint  # the best validation so far
+    init_args:
+      dirpath: runs/finetune_gru/checkpoints
+      filename: best-{step}
       monitor: val/within_1pct_range
       mode: max
+      save_top_k: 1
   - class_path: pytorch_lightning.callbacks.LearningRateMonitor
     init_args:
       logging_interval: step
