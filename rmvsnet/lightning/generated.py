@@ -27,7 +27,8 @@ TRAIN_SEED_HIGH = 40000  # seeds 40000-49999 tune, >= 50000 are held out for the
 
 
 def scene_options(seed: int) -> dict:
-    """``generate_scene`` keyword arguments of training scene ``seed`` (without ``size``)."""
+    """``generate_scene`` keyword arguments of training scene ``seed`` (without ``seed``, ``size`` and the GT
+    cloud sizes, which the stream sets)."""
     from rmvsnet.data import synthetic
 
     fn = getattr(synthetic, "training_scene_options", None)
@@ -37,7 +38,8 @@ def scene_options(seed: int) -> dict:
         rng = np.random.default_rng([seed, 7])
         kind = ("ring", "walk", "stereo")[int(rng.choice(3, p=[0.45, 0.35, 0.2]))]
         opts = {"kind": kind, "num_views": 4 if kind == "stereo" else 8}
-    opts.pop("size", None)
+    for key in ("size", "seed", "gt_points", "gt_samples"):  # the stream sets these itself
+        opts.pop(key, None)
     return opts
 
 

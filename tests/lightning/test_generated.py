@@ -57,7 +57,7 @@ def test_scene_options_are_deterministic_and_varied():
     opts = [scene_options(s) for s in range(40)]
     assert opts == [scene_options(s) for s in range(40)]
     assert len({o.get("kind") for o in opts}) >= 2
-    assert all("size" not in o for o in opts)
+    assert all("size" not in o and "seed" not in o for o in opts)
 
 
 def test_datamodule_trains_from_the_stream(tmp_path):
