@@ -30,3 +30,15 @@ def assert_close(got: torch.Tensor, want: torch.Tensor, atol: float, label: str 
     err = (got.double() - want.double()).abs().max().item()
     print(f"{label}: largest difference {err:.3e} (tolerance {atol:.1e})")
     assert err <= atol, (label, err)
+
+
+def assert_near_ties(index: torch.Tensor, logits: torch.Tensor, atol: float, label: str = "") -> None:
+    """Where a lower-precision path picks another plane than the float64 reference's argmax, it picked a
+    near-tie: the reference logits (B, D, h, w) of the two planes lie within ``atol``. Prints the count and
+    the largest gap."""
+    best, want = logits.max(1)
+    picked = logits.gather(1, index[:, None])[:, 0]
+    gap = (best - picked).max().item()
+    print(f"{label}: {int((index != want).sum())} of {index.numel()} pixels pick another plane than float64, "
+          f"largest logit gap {gap:.2e} (tolerance {atol:.0e})")
+    assert gap <= atol, (label, gap)

@@ -100,7 +100,9 @@ def torch_crop_cost(crop: CropViews, depths: torch.Tensor) -> torch.Tensor:
     C, h, w = ref.shape
     c = depths.shape[0]
     n = 1 + len(crop.sources)
-    total = ref[:, None].expand(C, c, h, w).contiguous()  # (C, c, h, w)
+    # clone, not contiguous(): for c = 1 the expanded view is already contiguous, and contiguous() would
+    # return the reference features themselves, which the in-place sums below would then overwrite
+    total = ref[:, None].expand(C, c, h, w).clone(memory_format=torch.contiguous_format)  # (C, c, h, w)
     total_sq = (ref * ref)[:, None].expand(C, c, h, w).contiguous()
     for src, K_src, E_src in zip(crop.sources, crop.K_srcs, crop.E_srcs, strict=True):
         hs, ws = src.shape[-2:]

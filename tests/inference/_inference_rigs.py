@@ -1,0 +1,49 @@
+"""Rigs and models shared by the engine's tests."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from rmvsnet.models import RMVSNet
+
+
+def ring_rig(num_views: int, width: int, height: int, seed: int = 0, dtype=torch.float64):
+    """Smoothed random-texture images and an inward-looking rig (B = 1)."""
+    g = torch.Generator().manual_seed(seed)
+    noise = torch.rand(num_views, 3, height // 4, width // 4, generator=g, dtype=torch.float64)
+    images = torch.nn.functional.interpolate(noise, size=(height, width), mode="bilinear", align_corners=False)
+    f = 1.2 * width
+    K = torch.tensor([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1.0]], dtype=torch.float64)
+    E = torch.eye(4, dtype=torch.float64).repeat(num_views, 1, 1)
+    for v in range(1, num_views):
+        a = 2 * math.pi * v / (num_views - 1)
+        E[v, 0, 3], E[v, 1, 3] = 0.08 * math.cos(a), 0.08 * math.sin(a)
+    return images[None].to(dtype), K.expand(1, num_views, 3, 3).clone().to(dtype), E[None].to(dtype)
+
+
+def random_model(seed: int = 0, dtype=torch.float64, **kw) -> RMVSNet:
+    """Random weights, non-trivial BatchNorm statistics (eval mode is not the identity), a stronger recurrence
+    than PyTorch's default init (so the GRU state matters)."""
+    torch.manual_seed(seed)
+    model = RMVSNet(**kw).to(dtype)
+    with torch.no_grad():
+        for m in model.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.running_mean.uniform_(-0.2, 0.2)
+                m.running_var.uniform_(0.5, 1.5)
+        for name, p in model.regularizer.named_parameters():
+            if "cells" in name and name.endswith("weight"):
+                p.mul_(2.0)
+    return model.eval()
+
+
+def full_volume_winner(model, images, K, E, depths, direction: str) -> dict:
+    """The independent reference: all D logits from the training pass (the whole cost volume, every plane),
+    then argmax and the softmax probability of the winner, in float64."""
+    with torch.no_grad():
+        logits = model(images, K, E, depths, (direction,))[0].double()  # (B, D, h, w), ascending depth
+    prob, index = torch.softmax(logits, 1).max(1)
+    return {"index": index, "prob": prob, "depth": depths.double().gather(1, index.flatten(1)).view(index.shape),
+            "logits": logits}
