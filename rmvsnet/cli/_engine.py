@@ -26,8 +26,6 @@ def engine_device(args: argparse.Namespace):
 
 
 def apply_engine_options(args: argparse.Namespace, opts) -> None:
-    """Copy ``--backend`` / ``--device`` into a :class:`~rmvsnet.pipeline.depth.DepthOptions`, checking the device
-    now (before anything is loaded)."""
-    engine_device(args)
+    """Copy ``--backend`` / ``--device`` into a :class:`~rmvsnet.pipeline.depth.DepthOptions`."""
     opts.device = args.device
     opts.backend = args.backend

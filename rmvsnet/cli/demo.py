@@ -20,9 +20,9 @@ def add_parser(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    engine_device(args)  # --device cuda without CUDA fails before the scene is generated
     from rmvsnet.pipeline.demo import DemoConfig, run_demo
 
-    engine_device(args)  # --device cuda without CUDA fails before the scene is generated
     cfg = DemoConfig(seed=args.seed, kind=args.kind, refine=not args.no_refine, backend=args.backend,
                      device=args.device)
     r = run_demo(args.out, cfg, args.weights)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 
 from rmvsnet.cli._common import add_depth_arguments, depth_options, load_model, positive_int
-from rmvsnet.cli._engine import add_engine_arguments, apply_engine_options
+from rmvsnet.cli._engine import add_engine_arguments, apply_engine_options, engine_device
 
 
 def add_parser(sub) -> None:
@@ -29,6 +29,7 @@ def add_parser(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    engine_device(args)  # --device cuda without CUDA fails before anything is read
     from rmvsnet.data.scene import Scene
     from rmvsnet.pipeline.reconstruct import PROB_THRESHOLDS, ReconstructOptions, reconstruct
 
