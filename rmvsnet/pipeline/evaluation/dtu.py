@@ -168,18 +168,21 @@ def evaluate_dtu(
     Returns:
         dict: ``accuracy``, ``completeness``, ``overall`` (NaN when nothing is below the cap),
         ``accuracy_median``, ``completeness_median``, and counts ``n_pred`` (input), ``n_pred_reduced``
-        (after thinning), ``n_pred_in_mask``, ``n_pred_used`` (in mask and below the cap), ``n_gt``,
-        ``n_gt_above_plane``, ``n_gt_used``; ``min_spacing``, ``max_dist``, ``seed``.
+        (after thinning), ``n_pred_in_mask`` (in an observed voxel), ``n_pred_used`` (in the mask and the
+        search grid, below the cap), ``n_gt``, ``n_gt_above_plane``, ``n_gt_used`` (above the plane, in the
+        search grid, below the cap); ``min_spacing``, ``max_dist``, ``seed``.
     """
     if not max_dist > 0:
         raise InputError(f"max_dist must be > 0, got {max_dist}")
     p_all = _points(pred, "prediction")
     g = _points(gt, "ground truth")
     p = p_all[greedy_downsample(p_all, min_spacing, seed)]
-    in_mask = observed(p, obs) & in_search_grid(p, obs.bb)
-    gt_used = above_plane(g, plane) & in_search_grid(g, obs.bb)
-    d_acc = nearest_distances(p[in_mask], g) if in_mask.any() else np.zeros(0)
-    d_comp = nearest_distances(g[gt_used], p) if gt_used.any() else np.zeros(0)
+    in_mask = observed(p, obs)  # the script's DataInMask
+    above = above_plane(g, plane)  # StlAbovePlane
+    p_used = in_mask & in_search_grid(p, obs.bb)  # outside MaxDistCP's grid: distance 60, excluded
+    g_used = above & in_search_grid(g, obs.bb)
+    d_acc = nearest_distances(p[p_used], g) if p_used.any() else np.zeros(0)
+    d_comp = nearest_distances(g[g_used], p) if g_used.any() else np.zeros(0)
     acc, acc_med, n_acc = _stats(d_acc, max_dist)
     comp, comp_med, n_comp = _stats(d_comp, max_dist)
     return {
@@ -193,7 +196,7 @@ def evaluate_dtu(
         "n_pred_in_mask": int(in_mask.sum()),
         "n_pred_used": n_acc,
         "n_gt": int(len(g)),
-        "n_gt_above_plane": int(gt_used.sum()),
+        "n_gt_above_plane": int(above.sum()),
         "n_gt_used": n_comp,
         "min_spacing": float(min_spacing),
         "max_dist": float(max_dist),
