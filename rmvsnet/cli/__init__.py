@@ -76,6 +76,19 @@ def main(argv: list[str] | None = None) -> int:
         argv.remove("--debug")
     if argv and argv[0] in LIGHTNING_COMMANDS:
         return _guard(lambda: _lightning(argv), debug)
+    parser, modules = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as e:  # usage error (argparse printed it) or --help: return, do not exit
+        return _exit_code(e)
+    if args.command is None:
+        parser.print_help()
+        return EXIT_USER_ERROR
+    return _guard(lambda: modules[args.command].run(args), debug)
+
+
+def build_parser() -> tuple[argparse.ArgumentParser, dict]:
+    """The ``rmvsnet`` parser (every subcommand with the same help formatter) and subcommand -> module."""
     parser = argparse.ArgumentParser(
         prog="rmvsnet",
         formatter_class=HelpFormatter,
@@ -99,14 +112,7 @@ def main(argv: list[str] | None = None) -> int:
         mod.add_parser(sub)
     for name in LIGHTNING_COMMANDS:
         sub.add_parser(name, help=f"LightningCLI {name} (see rmvsnet {name} --help)", add_help=False)
-    try:
-        args = parser.parse_args(argv)
-    except SystemExit as e:  # usage error (argparse printed it) or --help: return, do not exit
-        return _exit_code(e)
-    if args.command is None:
-        parser.print_help()
-        return EXIT_USER_ERROR
-    return _guard(lambda: modules[args.command].run(args), debug)
+    return parser, modules
 
 
 def package_version() -> str:
@@ -199,6 +205,9 @@ def _guard(fn: Callable[[], int | None], debug: bool) -> int:
 
 
 def _lightning(argv: list[str]) -> int:
+    from rmvsnet.configs import resolve_args
+
+    argv = resolve_args(argv)  # a bad --config name fails here, before Lightning is imported
     from rmvsnet.lightning.cli import run_lightning_cli
 
     return run_lightning_cli(argv)
