@@ -6,7 +6,8 @@ Steps, as the toolbox runs them for a scene with threshold τ:
        camera-to-world) are matched one-to-one with the centres of the scene's reference COLMAP trajectory
        (``NAME_COLMAP_SfM.log``) mapped by the alignment ``NAME_trans.txt``; a similarity (rotation,
        translation, scale) is fitted by RANSAC over 6-camera samples with 0.2 (GT units) inlier distance.
-       Here: closed-form least squares (Umeyama) per sample, refitted on the best sample's inliers;
+       Here: closed-form least squares (Umeyama) per sample, refitted on the best sample's inliers until
+       they settle;
        without a trajectory the reconstruction is taken to be in the reference COLMAP frame and the
        alignment matrix itself is the start. Trajectories of every video frame (more than 1600 poses)
        are subsampled with ``NAME_mapping_reference.txt``, as in the toolbox.
@@ -113,7 +114,8 @@ def similarity_umeyama(src, dst) -> np.ndarray:
 def ransac_similarity(src, dst, threshold: float = RANSAC_DISTANCE, sample: int = RANSAC_SAMPLE,
                       iterations: int = 20000, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """RANSAC over matched points: the similarity with the most inliers (|T·src_i − dst_i| < threshold;
-    ties: smaller inlier RMSE) among ``iterations`` random ``sample``-point fits, refitted on its inliers.
+    ties: smaller inlier RMSE) among ``iterations`` random ``sample``-point fits, then refitted on its
+    inliers until they no longer change (at most 10 refits).
 
     Returns:
         (T (4, 4), inlier mask (N,)).
@@ -138,9 +140,14 @@ def ransac_similarity(src, dst, threshold: float = RANSAC_DISTANCE, sample: int 
         if key > best_key:
             best_key, best = key, (T[j], inl[j])
     T, inl = best
-    if inl.sum() >= 3:
+    for _ in range(10):  # refit on the inliers until they stop changing
+        if inl.sum() < 3:
+            break
         T = _umeyama_batch(s[inl][None], d[inl][None])[0]
-        inl = np.linalg.norm(transform_points(s, T) - d, axis=1) < threshold
+        new = np.linalg.norm(transform_points(s, T) - d, axis=1) < threshold
+        if np.array_equal(new, inl):
+            break
+        inl = new
     return T, inl
 
 
