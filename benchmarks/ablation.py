@@ -3,7 +3,7 @@ wta, zncc (and cnn3d), by scene family. Prints a markdown table.
 
     python benchmarks/ablation.py --models gru,spatial,wta,zncc --seeds 9100,9101 --kinds ring,walk
 
-Seeds 9100+ are never used in training (configs/synthetic.yaml trains on 1000+, validates on 9000+).
+Seeds 9100+ are never used in training (rmvsnet/configs/synthetic.yaml trains on 1000+, validates on 9000+).
 Learned models use the shipped weights (rmvsnet/weights/) or --weights-dir/rmvsnet_{name}.pt.
 """
 
