@@ -295,7 +295,9 @@ def release_feature_intrinsics(K: torch.Tensor) -> torch.Tensor:
     """Intrinsics of the 1/4-resolution features as the release trained its weights: fx, fy, cx, cy × 1/4.
 
     (The project's :func:`rmvsnet.geometry.intrinsics_scale` maps c → (c + 0.5)/4 − 0.5 instead; with these
-    weights the release's rule scores better, 0.53 vs 0.50 within 1 % of the range on a 320×256 scene.)
+    weights the release's rule scores better: 0.50 and 0.53 vs 0.45 and 0.50 within 1 % of the range on two
+    320×256 ring scenes, seeds 60001-60002, D = 96. Depth pixel k then describes the ray through image
+    pixel 4k, where the cams ``rmvsnet depth`` writes (project rule) put it at 4k + 1.5.)
 
     Example:
         >>> release_feature_intrinsics(torch.tensor([[100.0, 0, 64], [0, 100.0, 48], [0, 0, 1]]))[:2].tolist()
