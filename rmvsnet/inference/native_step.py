@@ -23,7 +23,8 @@ from rmvsnet import native
 from rmvsnet.geometry import plane_sweep_homographies
 from rmvsnet.models.gru import CellWeights, GRURegularizer, GRUWeights
 
-__all__ = ["NativeGRUStep", "channels_last_view", "native_cost", "native_usable"]
+__all__ = ["ConcatCell", "FusedCell", "NativeGRUStep", "SplitCell", "cell_form", "channels_last_view", "native_cost",
+           "native_usable"]
 
 CL = torch.channels_last
 
@@ -68,15 +69,17 @@ def native_cost(
 
 class NativeGRUStep:
     """The ConvGRU regularizer of one sweep on buffers it owns (its state), plane by plane, in one of four
-    forms per cell:
+    forms per cell (a class each, :func:`cell_form` choosing; each reports its own buffer size, which
+    :meth:`buffer_elements` and the memory model add up):
 
-    * fused (input and state widths multiples of 16: the paper's first cell, 16 + 16): two Winograd F(4×4,
+    * :class:`FusedCell` (input and state widths multiples of 16: the paper's first cell, 16 + 16): two Winograd F(4×4,
       3×3) convolutions (:func:`rmvsnet.native.winograd_conv3_`) that read x and h (then x and r ⊙ h) where
       they lie, their output transforms applying the gates (writing r ⊙ h and u) and the blend (the new
       state, in place): nothing is concatenated or copied;
-    * concatenated (the same widths, ``fuse=False``): one [x, h] buffer that both convolutions read; fused
-      kernels write r ⊙ h into it after the gates' conv and the new state after the candidate's;
-    * split (other widths, where oneDNN is slow): x and h convolved apart (x's gates and candidate in one
+    * :class:`ConcatCell` (x + K a multiple of 16, or those widths with ``fuse=False``): one [x, h] buffer
+      that both convolutions read; fused kernels write r ⊙ h into it after the gates' conv and the new
+      state after the candidate's;
+    * :class:`SplitCell` (other widths, where oneDNN is slow): x and h convolved apart (x's gates and candidate in one
       conv), the kernels adding the parts;
     * planar (the trailing cells of hidden width ≤ 4: the paper's 4 and 1), with the score conv:
       :func:`rmvsnet.native.planar_cell_`, vectors along the rows, where channels-last convolutions of 4 or 1
@@ -123,31 +126,14 @@ class NativeGRUStep:
         if planar is not False and reg.score.is_plain_3x3:
             while first_planar > 0 and _planar_cell(reg.cells[first_planar - 1]):
                 first_planar -= 1
-        self.cells = []
+        self.cells: list[_Cell] = []
         X = reg.reduce.weight.shape[0]
         for i, cell in enumerate(reg.cells[:first_planar]):
-            K = cell.hidden_channels
-            Wg, Wc = cell.gates.weight, cell.candidate.weight
-            bg, bc = cell.gates.bias, cell.candidate.bias
-            pad = cell.gates.padding
-            sp = (X + K) % 16 != 0 if split is None else split[i]
-            fused = (not sp and winograd is not False and fuse is not False
-                     and (X + K) % native.WINOGRAD_CHANNELS == 0 and K % native.WINOGRAD_CHANNELS == 0
-                     and cell.gates.is_plain_3x3 and cell.candidate.is_plain_3x3)
-            c = dict(K=K, X=X, split=sp, fused=fused, h=zeros(K))
-            if sp:  # x's gates and candidate in one conv (no bias on the h parts)
-                c.update(x_conv=conv(torch.cat([Wg[:, :X], Wc[:, :X]]), torch.cat([bg, bc]), pad),
-                         gh_conv=conv(Wg[:, X:], None, pad), ch_conv=conv(Wc[:, X:], None, pad), rh=zeros(K))
-            elif fused:  # Winograd convs of [x, h] and [x, r ⊙ h] whose output transforms apply the gates, the blend
-                c.update(gates=(native.winograd_weights(Wg.to(**like)), bg.to(**like).contiguous()),
-                         candidate=(native.winograd_weights(Wc.to(**like)), bc.to(**like).contiguous()),
-                         rh=zeros(K), u=zeros(K))
-                if i == 0:
-                    self.x = zeros(X)  # the reduced cost of the plane
-            else:
-                c.update(gates=conv(Wg, bg, pad), candidate=conv(Wc, bc, pad), xh=zeros(X + K))
-            self.cells.append(c)
-            X = K
+            form = cell_form(X, cell, None if split is None else split[i], winograd is not False, fuse is not False)
+            self.cells.append(form(cell, X, zeros, conv, like))
+            X = cell.hidden_channels
+        if self.cells and isinstance(self.cells[0], FusedCell):
+            self.x = zeros(self.cells[0].X)  # the reduced cost of the plane, read where it lies
         # planar cells: their input (the last channels-last map, transposed), then per cell h, r ⊙ h, u
         tail = reg.cells[first_planar:]
         maps = native.planar_maps(X + 3 * sum(cell.hidden_channels for cell in tail), height, width, dtype)
@@ -174,33 +160,13 @@ class NativeGRUStep:
         planar cells write the plane's scores into ``scores[j]`` (h, w)."""
         cells = self.cells
         for k, c in enumerate(cells):
-            K, X, h = c["K"], c["X"], c["h"]
-            if k + 1 < len(cells) and not cells[k + 1]["split"] and not cells[k + 1]["fused"]:
-                outs = [cells[k + 1]["xh"][:, :K]]  # the next cell's input slots
-            else:
-                outs = []
-            if k + 1 == len(cells) and not self.planar:
+            nxt = cells[k + 1] if k + 1 < len(cells) else None
+            outs = [] if nxt is None or nxt.input_slot is None else [nxt.input_slot]
+            if nxt is None and not self.planar:
                 outs.append(self.history[j : j + 1])
-            if c["fused"]:  # conv([x, h]) → r ⊙ h, u; conv([x, r ⊙ h]) → the new state, in place
-                xin = x if k == 0 else cells[k - 1]["h"]
-                native.winograd_gru_gates_(xin, *c["gates"], h, c["rh"], c["u"])
-                native.winograd_gru_blend_(xin, c["rh"], *c["candidate"], c["u"], h, tuple(outs))
-            elif c["split"]:
-                xin = x if k == 0 else cells[k - 1]["h"]
-                xg = c["x_conv"](xin)  # (1, 3K): x's [r, u, candidate]
-                gh = c["gh_conv"](h)  # (1, 2K)
-                native.gru_gates_(xg[:, : 2 * K], h, c["rh"], gh[:, K:], g2=gh)
-                ch = c["ch_conv"](c["rh"])
-                native.gru_blend_(xg[:, 2 * K :], gh[:, K:], h, tuple(outs), c2=ch)
-            else:
-                xh = c["xh"]
-                g = c["gates"](xh)
-                native.gru_gates_(g, h, xh[:, X:], g[:, K:])
-                cand = c["candidate"](xh)
-                copy = (xh[:, :X], x_next) if k == 0 and x_next is not None else None
-                native.gru_blend_(cand, g[:, K:], h, (xh[:, X:], *outs), copy=copy)
+            c.step(x if k == 0 else cells[k - 1].h, tuple(outs), x_next if k == 0 else None)
         if self.planar:
-            native.to_planar_(self.planar_input, cells[-1]["h"] if cells else x)
+            native.to_planar_(self.planar_input, cells[-1].h if cells else x)
             xin = self.planar_input
             for c in self.planar:
                 native.planar_cell_(xin, c["h"], c["rh"], c["u"], c["gates"], c["candidate"])
@@ -214,14 +180,14 @@ class NativeGRUStep:
             raise ValueError(f"at most {self.chunk} planes per call, got {c}")
         first = self.cells[0] if self.cells else None
         scores = torch.empty(c, *cost.shape[2:], dtype=self.dtype) if self.planar else None
-        if first is not None and first["fused"]:
+        if isinstance(first, FusedCell):
             for j in range(c):
                 self.reduce.into(cost[j : j + 1], self.x)
                 self._plane(self.x, j, None, scores)
             return scores[None] if self.planar else self.score(self.history[:c])[:, 0][None]
         x = self.reduce(cost[:1])  # (1, X, h, w)
-        if first is not None and not first["split"]:
-            native.copy_channels_(first["xh"][:, : first["X"]], x)
+        if first is not None and first.input_slot is not None:
+            native.copy_channels_(first.input_slot, x)
         for j in range(c):
             # the next plane's reduce conv does not depend on the state: run it now, so its copy into the
             # [x, h] buffer rides on this plane's blend
@@ -242,18 +208,15 @@ class NativeGRUStep:
         first_planar = n
         while first_planar > 0 and hidden_channels[first_planar - 1] <= native.PLANAR_MAX_HIDDEN:
             first_planar -= 1
-        wide = native.WINOGRAD_CHANNELS
-        fused = [(x + k) % wide == 0 and k % wide == 0
-                 for x, k in zip((input_channels, *hidden_channels), hidden_channels[:first_planar], strict=False)]
+        forms, x = [], input_channels
+        for k in hidden_channels[:first_planar]:
+            forms.append(cell_form(x, k))
+            x = k
         # the reduced cost: one map in place for a fused first cell, else this plane's and the next
-        per_pixel, x = (1 if fused and fused[0] else 2) * input_channels, input_channels
-        for k, f in zip(hidden_channels[:first_planar], fused, strict=True):
-            if f:  # state, r ⊙ h, u
-                per_pixel += 3 * k
-            elif (x + k) % 16 == 0:  # state, [x, h], conv outputs
-                per_pixel += k + x + k + 3 * k
-            else:  # state, r ⊙ h, conv outputs
-                per_pixel += k + k + 6 * k
+        per_pixel = (1 if forms and forms[0] is FusedCell else 2) * input_channels
+        x = input_channels
+        for k, form in zip(hidden_channels[:first_planar], forms, strict=True):
+            per_pixel += form.elements_per_pixel(x, k)
             x = k
         planar = 0
         if first_planar < n:
@@ -267,7 +230,123 @@ class NativeGRUStep:
     @property
     def state(self) -> list[torch.Tensor]:
         """The hidden states (1, K, h, w): channels-last, then the planar cells' (the buffers themselves)."""
-        return [cell["h"] for cell in self.cells] + [cell["h"][None] for cell in self.planar]
+        return [cell.h for cell in self.cells] + [cell["h"][None] for cell in self.planar]
+
+
+def cell_form(x: int, cell: CellWeights | int, split: bool | None = None, winograd: bool = True,
+              fuse: bool = True) -> type[_Cell]:
+    """The form a channels-last ConvGRU cell with input width ``x`` runs in (one rule for the step and for
+    its memory model): :class:`FusedCell` where both widths are multiples of the Winograd block (16) and
+    both convs are plain 3×3, :class:`ConcatCell` where ``x + K`` is a multiple of 16, else
+    :class:`SplitCell`; ``split`` forces split (True) or concatenated (False), ``winograd``/``fuse`` False
+    rule the fused form out. ``cell`` may be a bare hidden width (K, 3×3 convs assumed).
+
+    Example:
+        >>> [cell_form(16, 16).__name__, cell_form(16, 4).__name__, cell_form(12, 4).__name__]
+        ['FusedCell', 'SplitCell', 'ConcatCell']
+    """
+    k = cell if isinstance(cell, int) else cell.hidden_channels
+    plain = True if isinstance(cell, int) else cell.gates.is_plain_3x3 and cell.candidate.is_plain_3x3
+    sp = (x + k) % 16 != 0 if split is None else split
+    wide = native.WINOGRAD_CHANNELS
+    if not sp and winograd and fuse and (x + k) % wide == 0 and k % wide == 0 and plain:
+        return FusedCell
+    return SplitCell if sp else ConcatCell
+
+
+class _Cell:
+    """One channels-last ConvGRU cell of :class:`NativeGRUStep`, on buffers it owns; ``h`` its state
+    (1, K, h, w). ``input_slot``: the map the previous cell (or the reduce conv) must write this cell's input
+    into, or None when the cell reads its input where it lies."""
+
+    input_slot: torch.Tensor | None = None
+
+    def __init__(self, cell: CellWeights, X: int, zeros, conv, like: dict):
+        self.K, self.X = cell.hidden_channels, X
+        self.h = zeros(self.K)
+
+    def step(self, x: torch.Tensor, outs: tuple[torch.Tensor, ...], x_next: torch.Tensor | None) -> None:
+        """One plane: input x (1, X, h, w) → the new state in ``h``, copied into each of ``outs``; ``x_next``,
+        the next plane's reduced cost, goes into this (first) cell's input slot in the same pass where the
+        form can."""
+        raise NotImplementedError
+
+    @staticmethod
+    def elements_per_pixel(x: int, k: int) -> int:
+        """Elements per pixel of the maps this form holds at its peak (its buffers and conv outputs)."""
+        raise NotImplementedError
+
+
+class FusedCell(_Cell):
+    """Both widths multiples of 16 (the paper's first cell, 16 + 16): two Winograd F(4×4, 3×3) convolutions
+    (:func:`rmvsnet.native.winograd_gru_gates_`, :func:`~rmvsnet.native.winograd_gru_blend_`) that read x and
+    h (then x and r ⊙ h) where they lie, their output transforms applying the gates (writing r ⊙ h and u) and
+    the blend (the new state, in place): nothing is concatenated or copied."""
+
+    def __init__(self, cell: CellWeights, X: int, zeros, conv, like: dict):
+        super().__init__(cell, X, zeros, conv, like)
+        g, c = cell.gates, cell.candidate
+        self.gates = (native.winograd_weights(g.weight.to(**like)), g.bias.to(**like).contiguous())
+        self.candidate = (native.winograd_weights(c.weight.to(**like)), c.bias.to(**like).contiguous())
+        self.rh, self.u = zeros(self.K), zeros(self.K)
+
+    def step(self, x, outs, x_next):
+        native.winograd_gru_gates_(x, *self.gates, self.h, self.rh, self.u)
+        native.winograd_gru_blend_(x, self.rh, *self.candidate, self.u, self.h, outs)
+
+    @staticmethod
+    def elements_per_pixel(x: int, k: int) -> int:
+        return 3 * k  # state, r ⊙ h, u
+
+
+class ConcatCell(_Cell):
+    """``x + K`` a multiple of 16 (oneDNN's fast widths): one [x, h] buffer that both convolutions read; the
+    kernels write r ⊙ h into it after the gates' conv and the new state after the candidate's (and, for the
+    first cell, the next plane's reduced cost into its x slot)."""
+
+    def __init__(self, cell: CellWeights, X: int, zeros, conv, like: dict):
+        super().__init__(cell, X, zeros, conv, like)
+        self.gates = conv(cell.gates.weight, cell.gates.bias, cell.gates.padding)
+        self.candidate = conv(cell.candidate.weight, cell.candidate.bias, cell.candidate.padding)
+        self.xh = zeros(X + self.K)
+        self.input_slot = self.xh[:, :X]
+
+    def step(self, x, outs, x_next):
+        xh, K, X = self.xh, self.K, self.X
+        g = self.gates(xh)
+        native.gru_gates_(g, self.h, xh[:, X:], g[:, K:])
+        cand = self.candidate(xh)
+        copy = (xh[:, :X], x_next) if x_next is not None else None
+        native.gru_blend_(cand, g[:, K:], self.h, (xh[:, X:], *outs), copy=copy)
+
+    @staticmethod
+    def elements_per_pixel(x: int, k: int) -> int:
+        return k + (x + k) + 3 * k  # state, [x, h], conv outputs
+
+
+class SplitCell(_Cell):
+    """Other widths (where oneDNN is slow on the concatenation): x and h convolved apart (x's gates and
+    candidate in one conv), the kernels adding the parts."""
+
+    def __init__(self, cell: CellWeights, X: int, zeros, conv, like: dict):
+        super().__init__(cell, X, zeros, conv, like)
+        g, c = cell.gates, cell.candidate
+        self.x_conv = conv(torch.cat([g.weight[:, :X], c.weight[:, :X]]), torch.cat([g.bias, c.bias]), g.padding)
+        self.gh_conv = conv(g.weight[:, X:], None, g.padding)  # no bias on the h parts
+        self.ch_conv = conv(c.weight[:, X:], None, c.padding)
+        self.rh = zeros(self.K)
+
+    def step(self, x, outs, x_next):
+        K = self.K
+        xg = self.x_conv(x)  # (1, 3K): x's [r, u, candidate]
+        gh = self.gh_conv(self.h)  # (1, 2K)
+        native.gru_gates_(xg[:, : 2 * K], self.h, self.rh, gh[:, K:], g2=gh)
+        ch = self.ch_conv(self.rh)
+        native.gru_blend_(xg[:, 2 * K :], gh[:, K:], self.h, outs, c2=ch)
+
+    @staticmethod
+    def elements_per_pixel(x: int, k: int) -> int:
+        return k + k + 6 * k  # state, r ⊙ h, conv outputs
 
 
 class _Conv:

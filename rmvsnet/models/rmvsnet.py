@@ -233,7 +233,10 @@ class RMVSNet(nn.Module):
         streaming: bool | None = None,
         enable_grad: bool = False,
     ) -> dict[str, torch.Tensor]:
-        """Winner-take-all depth and its softmax probability at 1/4 resolution.
+        """Winner-take-all depth and its softmax probability at 1/4 resolution: the plain, differentiable
+        reference (one tile, this model's own modules). Callers that ship results use the depth engine,
+        :func:`rmvsnet.inference.infer` (tiles, backends), which the tests compare with this and with the
+        full volume's softmax.
 
         Args:
             images, K, E, depths: as :meth:`forward`.

@@ -12,7 +12,7 @@ import torch
 import torch.nn.functional as F
 
 from rmvsnet import native
-from rmvsnet.inference.native_step import NativeGRUStep
+from rmvsnet.inference.native_step import ConcatCell, FusedCell, NativeGRUStep, SplitCell, cell_form
 from rmvsnet.models import GRURegularizer
 from rmvsnet.models.gru import ConvGRUCell
 
@@ -457,6 +457,9 @@ def test_gru_step_planar_winograd_options(dtype, atol, planar, winograd):
     assert len(step.planar) == (0 if planar is False else 2)
     assert len(step.cells) == (3 if planar is False else 1)
     assert step.reduce.winograd == (winograd is None)
+    # the cell forms: the first cell (16 + 16) fused by Winograd unless Winograd is off (then concatenated)
+    assert isinstance(step.cells[0], FusedCell if winograd is None else ConcatCell)
+    assert [cell_form(x, k) for x, k in ((16, 16), (16, 4), (4, 1))] == [FusedCell, SplitCell, SplitCell]
 
 
 @pytest.mark.parametrize("dtype,atol", [(torch.float64, 1e-12), (torch.float32, 2e-5)])
@@ -474,4 +477,4 @@ def test_gru_step_odd_size_split_and_planar(dtype, atol):
     """The paper's widths on a 13x37 crop with the first cell split: Winograd on odd sizes, planar (4, 1) tails."""
     reg = strong_regularizer(dtype, seed=4)
     step = compare_step(reg, dtype, atol, 13, 37, split=[True])
-    assert step.cells[0]["split"] and len(step.planar) == 2
+    assert isinstance(step.cells[0], SplitCell) and len(step.planar) == 2
