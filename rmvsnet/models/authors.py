@@ -170,7 +170,10 @@ class UNetFeatureNet(nn.Module):
     of its size: 64 (1/8), 32 (1/4), 16 (1/2), 8 (1); ``head`` 5×5 stride 2 → 16 (1/2), two blocks,
     5×5 stride 2 → 32 (1/4), one block, and a plain 3×3 conv 32 → 32 (no bias, no norm).
 
-    The weights were trained on images read by OpenCV (BGR); :attr:`bgr` flips RGB input to BGR first.
+    The weights were trained on images read by OpenCV (BGR order): with ``bgr`` (default) the RGB input is
+    flipped to BGR first. On four real DTU photos (scan 65, 640×480, D = 192) BGR covered 0.723 of the
+    object masks with probability ≥ 0.3 and RGB 0.716 (higher in 3 of 4 views); on a generated scene the
+    two scored alike (colours there are random).
     H, W must be multiples of 4; they are zero-padded (after standardisation) at the bottom/right to
     multiples of 16 and the output cropped, so feature pixel (i, j) keeps its place.
 
@@ -179,7 +182,7 @@ class UNetFeatureNet(nn.Module):
         torch.Size([2, 32, 6, 10])
     """
 
-    def __init__(self, base_channels: int = 8, out_channels: int = 32, bgr: bool = False):
+    def __init__(self, base_channels: int = 8, out_channels: int = 32, bgr: bool = True):
         super().__init__()
         c = base_channels
         self.bgr = bgr
@@ -337,7 +340,7 @@ class AuthorsRMVSNet(nn.Module):
 
     Args:
         volume_chunk: planes warped at once when a full cost volume is built (training pass).
-        bgr: feed the feature net BGR (the release's OpenCV order) instead of RGB.
+        bgr: feed the feature net BGR, the release's OpenCV order (default), instead of RGB.
 
     Example:
         >>> net = AuthorsRMVSNet().eval()
@@ -355,7 +358,7 @@ class AuthorsRMVSNet(nn.Module):
     tileable = False
     regularizer_name = "authors-dtu"
 
-    def __init__(self, volume_chunk: int = 16, bgr: bool = False):
+    def __init__(self, volume_chunk: int = 16, bgr: bool = True):
         super().__init__()
         self.net = _ReleaseCore(volume_chunk, bgr)
 
