@@ -99,6 +99,12 @@ def _declare(lib: ctypes.CDLL) -> None:
         getattr(lib, f"rmvsnet_winograd_conv3_{suffix}").argtypes = [p, i64, i64, i64, p, i64, i64, i64, i64, i64,
                                                                      p, p, p, i64, i64, i64,
                                                                      ctypes.POINTER(_Epilogue), i32]
+        # return types, set once with the argument types: the kernels that check a width return nonzero on
+        # failure (c_int, checked by their wrappers); the others return nothing
+        for name in ("gru_gates", "gru_blend", "planar_cell"):
+            getattr(lib, f"rmvsnet_{name}_{suffix}").restype = i32
+        for name in ("variance_cost", "copy_channels", "planar_score", "to_planar", "winograd_conv3"):
+            getattr(lib, f"rmvsnet_{name}_{suffix}").restype = None
 
 
 def _load() -> ctypes.CDLL | None:
@@ -356,9 +362,10 @@ def planar_cell_(x: torch.Tensor, h: torch.Tensor, rh: torch.Tensor, u: torch.Te
     ptrs = [_planar(x, "x", X, h), _planar(h, "h", K, h), _planar(rh, "rh", K, h), _planar(u, "u", K, h)]
     H, W = h.shape[1:]
     rs = _planar_row_stride(W)
-    getattr(lib, f"rmvsnet_planar_cell_{sfx}")(ptrs[0], X, ptrs[1], ptrs[2], ptrs[3], K, wg.data_ptr(),
-                                               bg.data_ptr(), wc.data_ptr(), bc.data_ptr(), H, W, (H + 2) * rs, rs,
-                                               torch.get_num_threads())
+    if getattr(lib, f"rmvsnet_planar_cell_{sfx}")(ptrs[0], X, ptrs[1], ptrs[2], ptrs[3], K, wg.data_ptr(),
+                                                  bg.data_ptr(), wc.data_ptr(), bc.data_ptr(), H, W, (H + 2) * rs,
+                                                  rs, torch.get_num_threads()):
+        raise ValueError(f"hidden width {K} exceeds the planar kernels' {PLANAR_MAX_HIDDEN}")
 
 
 def planar_weights(weight: torch.Tensor, bias: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
