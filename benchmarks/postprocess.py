@@ -21,11 +21,11 @@ import numpy as np
 
 from rmvsnet.data.scene import Scene
 from rmvsnet.data.synthetic import generate_scene
-from rmvsnet.geometry.refinement import RefinementConfig
 from rmvsnet.pipeline.depth import DepthOptions, run_depth
 from rmvsnet.pipeline.evaluation import evaluate_clouds
 from rmvsnet.pipeline.pointcloud import read_ply
 from rmvsnet.pipeline.reconstruct import ReconstructOptions, fuse_scene
+from rmvsnet.pipeline.refine import RefinementConfig
 from rmvsnet.weights import load_pretrained
 
 VARIANTS = {

@@ -25,11 +25,11 @@ from rmvsnet.data.io import read_cam
 from rmvsnet.data.scene import Scene
 from rmvsnet.data.synthetic import generate_scene
 from rmvsnet.geometry import camera_centers, similarity_from_points
-from rmvsnet.geometry.refinement import RefinementConfig
 from rmvsnet.pipeline.depth import DepthOptions
 from rmvsnet.pipeline.evaluation import evaluate_clouds
 from rmvsnet.pipeline.pointcloud import read_ply
 from rmvsnet.pipeline.reconstruct import ReconstructOptions, reconstruct
+from rmvsnet.pipeline.refine import RefinementConfig
 from rmvsnet.weights import load_pretrained
 
 

@@ -111,8 +111,8 @@ def add_depth_arguments(p: argparse.ArgumentParser, upsample: int = 1) -> None:
 
 
 def depth_options(args: argparse.Namespace):
-    from rmvsnet.geometry.refinement import RefinementConfig
     from rmvsnet.pipeline.depth import DepthOptions
+    from rmvsnet.pipeline.refine import RefinementConfig
 
     if not args.scale > 0:
         raise InputError(f"--scale must be > 0, got {args.scale}")

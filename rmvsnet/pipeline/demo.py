@@ -10,9 +10,9 @@ import numpy as np
 import torch
 
 from rmvsnet.data.scene import Scene
-from rmvsnet.geometry.refinement import RefinementConfig
 from rmvsnet.pipeline.depth import DepthOptions
 from rmvsnet.pipeline.reconstruct import ReconstructOptions, reconstruct
+from rmvsnet.pipeline.refine import RefinementConfig
 
 __all__ = ["DemoConfig", "run_demo"]
 

@@ -19,7 +19,7 @@ from rmvsnet.data.io import CamFile, read_pfm, write_cam, write_pfm
 from rmvsnet.data.scene import LoadedView, Scene
 from rmvsnet.errors import InputError
 from rmvsnet.geometry import depth_hypotheses, intrinsics_scale, num_depth_from_resolution
-from rmvsnet.geometry.refinement import RefinementConfig, refine_depth
+from rmvsnet.pipeline.refine import RefinementConfig, RefinementInputs, refine
 
 __all__ = ["DepthOptions", "ViewDepth", "check_memory", "check_views", "choose_num_depth", "estimate_view_depth",
            "run_depth", "view_outputs"]
@@ -143,10 +143,11 @@ def estimate_view_depth(scene: Scene, ref: int, model: torch.nn.Module, opts: De
             interval = depth.double() ** 2 * (1 / dmin - 1 / dmax) / (D - 1)
         else:
             interval = torch.full_like(depth, (dmax - dmin) / (D - 1)).double()
-        refined = refine_depth(
-            depth[None].double(), imgs[:, 0].double(), imgs[:, 1:].double(), K[:, 0].double(), E[:, 0].double(),
-            K[:, 1:].double(), E[:, 1:].double(), interval[None], valid=(depth > 0)[None], config=opts.refinement,
-        )[0].float()
+        # the refinement works in float32 (analytic gradient); K and E stay float64 for the projection
+        refined = refine(RefinementInputs(
+            ref_image=imgs[:, 0].float(), src_images=imgs[:, 1:].float(), K_ref=K[:, 0].double(),
+            E_ref=E[:, 0].double(), K_src=K[:, 1:].double(), E_src=E[:, 1:].double(), depth=depth[None].float(),
+            interval=interval[None].float(), valid=(depth > 0)[None]), opts.refinement)[0]
     clean = lambda t: torch.nan_to_num(t.float(), nan=0.0, posinf=0.0, neginf=0.0).cpu().numpy()  # noqa: E731
     return ViewDepth(ref, clean(depth), clean(prob).clip(0, 1), Kd.numpy(), views[0].E, dmin, dmax, D,
                      None if refined is None else clean(refined))

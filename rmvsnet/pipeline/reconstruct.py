@@ -18,12 +18,12 @@ import torch.nn.functional as F
 
 from rmvsnet.data.scene import Scene
 from rmvsnet.geometry import intrinsics_scale
-from rmvsnet.geometry.refinement import RefinementConfig
 from rmvsnet.pipeline.depth import DepthOptions, read_view_depth, run_depth
 from rmvsnet.pipeline.filtering import geometric_filter, photometric_mask
 from rmvsnet.pipeline.fusion import FusedCloud, FusionConfig, fuse_depth_maps
 from rmvsnet.pipeline.pictures import render_point_cloud, save_png
 from rmvsnet.pipeline.pointcloud import write_ply
+from rmvsnet.pipeline.refine import RefinementConfig
 
 #: Default photometric thresholds per model: 0.3 for the GRU (paper), 0.8 for MVSNet's 3D CNN; the ZNCC
 #: sweep's softmax confidences are flatter (median ≈ 0.1 on synthetic ring scenes), so 0.1.

@@ -1,0 +1,424 @@
+"""The variational depth refinement's optimiser (R-MVSNet §4.2): gradient descent on the energy of
+:mod:`rmvsnet.geometry.refinement`, with the paper's step schedule, near the initial depth.
+
+Convention:
+    * **Variable.** The optimiser works on a dimensionless offset ``x`` from the initial map, in
+      *inverse depth*: ``1/D = 1/D₀ + x·u(p)/D₀²`` where ``u(p) = min(ι(p), unit_pixels / r(p))`` is one
+      unit in depth, ι the depth interval (one plane step of the sweep that produced D₀) and ``r`` the
+      RMS over the sources that see p of ``|∂(source pixel)/∂D|`` on the photo grid. One unit of x moves
+      the source projections by ``unit_pixels`` (or less where one whole interval moves them less); the
+      step λ applies to x, so nothing depends on the units of depth. After every step x is clamped so
+      the depth stays within ``±max_offset`` plane steps and at most ``max_depth_ratio·D₀``.
+    * **Smoothness unit.** The smoothness is taken in units ``v = min(max(u(p), u(p')), u_ref)``, u_ref
+      the ``smoothness_unit_quantile`` of u over the valid pixels: in units of x where units are small,
+      in depth units (the paper's (D(p) − D(p'))²) above u_ref, so far, coarsely measured pixels lean on
+      their neighbours. The step at each pixel is divided by the stiffness that adds, ``(v_p/u(p))²``
+      with ``v_p = min(u(p), u_ref)`` (a Jacobi-style preconditioner); pairs whose initial depths differ
+      by more than ``2·max_offset`` plane steps are left out (two clamped pixels can never meet).
+    * **Resolutions.** The depth is refined on the grid ``(h·upsample, w·upsample)`` (bilinear over valid
+      pixels). The photo term is evaluated on its own grid, ``photo_scale`` × the image size (the
+      images are resized to it, antialiased when shrinking, K follows with integer pixel centres), with
+      the refined depth upsampled bilinearly to it; ``photo_scale = None`` uses the depth grid itself.
+    * **Intensities.** Images in [0, 1]; the smoothness weights scale them by ``intensity_scale``
+      (64: w = 1/e at ΔI ≈ 0.05 of the range with σ = 10).
+    * The analytic gradient runs in float32 a band of ``band_rows`` rows at a time (every temporary
+      stays small; no full-map allocation per term); ``gradient="autograd"`` takes the same step through
+      the differentiable reference energy instead (``create_graph`` keeps the result differentiable
+      end to end w.r.t. depth, images and cameras).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+from rmvsnet.errors import InputError
+from rmvsnet.geometry._checks import check_shape
+from rmvsnet.geometry.cameras import intrinsics_scale
+from rmvsnet.geometry.refinement import (
+    photometric_energy,
+    photometric_energy_and_gradient,
+    project_depth,
+    projection_coefficients,
+    smoothness_energy,
+    smoothness_energy_and_gradient,
+    smoothness_weights,
+)
+
+__all__ = ["RefinementConfig", "RefinementInputs", "refine", "refinement_energy"]
+
+_QUANTILE_MAX = 1 << 24
+
+
+@dataclass
+class RefinementConfig:
+    """Parameters of the refinement, with the paper's defaults where the paper gives them.
+
+    Attributes:
+        iterations: gradient-descent steps (paper: 20).
+        step: initial step λ(0) on the normalised offset x (paper: 10).
+        decay: step decay, λ(t) = decay·λ(t−1) (paper: 0.9).
+        max_offset: the depth stays within ±max_offset plane steps of the initial map.
+        smoothness: λ_s, weight of the smoothness term (the paper gives the form, not the weight).
+        sigma: σ of the smoothness weights (paper: 10), on the intensity scale below.
+        intensity_scale: factor from [0, 1] images to the scale σ refers to.
+        window: ZNCC box size of the photo cost (odd).
+        upsample: integer factor applied to the input depth before refinement (paper: 2 on Tanks
+            and Temples, 1 elsewhere).
+        upsample_mode: "bilinear" (over valid pixels) or "nearest".
+        photo_scale: resolution of the photo term relative to the images (None: the depth grid).
+        unit_pixels: epipolar motion (px on the photo grid, RMS over the sources) of one unit of x.
+        zncc_eps: variance regulariser of the ZNCC.
+        max_depth_ratio: the refined depth never exceeds this multiple of the initial one.
+        min_window_fraction: a view counts at a pixel only where it sees at least this fraction of
+            the ZNCC window's in-image pixels.
+        smoothness_unit_quantile: u_ref (module Convention) is this quantile of the per-pixel units.
+        band_rows: rows of the photo grid per band of the analytic gradient.
+        gradient_radius: the step is the gradient averaged over a (2r+1)² box of pixels whose initial
+            depths are within ±max_offset plane steps of the pixel's (0: the plain gradient).
+    """
+
+    iterations: int = 20
+    step: float = 10.0
+    decay: float = 0.9
+    max_offset: float = 2.0
+    smoothness: float = 0.02
+    sigma: float = 10.0
+    intensity_scale: float = 64.0
+    window: int = 5
+    upsample: int = 1
+    upsample_mode: str = "bilinear"
+    photo_scale: float | None = None
+    unit_pixels: float = 0.25
+    zncc_eps: float = 3e-2
+    max_depth_ratio: float = 2.0
+    min_window_fraction: float = 0.5
+    smoothness_unit_quantile: float = 0.5
+    band_rows: int = 32
+    gradient_radius: int = 0
+
+    def __post_init__(self) -> None:
+        if self.iterations < 0:
+            raise InputError(f"iterations must be >= 0, got {self.iterations}")
+        if not (self.step >= 0 and self.decay > 0 and self.max_offset >= 0 and self.smoothness >= 0):
+            raise InputError("step, max_offset and smoothness must be >= 0 and decay > 0")
+        if self.unit_pixels <= 0 or self.zncc_eps <= 0 or self.max_depth_ratio <= 1:
+            raise InputError("unit_pixels and zncc_eps must be > 0 and max_depth_ratio > 1")
+        if not 0 <= self.smoothness_unit_quantile <= 1:
+            raise InputError(f"smoothness_unit_quantile must be in [0, 1], got {self.smoothness_unit_quantile}")
+        if not 0 <= self.min_window_fraction <= 1:
+            raise InputError("min_window_fraction must be in [0, 1]")
+        if self.sigma <= 0 or self.intensity_scale <= 0:
+            raise InputError(f"sigma and intensity_scale must be > 0, got {self.sigma}, {self.intensity_scale}")
+        if self.window < 1 or self.window % 2 == 0:
+            raise InputError(f"window must be a positive odd size, got {self.window}")
+        if int(self.upsample) != self.upsample or self.upsample < 1:
+            raise InputError(f"upsample must be a positive integer, got {self.upsample}")
+        if self.upsample_mode not in ("bilinear", "nearest"):
+            raise InputError(f"upsample_mode must be 'bilinear' or 'nearest', got {self.upsample_mode!r}")
+        if self.photo_scale is not None and not self.photo_scale > 0:
+            raise InputError(f"photo_scale must be > 0 or None, got {self.photo_scale}")
+        if self.band_rows < 1:
+            raise InputError(f"band_rows must be >= 1, got {self.band_rows}")
+
+
+@dataclass
+class RefinementInputs:
+    """What the refinement refines, and against what.
+
+    Attributes:
+        ref_image: (B, C, H, W) in [0, 1] at full resolution.
+        src_images: (B, S, C, Hs, Ws) in [0, 1].
+        K_ref: (B, 3, 3) for (H, W). E_ref: (B, 4, 4) world→camera.
+        K_src: (B, S, 3, 3) for (Hs, Ws). E_src: (B, S, 4, 4).
+        depth: (B, h, w) initial z-depths (e.g. winner-take-all at 1/4 resolution); 0 = none.
+        interval: (B,), a float or (B, h, w): one depth-plane step at each pixel (for inverse-depth
+            planes ``ι ≈ d²·(1/d_min − 1/d_max)/(D − 1)``); sets the units of the step and the clamp.
+        valid: optional (B, h, w) bool; pixels outside it (and with depth 0) come back as 0.
+    """
+
+    ref_image: torch.Tensor
+    src_images: torch.Tensor
+    K_ref: torch.Tensor
+    E_ref: torch.Tensor
+    K_src: torch.Tensor
+    E_src: torch.Tensor
+    depth: torch.Tensor
+    interval: torch.Tensor | float
+    valid: torch.Tensor | None = None
+
+    def check(self) -> None:
+        check_shape(self.depth, ["B", "H", "W"], "depth")
+        check_shape(self.ref_image, ["B", "C", "H", "W"], "ref_image")
+        check_shape(self.src_images, ["B", "S", "C", "H", "W"], "src_images")
+        check_shape(self.K_ref, ["B", 3, 3], "K_ref")
+        check_shape(self.E_ref, ["B", 4, 4], "E_ref")
+        check_shape(self.K_src, ["B", "S", 3, 3], "K_src")
+        check_shape(self.E_src, ["B", "S", 4, 4], "E_src")
+        B, S = self.src_images.shape[:2]
+        if any(t.shape[0] != B for t in (self.ref_image, self.depth, self.K_ref, self.E_ref)):
+            raise InputError("depth, ref_image, src_images, K_ref and E_ref must share the batch size B")
+        if self.K_src.shape[:2] != (B, S) or self.E_src.shape[:2] != (B, S):
+            raise InputError(f"K_src and E_src must be (B, S, ...) = ({B}, {S}, ...), got {tuple(self.K_src.shape)}")
+        if self.src_images.shape[2] != self.ref_image.shape[1]:
+            raise InputError("reference and source images must have the same number of channels")
+        if S < 1:
+            raise InputError("at least one source view is needed")
+        if not torch.is_floating_point(self.depth):
+            raise InputError("depth must be a floating-point tensor")
+        if self.valid is not None and tuple(self.valid.shape) != tuple(self.depth.shape):
+            raise InputError(f"valid must be (B, h, w) like depth {tuple(self.depth.shape)}, "
+                             f"got {tuple(self.valid.shape)}")
+
+
+def _positive_map(value: torch.Tensor | float, depth: torch.Tensor, ok: torch.Tensor, name: str) -> torch.Tensor:
+    """(B,), scalar or (B, H, W) → (B, H, W), checked positive where ``ok`` (1 elsewhere)."""
+    B, H, W = depth.shape
+    iv = torch.as_tensor(value, dtype=depth.dtype, device=depth.device)
+    if iv.dim() <= 1:
+        iv = iv.reshape(-1)
+        if iv.numel() not in (1, B):
+            raise InputError(f"{name} must be (B,) = ({B},) or (B, H, W), got {tuple(iv.shape)}")
+        iv = iv.expand(B)[:, None, None].expand(B, H, W)
+    elif iv.shape != (B, H, W):
+        raise InputError(f"{name} must be (B,) or (B, H, W) = {(B, H, W)}, got {tuple(iv.shape)}")
+    if not bool(torch.all((iv[ok] > 0) & torch.isfinite(iv[ok]))):
+        raise InputError(f"{name} must be positive and finite wherever there is a depth")
+    return torch.where(ok, iv, torch.ones_like(iv))
+
+
+def _upsample_valid(x: torch.Tensor, ok: torch.Tensor, size: tuple[int, int], mode: str) -> torch.Tensor:
+    """(B, h, w) values on valid pixels → (B, *size), bilinear over the valid pixels only (or nearest)."""
+    if tuple(x.shape[-2:]) == tuple(size):
+        return x
+    if mode == "nearest":
+        return F.interpolate(x[:, None], size=size, mode="nearest")[:, 0]
+    m = ok[:, None].to(x.dtype)
+    num = F.interpolate((x * m.squeeze(1))[:, None], size=size, mode="bilinear", align_corners=False)
+    den = F.interpolate(m, size=size, mode="bilinear", align_corners=False)
+    return (num / den.clamp_min(1e-12))[:, 0]
+
+
+def _valid_up(ok: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    if tuple(ok.shape[-2:]) == tuple(size):
+        return ok
+    return F.interpolate(ok[:, None].float(), size=size, mode="nearest")[:, 0] > 0.5
+
+
+def _resize_images(images: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """(N, C, H, W) → (N, C, *size), bilinear with integer pixel centres, antialiased when shrinking."""
+    if tuple(images.shape[-2:]) == tuple(size):
+        return images
+    shrink = size[0] < images.shape[-2] or size[1] < images.shape[-1]
+    return F.interpolate(images, size=size, mode="bilinear", align_corners=False, antialias=shrink)
+
+
+def _unit_reference(unit: torch.Tensor, valid: torch.Tensor, quantile: float) -> torch.Tensor:
+    """Per batch element, the ``quantile`` of ``unit`` over the valid pixels → (B, 1, 1) (1 where none)."""
+    refs = []
+    for u, ok in zip(unit, valid, strict=True):
+        values = u[ok]
+        if values.numel() > _QUANTILE_MAX:  # torch.quantile's input limit: an even subsample
+            values = values[:: values.numel() // _QUANTILE_MAX + 1]
+        refs.append(torch.quantile(values, quantile) if values.numel() else u.new_ones(()))
+    return torch.stack(refs)[:, None, None]
+
+
+@dataclass
+class _Problem:
+    """Everything fixed during the descent, on the two grids."""
+
+    ok: torch.Tensor  # (B, Hr, Wr) refinement grid validity
+    D0: torch.Tensor  # (B, Hr, Wr) initial depth (1 where not ok)
+    rho0: torch.Tensor
+    unit_rho: torch.Tensor
+    step_rho: torch.Tensor  # one plane step, in inverse depth
+    lo: torch.Tensor
+    hi: torch.Tensor
+    smooth_unit: torch.Tensor
+    step_scale: torch.Tensor
+    weights: tuple[torch.Tensor, torch.Tensor]
+    ref: torch.Tensor  # (B, C, Hp, Wp) photo grid
+    src: torch.Tensor  # (B, S, C, Hs', Ws')
+    A: torch.Tensor  # (B, S, 3, Hp, Wp)
+    b: torch.Tensor  # (B, S, 3)
+
+
+def _prepare(inputs: RefinementInputs, cfg: RefinementConfig, dtype: torch.dtype) -> _Problem:
+    inputs.check()
+    depth = inputs.depth
+    ok = torch.isfinite(depth) & (depth > 0)
+    if inputs.valid is not None:
+        ok = ok & inputs.valid.bool()
+    depth = torch.where(ok, depth, torch.zeros_like(depth)).to(dtype)
+    iv = _positive_map(inputs.interval, depth, ok, "interval")
+    B, h, w = depth.shape
+    f = int(cfg.upsample)
+    grid = (h * f, w * f)
+    ok_r = _valid_up(ok, grid)
+    D0 = _upsample_valid(depth, ok, grid, cfg.upsample_mode)
+    iv = _upsample_valid(iv, ok, grid, cfg.upsample_mode)
+    D0 = torch.where(ok_r, D0, torch.ones_like(D0))
+    iv = torch.where(ok_r, iv, torch.ones_like(iv))
+
+    H, W = inputs.ref_image.shape[-2:]
+    S, C, Hs, Ws = inputs.src_images.shape[1:]
+    ps = cfg.photo_scale
+    photo = grid if ps is None else (max(1, round(H * ps)), max(1, round(W * ps)))
+    src_size = (max(1, round(Hs * photo[0] / H)), max(1, round(Ws * photo[1] / W)))
+    ref = _resize_images(inputs.ref_image.to(dtype), photo)
+    src = _resize_images(inputs.src_images.to(dtype).reshape(B * S, C, Hs, Ws), src_size).reshape(B, S, C, *src_size)
+    Kr = intrinsics_scale(inputs.K_ref.double(), photo[1] / W, photo[0] / H)
+    Ks = intrinsics_scale(inputs.K_src.double(), src_size[1] / Ws, src_size[0] / Hs)
+    A, b = projection_coefficients(Kr, inputs.E_ref.double(), Ks, inputs.E_src.double(), photo)
+
+    # px of motion on the photo grid per unit depth, RMS over the sources that see the pixel
+    with torch.no_grad():
+        Dp = _upsample_valid(D0, ok_r, photo, "bilinear")
+        u, v, _, du, dv = project_depth(Dp.double(), A, b)
+        seen = (u >= 0) & (u <= src_size[1] - 1) & (v >= 0) & (v <= src_size[0] - 1)
+        sq = torch.where(seen, du**2 + dv**2, torch.zeros_like(du)).sum(1) / seen.sum(1).clamp_min(1)
+        rate = F.interpolate(sq.sqrt()[:, None], size=grid, mode="bilinear", align_corners=False,
+                             antialias=photo[0] > grid[0])[:, 0].to(dtype)
+    unit = cfg.unit_pixels / torch.maximum(rate, cfg.unit_pixels / iv)  # one unit of x, in depth at D0
+    rho0, unit_rho, step_rho = 1 / D0, unit / D0**2, iv / D0**2
+    lo = torch.maximum(rho0 - cfg.max_offset * step_rho, rho0 / cfg.max_depth_ratio)
+    hi = rho0 + cfg.max_offset * step_rho
+    lo, hi = (lo - rho0) / unit_rho, (hi - rho0) / unit_rho  # the clamp, in units of x
+    smooth_unit = torch.minimum(unit, _unit_reference(unit, ok_r, cfg.smoothness_unit_quantile))
+    step_scale = (smooth_unit / unit) ** 2
+    ref_grid = _resize_images(inputs.ref_image.to(dtype), grid)
+    weights = smoothness_weights(ref_grid, cfg.sigma, cfg.intensity_scale, ok_r,
+                                 torch.where(ok_r, D0, torch.zeros_like(D0)), 2 * cfg.max_offset * iv)
+    return _Problem(ok_r, D0, rho0, unit_rho, step_rho, lo, hi, smooth_unit, step_scale, weights, ref, src,
+                    A.to(dtype), b.to(dtype))
+
+
+def _photo_grad_banded(P: _Problem, Dp: torch.Tensor, okp: torch.Tensor, cfg: RefinementConfig) -> torch.Tensor:
+    """∂E_photo/∂D on the photo grid, ``band_rows`` rows at a time (each band with 2·r rows of context)."""
+    Hp = Dp.shape[-2]
+    ctx = 2 * (cfg.window // 2)
+    grad = torch.empty_like(Dp)
+    for r0 in range(0, Hp, cfg.band_rows):
+        r1 = min(Hp, r0 + cfg.band_rows)
+        a0, a1 = max(0, r0 - ctx), min(Hp, r1 + ctx)
+        _, g = photometric_energy_and_gradient(
+            Dp[:, a0:a1], P.ref[..., a0:a1, :], P.src, P.A[..., a0:a1, :], P.b, okp[:, a0:a1], cfg.window,
+            cfg.zncc_eps, cfg.min_window_fraction, rows=(r0 - a0, r1 - a0), edges=(a0 == 0, a1 == Hp))
+        grad[:, r0:r1] = g
+    return grad
+
+
+def _segment_mean(g: torch.Tensor, rho0: torch.Tensor, tol: torch.Tensor, ok: torch.Tensor, r: int) -> torch.Tensor:
+    """Mean of ``g`` (B, H, W) over the valid pixels of a (2r+1) box, one axis after the other, whose ``rho0``
+    is within ``tol`` of the centre's (an edge-stopping box)."""
+    for dim in (2, 1):
+        n = g.shape[dim]
+        num, den = torch.zeros_like(g), torch.zeros_like(g)
+        for k in range(-r, r + 1):
+            lo, hi = max(0, -k), n - max(0, k)  # centre indices whose neighbour at +k exists
+            c = [slice(None)] * 3
+            q = [slice(None)] * 3
+            c[dim], q[dim] = slice(lo, hi), slice(lo + k, hi + k)
+            w = (ok[q] & ((rho0[q] - rho0[c]).abs() <= tol[c])).to(g.dtype)
+            num[c] += w * g[q]
+            den[c] += w
+        g = torch.where(den > 0, num / den.clamp_min(1e-12), g)
+    return g
+
+
+def refinement_energy(depth: torch.Tensor, P: _Problem, cfg: RefinementConfig) -> torch.Tensor:
+    """The total energy (B,) of a depth map on the refinement grid (differentiable reference)."""
+    photo = P.ref.shape[-2:]
+    ok = P.ok
+    Dp = _upsample_valid(depth, ok, photo, "bilinear")
+    okp = _valid_up(ok, photo)
+    e = photometric_energy(torch.where(okp, Dp, torch.zeros_like(Dp)), P.ref, P.src, P.A, P.b, okp, cfg.window,
+                           cfg.zncc_eps, cfg.min_window_fraction)
+    if cfg.smoothness > 0:
+        e = e + cfg.smoothness * smoothness_energy(depth, P.weights, P.smooth_unit)
+    return e
+
+
+def refine(
+    inputs: RefinementInputs,
+    config: RefinementConfig | None = None,
+    gradient: str = "analytic",
+    create_graph: bool = False,
+) -> torch.Tensor:
+    """Refine a depth map by gradient descent (paper §4.2; module Convention).
+
+    Each step re-warps the sources through the current depth, takes ``∂E/∂x``, moves
+    ``x ← x − λ(t)·s(p)·∂E/∂x`` (s the per-pixel preconditioner), clamps x and decays
+    ``λ(t+1) = decay·λ(t)``.
+
+    Args:
+        inputs: :class:`RefinementInputs`.
+        config: :class:`RefinementConfig` (paper defaults).
+        gradient: "analytic" (float32, banded; the default) or "autograd" (the differentiable
+            reference energy, in the inputs' dtype).
+        create_graph: with "autograd", keep every step's graph so the result is differentiable
+            w.r.t. the inputs; otherwise the result's gradient w.r.t. ``depth`` is the identity.
+
+    Returns:
+        (B, h·upsample, w·upsample) refined depths (0 where the input had none), in the depth's dtype.
+
+    Example:
+        >>> K = torch.tensor([[[16.0, 0, 7.5], [0, 16.0, 7.5], [0, 0, 1]]]); E = torch.eye(4)[None]
+        >>> Es = E.clone(); Es[0, 0, 3] = -0.2  # source camera 0.2 to the right
+        >>> img = torch.rand(1, 3, 16, 16)
+        >>> inp = RefinementInputs(img, img[:, None], K, E, K[:, None], Es[:, None], torch.full((1, 4, 4), 2.0), 0.05)
+        >>> out = refine(inp, RefinementConfig(upsample=2))
+        >>> inv_step = 0.05 / 2.0**2  # ±max_offset = 2 plane steps, in inverse depth
+        >>> out.shape, bool(((1 / out - 1 / 2.0).abs() <= 2 * inv_step + 1e-6).all())
+        (torch.Size([1, 8, 8]), True)
+    """
+    cfg = config or RefinementConfig()
+    if gradient not in ("analytic", "autograd"):
+        raise InputError(f"gradient must be 'analytic' or 'autograd', got {gradient!r}")
+    if create_graph and gradient != "autograd":
+        raise InputError("create_graph needs gradient='autograd'")
+    out_dtype = inputs.depth.dtype
+    dtype = torch.float32 if gradient == "analytic" else out_dtype
+    if create_graph:
+        P = _prepare(inputs, cfg, dtype)
+    else:
+        with torch.no_grad():
+            P = _prepare(inputs, cfg, dtype)
+    photo = tuple(P.ref.shape[-2:])
+    same_grid = photo == tuple(P.ok.shape[-2:])
+    okp = _valid_up(P.ok, photo)
+    lam = float(cfg.step)
+    x = torch.zeros_like(P.D0, requires_grad=create_graph)
+    zero = torch.zeros((), dtype=dtype, device=x.device)
+    with torch.enable_grad() if gradient == "autograd" else torch.no_grad():
+        for _ in range(cfg.iterations):
+            D = torch.where(P.ok, 1 / (P.rho0 + x * P.unit_rho), P.D0)
+            if gradient == "autograd":
+                if not create_graph:
+                    x = x.detach().requires_grad_(True)
+                    D = torch.where(P.ok, 1 / (P.rho0 + x * P.unit_rho), P.D0)
+                e = refinement_energy(torch.where(P.ok, D, zero), P, cfg).sum()
+                (gx,) = torch.autograd.grad(e, x, create_graph=create_graph)
+            else:
+                if same_grid:
+                    gD = _photo_grad_banded(P, torch.where(P.ok, D, zero), P.ok, cfg)
+                else:
+                    with torch.enable_grad():  # the adjoint of the bilinear upsampling, by autograd
+                        Dr = D.detach().requires_grad_(True)
+                        Dp = _upsample_valid(Dr, P.ok, photo, "bilinear")
+                        gp = _photo_grad_banded(P, torch.where(okp, Dp.detach(), zero), okp, cfg)
+                        (gD,) = torch.autograd.grad(Dp, Dr, gp)
+                if cfg.smoothness > 0:
+                    gD = gD + cfg.smoothness * smoothness_energy_and_gradient(D, P.weights, P.smooth_unit)[1]
+                gx = torch.where(P.ok, gD * (-(D**2) * P.unit_rho), zero)
+                if cfg.gradient_radius > 0:
+                    gx = _segment_mean(gx, P.rho0, cfg.max_offset * P.step_rho, P.ok, cfg.gradient_radius)
+            x = torch.minimum(torch.maximum(x - lam * P.step_scale * gx, P.lo), P.hi)
+            lam *= cfg.decay
+        refined = 1 / (P.rho0 + x * P.unit_rho)
+    if not create_graph:
+        refined = refined.detach()
+    return torch.where(P.ok, refined, torch.zeros_like(refined)).to(out_dtype)
