@@ -1,16 +1,18 @@
-"""Evaluation of point clouds (DTU accuracy/completeness, Tanks-and-Temples precision/recall/F)
-and of depth maps, without MATLAB.
+"""Evaluation of point clouds (accuracy/completeness, precision/recall/F) and of depth maps, without MATLAB.
+
+This module holds the simple definitions that work on any pair of clouds; the benchmarks' official
+protocols, with their masks, alignment and thresholds, are its submodules: :mod:`.dtu` (DTU's MATLAB
+evaluation), :mod:`.tanks` (Tanks and Temples) and :mod:`.eth3d` (ETH3D).
 
 Conventions:
-    * DTU (scene units mm): ``downsample=0.2``, ``max_dist=20``. Accuracy = mean distance of the
-      prediction to the ground truth, completeness = mean distance of the ground truth to the
-      prediction, each over the distances below ``max_dist``; overall = their mean. The official
-      MATLAB code also thins the prediction by greedy 0.2 mm minimum spacing (we use a 0.2 mm voxel
-      grid, which keeps a similar density) and applies DTU's observability masks (not applied
-      here), so numbers are comparable in trend, not to the digit.
-    * Tanks and Temples: precision / recall = fraction of prediction→GT / GT→prediction distances
-      below τ, F = 2PR / (P + R) (0 when both are 0). The official script also crops to a bounding
-      volume and aligns the clouds first (not done here).
+    * Accuracy = mean distance of the prediction to the ground truth, completeness = mean distance of the
+      ground truth to the prediction, each over the distances below ``max_dist``; overall = their mean.
+      With ``downsample=0.2``, ``max_dist=20`` (mm) this approximates DTU's numbers (a 0.2 mm voxel grid
+      instead of DTU's greedy thinning, no observation mask or ground plane): use :mod:`.dtu` for the
+      official ones.
+    * Precision / recall = fraction of prediction→GT / GT→prediction distances below τ,
+      F = 2PR / (P + R) (0 when both are 0), on the clouds as given (:mod:`.tanks` adds the alignment,
+      crop and per-scene τ of Tanks and Temples).
 
 Nearest neighbours: Open3D's KD-tree (``KDTreeFlann``, through
 ``PointCloud.compute_point_cloud_distance``, which queries in parallel in C++). Measured on this

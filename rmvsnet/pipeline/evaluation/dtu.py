@@ -53,7 +53,8 @@ def greedy_downsample(points, min_spacing: float = DTU_MIN_SPACING, seed: int = 
     is still present is kept and removes every point within ``min_spacing`` of it. The result equals that
     sequential loop, computed in vectorised rounds over the neighbour pairs (scipy's KD-tree
     ``query_pairs``): a point is removed once an earlier-visited neighbour is kept, and kept once all
-    its earlier-visited neighbours are removed. Memory: the pairs, 2 × 8 bytes each.
+    its earlier-visited neighbours are removed. Memory: the pairs, 16 bytes each while they are found,
+    8 after.
 
     Args:
         points: (N, 3). min_spacing: > 0, same units. seed: the order's seed.
@@ -75,7 +76,7 @@ def greedy_downsample(points, min_spacing: float = DTU_MIN_SPACING, seed: int = 
     p = _points(points, "points")
     n = len(p)
     order = np.random.default_rng(seed).permutation(n)
-    rank = np.empty(n, dtype=np.int64)
+    rank = np.empty(n, dtype=np.int32 if n < 2**31 else np.int64)  # int32 halves the pairs' memory
     rank[order] = np.arange(n)
     pairs = cKDTree(p).query_pairs(float(min_spacing), output_type="ndarray")  # (P, 2), distance <= r
     a, b = rank[pairs[:, 0]], rank[pairs[:, 1]]
