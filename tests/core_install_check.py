@@ -4,7 +4,8 @@ the installed package (with its package data) is what gets imported.
 
 Checks: no extra is importable there (so nothing below can lean on one); the geometry against a float64
 NumPy computation; the shipped GRU network's streaming inference against the softmax of its full
-probability volume; the packaged configs; ``rmvsnet --version`` and ``--help``.
+probability volume; the packaged configs; ``rmvsnet --version``, ``--help`` and the message naming the
+``train`` extra for ``rmvsnet fit``.
 Not collected by pytest (no ``test_`` prefix); ``tests/test_packaging.py`` checks the same imports in the
 full environment.
 """
@@ -93,6 +94,9 @@ def check_configs_and_cli() -> None:
     assert version.startswith("rmvsnet "), version
     help_text = subprocess.run([exe, "depth", "--help"], capture_output=True, text=True, check=True).stdout
     assert "(default: 5)" in help_text, help_text
+    # training needs the train extra: one line naming it, exit code 2, no traceback
+    r = subprocess.run([exe, "fit", "--config", "synthetic"], capture_output=True, text=True)
+    assert r.returncode == 2 and "pip install 'rmvsnet[train]'" in r.stderr and "Traceback" not in r.stderr, r.stderr
 
 
 if __name__ == "__main__":
