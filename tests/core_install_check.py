@@ -19,7 +19,7 @@ from pathlib import Path
 
 # the extras' top-level modules (train, sfm, pointcloud/synthetic, dev tools)
 EXTRA_MODULES = ("pytorch_lightning", "lightning", "torchmetrics", "jsonargparse", "tensorboard", "pycolmap",
-                 "open3d", "skimage", "cv2", "matplotlib", "pytest")
+                 "open3d", "scipy", "skimage", "cv2", "matplotlib", "pytest")
 
 
 def check_no_extras() -> None:

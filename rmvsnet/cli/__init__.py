@@ -45,7 +45,7 @@ EXTRA_OF_MODULE = {
     "pytorch_lightning": "train", "lightning": "train", "lightning_fabric": "train", "torchmetrics": "train",
     "jsonargparse": "train", "tensorboard": "train", "yaml": "train",
     "pycolmap": "sfm",
-    "open3d": "pointcloud",
+    "open3d": "pointcloud", "scipy": "pointcloud",
     "skimage": "synthetic",
 }
 EXIT_INTERRUPTED = 130  # 128 + SIGINT, the shell convention
