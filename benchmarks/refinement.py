@@ -67,7 +67,8 @@ def network_case(root: str, ref: int, regularizer: str, num_depth: int, num_view
     return dict(depth=torch.from_numpy(z["depth"]).float(), imgs=imgs,
                 K=torch.from_numpy(np.stack([v.K for v in views]))[None],
                 E=torch.from_numpy(np.stack([v.E for v in views]))[None],
-                dmin=views[0].depth_min, dmax=views[0].depth_max, D=num_depth, net_seconds=float(z["seconds"]))
+                dmin=views[0].depth_min, dmax=views[0].depth_max, D=num_depth,
+                net_seconds=float(z["seconds"]) if "seconds" in z else float("nan"))
 
 
 def refinement_inputs(c: dict) -> RefinementInputs:
@@ -157,23 +158,24 @@ def accuracy(a: argparse.Namespace, cfg_kwargs: dict) -> None:
     print("| view | × | near median before → after (ratio) | ≤ 1 % before → after | ≤ 0.25 % before → after "
           "| net CPU s | refine CPU s |")
     print("|---|---|---|---|---|---|---|")
-    for kind in a.kinds.split(","):
-        for seed in (int(s) for s in a.seeds.split(",")):
-            root = _scene_root(a.scenes_dir, kind, seed, size, a.views, a.num_depth)
-            for ref in (int(r) for r in a.refs.split(",")):
-                c = network_case(root, ref, a.regularizer, a.num_depth)
-                for f in (1, 2):
-                    gt, classes = gt_and_classes(c, kind, seed, f)
-                    t = time.process_time()
-                    out = refine(refinement_inputs(c), RefinementConfig(upsample=f, **cfg_kwargs))[0].double()
-                    dt = time.process_time() - t
-                    m = class_metrics(upsampled_initial(c["depth"], f), out, gt, classes, c["dmax"] - c["dmin"])
-                    rows[f].append(m)
-                    r = m["all"]
-                    print(f"| {kind} {seed} / {ref} | {f} | {r['med0']:.5f} → {r['med1']:.5f} "
-                          f"({r['med1'] / r['med0']:.3f}) "
-                          f"| {r['w1'][0]:.3f} → {r['w1'][1]:.3f} | {r['w025'][0]:.3f} → {r['w025'][1]:.3f} "
-                          f"| {c['net_seconds']:.1f} | {dt:.1f} |", flush=True)
+    scenes = ([(k, int(s)) for k, s in (x.split(":") for x in a.scenes.split(","))] if a.scenes else
+              [(k, int(s)) for k in a.kinds.split(",") for s in a.seeds.split(",")])
+    for kind, seed in scenes:
+        root = _scene_root(a.scenes_dir, kind, seed, size, a.views, a.num_depth)
+        for ref in (int(r) for r in a.refs.split(",")):
+            c = network_case(root, ref, a.regularizer, a.num_depth)
+            for f in (1, 2):
+                gt, classes = gt_and_classes(c, kind, seed, f)
+                t = time.process_time()
+                out = refine(refinement_inputs(c), RefinementConfig(upsample=f, **cfg_kwargs))[0].double()
+                dt = time.process_time() - t
+                m = class_metrics(upsampled_initial(c["depth"], f), out, gt, classes, c["dmax"] - c["dmin"])
+                rows[f].append(m)
+                r = m["all"]
+                print(f"| {kind} {seed} / {ref} | {f} | {r['med0']:.5f} → {r['med1']:.5f} "
+                      f"({r['med1'] / r['med0']:.3f}) "
+                      f"| {r['w1'][0]:.3f} → {r['w1'][1]:.3f} | {r['w025'][0]:.3f} → {r['w025'][1]:.3f} "
+                      f"| {c['net_seconds']:.1f} | {dt:.1f} |", flush=True)
     print("\nPer class, median over the views of the near-pixel median ratio (after / before), and the mean "
           "change of the fraction within 1 % / 0.25 % of the range:\n")
     print("| class | ×1 ratio | ×1 Δ≤1 % | ×1 Δ≤0.25 % | ×2 ratio | ×2 Δ≤1 % | ×2 Δ≤0.25 % |")
@@ -279,6 +281,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--regularizer", default="gru", help="gru (shipped weights) or zncc")
     p.add_argument("--seeds", default="61001,61002", help="scene seeds (40000-49999 are the tuning seeds)")
     p.add_argument("--kinds", default="ring,walk")
+    p.add_argument("--scenes", help="KIND:SEED,... instead of every kind with every seed")
     p.add_argument("--refs", default="0,2,4", help="reference views per scene")
     p.add_argument("--size", default="640x512", help="image size WxH")
     p.add_argument("--views", type=int, default=6, help="views per generated scene")

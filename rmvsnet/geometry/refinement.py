@@ -144,7 +144,7 @@ def photometric_cost(
     b: torch.Tensor,
     valid: torch.Tensor | None = None,
     window: int = 5,
-    eps: float = 3e-2,
+    eps: float = 3e-3,
     min_fraction: float = 0.5,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Per-view, per-pixel photo cost ``1 − ZNCC`` of the sources warped through ``depth`` (differentiable).
@@ -202,7 +202,7 @@ def photometric_energy(
     b: torch.Tensor,
     valid: torch.Tensor | None = None,
     window: int = 5,
-    eps: float = 3e-2,
+    eps: float = 3e-3,
     min_fraction: float = 0.5,
 ) -> torch.Tensor:
     """The photo term ``(1/S) Σ_i Σ_p C_i(p)`` per batch element (B,), differentiable (autograd reference).
@@ -249,7 +249,7 @@ def photometric_energy_and_gradient(
     b: torch.Tensor,
     valid: torch.Tensor | None = None,
     window: int = 5,
-    eps: float = 3e-2,
+    eps: float = 3e-3,
     min_fraction: float = 0.5,
     rows: tuple[int, int] | None = None,
     edges: tuple[bool, bool] = (True, True),
@@ -321,7 +321,7 @@ def photometric_energy_and_gradient(
 def smoothness_weights(
     ref_image: torch.Tensor,
     sigma: float = 10.0,
-    intensity_scale: float = 64.0,
+    intensity_scale: float = 8.0,
     valid: torch.Tensor | None = None,
     initial_depth: torch.Tensor | None = None,
     max_jump: torch.Tensor | float | None = None,

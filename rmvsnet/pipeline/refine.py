@@ -18,9 +18,10 @@ Convention:
     * **Resolutions.** The depth is refined on the grid ``(h·upsample, w·upsample)`` (bilinear over valid
       pixels). The photo term is evaluated on its own grid, ``photo_scale`` × the image size (the
       images are resized to it, antialiased when shrinking, K follows with integer pixel centres), with
-      the refined depth upsampled bilinearly to it; ``photo_scale = None`` uses the depth grid itself.
+      the refined depth upsampled bilinearly to it; it is never coarser than the depth grid, and
+      ``photo_scale = None`` uses the depth grid itself.
     * **Intensities.** Images in [0, 1]; the smoothness weights scale them by ``intensity_scale``
-      (64: w = 1/e at ΔI ≈ 0.05 of the range with σ = 10).
+      (8 with σ = 10: w = 1/e at ΔI ≈ 0.4 of the range).
     * The analytic gradient runs in float32 a band of ``band_rows`` rows at a time (every temporary
       stays small; no full-map allocation per term); ``gradient="autograd"`` takes the same step through
       the differentiable reference energy instead (``create_graph`` keeps the result differentiable
@@ -63,21 +64,24 @@ class RefinementConfig:
         max_offset: the depth stays within ±max_offset plane steps of the initial map.
         smoothness: λ_s, weight of the smoothness term (the paper gives the form, not the weight).
         sigma: σ of the smoothness weights (paper: 10), on the intensity scale below.
-        intensity_scale: factor from [0, 1] images to the scale σ refers to.
+        intensity_scale: factor from [0, 1] images to the scale σ refers to (8: w = 1/e at ΔI ≈ 0.4 of
+            the range, so only strong intensity edges cut the smoothness; measured better than 16, 32 and
+            the previous 64 on the network's output, where texture-driven weights bias slanted surfaces).
         window: ZNCC box size of the photo cost (odd).
         upsample: integer factor applied to the input depth before refinement (paper: 2 on Tanks
             and Temples, 1 elsewhere).
         upsample_mode: "bilinear" (over valid pixels) or "nearest".
-        photo_scale: resolution of the photo term relative to the images (None: the depth grid).
+        photo_scale: the photo term is evaluated at this fraction of the image resolution, or on the
+            refinement grid where that is finer (None: always on the refinement grid). 0.5 was measured
+            better than the grid at ×1 (1/4-resolution maps) and is the grid itself at ×2.
         unit_pixels: epipolar motion (px on the photo grid, RMS over the sources) of one unit of x.
-        zncc_eps: variance regulariser of the ZNCC.
+        zncc_eps: variance regulariser of the ZNCC (3e-3; the previous 3e-2 damped the correlation of
+            most windows of the generated scenes, mean 1 − ZNCC ≈ 0.91 at the GT, so the photo term hardly pulled).
         max_depth_ratio: the refined depth never exceeds this multiple of the initial one.
         min_window_fraction: a view counts at a pixel only where it sees at least this fraction of
             the ZNCC window's in-image pixels.
         smoothness_unit_quantile: u_ref (module Convention) is this quantile of the per-pixel units.
         band_rows: rows of the photo grid per band of the analytic gradient.
-        gradient_radius: the step is the gradient averaged over a (2r+1)² box of pixels whose initial
-            depths are within ±max_offset plane steps of the pixel's (0: the plain gradient).
     """
 
     iterations: int = 20
@@ -86,18 +90,17 @@ class RefinementConfig:
     max_offset: float = 2.0
     smoothness: float = 0.02
     sigma: float = 10.0
-    intensity_scale: float = 64.0
+    intensity_scale: float = 8.0
     window: int = 5
     upsample: int = 1
     upsample_mode: str = "bilinear"
-    photo_scale: float | None = None
+    photo_scale: float | None = 0.5
     unit_pixels: float = 0.25
-    zncc_eps: float = 3e-2
+    zncc_eps: float = 3e-3
     max_depth_ratio: float = 2.0
     min_window_fraction: float = 0.5
     smoothness_unit_quantile: float = 0.5
     band_rows: int = 32
-    gradient_radius: int = 0
 
     def __post_init__(self) -> None:
         if self.iterations < 0:
@@ -267,6 +270,8 @@ def _prepare(inputs: RefinementInputs, cfg: RefinementConfig, dtype: torch.dtype
     S, C, Hs, Ws = inputs.src_images.shape[1:]
     ps = cfg.photo_scale
     photo = grid if ps is None else (max(1, round(H * ps)), max(1, round(W * ps)))
+    if photo[0] * photo[1] < grid[0] * grid[1]:  # never coarser than the refinement grid
+        photo = grid
     src_size = (max(1, round(Hs * photo[0] / H)), max(1, round(Ws * photo[1] / W)))
     ref = _resize_images(inputs.ref_image.to(dtype), photo)
     src = _resize_images(inputs.src_images.to(dtype).reshape(B * S, C, Hs, Ws), src_size).reshape(B, S, C, *src_size)
@@ -309,24 +314,6 @@ def _photo_grad_banded(P: _Problem, Dp: torch.Tensor, okp: torch.Tensor, cfg: Re
             cfg.zncc_eps, cfg.min_window_fraction, rows=(r0 - a0, r1 - a0), edges=(a0 == 0, a1 == Hp))
         grad[:, r0:r1] = g
     return grad
-
-
-def _segment_mean(g: torch.Tensor, rho0: torch.Tensor, tol: torch.Tensor, ok: torch.Tensor, r: int) -> torch.Tensor:
-    """Mean of ``g`` (B, H, W) over the valid pixels of a (2r+1) box, one axis after the other, whose ``rho0``
-    is within ``tol`` of the centre's (an edge-stopping box)."""
-    for dim in (2, 1):
-        n = g.shape[dim]
-        num, den = torch.zeros_like(g), torch.zeros_like(g)
-        for k in range(-r, r + 1):
-            lo, hi = max(0, -k), n - max(0, k)  # centre indices whose neighbour at +k exists
-            c = [slice(None)] * 3
-            q = [slice(None)] * 3
-            c[dim], q[dim] = slice(lo, hi), slice(lo + k, hi + k)
-            w = (ok[q] & ((rho0[q] - rho0[c]).abs() <= tol[c])).to(g.dtype)
-            num[c] += w * g[q]
-            den[c] += w
-        g = torch.where(den > 0, num / den.clamp_min(1e-12), g)
-    return g
 
 
 def refinement_energy(depth: torch.Tensor, P: _Problem, cfg: RefinementConfig) -> torch.Tensor:
@@ -414,8 +401,6 @@ def refine(
                 if cfg.smoothness > 0:
                     gD = gD + cfg.smoothness * smoothness_energy_and_gradient(D, P.weights, P.smooth_unit)[1]
                 gx = torch.where(P.ok, gD * (-(D**2) * P.unit_rho), zero)
-                if cfg.gradient_radius > 0:
-                    gx = _segment_mean(gx, P.rho0, cfg.max_offset * P.step_rho, P.ok, cfg.gradient_radius)
             x = torch.minimum(torch.maximum(x - lam * P.step_scale * gx, P.lo), P.hi)
             lam *= cfg.decay
         refined = 1 / (P.rho0 + x * P.unit_rho)

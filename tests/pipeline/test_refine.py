@@ -233,4 +233,4 @@ def test_error_falls_from_a_plane_snapped_gt(ring_scene):
     ratio = (e1[near].median() / e0[near].median()).item()
     print(f"near-pixel median error {e0[near].median().item():.5f} -> {e1[near].median().item():.5f} "
           f"of the range ({ratio:.3f}x)")
-    assert ratio < 0.5  # measured 0.334 (ring seed 3, 160×128, D = 64, defaults)
+    assert ratio < 0.5  # measured 0.396 (ring seed 3, 160×128, D = 64, defaults)
