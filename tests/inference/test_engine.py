@@ -95,8 +95,8 @@ def test_untileable_model_runs_untiled_on_torch():
 
 
 def test_authors_model_goes_through_the_engine():
-    """The authors' release architecture (GroupNorm over whole planes): untiled, torch backend, equal to the
-    softmax of its own full volume."""
+    """The authors' release architecture (GroupNorm over whole planes) through the engine (never tiled, never
+    native: its wrapper runs its own streaming infer), equal to the softmax of its own full volume."""
     authors = pytest.importorskip("rmvsnet.models.authors")
     torch.manual_seed(0)
     model = authors.AuthorsRMVSNet().double().eval()
