@@ -351,6 +351,10 @@ def main(argv: list[str] | None = None) -> dict:
             notes.append(f"dtu skipped: {a.dtu} not found")
     dtu_refs = (0, 5) if a.quick else (0, 3, 6, 9)
 
+    config = {"size": list(SIZE), "views": SCENE_VIEWS, "num_depth": NUM_DEPTH, "refs": list(refs),
+              "scenes_per_family": n_scenes, "seeds": {f: family_seeds(f, n_scenes) for f in fams},
+              "refine": a.refine, "backend": a.backend, "threads": a.threads, "quick": a.quick,
+              "dtu_refs": list(dtu_refs) if dtu else []}
     results: dict = {}
     tasks = sum(len(refs) for _ in scenes) + (1 if moto else 0) + (len(dtu_refs) if dtu else 0)
     bar = tqdm(total=tasks * len(models), desc="depth", unit="view")
@@ -414,6 +418,9 @@ def main(argv: list[str] | None = None) -> dict:
         row["synthetic_mean_within_1pct"] = float(np.mean(fam_means)) if fam_means else math.nan
         results[name] = row
         del model
+        if a.json:  # after every model, so an interrupted run keeps what it measured
+            write_report(a.json, {"config": config, "models": results, "notes": notes, "wall_s": time.time() - t_start,
+                                  "partial": True})
     bar.close()
 
     # OpenCV SGBM on the Motorcycle pair
@@ -429,20 +436,17 @@ def main(argv: list[str] | None = None) -> dict:
         except ImportError as e:
             notes.append(f"opencv-sgbm skipped: {e}")
 
-    wall = time.time() - t_start
-    report = {
-        "config": {"size": list(SIZE), "views": SCENE_VIEWS, "num_depth": NUM_DEPTH, "refs": list(refs),
-                   "scenes_per_family": n_scenes, "seeds": {f: family_seeds(f, n_scenes) for f in fams},
-                   "refine": a.refine, "backend": a.backend, "threads": a.threads, "quick": a.quick,
-                   "dtu_refs": list(dtu_refs) if dtu else []},
-        "models": results, "notes": notes, "wall_s": wall,
-    }
+    report = {"config": config, "models": results, "notes": notes, "wall_s": time.time() - t_start}
     print_table(report, fams)
     if a.json:
-        from rmvsnet.data.io import write_text
-
-        write_text(Path(a.json), json.dumps(report, indent=1, default=float) + "\n")
+        write_report(a.json, report)
     return report
+
+
+def write_report(path: str | Path, report: dict) -> None:
+    from rmvsnet.data.io import write_text
+
+    write_text(Path(path), json.dumps(report, indent=1, default=float) + "\n")
 
 
 def merge_reports(paths: list[Path], out: str | None) -> dict:
@@ -458,12 +462,12 @@ def merge_reports(paths: list[Path], out: str | None) -> dict:
         merged["models"].update(r["models"])
         merged["notes"] += [n for n in r["notes"] if n not in merged["notes"]]
         merged["wall_s"] = max(merged["wall_s"], r["wall_s"])  # the runs overlap in time
+    if "opencv-sgbm" in merged["models"]:  # the classical two-view baseline last
+        merged["models"]["opencv-sgbm"] = merged["models"].pop("opencv-sgbm")
     fams = [f for f in FAMILIES if f in merged["config"]["seeds"]]
     print_table(merged, fams)
     if out:
-        from rmvsnet.data.io import write_text
-
-        write_text(Path(out), json.dumps(merged, indent=1, default=float) + "\n")
+        write_report(out, merged)
     return merged
 
 
