@@ -36,9 +36,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="scene seed")
     p.add_argument("--views", type=int, default=5, help="number of views")
     p.add_argument("--size", default="320x256", help="image size WxH")
-    p.add_argument("--kind", choices=("ring", "walk", "stereo"), default="ring",
+    p.add_argument("--kind", choices=("ring", "walk", "stereo", "objects", "wide", "lowtex", "repeat"), default="ring",
                    help="ring: DTU-like inward ring; walk: street walk-through (wide depth range); "
-                        "stereo: rectified small-baseline views")
+                        "stereo: rectified small-baseline views; objects, wide, lowtex, repeat: the benchmark "
+                        "families (rmvsnet.data.synthetic.scenes)")
     p.add_argument("--num-depth", type=int, default=128, help="DEPTH_NUM written into the cams")
     p.add_argument("--jpg", action="store_true", help="write JPEG images instead of PNG")
     p.add_argument("--no-jitter", action="store_true", help="no per-view photometric variation")
