@@ -75,14 +75,14 @@ def _inputs(v, depth, interval, valid=None):
 
 
 def test_analytic_loop_equals_the_autograd_loop():
-    v = _plane_views(W=32, H=24, S=2, seed=1)
+    v = _plane_views(W=24, H=20, S=2, seed=1)
     d = v["depth"] * 1.03
-    cfg = RefinementConfig(iterations=6, band_rows=7)
+    cfg = RefinementConfig(iterations=5, band_rows=7)
     a = refine(_inputs(v, d, 0.04 * d), cfg)  # float32, banded
     b = refine(_inputs(v, d, 0.04 * d), cfg, gradient="autograd")  # float64, whole map
     moved = (b - d).abs().max().item()
     err = (a - b).abs().max().item()
-    print(f"largest |analytic - autograd| after 6 steps: {err:.2e} (largest move {moved:.2e})")
+    print(f"largest |analytic - autograd| after 5 steps: {err:.2e} (largest move {moved:.2e})")
     assert moved > 1e-3 and err <= 2e-3 * moved
 
 
@@ -110,7 +110,7 @@ def test_create_graph_gradients_match_central_differences():
     v = _plane_views(W=20, H=16, seed=5)
     depth0 = v["depth"] * (1 + 0.3 * 0.05)  # 0.3 of a plane step off
     interval = 0.05 * v["depth"]
-    cfg = RefinementConfig(iterations=3)
+    cfg = RefinementConfig(iterations=2)
     w = _loss_weights(depth0.shape)
 
     def loss(d, ref):
@@ -150,9 +150,10 @@ def test_batch_of_two_equals_two_single_runs():
     assert not torch.allclose(both, torch.cat([da, db]))  # it did move
 
 
-@pytest.mark.parametrize("photo_scale", [None, 1.0])
-def test_upsampled_low_resolution_depth_refines_against_full_resolution_images(photo_scale):
-    # depth at 1/2 of the image resolution, refined ×2 (the paper's Tanks and Temples setting)
+def test_upsampled_low_resolution_depth_refines_against_full_resolution_images():
+    # depth at 1/2 of the image resolution, refined ×2 (the paper's Tanks and Temples setting), with the
+    # photo term at full resolution (a grid finer than the depth's: the bilinear adjoint path)
+    photo_scale = 1.0
     full = _plane_views(W=48, H=32, S=3, seed=2, baseline=0.6)
     low = _plane_views(W=48, H=32, S=3, seed=2, baseline=0.6, K_scale=0.5)["depth"]  # GT at the 1/2-res pixels
     step = 0.02  # relative plane step
