@@ -65,18 +65,18 @@ class RefinementConfig:
         smoothness: λ_s, weight of the smoothness term (the paper gives the form, not the weight).
         sigma: σ of the smoothness weights (paper: 10), on the intensity scale below.
         intensity_scale: factor from [0, 1] images to the scale σ refers to (8: w = 1/e at ΔI ≈ 0.4 of
-            the range, so only strong intensity edges cut the smoothness; measured better than 16, 32 and
-            the previous 64 on the network's output, where texture-driven weights bias slanted surfaces).
+            the range, so only strong intensity edges cut the smoothness: weights that a surface's own
+            texture cuts unevenly bias the smoothness on slanted surfaces; docs/RESULTS.md, issue #16).
         window: ZNCC box size of the photo cost (odd).
         upsample: integer factor applied to the input depth before refinement (paper: 2 on Tanks
             and Temples, 1 elsewhere).
         upsample_mode: "bilinear" (over valid pixels) or "nearest".
         photo_scale: the photo term is evaluated at this fraction of the image resolution, or on the
-            refinement grid where that is finer (None: always on the refinement grid). 0.5 was measured
-            better than the grid at ×1 (1/4-resolution maps) and is the grid itself at ×2.
+            refinement grid where that is finer (None: always on the refinement grid). For the network's
+            1/4-resolution maps, 0.5 is a finer photo grid at ×1 and the grid itself at ×2.
         unit_pixels: epipolar motion (px on the photo grid, RMS over the sources) of one unit of x.
-        zncc_eps: variance regulariser of the ZNCC (3e-3; the previous 3e-2 damped the correlation of
-            most windows of the generated scenes, mean 1 − ZNCC ≈ 0.91 at the GT, so the photo term hardly pulled).
+        zncc_eps: variance regulariser of the ZNCC (small: a large one damps the correlation of ordinary
+            low-contrast windows until the photo term hardly pulls; docs/RESULTS.md, issue #16).
         max_depth_ratio: the refined depth never exceeds this multiple of the initial one.
         min_window_fraction: a view counts at a pixel only where it sees at least this fraction of
             the ZNCC window's in-image pixels.
