@@ -46,7 +46,7 @@ EXTRA_OF_MODULE = {
     "jsonargparse": "train", "tensorboard": "train", "yaml": "train",
     "pycolmap": "sfm",
     "open3d": "pointcloud", "scipy": "pointcloud",
-    "skimage": "synthetic",
+    "skimage": "dev",
 }
 EXIT_INTERRUPTED = 130  # 128 + SIGINT, the shell convention
 
