@@ -1,6 +1,6 @@
 import numpy as np
 import pytest
-from conftest import look_at
+from _cameras import look_at
 
 from rmvsnet.data.io import (
     CamFile,

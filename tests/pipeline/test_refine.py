@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
-from conftest import look_at
+from _cameras import look_at
 
 from rmvsnet.errors import InputError
 from rmvsnet.geometry import depth_hypotheses, intrinsics_scale, nearest_hypothesis_index
