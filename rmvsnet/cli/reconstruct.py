@@ -1,8 +1,11 @@
-"""``rmvsnet reconstruct SCENE -o OUT``: depth → refine → filter → fuse → ``OUT/fused.ply``."""
+"""``rmvsnet reconstruct SCENE -o OUT``: depth → refine → filter → fuse → ``OUT/fused.ply``.
+
+Given a folder of photos instead of a scene, structure from motion runs first, into ``OUT/scene``."""
 
 from __future__ import annotations
 
 import argparse
+import sys
 
 from rmvsnet.cli._common import add_depth_arguments, depth_options, load_model, positive_int
 from rmvsnet.cli._engine import add_engine_arguments, apply_engine_options, engine_device
@@ -11,8 +14,10 @@ from rmvsnet.cli._engine import add_engine_arguments, apply_engine_options, engi
 def add_parser(sub) -> None:
     p = sub.add_parser("reconstruct", help="scene → fused coloured point cloud (OUT/fused.ply)",
                        description="Per-view depth (resumable), refinement, photometric + geometric filtering, "
-                       "visibility-based fusion; writes OUT/fused.ply, OUT/fused.png and per-view PFM/PNG maps.")
-    p.add_argument("scene", help="scene folder")
+                       "visibility-based fusion; writes OUT/fused.ply, OUT/fused.png and per-view PFM/PNG maps. "
+                       "Given a folder of photos (JPEG/PNG, no cams/), runs structure from motion first "
+                       "(as rmvsnet sfm, into OUT/scene; reused on a re-run).")
+    p.add_argument("scene", help="scene folder, or a folder of photos (directly or in images/)")
     p.add_argument("-o", "--out", required=True, help="output folder")
     add_depth_arguments(p, upsample=2)  # fused clouds from 1/4-resolution maps are too sparse
     add_engine_arguments(p)
@@ -31,6 +36,7 @@ def add_parser(sub) -> None:
 def run(args: argparse.Namespace) -> int:
     engine_device(args)  # --device cuda without CUDA fails before anything is read
     from rmvsnet.data.scene import Scene
+    from rmvsnet.pipeline.photos import find_photos, reconstruct_photos
     from rmvsnet.pipeline.reconstruct import PROB_THRESHOLDS, ReconstructOptions, reconstruct
 
     depth = depth_options(args)
@@ -42,6 +48,12 @@ def run(args: argparse.Namespace) -> int:
         reproj_px=args.reproj_px, rel_depth=args.rel_depth, photometric_filter=not args.no_photometric,
         geometric_filter=not args.no_geometric, visibility_fusion=not args.no_visibility,
     )
+    photos = find_photos(args.scene)
+    if photos is not None:
+        res = reconstruct_photos(photos, args.out, load_model(args.regularizer, args.weights), opts,
+                                 say=lambda line: print(line, file=sys.stderr))
+        print(res.summary())
+        return 0
     scene = Scene.from_folder(args.scene)
     model = load_model(args.regularizer, args.weights)
     res = reconstruct(scene, args.out, model, opts)

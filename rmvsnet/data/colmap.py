@@ -76,6 +76,7 @@ __all__ = [
     "read_model",
     "run_sfm",
     "write_colmap_array",
+    "write_upright_photo",
 ]
 
 logger = logging.getLogger(__name__)
@@ -91,6 +92,7 @@ SCORE_CHUNK_ELEMENTS = 1 << 22  # bounds the (V, points, 3) temporaries of the v
 TRACK_DEPTH_TOLERANCE = 0.01  # export: relative depth agreement for a depth sample to join a track
 NORMAL_EDGE_RATIO = 3.0  # export normals: neighbouring depth steps this uneven mark an edge
 SFM_MARKER = ".rmvsnet-sfm"  # marks a work folder that run_sfm may overwrite
+EXIF_ORIENTATION = 0x0112  # EXIF tag: how to turn the stored pixels upright (1 = already upright)
 NETWORK_OUTPUT_SCALE = 0.25  # the network's depth maps are at 1/4 of the image (rmvsnet.pipeline.depth)
 NETWORK_MULTIPLE = 4  # images are cropped to a multiple of this before the network (Scene.load_view)
 
@@ -509,6 +511,58 @@ def _colmap_log(verbose: bool) -> Iterator[None]:
         pycolmap.logging.minloglevel = old
 
 
+def _exif_orientation(path: Path) -> int:
+    """The photo's EXIF orientation tag (1, upright, when absent or unreadable)."""
+    try:
+        with Image.open(path) as im:
+            return int(im.getexif().get(EXIF_ORIENTATION, 1))
+    except Exception:  # PIL raises many types for broken files or EXIF blocks; COLMAP reports unreadable photos
+        return 1
+
+
+def write_upright_photo(src: str | os.PathLike, dst: str | os.PathLike, quality: int = 95) -> bool:
+    """Write ``src`` to ``dst`` with its EXIF orientation applied to the pixels (atomically).
+
+    Cameras often store pixels as the sensor read them and put the turn in the EXIF orientation tag;
+    viewers apply it, COLMAP does not. A photo with a tag other than 1 is transposed
+    (``PIL.ImageOps.exif_transpose``) and re-encoded in ``dst``'s format (JPEG at ``quality``); the
+    tag is dropped. Any other photo is copied byte for byte.
+
+    Returns:
+        True when the pixels were turned.
+    """
+    from PIL import ImageOps
+
+    src, dst = Path(src), Path(dst)
+    if _exif_orientation(src) == 1:
+        with atomic_path(dst) as tmp:
+            shutil.copyfile(src, tmp)
+        return False
+    try:
+        with Image.open(src) as im:
+            up = ImageOps.exif_transpose(im)
+            up.load()
+    except Exception as e:  # PIL raises many types for broken files
+        raise InputError(f"unreadable photo ({e.__class__.__name__}); expected PNG/JPEG/TIFF/BMP", src) from None
+    fmt = Image.registered_extensions().get(dst.suffix.lower(), "PNG")
+    if fmt == "JPEG" and up.mode not in ("RGB", "L"):
+        up = up.convert("RGB")
+    up.info.pop("exif", None)
+    with atomic_path(dst) as tmp:
+        up.save(tmp, format=fmt, **({"quality": quality} if fmt == "JPEG" else {}))
+    return True
+
+
+def _upright_photos(images_dir: Path, names: list[str], staging: Path) -> Path:
+    """The folder COLMAP should read: ``images_dir`` when every photo is stored upright, else
+    ``staging`` holding all photos under the same names, the EXIF-rotated ones turned upright."""
+    if all(_exif_orientation(images_dir / n) == 1 for n in names):
+        return images_dir
+    turned = [n for n in names if write_upright_photo(images_dir / n, staging / n)]
+    logger.info("applied the EXIF orientation of %d photo(s): %s", len(turned), ", ".join(turned[:10]))
+    return staging
+
+
 def run_sfm(
     images_dir: str | os.PathLike,
     work_dir: str | os.PathLike,
@@ -528,7 +582,8 @@ def run_sfm(
     Stages: SIFT feature extraction, exhaustive matching, incremental mapping (the model with the
     most registered images is kept), undistortion to pinhole (``pycolmap.undistort_images``), then
     :func:`colmap_to_scene`. COLMAP's files stay in ``work_dir`` (``database.db``, ``sparse/``,
-    ``undistorted/``) for users who continue in COLMAP; ``work_dir`` must be new, empty or one an
+    ``undistorted/``; ``upright/``, photos turned by their EXIF orientation, which COLMAP ignores,
+    when any has one) for users who continue in COLMAP; ``work_dir`` must be new, empty or one an
     earlier run wrote (its contents are replaced). Photos SfM cannot register are left out, listed
     in the report and logged as a warning.
 
@@ -568,10 +623,12 @@ def run_sfm(
         db.unlink()
     sparse_root = work_dir / "sparse"
     undist = work_dir / "undistorted"
-    for d in (sparse_root, undist):
+    upright = work_dir / "upright"
+    for d in (sparse_root, undist, upright):
         if d.exists():
             shutil.rmtree(d)
     sparse_root.mkdir(parents=True)
+    colmap_images = _upright_photos(images_dir, names, upright)  # COLMAP ignores EXIF orientation
     seconds: dict[str, float] = {}
     cpu = pycolmap.Device.cpu
     pycolmap.set_random_seed(seed)
@@ -591,7 +648,7 @@ def run_sfm(
         extraction.use_gpu = False
         mode = pycolmap.CameraMode.SINGLE if single_camera else pycolmap.CameraMode.PER_IMAGE
         stage("features", f"[1/5] extracting SIFT features from {len(names)} images",
-              lambda: pycolmap.extract_features(db, images_dir, image_names=names, camera_mode=mode,
+              lambda: pycolmap.extract_features(db, colmap_images, image_names=names, camera_mode=mode,
                                                 reader_options=reader, extraction_options=extraction, device=cpu))
         matching = pycolmap.FeatureMatchingOptions()
         matching.use_gpu = False
@@ -600,7 +657,7 @@ def run_sfm(
         mapping = pycolmap.IncrementalPipelineOptions()
         mapping.random_seed = seed
         models = stage("mapping", "[3/5] incremental mapping",
-                       lambda: pycolmap.incremental_mapping(db, images_dir, sparse_root, options=mapping))
+                       lambda: pycolmap.incremental_mapping(db, colmap_images, sparse_root, options=mapping))
         if not models:
             raise InputError("structure from motion registered no images: the photos may not overlap, may be "
                              "too few or too textureless (run with --verbose for COLMAP's log)", images_dir)
@@ -615,7 +672,7 @@ def run_sfm(
             logger.warning("SfM could not register %d of %d photos; left out: %s", len(unregistered), len(names),
                            ", ".join(unregistered[:10]) + (" ..." if len(unregistered) > 10 else ""))
         stage("undistortion", "[4/5] undistorting to pinhole",
-              lambda: pycolmap.undistort_images(undist, model_dir, images_dir))
+              lambda: pycolmap.undistort_images(undist, model_dir, colmap_images))
     conversion = stage("conversion", "[5/5] writing the scene",
                        lambda: colmap_to_scene(undist / "sparse", undist / "images", out_dir, num_depth=num_depth,
                                                num_sources=num_sources, depth_margin=depth_margin))

@@ -1,0 +1,130 @@
+"""`rmvsnet reconstruct PHOTOS_DIR -o OUT`: structure from motion into OUT/scene, then the reconstruction,
+in one command; a re-run reuses the scene. Photos stored unrotated with an EXIF orientation tag reach
+COLMAP and the scene upright."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+from rmvsnet.cli import main
+from rmvsnet.data import read_image
+from rmvsnet.pipeline.pointcloud import read_ply
+
+pytest.importorskip("pycolmap")
+synthetic = pytest.importorskip("rmvsnet.data.synthetic")
+
+NUM_VIEWS = 8
+SIZE = (320, 256)
+# fastest settings that still give a cloud: few planes, no refinement, 3 views per reference, one torch
+# thread (on a shared, loaded machine two threads were 10x slower here)
+FAST = ["--num-depth", "32", "--views", "3", "--no-refine", "--upsample", "1", "--threads", "1"]
+
+
+def _run(argv: list[str]) -> tuple[int, str, str]:
+    out, err = io.StringIO(), io.StringIO()
+    threads = torch.get_num_threads()
+    try:
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            rc = main(argv)
+    finally:
+        torch.set_num_threads(threads)  # --threads is process-wide
+    return rc, out.getvalue(), err.getvalue()
+
+
+@pytest.fixture(scope="module")
+def photos_run(tmp_path_factory):
+    root = tmp_path_factory.mktemp("photos")
+    gt = synthetic.generate_scene(root / "gt", seed=0, num_views=NUM_VIEWS, size=SIZE, kind="objects",
+                                  gt_samples=20000, gt_points=5000, supersample=1)
+    photos = root / "photos"
+    shutil.copytree(gt / "images", photos)  # images only: no cams/, no pair.txt
+    out = root / "out"
+    rc, stdout, stderr = _run(["reconstruct", str(photos), "-o", str(out), *FAST])
+    return dict(root=root, photos=photos, out=out, rc=rc, stdout=stdout, stderr=stderr)
+
+
+def test_photos_to_a_fused_cloud_in_one_command(photos_run):
+    r = photos_run
+    assert r["rc"] == 0, r["stderr"]
+    scene = r["out"] / "scene"
+    views = json.loads((scene / "views.json").read_text())
+    cams = sorted((scene / "cams").glob("*_cam.txt"))
+    assert len(cams) == len(views) >= NUM_VIEWS - 1  # one cam per registered view (SfM registers 8/8 here)
+    assert {v["name"] for v in views.values()} <= {p.name for p in r["photos"].iterdir()}
+    pts, _ = read_ply(r["out"] / "fused.ply")
+    assert len(pts) > 500 and np.isfinite(pts).all()
+    assert (r["out"] / "fused.png").exists()
+    last = r["stdout"].strip().splitlines()[-1]
+    assert f"{len(views)}/{NUM_VIEWS} photos registered" in last and f"fused {len(pts)} points" in last
+    assert "structure from motion" not in r["stdout"] and "[1/5]" in r["stderr"]  # SfM progress on stderr
+
+
+def test_rerun_reuses_the_scene(photos_run):
+    r = photos_run
+    assert r["rc"] == 0, r["stderr"]
+    marks = [r["out"] / "scene" / "sfm.json", r["out"] / "scene" / "colmap" / "database.db",
+             r["out"] / "scene" / "cams" / "00000000_cam.txt"]
+    before = [p.stat().st_mtime_ns for p in marks]
+    rc, stdout, stderr = _run(["reconstruct", str(r["photos"]), "-o", str(r["out"]), *FAST])
+    assert rc == 0, stderr
+    assert [p.stat().st_mtime_ns for p in marks] == before  # no SfM again
+    assert "[1/5]" not in stderr and "(SfM reused)" in stdout.splitlines()[-1]
+
+
+def test_other_photos_for_the_same_out_is_one_line_error(photos_run, tmp_path):
+    r = photos_run
+    other = tmp_path / "other"
+    shutil.copytree(r["photos"], other)
+    next(iter(sorted(other.iterdir()))).unlink()
+    rc, _, stderr = _run(["reconstruct", str(other), "-o", str(r["out"]), *FAST])
+    assert rc == 2 and len(stderr.strip().splitlines()) == 1 and "other photos" in stderr
+
+
+def test_folder_without_photos_is_one_line_error(tmp_path):
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "empty" / "notes.txt").write_text("no photos here\n")
+    rc, _, stderr = _run(["reconstruct", str(tmp_path / "empty"), "-o", str(tmp_path / "out")])
+    assert rc == 2
+    assert len(stderr.strip().splitlines()) == 1 and "no photos" in stderr and ".jpg" in stderr
+
+
+@pytest.mark.parametrize("tag,transpose", [(6, Image.Transpose.ROTATE_90), (8, Image.Transpose.ROTATE_270)])
+def test_exif_rotated_photo_is_written_upright(tmp_path, tag, transpose):
+    from rmvsnet.data.colmap import write_upright_photo
+
+    # an upright landscape picture with structure that shows any turn or flip
+    h, w = 96, 160
+    yy, xx = np.mgrid[0:h, 0:w]
+    up = np.stack([xx * 255 // w, yy * 255 // h, ((xx // 16 + yy // 16) % 2) * 200], -1).astype(np.uint8)
+    # store the pixels as a camera held sideways would: the tag says how to turn them back.
+    # EXIF 6 means "rotate 90° clockwise to view", so the stored pixels are the upright ones turned 90° counter-
+    # clockwise (PIL's ROTATE_90); 8 is the opposite.
+    stored = Image.fromarray(up).transpose(transpose)
+    exif = Image.Exif()
+    exif[0x0112] = tag
+    src = tmp_path / "sideways.jpg"
+    stored.save(src, quality=95, exif=exif)
+    assert Image.open(src).size == (h, w)
+    dst = tmp_path / "out" / "sideways.jpg"
+    assert write_upright_photo(src, dst) is True
+    with Image.open(dst) as im:
+        assert im.size == (w, h)
+        assert im.getexif().get(0x0112, 1) == 1
+    diff = np.abs(read_image(dst) - up.astype(np.float32) / 255)
+    assert diff.mean() < 0.03  # two JPEG encodings at quality 95
+    # the wrong turn is far off (the check can tell)
+    wrong = np.asarray(Image.fromarray(up).transpose(Image.Transpose.ROTATE_180), dtype=np.float32) / 255
+    assert np.abs(read_image(dst) - wrong).mean() > 0.1
+    # an untagged photo is copied byte for byte
+    plain = tmp_path / "plain.jpg"
+    Image.fromarray(up).save(plain, quality=90)
+    assert write_upright_photo(plain, tmp_path / "out" / "plain.jpg") is False
+    assert (tmp_path / "out" / "plain.jpg").read_bytes() == plain.read_bytes()
