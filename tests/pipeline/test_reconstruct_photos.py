@@ -46,6 +46,14 @@ def photos_run(tmp_path_factory):
                                   gt_samples=20000, gt_points=5000, supersample=1)
     photos = root / "photos"
     shutil.copytree(gt / "images", photos)  # images only: no cams/, no pair.txt
+    # one photo as a camera held sideways stores it: pixels turned, EXIF orientation 6 (turn 90° clockwise)
+    side = photos / "00000003.png"
+    exif = Image.Exif()
+    exif[0x0112] = 6
+    Image.open(side).convert("RGB").transpose(Image.Transpose.ROTATE_90).save(photos / "00000003.jpg", quality=95,
+                                                                              exif=exif)
+    side.unlink()
+    Image.fromarray(np.full((SIZE[1], SIZE[0], 3), 128, np.uint8)).save(photos / "zz_blank.png")  # no features
     out = root / "out"
     rc, stdout, stderr = _run(["reconstruct", str(photos), "-o", str(out), *FAST])
     return dict(root=root, photos=photos, out=out, rc=rc, stdout=stdout, stderr=stderr)
@@ -58,13 +66,19 @@ def test_photos_to_a_fused_cloud_in_one_command(photos_run):
     views = json.loads((scene / "views.json").read_text())
     cams = sorted((scene / "cams").glob("*_cam.txt"))
     assert len(cams) == len(views) >= NUM_VIEWS - 1  # one cam per registered view (SfM registers 8/8 here)
-    assert {v["name"] for v in views.values()} <= {p.name for p in r["photos"].iterdir()}
+    names = {v["name"] for v in views.values()}
+    assert names <= {p.name for p in r["photos"].iterdir()} - {"zz_blank.png"}
+    assert "00000003.jpg" in names  # the sideways photo reached COLMAP upright, so it shares the camera
+    for p in (scene / "images").iterdir():  # every scene image upright (landscape), as the MVS stage reads it
+        with Image.open(p) as im:
+            assert im.width > im.height, p.name
+    assert "not registered: zz_blank.png" in r["stdout"]
     pts, _ = read_ply(r["out"] / "fused.ply")
     assert len(pts) > 500 and np.isfinite(pts).all()
     assert (r["out"] / "fused.png").exists()
     last = r["stdout"].strip().splitlines()[-1]
-    assert f"{len(views)}/{NUM_VIEWS} photos registered" in last and f"fused {len(pts)} points" in last
-    assert "structure from motion" not in r["stdout"] and "[1/5]" in r["stderr"]  # SfM progress on stderr
+    assert f"{len(views)}/{NUM_VIEWS + 1} photos registered" in last and f"fused {len(pts)} points" in last
+    assert "[1/5]" not in r["stdout"] and "[1/5]" in r["stderr"]  # SfM progress on stderr
 
 
 def test_rerun_reuses_the_scene(photos_run):
