@@ -555,10 +555,21 @@ def write_upright_photo(src: str | os.PathLike, dst: str | os.PathLike, quality:
 
 def _upright_photos(images_dir: Path, names: list[str], staging: Path) -> Path:
     """The folder COLMAP should read: ``images_dir`` when every photo is stored upright, else
-    ``staging`` holding all photos under the same names, the EXIF-rotated ones turned upright."""
-    if all(_exif_orientation(images_dir / n) == 1 for n in names):
+    ``staging`` holding all photos under the same names, the EXIF-rotated ones turned upright (the
+    others hard-linked where the file system allows, else copied)."""
+    tags = {n: _exif_orientation(images_dir / n) for n in names}
+    if all(t == 1 for t in tags.values()):
         return images_dir
-    turned = [n for n in names if write_upright_photo(images_dir / n, staging / n)]
+    turned = []
+    for n, t in tags.items():
+        src, dst = images_dir / n, staging / n
+        if t == 1:
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            with contextlib.suppress(OSError):
+                os.link(src, dst)
+                continue
+        if write_upright_photo(src, dst):
+            turned.append(n)
     logger.info("applied the EXIF orientation of %d photo(s): %s", len(turned), ", ".join(turned[:10]))
     return staging
 
