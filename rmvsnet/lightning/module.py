@@ -6,8 +6,8 @@ backend choice as ``rmvsnet depth``, so the figures that choose weights are meas
 
 Both depth directions run in EVERY step: the features and the cost volume are computed once and
 the regularizer sweeps the forward (d_min → d_max) and backward (d_max → d_min) orders stacked in
-the batch dimension, so a step costs far less than two (DESIGN.md: 0.9 s vs 1.5 s per sample at
-160×128, D=64) and each sample's gradient sees both orders (no alternation bias between steps).
+the batch dimension, so a step costs far less than two (measured on a 2-core CPU: 0.9 s vs 1.5 s per sample
+at 160×128, D=64) and each sample's gradient sees both orders (no alternation bias between steps).
 """
 
 from __future__ import annotations
