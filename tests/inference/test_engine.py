@@ -8,7 +8,7 @@ from __future__ import annotations
 import pytest
 import torch
 from _engine_agree import assert_near_ties, assert_winners_agree
-from _inference_rigs import full_volume_winner, random_model, ring_rig
+from _rigs import full_volume_winner, one_thread, random_model, ring_rig  # noqa: F401 - one_thread is autouse
 
 from rmvsnet import native
 from rmvsnet.errors import InputError
@@ -17,14 +17,6 @@ from rmvsnet.inference import exact_overlap, infer
 from rmvsnet.models import build_model
 
 needs_native = pytest.mark.skipif(not native.available(), reason=f"native kernels: {native.disabled_reason()}")
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 @pytest.mark.parametrize("direction", ["forward", "backward"])

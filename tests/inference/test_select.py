@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from _inference_rigs import random_model
+from _rigs import random_model
 
 from rmvsnet import native
 from rmvsnet.errors import InputError

@@ -6,7 +6,7 @@ from __future__ import annotations
 import pytest
 import torch
 from _engine_agree import assert_winners_agree
-from _inference_rigs import ring_rig
+from _rigs import ring_rig
 
 from rmvsnet import native
 from rmvsnet.geometry import depth_hypotheses

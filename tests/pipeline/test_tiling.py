@@ -4,11 +4,10 @@ code paths are compared with stated tolerances (:mod:`_engine_agree`), each prin
 
 from __future__ import annotations
 
-import math
-
 import pytest
 import torch
 from _engine_agree import assert_close, assert_winners_agree
+from _rigs import one_thread, ring_rig  # noqa: F401 - one_thread is autouse
 
 from rmvsnet.errors import InputError
 from rmvsnet.geometry import depth_hypotheses, homography_source_coords, intrinsics_scale, plane_sweep_homographies
@@ -31,28 +30,6 @@ def tiled_infer(model, images, K, E, depths, **kw):
     test_native_sweep.py)."""
     kw.setdefault("backend", "torch")
     return infer(model, images, K, E, depths, **kw)
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
-def ring_rig(num_views: int, width: int, height: int, seed: int = 0):
-    """Random-texture images (smoothed, so features are not pure noise) and an inward-looking rig, float64."""
-    g = torch.Generator().manual_seed(seed)
-    noise = torch.rand(num_views, 3, height // 4, width // 4, generator=g, dtype=torch.float64)
-    images = torch.nn.functional.interpolate(noise, size=(height, width), mode="bilinear", align_corners=False)
-    f = 1.2 * width
-    K = torch.tensor([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1.0]], dtype=torch.float64)
-    E = torch.eye(4, dtype=torch.float64).repeat(num_views, 1, 1)
-    for v in range(1, num_views):
-        a = 2 * math.pi * v / (num_views - 1)
-        E[v, 0, 3], E[v, 1, 3] = 0.08 * math.cos(a), 0.08 * math.sin(a)
-    return images[None], K.expand(1, num_views, 3, 3).clone(), E[None]
 
 
 def random_model(seed: int = 0, **kw) -> RMVSNet:

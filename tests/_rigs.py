@@ -1,12 +1,22 @@
-"""Rigs and models shared by the engine's tests."""
+"""Rigs, models and fixtures shared by the engine's, tiling's and native sweep's tests."""
 
 from __future__ import annotations
 
 import math
 
+import pytest
 import torch
 
 from rmvsnet.models import RMVSNet
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """One torch thread for the test (results and tolerances are stated for it); restored after."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
 
 
 def ring_rig(num_views: int, width: int, height: int, seed: int = 0, dtype=torch.float64):
