@@ -46,6 +46,8 @@ def test_greedy_downsample_equals_the_sequential_loop_and_keeps_its_spacing(seed
     keep = greedy_downsample(pts, 0.2, seed=seed)
     assert np.array_equal(keep, sequential_thinning(pts, 0.2, seed))
     d = torch.cdist(torch.from_numpy(pts), torch.from_numpy(pts)).numpy()
+    # the kept sets are compared exactly because no pair lies within rounding of the 0.2 threshold
+    assert (np.abs(d - 0.2) > 1e-9).all()
     kk = d[np.ix_(keep, keep)]
     assert (kk[~np.eye(len(keep), dtype=bool)] > 0.2).all()  # no two kept points within 0.2
     removed = np.setdiff1d(np.arange(len(pts)), keep)

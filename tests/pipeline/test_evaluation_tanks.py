@@ -89,6 +89,8 @@ def test_crop_matches_brute_force_and_open3d(tmp_path, axis):
     a = "XYZ".index(axis)
     o = [i for i in range(3) if i != a]
     want = np.array([-0.6 <= p[a] <= 0.8 and inside_polygon_brute(p[o[0]], p[o[1]], vol.polygon) for p in pts])
+    # compared exactly because no point lies within rounding of the slab's bounds
+    assert (np.abs(pts[:, a] + 0.6) > 1e-9).all() and (np.abs(pts[:, a] - 0.8) > 1e-9).all()
     assert np.array_equal(got, want)
     assert 0.1 < got.mean() < 0.5
     o3d_vol = o3d.visualization.read_selection_polygon_volume(str(tmp_path / "c.json"))
