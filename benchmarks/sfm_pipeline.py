@@ -20,7 +20,6 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from rmvsnet.data.colmap import run_sfm
 from rmvsnet.data.io import read_cam
 from rmvsnet.data.scene import Scene
 from rmvsnet.data.synthetic import generate_scene
@@ -30,6 +29,7 @@ from rmvsnet.pipeline.evaluation import evaluate_clouds
 from rmvsnet.pipeline.pointcloud import read_ply
 from rmvsnet.pipeline.reconstruct import ReconstructOptions, reconstruct
 from rmvsnet.pipeline.refine import RefinementConfig
+from rmvsnet.pipeline.sfm import run_sfm
 from rmvsnet.weights import load_pretrained
 
 

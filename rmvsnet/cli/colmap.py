@@ -23,12 +23,12 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--num-sources", type=positive_int, default=10, help="source views per view")
     p.add_argument("--depth-margin", type=float,
                    help="widen each view's 1-99 %% sparse depth range by this fraction of its inverse-depth "
-                        "range per side (default: rmvsnet.data.colmap.DEPTH_MARGIN, 0.25)")
+                        "range per side (default: rmvsnet.data.colmap_import.DEPTH_MARGIN, 0.25)")
     return p
 
 
 def run(args: argparse.Namespace) -> int:
-    from rmvsnet.data.colmap import DEPTH_MARGIN, colmap_to_scene
+    from rmvsnet.data.colmap_import import DEPTH_MARGIN, colmap_to_scene
 
     margin = DEPTH_MARGIN if args.depth_margin is None else args.depth_margin
     report = colmap_to_scene(args.sparse, args.images, args.out, num_depth=args.num_depth,

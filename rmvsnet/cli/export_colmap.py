@@ -25,7 +25,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rmvsnet.data.colmap import export_colmap_dense
+    from rmvsnet.data.colmap_export import export_colmap_dense
     from rmvsnet.errors import InputError
 
     if args.min_prob is not None and not 0 <= args.min_prob <= 1:

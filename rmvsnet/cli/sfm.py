@@ -37,7 +37,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from rmvsnet.data.colmap import run_sfm
+    from rmvsnet.pipeline.sfm import run_sfm
 
     report = run_sfm(args.images, args.work_dir or Path(args.out) / "colmap", args.out,
                      camera_model=args.camera_model, single_camera=not args.per_image_camera,

@@ -1,7 +1,7 @@
 """Photos → fused cloud in one run: structure from motion into ``OUT/scene``, then :func:`reconstruct`.
 
 A folder counts as photos, not a scene, when it has no ``cams/`` and no ``pair.txt`` and holds
-JPEG/PNG files directly or in ``images/``. SfM (:func:`rmvsnet.data.colmap.run_sfm`, COLMAP's files in
+JPEG/PNG files directly or in ``images/``. SfM (:func:`rmvsnet.pipeline.sfm.run_sfm`, COLMAP's files in
 ``OUT/scene/colmap``) runs once: ``OUT/scene/sfm.json``, written after the scene is complete, marks
 it done, and a re-run with the same photos reuses the scene (the depth stage resumes by itself).
 """
@@ -74,9 +74,9 @@ class PhotosResult:
 
 
 def _photo_names(photos: Path) -> list[str]:
-    from rmvsnet.data.colmap import _list_images  # the listing run_sfm uses
+    from rmvsnet.data.photos import list_images  # the listing run_sfm uses
 
-    return _list_images(photos)
+    return list_images(photos)
 
 
 def reconstruct_photos(
@@ -93,14 +93,14 @@ def reconstruct_photos(
 
     Args:
         photos: folder of overlapping photos (sub-folders allowed; :func:`find_photos` picks it).
-        sfm_options: keyword arguments of :func:`rmvsnet.data.colmap.run_sfm` (camera model, seed ...).
+        sfm_options: keyword arguments of :func:`rmvsnet.pipeline.sfm.run_sfm` (camera model, seed ...).
         say: called with SfM's progress lines.
 
     Raises:
         InputError: ``out`` lies inside ``photos`` (its images would be taken as photos), or
             ``out/scene`` was made from other photos.
     """
-    from rmvsnet.data.colmap import run_sfm
+    from rmvsnet.pipeline.sfm import run_sfm
 
     photos, out = Path(photos), Path(out)
     if out.resolve().is_relative_to(photos.resolve()):

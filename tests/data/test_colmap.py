@@ -19,7 +19,9 @@ import torch
 from PIL import Image
 
 from rmvsnet.data import CamFile, Scene, read_cam, read_pair, write_cam, write_pfm
-from rmvsnet.data.colmap import colmap_to_scene, export_colmap_dense, read_colmap_array, write_colmap_array
+from rmvsnet.data.colmap import read_colmap_array, write_colmap_array
+from rmvsnet.data.colmap_export import export_colmap_dense
+from rmvsnet.data.colmap_import import colmap_to_scene
 from rmvsnet.errors import InputError
 from rmvsnet.geometry import intrinsics_scale
 
@@ -180,7 +182,7 @@ def test_unregistered_image_reported_and_skipped(world, converted, tmp_path, cap
     assert converted["report"].unregistered == [EXTRA]
     assert EXTRA in converted["report"].summary()
     assert len(list((converted["scene"] / "images").iterdir())) == len(IMAGES)
-    with caplog.at_level(logging.WARNING, logger="rmvsnet.data.colmap"):
+    with caplog.at_level(logging.WARNING, logger="rmvsnet.data.colmap_import"):
         colmap_to_scene(converted["sparse"], converted["images"], tmp_path / "again")
     assert any(EXTRA in r.getMessage() and r.levelno == logging.WARNING for r in caplog.records)
 

@@ -112,7 +112,7 @@ def test_folder_without_photos_is_one_line_error(tmp_path):
 
 @pytest.mark.parametrize("tag,transpose", [(6, Image.Transpose.ROTATE_90), (8, Image.Transpose.ROTATE_270)])
 def test_exif_rotated_photo_is_written_upright(tmp_path, tag, transpose):
-    from rmvsnet.data.colmap import write_upright_photo
+    from rmvsnet.data.photos import write_upright_photo
 
     # an upright landscape picture with structure that shows any turn or flip
     h, w = 96, 160
