@@ -23,8 +23,8 @@ from rmvsnet import native
 from rmvsnet.geometry import plane_sweep_homographies
 from rmvsnet.models.gru import CellWeights, GRURegularizer, GRUWeights
 
-__all__ = ["ConcatCell", "FusedCell", "NativeGRUStep", "SplitCell", "cell_form", "channels_last_view", "native_cost",
-           "native_usable"]
+__all__ = ["ConcatCell", "FusedCell", "NativeGRUStep", "PlanarCell", "SplitCell", "cell_form", "channels_last_view",
+           "native_cost", "native_usable"]
 
 CL = torch.channels_last
 
@@ -81,7 +81,7 @@ class NativeGRUStep:
       state after the candidate's;
     * :class:`SplitCell` (other widths, where oneDNN is slow): x and h convolved apart (x's gates and candidate in one
       conv), the kernels adding the parts;
-    * planar (the trailing cells of hidden width ≤ 4: the paper's 4 and 1), with the score conv:
+    * :class:`PlanarCell` (the trailing cells of hidden width ≤ 4: the paper's 4 and 1), with the score conv:
       :func:`rmvsnet.native.planar_cell_`, vectors along the rows, where channels-last convolutions of 4 or 1
       channels waste most of each vector. Without planar cells the score conv runs once per chunk.
 
@@ -134,18 +134,17 @@ class NativeGRUStep:
             X = cell.hidden_channels
         if self.cells and isinstance(self.cells[0], FusedCell):
             self.x = zeros(self.cells[0].X)  # the reduced cost of the plane, read where it lies
-        # planar cells: their input (the last channels-last map, transposed), then per cell h, r ⊙ h, u
+        # planar cells: their input (the last channels-last map, transposed), then each cell's maps
         tail = reg.cells[first_planar:]
-        maps = native.planar_maps(X + 3 * sum(cell.hidden_channels for cell in tail), height, width, dtype)
-        self.planar_input, self.planar, o = maps[:X], [], X
+        maps = native.planar_maps(X + sum(PlanarCell.maps(cell.hidden_channels) for cell in tail), height, width,
+                                  dtype)
+        self.planar_input, o = maps[:X], X
+        self.planar: list[PlanarCell] = []
         for cell in tail:
-            K = cell.hidden_channels
-            self.planar.append(dict(
-                h=maps[o : o + K], rh=maps[o + K : o + 2 * K], u=maps[o + 2 * K : o + 3 * K],
-                gates=native.planar_weights(cell.gates.weight.to(**like), cell.gates.bias.to(**like)),
-                candidate=native.planar_weights(cell.candidate.weight.to(**like), cell.candidate.bias.to(**like))))
-            o += 3 * K
-            X = K
+            n = PlanarCell.maps(cell.hidden_channels)
+            self.planar.append(PlanarCell(cell, maps[o : o + n], like))
+            o += n
+            X = cell.hidden_channels
         if self.planar:
             self.history = None
             self.score = native.planar_weights(reg.score.weight.to(**like), reg.score.bias.to(**like))
@@ -169,8 +168,8 @@ class NativeGRUStep:
             native.to_planar_(self.planar_input, cells[-1].h if cells else x)
             xin = self.planar_input
             for c in self.planar:
-                native.planar_cell_(xin, c["h"], c["rh"], c["u"], c["gates"], c["candidate"])
-                xin = c["h"]
+                c.step(xin)
+                xin = c.h
             native.planar_score(xin, self.score, scores[j])
 
     def __call__(self, cost: torch.Tensor) -> torch.Tensor:
@@ -221,7 +220,7 @@ class NativeGRUStep:
         planar = 0
         if first_planar < n:
             rows = native.planar_maps_shape(1, height, width)
-            planar = (x + 3 * sum(hidden_channels[first_planar:])) * rows[1] * rows[2]
+            planar = (x + sum(PlanarCell.maps(k) for k in hidden_channels[first_planar:])) * rows[1] * rows[2]
             per_pixel += chunk  # the scores of a chunk
         else:
             per_pixel += 2 * chunk * hidden_channels[-1]  # the last states of a chunk and their scores
@@ -230,7 +229,7 @@ class NativeGRUStep:
     @property
     def state(self) -> list[torch.Tensor]:
         """The hidden states (1, K, h, w): channels-last, then the planar cells' (the buffers themselves)."""
-        return [cell.h for cell in self.cells] + [cell["h"][None] for cell in self.planar]
+        return [cell.h for cell in self.cells] + [cell.h[None] for cell in self.planar]
 
 
 def cell_form(x: int, cell: CellWeights | int, split: bool | None = None, winograd: bool = True,
@@ -347,6 +346,30 @@ class SplitCell(_Cell):
     @staticmethod
     def elements_per_pixel(x: int, k: int) -> int:
         return k + k + 6 * k  # state, r ⊙ h, conv outputs
+
+
+class PlanarCell:
+    """A trailing narrow cell (hidden width ≤ :data:`rmvsnet.native.PLANAR_MAX_HIDDEN`: the paper's 4 and 1) on
+    planar maps (:func:`rmvsnet.native.planar_cell_`): vectors along the rows, where channels-last convolutions
+    of 4 or 1 channels waste most of each vector. Its maps (state h, r ⊙ h, u: :meth:`maps` planes) are a
+    slice of the step's one :func:`rmvsnet.native.planar_maps` block."""
+
+    def __init__(self, cell: CellWeights, maps: torch.Tensor, like: dict):
+        K = self.K = cell.hidden_channels
+        if maps.shape[0] != self.maps(K):
+            raise ValueError(f"a planar cell of width {K} takes {self.maps(K)} planar maps, got {maps.shape[0]}")
+        self.h, self.rh, self.u = maps[:K], maps[K : 2 * K], maps[2 * K :]
+        self.gates = native.planar_weights(cell.gates.weight.to(**like), cell.gates.bias.to(**like))
+        self.candidate = native.planar_weights(cell.candidate.weight.to(**like), cell.candidate.bias.to(**like))
+
+    def step(self, x: torch.Tensor) -> None:
+        """One plane: input x (X, h, w) planar maps → the new state in ``h``."""
+        native.planar_cell_(x, self.h, self.rh, self.u, self.gates, self.candidate)
+
+    @staticmethod
+    def maps(k: int) -> int:
+        """Planar maps (padded planes of the crop) this form holds for hidden width k: state, r ⊙ h, u."""
+        return 3 * k
 
 
 class _Conv:

@@ -3,11 +3,16 @@ cost, the ConvGRU's element-wise steps, planar ConvGRU cells for narrow hidden w
 convolutions of channels-last maps, whose output transforms can apply a ConvGRU cell's gates or blend.
 
 ``kernels.c`` (shipped with the package) is compiled on first use with the machine's C compiler
-(``$CC`` or ``cc``; ``-O3 -march=native -fopenmp``, 4–8 CPU s, once) into a per-user cache (``$RMVSNET_CACHE_DIR``, else
+(``$CC`` or ``cc``, ``-O3 -fopenmp``, 4–8 CPU s, once) into a per-user cache (``$RMVSNET_CACHE_DIR``, else
 ``~/.cache/rmvsnet``), keyed by the source, the compiler, the flags and the CPU, written atomically
-(temp file + rename), and loaded with ctypes. Where there is no compiler, or ``RMVSNET_NATIVE=0``,
-:func:`available` is False and callers use their pure-torch path (same equations; the tests compare
-the two). Tensors must be on the CPU, float32 or float64, channels-last as each function states.
+(temp file + rename), and loaded with ctypes. The instruction set is chosen by the package, not by
+``-march=native`` (:func:`isa`): AVX-512 (``-march=x86-64-v4``, 16-float vectors), AVX2 + FMA
+(``-march=x86-64-v3``, 8-float vectors and register blocking for 16 registers) or a portable build
+(4-float vectors, the compiler's baseline); ``RMVSNET_NATIVE_ISA=avx512|avx2|generic`` forces one. A
+compiler that rejects the flags falls back to the next, down to the portable build. Where there is no
+compiler, or ``RMVSNET_NATIVE=0``, :func:`available` is False and callers use their pure-torch path (same
+equations; the tests compare the two). Tensors must be on the CPU, float32 or float64, channels-last as
+each function states.
 
 Threads: the kernels run on ``torch.get_num_threads()`` OpenMP threads.
 """
@@ -28,21 +33,34 @@ from pathlib import Path
 import torch
 
 __all__ = [
-    "available", "cache_dir", "copy_channels_", "cpu_key", "disabled_reason", "gru_blend_", "gru_gates_",
-    "library_path", "planar_cell_", "planar_maps", "planar_maps_shape", "planar_score", "planar_weights",
-    "to_planar_", "variance_cost_nhwc", "winograd_conv3_", "winograd_gru_blend_", "winograd_gru_gates_",
-    "winograd_weights",
+    "available", "build_flags", "cache_dir", "copy_channels_", "cpu_key", "disabled_reason", "gru_blend_",
+    "gru_gates_", "isa", "library_path", "planar_cell_", "planar_maps", "planar_maps_shape", "planar_score",
+    "planar_weights", "to_planar_", "variance_cost_nhwc", "winograd_conv3_", "winograd_gru_blend_",
+    "winograd_gru_gates_", "winograd_weights",
 ]
 
 _SOURCE = Path(__file__).with_name("kernels.c")
-_FLAGS = ["-O3", "-march=native", "-mprefer-vector-width=512", "-fno-math-errno", "-ffp-contract=fast", "-fopenmp",
-          "-shared", "-fPIC", "-std=gnu11"]
+_COMMON = ["-O3", "-fno-math-errno", "-ffp-contract=fast", "-fopenmp", "-shared", "-fPIC", "-std=gnu11", "-Wno-psabi"]
+#: per instruction set, the flag sets to try in turn (the -march levels need GCC >= 11 or Clang >= 12; the
+#: -m lists are the same instructions for older compilers); ``-DVL`` is the kernels' vector length in floats
+_ISA_FLAGS = {
+    "avx512": [["-march=x86-64-v4", "-mprefer-vector-width=512", "-DVL=16"],
+               ["-mavx512f", "-mavx512bw", "-mavx512vl", "-mavx512dq", "-mavx2", "-mfma", "-mprefer-vector-width=512",
+                "-DVL=16"]],
+    "avx2": [["-march=x86-64-v3", "-DVL=8"], ["-mavx2", "-mfma", "-mf16c", "-mbmi", "-mbmi2", "-DVL=8"]],
+    "generic": [["-DVL=4"]],
+}
+#: /proc/cpuinfo flags each level needs (x86-64-v4 and x86-64-v3; "abm" is how Linux names lzcnt)
+_ISA_CPU_FLAGS = {
+    "avx512": {"avx512f", "avx512bw", "avx512cd", "avx512dq", "avx512vl", "avx2", "fma"},
+    "avx2": {"avx", "avx2", "fma", "bmi1", "bmi2", "f16c", "movbe", "abm", "xsave"},
+}
 _state: dict[str, object] = {}
 
 
 def cpu_key() -> str:
-    """The CPU model and flags (a -march=native binary must not be reused on another CPU; a measured choice
-    of backend belongs to one CPU)."""
+    """The CPU model and flags (a binary built for one instruction set must not be reused on another CPU; a
+    measured choice of backend belongs to one CPU)."""
     try:
         text = Path("/proc/cpuinfo").read_text()
         lines = [ln for ln in text.splitlines() if ln.startswith(("model name", "flags"))][:2]
@@ -51,12 +69,53 @@ def cpu_key() -> str:
         return platform.processor() or platform.machine()
 
 
-def library_path() -> Path:
-    """Where the compiled library for this source, compiler and CPU lives (it may not exist yet)."""
+def isa() -> str:
+    """The instruction set the kernels are built for: ``RMVSNET_NATIVE_ISA`` if set, else the best of
+    ``"avx512"`` (x86-64-v4), ``"avx2"`` (x86-64-v3) and ``"generic"`` that this CPU runs.
+
+    Example:
+        >>> isa() in ("avx512", "avx2", "generic")
+        True
+    """
+    forced = os.environ.get("RMVSNET_NATIVE_ISA", "").strip().lower()
+    if forced:
+        if forced not in _ISA_FLAGS:
+            raise ValueError(f"RMVSNET_NATIVE_ISA must be one of {', '.join(_ISA_FLAGS)}, got {forced!r}")
+        return forced
+    if platform.machine().lower() not in ("x86_64", "amd64"):
+        return "generic"
+    flags = set()
+    for line in cpu_key().splitlines():
+        if line.startswith("flags"):
+            flags = set(line.split(":", 1)[-1].split())
+    for name in ("avx512", "avx2"):
+        if _ISA_CPU_FLAGS[name] <= flags:
+            return name
+    return "generic"
+
+
+def _candidates() -> list[list[str]]:
+    """Flag sets to build with, best first: this ISA's, then the lower levels' (the portable build last)."""
+    order = list(_ISA_FLAGS)
+    return [[*_COMMON, *f] for name in order[order.index(isa()):] for f in _ISA_FLAGS[name]]
+
+
+def _path_for(flags: list[str]) -> Path:
     cc = os.environ.get("CC", "cc")
-    key = hashlib.sha256(b"\0".join([_SOURCE.read_bytes(), cc.encode(), " ".join(_FLAGS).encode(),
+    key = hashlib.sha256(b"\0".join([_SOURCE.read_bytes(), cc.encode(), " ".join(flags).encode(),
                                      cpu_key().encode(), sys.platform.encode()])).hexdigest()[:16]
     return cache_dir() / "native" / f"kernels-{key}.so"
+
+
+def library_path() -> Path:
+    """Where the compiled library for this source, compiler, flags and CPU lives (it may not exist yet): the
+    one loaded, once :func:`available` has run, else the first choice's."""
+    return _state.get("path") or _path_for(_candidates()[0])  # type: ignore[return-value]
+
+
+def build_flags() -> list[str]:
+    """The compiler flags of the library loaded (the first choice's before :func:`available` has run)."""
+    return list(_state.get("flags") or _candidates()[0])  # type: ignore[arg-type]
 
 
 def cache_dir() -> Path:
@@ -65,7 +124,7 @@ def cache_dir() -> Path:
     return Path(os.environ.get("RMVSNET_CACHE_DIR") or Path.home() / ".cache" / "rmvsnet")
 
 
-def _build(target: Path) -> None:
+def _build(target: Path, flags: list[str]) -> None:
     cc = os.environ.get("CC", "cc")
     if shutil.which(cc) is None:
         raise RuntimeError(f"no C compiler ({cc!r} not found)")
@@ -73,7 +132,7 @@ def _build(target: Path) -> None:
     fd, tmp = tempfile.mkstemp(suffix=".so", dir=target.parent)
     os.close(fd)
     try:
-        proc = subprocess.run([cc, *_FLAGS, str(_SOURCE), "-o", tmp, "-lm"], capture_output=True, text=True)
+        proc = subprocess.run([cc, *flags, str(_SOURCE), "-o", tmp, "-lm"], capture_output=True, text=True)
         if proc.returncode != 0:
             last = (proc.stderr.strip().splitlines() or [f"exit code {proc.returncode}"])[-1]
             raise RuntimeError(f"{cc} failed: {last}")
@@ -81,6 +140,23 @@ def _build(target: Path) -> None:
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
+
+
+def _build_first(candidates: list[list[str]]) -> tuple[Path, list[str]]:
+    """The library of the first flag set that is cached or builds (the last error if none does)."""
+    error: Exception = RuntimeError("no flags to build with")
+    for flags in candidates:
+        path = _path_for(flags)
+        if path.exists():
+            return path, flags
+        try:
+            _build(path, flags)
+            return path, flags
+        except RuntimeError as e:
+            error = e
+            if "not found" in str(e):  # no compiler: no other flags will help
+                break
+    raise error
 
 
 def _declare(lib: ctypes.CDLL) -> None:
@@ -115,12 +191,11 @@ def _load() -> ctypes.CDLL | None:
         _state["reason"] = "disabled by RMVSNET_NATIVE"
     else:
         try:
-            path = library_path()
-            if not path.exists():
-                _build(path)
+            path, flags = _build_first(_candidates())
             lib = ctypes.CDLL(str(path))
             _declare(lib)
-        except (OSError, RuntimeError, AttributeError, subprocess.SubprocessError) as e:
+            _state["path"], _state["flags"] = path, flags
+        except (OSError, RuntimeError, AttributeError, ValueError, subprocess.SubprocessError) as e:
             _state["reason"] = f"native kernels unavailable ({e}); using the torch path"
             warnings.warn(f"rmvsnet: {_state['reason']}", stacklevel=3)
             lib = None
@@ -149,6 +224,13 @@ def _suffix(t: torch.Tensor) -> str:
     if t.device.type != "cpu" or t.dtype not in (torch.float32, torch.float64):
         raise ValueError(f"native kernels take CPU float32/float64 tensors, got {t.dtype} on {t.device}")
     return "f32" if t.dtype == torch.float32 else "f64"
+
+
+def _cpu(name: str, *tensors: torch.Tensor | None) -> None:
+    """Every tensor given lies in CPU memory (a pointer to another device's memory would crash the kernels)."""
+    for t in tensors:
+        if t is not None and t.device.type != "cpu":
+            raise ValueError(f"{name} must be on the CPU, got a tensor on {t.device}")
 
 
 def _nhwc_rows(t: torch.Tensor, name: str) -> int:
@@ -180,6 +262,7 @@ def variance_cost_nhwc(
     sfx = _suffix(ref)
     C, h, w = ref.shape
     S, P = len(sources), homographies.shape[1]
+    _cpu("variance_cost_nhwc's tensors", homographies, out, *sources)
     if tuple(homographies.shape) != (S, P, 3, 3):
         raise ValueError(f"homographies must have shape (S={S}, P, 3, 3), got {tuple(homographies.shape)}")
     if tuple(out.shape) != (P, h, w, C) or not out.is_contiguous() or out.dtype != ref.dtype:
@@ -355,6 +438,7 @@ def planar_cell_(x: torch.Tensor, h: torch.Tensor, rh: torch.Tensor, u: torch.Te
     if K > PLANAR_MAX_HIDDEN:
         raise ValueError(f"planar cells take hidden widths up to {PLANAR_MAX_HIDDEN}, got {K}")
     (wg, bg), (wc, bc) = gates, candidate
+    _cpu("planar_cell_'s weights", wg, bg, wc, bc)
     for name, t, n in (("gates weight", wg, (X + K) * 9 * 2 * K), ("gates bias", bg, 2 * K),
                        ("candidate weight", wc, (X + K) * 9 * K), ("candidate bias", bc, K)):
         if not (t.is_contiguous() and t.numel() == n and t.dtype == h.dtype):
@@ -383,6 +467,7 @@ def planar_score(x: torch.Tensor, conv: tuple[torch.Tensor, torch.Tensor], out: 
     sfx = _suffix(x)
     K, H, W = x.shape
     wt, b = conv
+    _cpu("planar_score's weights and out", wt, b, out)
     if not (wt.is_contiguous() and wt.numel() == K * 9 and b.numel() == 1 and wt.dtype == b.dtype == x.dtype):
         raise ValueError(f"score conv: expected a ({K}, 3, 3, 1) weight and one bias of {x.dtype}")
     if not (out.dim() == 2 and tuple(out.shape) == (H, W) and out.stride(1) == 1 and out.dtype == x.dtype):
@@ -426,6 +511,7 @@ def _winograd(x: torch.Tensor, x2: torch.Tensor | None, U: torch.Tensor, bias: t
     sfx = _suffix(x)
     C1, h, w = x.shape[1:]
     C2 = 0 if x2 is None else x2.shape[1]
+    _cpu("the Winograd conv's U and bias", U, bias)
     if C1 % WINOGRAD_CHANNELS or C2 % WINOGRAD_CHANNELS or Cout % WINOGRAD_CHANNELS:
         raise ValueError(f"Winograd conv takes channel counts that are multiples of {WINOGRAD_CHANNELS}, "
                          f"got {C1}{f' + {C2}' if C2 else ''} -> {Cout}")

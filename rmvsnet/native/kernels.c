@@ -1,8 +1,8 @@
 /* rmvsnet's CPU kernels for the streaming sweep (inference only, no gradients).
  *
- * Built on first use by rmvsnet/native/__init__.py with the machine's C compiler
- * (-O3 -march=native -fopenmp) and called through ctypes. Every kernel has a pure-torch twin that
- * the tests compare it with; see the Python wrappers for shapes and checks.
+ * Built on first use by rmvsnet/native/__init__.py with the machine's C compiler (-O3 -fopenmp and the
+ * flags of the machine's instruction set, which also set VL below) and called through ctypes. Every kernel
+ * has a pure-torch twin that the tests compare it with; see the Python wrappers for shapes and checks.
  *
  * Layouts are channels-last: a map of P pixels and K channels is P*K elements, pixel p's channel k at
  * p*K + k (rows of a window may be further apart: row_stride elements), except the planar kernels'
@@ -231,7 +231,30 @@ DEFINE_COPY(f64, double)
  * zeros: they are allocated zero and never written, or re-zeroed after each row (the callers allocate
  * rs >= ceil64(w) + 32 with 16 zero columns before x = 0).
  * ------------------------------------------------------------------------------------------------ */
+/* VL: floats per vector, set by the build for the machine's ISA (rmvsnet/native/__init__.py): 16 where
+   there are 32 512-bit registers (AVX-512), 8 for 16 256-bit ones (AVX2), 4 for 128-bit (SSE2, NEON). The
+   register blocking below follows: the accumulators of each inner loop must fit the 16 or 32 registers
+   (a 16-float vector on AVX2 is two registers, and the blocking written for AVX-512 spills there). */
+#ifndef VL
 #define VL 16
+#endif
+#if VL != 4 && VL != 8 && VL != 16
+#error "VL must be 4, 8 or 16"
+#endif
+#if VL == 16
+/* planar convs: vectors of pixels per step for CO outputs (NV * CO accumulators, of 32 registers) */
+#define NV_OF(CO) ((CO) <= 2 ? 4 : 2)
+/* Winograd GEMM: tiles per block with 2 output vectors (RB2 * 2 accumulators) and with 1 (RB1) */
+#define WINO_RB2 8
+#define WINO_RB1 16
+#define WINO4_TILES 32
+#else
+/* 16 registers: at most 12 accumulators, leaving room for the loaded inputs and the broadcast weight */
+#define NV_OF(CO) ((CO) <= 2 ? 4 : (CO) <= 6 ? 2 : 1)
+#define WINO_RB2 6
+#define WINO_RB1 12
+#define WINO4_TILES 36
+#endif
 /* the float64 instantiations exist for the tests' exactness checks: built at -O1, they cost a third of
    the compile time they would at -O3 */
 #define OPT_f32
@@ -240,11 +263,39 @@ typedef float v_f32 __attribute__((vector_size(VL * sizeof(float))));
 typedef float u_f32 __attribute__((vector_size(VL * sizeof(float)), aligned(sizeof(float))));
 typedef double v_f64 __attribute__((vector_size(VL * sizeof(double))));
 typedef double u_f64 __attribute__((vector_size(VL * sizeof(double)), aligned(sizeof(double))));
+typedef int32_t v_i32 __attribute__((vector_size(VL * sizeof(int32_t))));
 
-/* vectors per step for CO outputs: enough independent accumulators to cover the FMA latency */
-#ifndef NV_OF
-#define NV_OF(CO) ((CO) <= 2 ? 4 : 2)
-#endif
+/* exp_f32, sigmoid_f32 and tanh_f32 on whole vectors (the same operations, so the same values: rintf is
+   the add-and-subtract of 1.5 * 2^23, exact for |n| < 2^22 in the default rounding mode): written with the
+   vector types, they vectorise whatever the compiler makes of the scalar loops. The float64 ones apply
+   the scalar functions per lane (float64 runs only in the tests). */
+static inline v_f32 vsel_f32(v_i32 m, v_f32 a, v_f32 b) { return (v_f32)((m & (v_i32)a) | (~m & (v_i32)b)); }
+static inline v_f32 vexp_f32(v_f32 x)
+{
+    const v_f32 lo = (v_f32){0} - 87.0f, hi = (v_f32){0} + 88.0f, magic = (v_f32){0} + 12582912.0f;
+    x = vsel_f32(x < lo, lo, x);
+    x = vsel_f32(x > hi, hi, x);
+    const v_f32 n = (x * 1.44269504088896341f + magic) - magic;
+    v_f32 r = n * -0.693359375f + x;
+    r = n * 2.12194440e-4f + r;
+    v_f32 p = (v_f32){0} + 1.0f / 5040.0f;
+    p = p * r + 1.0f / 720.0f;
+    p = p * r + 1.0f / 120.0f;
+    p = p * r + 1.0f / 24.0f;
+    p = p * r + 1.0f / 6.0f;
+    p = p * r + 0.5f;
+    p = p * r + 1.0f;
+    p = p * r + 1.0f;
+    const v_i32 bits = (__builtin_convertvector(n, v_i32) + 127) << 23;
+    return p * (v_f32)bits;
+}
+static inline v_f32 vsigmoid_f32(v_f32 x) { return 1.0f / (1.0f + vexp_f32(-x)); }
+static inline v_f32 vtanh_f32(v_f32 x) { return 1.0f - 2.0f / (1.0f + vexp_f32(2.0f * x)); }
+static inline v_f32 vrelu_f32(v_f32 x) { return vsel_f32(x > 0, x, (v_f32){0}); }
+static inline v_f64 vsigmoid_f64(v_f64 x) { for (int l = 0; l < VL; ++l) x[l] = sigmoid_f64(x[l]); return x; }
+static inline v_f64 vtanh_f64(v_f64 x) { for (int l = 0; l < VL; ++l) x[l] = tanh_f64(x[l]); return x; }
+static inline v_f64 vrelu_f64(v_f64 x) { for (int l = 0; l < VL; ++l) x[l] = x[l] > 0 ? x[l] : 0; return x; }
+
 #define CEIL(a, b) (((a) + (b) - 1) / (b) * (b))
 
 
@@ -300,17 +351,12 @@ DEFINE_CONV3_ALL(f64, double)
                 for (int64_t x0 = 0; x0 < wg; x0 += NG) {                                              \
                     v_##SFX acc[NV_OF(2 * KK)][2 * KK];                                                \
                     conv3_##SFX##_##KK##x2(in, CI, y * rs + x0, rs, Wg, bg, acc);                      \
-                    T a[2 * KK][NG] __attribute__((aligned(64)));                                      \
-                    for (int n = 0; n < NV_OF(2 * KK); ++n)                                            \
-                        for (int k = 0; k < 2 * KK; ++k) *(v_##SFX *)(a[k] + n * VL) = acc[n][k];      \
-                    for (int k = 0; k < KK; ++k) {                                                     \
-                        const int64_t o = k * ps + y * rs + x0;                                        \
-                        _Pragma("omp simd")                                                            \
-                        for (int l = 0; l < NG; ++l) {                                                 \
-                            rh[o + l] = sigmoid_##SFX(a[k][l]) * h[o + l];                             \
-                            u[o + l] = sigmoid_##SFX(a[KK + k][l]);                                    \
+                    for (int k = 0; k < KK; ++k)                                                       \
+                        for (int n = 0; n < NV_OF(2 * KK); ++n) {                                      \
+                            const int64_t o = k * ps + y * rs + x0 + n * VL;                           \
+                            *(u_##SFX *)(rh + o) = vsigmoid_##SFX(acc[n][k]) * *(const u_##SFX *)(h + o); \
+                            *(u_##SFX *)(u + o) = vsigmoid_##SFX(acc[n][KK + k]);                      \
                         }                                                                              \
-                    }                                                                                  \
                 }                                                                                      \
                 for (int k = 0; k < KK; ++k)                                                           \
                     for (int64_t i = w; i < wg; ++i) rh[k * ps + y * rs + i] = 0;                      \
@@ -321,17 +367,13 @@ DEFINE_CONV3_ALL(f64, double)
                 for (int64_t x0 = 0; x0 < wc; x0 += NC) {                                              \
                     v_##SFX acc[NV_OF(KK)][KK];                                                        \
                     conv3_##SFX##_##KK(in, CI, y * rs + x0, rs, Wc, bc, acc);                          \
-                    T a[KK][NC] __attribute__((aligned(64)));                                          \
-                    for (int n = 0; n < NV_OF(KK); ++n)                                                \
-                        for (int k = 0; k < KK; ++k) *(v_##SFX *)(a[k] + n * VL) = acc[n][k];          \
-                    for (int k = 0; k < KK; ++k) {                                                     \
-                        const int64_t o = k * ps + y * rs + x0;                                        \
-                        _Pragma("omp simd")                                                            \
-                        for (int l = 0; l < NC; ++l) {                                                 \
-                            const T uu = u[o + l];                                                     \
-                            h[o + l] = uu * h[o + l] + (1 - uu) * tanh_##SFX(a[k][l]);                 \
+                    for (int k = 0; k < KK; ++k)                                                       \
+                        for (int n = 0; n < NV_OF(KK); ++n) {                                          \
+                            const int64_t o = k * ps + y * rs + x0 + n * VL;                           \
+                            const v_##SFX uu = *(const u_##SFX *)(u + o);                              \
+                            u_##SFX *hp = (u_##SFX *)(h + o);                                          \
+                            *hp = uu * *hp + (1 - uu) * vtanh_##SFX(acc[n][k]);                        \
                         }                                                                              \
-                    }                                                                                  \
                 }                                                                                      \
                 for (int k = 0; k < KK; ++k)                                                           \
                     for (int64_t i = w; i < wc; ++i) h[k * ps + y * rs + i] = 0;                       \
@@ -395,14 +437,13 @@ DEFINE_PLANAR_CELL(f64, double)
 DEFINE_PLANAR_SCORE(f32, float)
 DEFINE_PLANAR_SCORE(f64, double)
 
-/* d[c * ds + i] = s[i * 16 + c] for a 16 x 16 block, in registers: four butterfly stages, each swapping
+/* d[c * ds + i] = s[i * ss + c] for a VL x VL block, in registers: log2(VL) butterfly stages, each swapping
    one bit of the row index with the same bit of the column index */
-typedef int32_t v_i32 __attribute__((vector_size(VL * sizeof(int32_t))));
-static inline void transpose16_f32(const float *s, float *d, int64_t ds)
+static inline void transpose_block_f32(const float *s, int64_t ss, float *d, int64_t ds)
 {
     v_f32 r[VL];
     _Pragma("GCC unroll 16")
-    for (int i = 0; i < VL; ++i) r[i] = *(const u_f32 *)(s + VL * i);
+    for (int i = 0; i < VL; ++i) r[i] = *(const u_f32 *)(s + ss * i);
     _Pragma("GCC unroll 4")
     for (int b = VL / 2; b >= 1; b >>= 1) {
         v_i32 lo, hi;
@@ -431,9 +472,11 @@ static inline void transpose16_f32(const float *s, float *d, int64_t ds)
         _Pragma("omp parallel for schedule(static) num_threads(nthreads)")                             \
         for (int64_t y = 0; y < hgt; ++y) {                                                            \
             int64_t x0 = 0;                                                                            \
-            if (C == VL && spx == VL && sizeof(T) == sizeof(float)) /* the paper's width */            \
+            if (C % VL == 0 && C <= 4 * VL && sizeof(T) == sizeof(float)) /* the paper's 16 */         \
                 for (; x0 + VL <= w; x0 += VL)                                                         \
-                    transpose16_f32((const float *)(src + y * srs + x0 * VL), (float *)(dst + y * rs + x0), ps); \
+                    for (int64_t cg = 0; cg < C; cg += VL)                                             \
+                        transpose_block_f32((const float *)(src + y * srs + x0 * spx + cg), spx,       \
+                                            (float *)(dst + cg * ps + y * rs + x0), ps);               \
             for (int64_t c = 0; c < C; ++c) {                                                          \
                 const T *s = src + y * srs + c;                                                        \
                 T *d = dst + c * ps + y * rs;                                                          \
@@ -510,34 +553,22 @@ typedef struct {
         const v_##SFX val_ = (VAL);                                                                    \
         if (mode == 0) {                                                                               \
             *(u_##SFX *)(y + (YY) * syr + (XX) * syp + ov * VL) = val_;                                \
+        } else if (mode == 3) {                                                                        \
+            *(u_##SFX *)(y + (YY) * syr + (XX) * syp + ov * VL) = vrelu_##SFX(val_);                   \
+        } else if (mode == 1 && ov < KV) {                                                             \
+            const v_##SFX hv = *(const u_##SFX *)(eh + p_ * esh + ov * VL);                            \
+            *(u_##SFX *)(eo1 + p_ * eso1 + ov * VL) = vsigmoid_##SFX(val_) * hv;                       \
+        } else if (mode == 1) {                                                                        \
+            *(u_##SFX *)(eu + p_ * esu + (ov - KV) * VL) = vsigmoid_##SFX(val_);                       \
         } else {                                                                                       \
-            T a_[VL] __attribute__((aligned(64)));                                                     \
-            *(v_##SFX *)a_ = val_;                                                                     \
-            if (mode == 3) {                                                                           \
-                T *o = y + (YY) * syr + (XX) * syp + ov * VL;                                          \
-                _Pragma("omp simd")                                                                    \
-                for (int l = 0; l < VL; ++l) o[l] = a_[l] > 0 ? a_[l] : 0;                             \
-            } else if (mode == 1 && ov < KV) {                                                         \
-                const T *hp = (const T *)ep->h + p_ * ep->sh + ov * VL;                                \
-                T *o = (T *)ep->o1 + p_ * ep->so1 + ov * VL;                                           \
-                _Pragma("omp simd")                                                                    \
-                for (int l = 0; l < VL; ++l) o[l] = sigmoid_##SFX(a_[l]) * hp[l];                      \
-            } else if (mode == 1) {                                                                    \
-                T *o = (T *)ep->u + p_ * ep->su + (ov - KV) * VL;                                      \
-                _Pragma("omp simd")                                                                    \
-                for (int l = 0; l < VL; ++l) o[l] = sigmoid_##SFX(a_[l]);                              \
-            } else {                                                                                   \
-                const T *up = (const T *)ep->u + p_ * ep->su + ov * VL;                                \
-                T *hp = (T *)ep->h + p_ * ep->sh + ov * VL;                                            \
-                _Pragma("omp simd")                                                                    \
-                for (int l = 0; l < VL; ++l) hp[l] = up[l] * hp[l] + (1 - up[l]) * tanh_##SFX(a_[l]);  \
-                if (ep->o1) memcpy((T *)ep->o1 + p_ * ep->so1 + ov * VL, hp, sizeof(T) * VL);          \
-                if (ep->o2) memcpy((T *)ep->o2 + p_ * ep->so2 + ov * VL, hp, sizeof(T) * VL);          \
-            }                                                                                          \
+            const v_##SFX uv = *(const u_##SFX *)(eu + p_ * esu + ov * VL);                            \
+            u_##SFX *hp = (u_##SFX *)(eh + p_ * esh + ov * VL);                                        \
+            const v_##SFX hn = uv * *hp + (1 - uv) * vtanh_##SFX(val_);                                \
+            *hp = hn;                                                                                  \
+            if (eo1) *(u_##SFX *)(eo1 + p_ * eso1 + ov * VL) = hn;                                     \
+            if (eo2) *(u_##SFX *)(eo2 + p_ * eso2 + ov * VL) = hn;                                     \
         }                                                                                              \
     }
-
-#define WINO4_TILES 32
 
 /* E[0..5] = B^T D for six vectors D[0..5] */
 #define WINO4_BT(T, E, D)                                                                              \
@@ -579,6 +610,11 @@ typedef struct {
     {                                                                                                  \
         const int64_t Cin = C1 + C2, NI1 = C1 / VL;                                                    \
         const int64_t mode = ep ? ep->mode : 0, KV = ep ? ep->K / VL : 0;                              \
+        /* the epilogue's maps, read once (T *: loaded and stored as vectors of VL) */                 \
+        T *const eh = ep ? (T *)ep->h : NULL, *const eu = ep ? (T *)ep->u : NULL;                       \
+        T *const eo1 = ep ? (T *)ep->o1 : NULL, *const eo2 = ep ? (T *)ep->o2 : NULL;                   \
+        const int64_t esh = ep ? ep->sh : 0, esu = ep ? ep->su : 0, eso1 = ep ? ep->so1 : 0;            \
+        const int64_t eso2 = ep ? ep->so2 : 0;                                                         \
         const int64_t nt = (w + 3) / 4, strips = (hgt + 3) / 4, chunks = (nt + WINO4_TILES - 1) / WINO4_TILES; \
         const int64_t NI = Cin / VL, NO = Cout / VL;                                                   \
         const int64_t sv = WINO4_TILES * Cin + (WINO4_TILES * Cin * (int64_t)sizeof(T) / 64 % 2 ? 0 : 64 / sizeof(T)); \
@@ -592,7 +628,7 @@ typedef struct {
             _Pragma("omp for schedule(static)")                                                        \
             for (int64_t job = 0; job < strips * chunks; ++job) {                                      \
                 const int64_t s = job / chunks, tc = job % chunks * WINO4_TILES;                       \
-                const int64_t ntc = nt - tc < WINO4_TILES ? nt - tc : WINO4_TILES, ntp = CEIL(ntc, 16); \
+                const int64_t ntc = nt - tc < WINO4_TILES ? nt - tc : WINO4_TILES, ntp = CEIL(ntc, WINO_RB1);\
                 const int64_t y0 = 4 * s - 1;                                                          \
                 const T *rows[6], *rows2[6];                                                           \
                 for (int i = 0; i < 6; ++i) {                                                          \
@@ -624,9 +660,9 @@ typedef struct {
                     T *Mx = M + xi * sm;                                                               \
                     int64_t ov = 0;                                                                    \
                     for (; ov + 2 <= NO; ov += 2)                                                      \
-                        for (int64_t t0 = 0; t0 < ntp; t0 += 8) WINO_GEMM_BLOCK(SFX, T, 8, 2)          \
+                        for (int64_t t0 = 0; t0 < ntp; t0 += WINO_RB2) WINO_GEMM_BLOCK(SFX, T, WINO_RB2, 2)      \
                     for (; ov < NO; ++ov)                                                              \
-                        for (int64_t t0 = 0; t0 < ntp; t0 += 16) WINO_GEMM_BLOCK(SFX, T, 16, 1)        \
+                        for (int64_t t0 = 0; t0 < ntp; t0 += WINO_RB1) WINO_GEMM_BLOCK(SFX, T, WINO_RB1, 1)      \
                 }                                                                                      \
                 /* output transform: the 4x4 tile A^T m A (+ bias) */                                  \
                 const int64_t yo = 4 * s;                                                              \
