@@ -6,8 +6,9 @@ expected>``, and exit code 2; ``--debug`` (anywhere on the command line) shows t
 User errors are: :class:`rmvsnet.errors.InputError`; files that are missing, not readable or
 writable, or directories (``FileNotFoundError``, ``PermissionError``, ``IsADirectoryError``,
 ``NotADirectoryError``); a full disk or read-only file system; running out of memory (the message
-names the options that shrink the run: ``--scale``, ``--chunk``, ``--views``); argparse and
-jsonargparse/LightningCLI usage errors. Everything else is an internal bug and keeps its traceback.
+names the options that shrink the run: ``--scale``, ``--chunk``, ``--views``); argparse usage errors
+(a bad option value names the option and its range, also on one line) and jsonargparse/LightningCLI usage
+errors. Everything else is an internal bug and keeps its traceback.
 Ctrl-C exits with 130 after one line (completed outputs are kept; a re-run resumes).
 """
 
@@ -22,7 +23,7 @@ import os
 import sys
 from collections.abc import Callable
 
-from rmvsnet.cli._common import HelpFormatter
+from rmvsnet.cli._common import ArgumentParser, HelpFormatter
 from rmvsnet.configs import available as available_configs
 from rmvsnet.errors import InputError, is_out_of_memory, memory_error_message
 
@@ -89,7 +90,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def build_parser() -> tuple[argparse.ArgumentParser, dict]:
     """The ``rmvsnet`` parser (every subcommand with the same help formatter) and subcommand -> module."""
-    parser = argparse.ArgumentParser(
+    parser = ArgumentParser(
         prog="rmvsnet",
         formatter_class=HelpFormatter,
         description="R-MVSNet multi-view stereo: depth maps, refinement, fusion, evaluation, training.",
@@ -99,7 +100,7 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict]:
     parser.add_argument("--version", action="version", version=f"rmvsnet {package_version()}")
     # one help formatter for every subcommand: each default shown once, as "(default: X)"
     sub = parser.add_subparsers(dest="command", metavar="COMMAND",
-                                parser_class=functools.partial(argparse.ArgumentParser, formatter_class=HelpFormatter))
+                                parser_class=functools.partial(ArgumentParser, formatter_class=HelpFormatter))
     modules = {}
     for name, modname in COMMANDS.items():
         try:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from rmvsnet.cli._common import positive_int
+from rmvsnet.cli._common import float_range, int_range, num_depth_type
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -19,9 +19,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("sparse", metavar="SPARSE_DIR", help="COLMAP model folder (cameras, images, points3D .bin/.txt)")
     p.add_argument("images", metavar="IMAGES_DIR", help="the images the model was built from")
     p.add_argument("-o", "--out", required=True, metavar="SCENE", help="scene folder to write")
-    p.add_argument("--num-depth", type=positive_int, help="depth planes D for every view (default: from resolution)")
-    p.add_argument("--num-sources", type=positive_int, default=10, help="source views per view")
-    p.add_argument("--depth-margin", type=float,
+    p.add_argument("--num-depth", type=num_depth_type, help="depth planes D for every view (default: from resolution)")
+    p.add_argument("--num-sources", type=int_range(1, 1024), default=10, help="source views per view")
+    p.add_argument("--depth-margin", type=float_range(0, 10),
                    help="widen each view's 1-99 %% sparse depth range by this fraction of its inverse-depth "
                         "range per side (default: rmvsnet.data.colmap_import.DEPTH_MARGIN, 0.25)")
     return p

@@ -5,13 +5,14 @@ from __future__ import annotations
 import argparse
 import json
 
+from rmvsnet.cli._common import SEED
 from rmvsnet.cli._engine import add_engine_arguments, engine_device
 
 
 def add_parser(sub) -> None:
     p = sub.add_parser("demo", help="generate a synthetic scene, reconstruct it, evaluate against its GT")
     p.add_argument("-o", "--out", default="demo_out", help="output folder")
-    p.add_argument("--seed", type=int, default=7, help="scene seed")
+    p.add_argument("--seed", type=SEED, default=7, help="scene seed")
     p.add_argument("--kind", choices=("ring", "walk"), default="ring", help="scene kind (see rmvsnet synth --help)")
     p.add_argument("--weights", help="weights file (default: the shipped ones)")
     p.add_argument("--no-refine", action="store_true", help="skip the variational refinement")

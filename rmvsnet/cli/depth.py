@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from rmvsnet.cli._common import add_depth_arguments, depth_options, load_model
+from rmvsnet.cli._common import VIEW_ID, add_depth_arguments, depth_options, load_model
 from rmvsnet.cli._engine import add_engine_arguments, apply_engine_options, engine_device
 
 
@@ -13,7 +13,7 @@ def add_parser(sub) -> None:
                        description="Writes OUT/depths/{v:08d}_init.pfm, _prob.pfm (and _refined.pfm) plus PNGs.")
     p.add_argument("scene", help="scene folder (images/, cams/, pair.txt) or a BlendedMVS scene")
     p.add_argument("-o", "--out", required=True, help="output folder")
-    p.add_argument("--ref", type=int, nargs="+", help="reference view ids (default: all)")
+    p.add_argument("--ref", type=VIEW_ID, nargs="+", help="reference view ids (default: all)")
     add_depth_arguments(p)
     add_engine_arguments(p)
 

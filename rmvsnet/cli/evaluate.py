@@ -8,6 +8,7 @@ import argparse
 import json
 import math
 
+from rmvsnet.cli._common import SEED, NumberList, int_range, positive_float
 from rmvsnet.cli._engine import add_engine_arguments, engine_device
 from rmvsnet.errors import InputError
 
@@ -32,23 +33,6 @@ EPILOG = (
     "n_gt, n_pred_used, n_gt_used, downsample, max_dist (and depth with --depths).")
 
 
-def _positive(s: str) -> float:
-    try:
-        v = float(s)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {s!r}") from None
-    if not (v > 0 and math.isfinite(v)):
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {s!r}")
-    return v
-
-
-def _tolerances(s: str) -> tuple[float, ...]:
-    try:
-        return tuple(_positive(x) for x in s.split(",") if x.strip())
-    except argparse.ArgumentTypeError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated positive numbers, got {s!r}") from None
-
-
 def add_parser(sub) -> None:
     from rmvsnet.pipeline.evaluation.eth3d import ETH3D_TOLERANCES
 
@@ -61,12 +45,12 @@ def add_parser(sub) -> None:
     p.add_argument("pred", metavar="PRED.ply", help="predicted point cloud")
     p.add_argument("gt", metavar="GT.ply", nargs="?", default=None,
                    help="ground-truth point cloud (not with --dtu/--tanks/--eth3d, whose files hold it)")
-    p.add_argument("--tau", type=_positive, default=None,
+    p.add_argument("--tau", type=positive_float, default=None,
                    help="precision/recall distance threshold (left out: 0.5%% of the GT bounding-box diagonal; "
                         "with --tanks: the scene's tau)")
-    p.add_argument("--downsample", type=_positive, default=None,
+    p.add_argument("--downsample", type=positive_float, default=None,
                    help="voxel size to downsample the prediction to (left out: no downsampling)")
-    p.add_argument("--max-dist", type=_positive, default=None,
+    p.add_argument("--max-dist", type=positive_float, default=None,
                    help="leave distances at or above this out of accuracy/completeness (left out: none; --dtu: 20 mm)")
     proto = p.add_mutually_exclusive_group()
     proto.add_argument("--dtu", metavar="ROOT", default=None,
@@ -76,13 +60,13 @@ def add_parser(sub) -> None:
                             "NAME_COLMAP_SfM.log (NAME: the folder's name or --name)")
     proto.add_argument("--eth3d", metavar="PROJECT", default=None,
                        help="ETH3D's protocol; scan_alignment.mlp or a scene folder holding dslr_scan_eval/")
-    p.add_argument("--scan", type=int, default=None, help="DTU scan number (with --dtu)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the DTU thinning order")
+    p.add_argument("--scan", type=int_range(0, 100_000), default=None, help="DTU scan number (with --dtu)")
+    p.add_argument("--seed", type=SEED, default=0, help="seed of the DTU thinning order")
     p.add_argument("--trajectory", default=None, metavar="PRED.log",
                    help="the prediction's camera trajectory (with --tanks; left out: the prediction is in the "
                         "scene's reference COLMAP frame)")
     p.add_argument("--name", default=None, help="Tanks and Temples scene name (with --tanks; left out: SCENE_DIR's)")
-    p.add_argument("--tolerances", type=_tolerances, default=ETH3D_TOLERANCES,
+    p.add_argument("--tolerances", type=NumberList(positive_float), default=ETH3D_TOLERANCES,
                    help="ETH3D tolerances in metres, comma-separated")
     p.add_argument("--json", action="store_true", help="also print one JSON line (the last line of stdout)")
     p.add_argument("--depths", default=None, metavar="OUT/depths",
@@ -205,11 +189,14 @@ def _run_eth3d(args, read_ply) -> dict:
 
 
 def _run_default(args, read_ply) -> dict:
-    from rmvsnet.pipeline.evaluation import default_tau, evaluate_clouds
+    from rmvsnet.pipeline.evaluation import default_tau, evaluate_clouds, min_voxel_size
 
     downsample, max_dist = args.downsample, args.max_dist
     pred, _ = read_ply(args.pred)
     gt, _ = read_ply(args.gt)
+    if downsample is not None and downsample < min_voxel_size(pred):
+        raise InputError(f"--downsample {downsample:g} is too small for this cloud (at most 2^30 voxels per axis); "
+                         f"expected --downsample >= {min_voxel_size(pred):.3g}", args.pred)
     tau = args.tau if args.tau is not None else default_tau(gt)
     cloud = evaluate_clouds(pred, gt, tau=tau, downsample=downsample, max_dist=max_dist)
     result = {k: cloud[k] for k in CLOUD_KEYS}

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from rmvsnet.cli._common import float_range
+
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser(
@@ -18,7 +20,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("-o", "--out", required=True, metavar="OUT", help="workspace folder to write")
     p.add_argument("--kind", choices=("refined", "init"),
                    help="which depth map to export (default: refined where present, else init)")
-    p.add_argument("--min-prob", type=float,
+    p.add_argument("--min-prob", type=float_range(0, 1, hi_open=True),
                    help="drop pixels whose probability (_prob.pfm) is below this (e.g. 0.3, the paper's filter)")
     p.add_argument("--photometric", action="store_true", help="also write *.photometric.bin maps")
     return p
@@ -26,10 +28,6 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     from rmvsnet.data.colmap_export import export_colmap_dense
-    from rmvsnet.errors import InputError
-
-    if args.min_prob is not None and not 0 <= args.min_prob <= 1:
-        raise InputError(f"--min-prob must lie in [0, 1], got {args.min_prob}")
     kinds = (args.kind,) if args.kind else ("refined", "init")
     types = ("geometric", "photometric") if args.photometric else ("geometric",)
     report = export_colmap_dense(args.scene, args.depths, args.out, depth_kinds=kinds,

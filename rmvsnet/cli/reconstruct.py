@@ -7,8 +7,18 @@ from __future__ import annotations
 import argparse
 import sys
 
-from rmvsnet.cli._common import add_depth_arguments, depth_options, load_model, positive_int
+from rmvsnet.cli._common import (
+    add_depth_arguments,
+    depth_options,
+    float_range,
+    int_range,
+    load_model,
+)
 from rmvsnet.cli._engine import add_engine_arguments, apply_engine_options, engine_device
+
+#: the geometric filter checks a view against at most this many sources
+#: (``rmvsnet.pipeline.reconstruct.ReconstructOptions.max_sources``)
+MAX_SOURCES = 10
 
 
 def add_parser(sub) -> None:
@@ -21,13 +31,16 @@ def add_parser(sub) -> None:
     p.add_argument("-o", "--out", required=True, help="output folder")
     add_depth_arguments(p, upsample=2)  # fused clouds from 1/4-resolution maps are too sparse
     add_engine_arguments(p)
-    p.add_argument("--prob-thresh", type=float,
+    p.add_argument("--prob-thresh", type=float_range(0, 1, hi_open=True),
                    help="photometric filter: min probability (default: by model, gru/spatial/wta 0.3 as in the "
                    "paper, cnn3d 0.8 as MVSNet, zncc 0.1)")
-    p.add_argument("--min-consistent", type=positive_int, default=2,
-                   help="geometric filter: min consistent views (the paper's 3 is for DTU's 49 views)")
-    p.add_argument("--reproj-px", type=float, default=1.0, help="geometric filter: max reprojection error px")
-    p.add_argument("--rel-depth", type=float, default=0.01, help="geometric filter: max relative depth diff")
+    p.add_argument("--min-consistent", type=int_range(1, MAX_SOURCES), default=2,
+                   help="geometric filter: min consistent views among a view's (at most 10) sources (the paper's 3 "
+                   "is for DTU's 49 views)")
+    p.add_argument("--reproj-px", type=float_range(0.001, 1000), default=1.0,
+                   help="geometric filter: max reprojection error px")
+    p.add_argument("--rel-depth", type=float_range(1e-6, 1), default=0.01,
+                   help="geometric filter: max relative depth diff")
     p.add_argument("--no-photometric", action="store_true", help="skip the photometric filter (ablation)")
     p.add_argument("--no-geometric", action="store_true", help="skip the geometric filter (ablation)")
     p.add_argument("--no-visibility", action="store_true", help="plain union instead of visibility fusion (ablation)")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from rmvsnet.cli._common import positive_int
+from rmvsnet.cli._common import SEED, int_range, num_depth_type
 
 CAMERA_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV", "FULL_OPENCV")
 
@@ -24,12 +24,12 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="camera model estimated by SfM; undistortion makes it pinhole")
     p.add_argument("--per-image-camera", action="store_true",
                    help="one camera per photo (zoom, several devices); default: all photos share one camera")
-    p.add_argument("--max-image-size", type=positive_int, default=3200,
+    p.add_argument("--max-image-size", type=int_range(16, 1 << 16), default=3200,
                    help="feature extraction downsizes larger photos to this")
     p.add_argument("--work-dir", help="folder for COLMAP's files (default: SCENE/colmap)")
-    p.add_argument("--num-depth", type=positive_int, help="depth planes D for every view (default: from resolution)")
-    p.add_argument("--num-sources", type=positive_int, default=10, help="source views per view")
-    p.add_argument("--seed", type=int, default=0, help="COLMAP's random seed")
+    p.add_argument("--num-depth", type=num_depth_type, help="depth planes D for every view (default: from resolution)")
+    p.add_argument("--num-sources", type=int_range(1, 1024), default=10, help="source views per view")
+    p.add_argument("--seed", type=SEED, default=0, help="COLMAP's random seed")
     p.add_argument("--verbose", action="store_true", help="show COLMAP's own log")
     return p
 

@@ -18,6 +18,9 @@ from rmvsnet.inference.memory import (
     choose_tile,
     device_memory_bytes,
     estimate_memory_bytes,
+    estimate_model_memory_bytes,
+    memory_kw,
+    refinement_memory_bytes,
 )
 from rmvsnet.inference.select import BACKENDS, DEVICES, choose_backend, native_unsupported, resolve_device
 from rmvsnet.inference.tiles import (
@@ -49,11 +52,14 @@ __all__ = [
     "crop_views",
     "device_memory_bytes",
     "estimate_memory_bytes",
+    "estimate_model_memory_bytes",
     "exact_overlap",
     "feature_receptive_field",
     "infer",
     "make_backend",
+    "memory_kw",
     "native_unsupported",
+    "refinement_memory_bytes",
     "regularizer_receptive_radius",
     "resolve_device",
     "source_window",

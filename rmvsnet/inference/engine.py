@@ -38,10 +38,9 @@ from torch import nn
 from rmvsnet.errors import InputError
 from rmvsnet.geometry import intrinsics_crop, intrinsics_scale
 from rmvsnet.inference.backends import Backend, CropViews, make_backend
-from rmvsnet.inference.memory import MAX_FEATURE_TILE, choose_tile
+from rmvsnet.inference.memory import MAX_FEATURE_TILE, choose_tile, memory_kw
 from rmvsnet.inference.tiles import DEFAULT_OVERLAP, exact_overlap, round_up, source_window, tile_grid
 from rmvsnet.models.features import FEATURE_STRIDE
-from rmvsnet.models.gru import GRURegularizer
 from rmvsnet.models.rmvsnet import DIRECTIONS, check_mvs_inputs
 from rmvsnet.models.streaming import StreamingWinnerTakeAll
 
@@ -133,16 +132,6 @@ def sweep_features(
     return best[0], index[0], lse[0]
 
 
-def _memory_kw(model: nn.Module, images: torch.Tensor, feature_tile: int | None, native: bool) -> dict:
-    reg = model.regularizer
-    kw = dict(channels=model.feature_net.out_channels, element_size=images.element_size(), feature_tile=feature_tile,
-              native=native and isinstance(reg, GRURegularizer))
-    if isinstance(reg, GRURegularizer):
-        w = reg.conv_weights()
-        kw.update(input_channels=w.reduce.weight.shape[0], hidden_channels=tuple(c.hidden_channels for c in w.cells))
-    return kw
-
-
 def infer(
     model: nn.Module, images: torch.Tensor, K: torch.Tensor, E: torch.Tensor, depths: torch.Tensor,
     options: EngineOptions | None = None, *, timings: dict[str, float] | None = None, **overrides,
@@ -210,7 +199,7 @@ def infer(
         tile = opts.tile
         if tile is None and opts.max_memory_gb is not None:
             tile = choose_tile(H, W, N, D, opts.chunk, opts.max_memory_gb, overlap,
-                               **_memory_kw(model, images, opts.feature_tile, native))
+                               **memory_kw(model, images.element_size(), opts.feature_tile, native))
         if tile is not None and tile < 1:
             raise InputError(f"tile must be >= 1, got {tile}")
         t = max(h, w) if tile is None else round_up(tile, FEATURE_STRIDE) // FEATURE_STRIDE

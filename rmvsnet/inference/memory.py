@@ -21,7 +21,7 @@ from rmvsnet.inference.tiles import DEFAULT_OVERLAP, round_up
 from rmvsnet.models.features import FEATURE_STRIDE
 
 __all__ = ["MAX_FEATURE_TILE", "MEMORY_MODEL", "MemoryModel", "choose_tile", "device_memory_bytes",
-           "estimate_memory_bytes"]
+           "estimate_memory_bytes", "estimate_model_memory_bytes", "memory_kw", "refinement_memory_bytes"]
 
 #: Largest input tile of the feature stage (full-resolution pixels): exact at any size, and it keeps the
 #: feature stage's working set (~54 floats per input pixel, measured) below the sweep's.
@@ -83,6 +83,25 @@ class MemoryModel:
     fixed_per_pixel: float = 10.0
     margin: float = 1.1
     allocator_slack_bytes: int = 128 * 2**20
+    #: per input pixel of the authors' UNet feature net (full resolution, GroupNorm)
+    feature_stage_unet: float = 120.0
+    #: the authors' GroupNorm ConvGRU: temporaries per pixel in units of the first cell's width
+    cell_maps_gn: float = 14.0
+    #: per voxel of the 3D U-Net's padded volume beyond its copy of the cost (2·C) and its first level's
+    #: convolution and normalisation outputs (3·base): the scores and the coarser levels
+    volume_per_voxel_extra: float = 4.0
+    #: the ZNCC sweep, per pixel of the working grid and plane of a chunk: a source's warp, mask and
+    #: grid temporaries (11), the windowed means, products and variances (10), score sums (3)
+    zncc_per_plane: float = 24.0
+    #: the ZNCC sweep per input pixel and view: the weighted RGB copy (3) and the gray image (1)
+    zncc_per_input: float = 4.0
+    #: the refinement, per pixel of its depth grid (h·upsample × w·upsample): the maps of the problem
+    #: (depth, interval, bounds, units, weights, ...) and of the iterations
+    refine_per_grid_pixel: float = 40.0
+    #: the refinement per photo-grid pixel: the reference (3) and shared maps, and per source its image
+    #: (3), projection coefficients (3) and the float64 projections of the set-up (10)
+    refine_per_photo_pixel: float = 8.0
+    refine_per_photo_pixel_source: float = 16.0
 
 
 MEMORY_MODEL = MemoryModel()
@@ -108,7 +127,7 @@ def estimate_memory_bytes(
 
     Args:
         H, W: image size (full resolution). N: views. D: planes (streaming: memory does not grow with D;
-            only the D homographies count). chunk: planes per streaming step.
+            only the D homographies count). chunk: planes per streaming step (at most D count).
         tile, overlap: tile centre and overlap in full-resolution pixels (None = one tile).
         feature_tile: input tile side of the feature stage (None: the sweep crop's side, ``tile +
             2·overlap``, at most :data:`MAX_FEATURE_TILE`).
@@ -127,6 +146,7 @@ def estimate_memory_bytes(
         True
     """
     mm = MEMORY_MODEL
+    chunk = max(1, min(int(chunk), int(D)))  # a chunk beyond D sweeps D planes at once
     s = FEATURE_STRIDE
     h, w = H // s, W // s
     inputs = N * 3 * H * W * element_size if include_inputs else 0
@@ -185,3 +205,115 @@ def choose_tile(
         else:
             hi = mid
     return lo
+
+
+def memory_kw(model, element_size: int = 4, feature_tile: int | None = None, native: bool = False) -> dict:
+    """The :func:`estimate_memory_bytes` widths of a sweepable model (features, GRU or per-plane 2D network)."""
+    from torch import nn
+
+    from rmvsnet.models.gru import GRURegularizer
+
+    reg = model.regularizer
+    kw = dict(channels=model.feature_net.out_channels, element_size=element_size, feature_tile=feature_tile,
+              native=native and isinstance(reg, GRURegularizer))
+    if isinstance(reg, GRURegularizer):
+        w = reg.conv_weights()
+        kw.update(input_channels=w.reduce.weight.shape[0], hidden_channels=tuple(c.hidden_channels for c in w.cells))
+    else:  # a stateless per-plane network: a convolution's input and output per plane, no state
+        widths = [m.out_channels for m in reg.modules() if isinstance(m, nn.Conv2d)] or [1]
+        kw.update(input_channels=2 * max(widths), hidden_channels=(0,))
+    return kw
+
+
+def estimate_model_memory_bytes(
+    model, H: int, W: int, N: int, D: int, chunk: int = 4, tile: int | None = None,
+    overlap: int = DEFAULT_OVERLAP, element_size: int = 4, native: bool = False,
+) -> int:
+    """Peak bytes of :func:`rmvsnet.inference.infer` of ``model`` (any model the engine runs), beyond the
+    interpreter, torch and the model's parameters; the (B=1) inputs, N views of H×W, included.
+
+    * a sweepable model (gru, spatial, wta): :func:`estimate_memory_bytes` with its widths (:func:`memory_kw`);
+    * the authors' network (untiled; UNet features of one view at a time at full resolution, GroupNorm
+      ConvGRU): the same count with its feature stage and cells;
+    * a full-volume model (cnn3d, memory ∝ D): the features of all views at once, then the C·D·h·w volume,
+      the 3D U-Net's padded copy and its first level (:class:`MemoryModel`);
+    * the ZNCC sweep: the images, their gray copies and, per plane of a chunk, the warps and window sums at
+      its working scale.
+
+    ``chunk`` counts at most D planes. The counts are conservative: ``tests/robustness/test_memory_model.py``
+    checks each against the peak RSS measured at one size.
+
+    Raises:
+        InputError: for a model the memory model does not know.
+
+    Example:
+        >>> from rmvsnet.models import build_model
+        >>> cnn3d = build_model("cnn3d")
+        >>> big, small = (estimate_model_memory_bytes(cnn3d, 512, 640, 3, d) for d in (256, 64))
+        >>> big > 3 * small
+        True
+        >>> gru = build_model("gru")
+        >>> a, b = (estimate_model_memory_bytes(gru, 512, 640, 3, 64, chunk=c) for c in (4096, 64))
+        >>> a == b
+        True
+    """
+    from torch import nn
+
+    from rmvsnet.inference.engine import sweepable
+    from rmvsnet.models.authors import AuthorsRMVSNet
+    from rmvsnet.models.zncc_sweep import ZNCCSweep
+
+    mm = MEMORY_MODEL
+    chunk = max(1, min(int(chunk), int(D)))
+    es = element_size
+    s = FEATURE_STRIDE
+    h, w = H // s, W // s
+    inputs = N * 3 * H * W * es
+    if sweepable(model):
+        if not getattr(model, "tileable", True):
+            tile = None
+        return estimate_memory_bytes(H, W, N, D, chunk, tile, overlap, **memory_kw(model, es, None, native))
+    if isinstance(model, AuthorsRMVSNet):
+        C = model.net.feature_net.out_channels
+        hidden = tuple(c.hidden_channels for c in model.net.regularizer.cells)
+        features = N * C * h * w * es
+        feature_stage = H * W * mm.feature_stage_unet * es  # one view at a time, the whole image
+        per_pixel = (chunk * (3 * C + mm.grid_per_plane) + mm.cell_maps_gn * hidden[0] + C + sum(hidden)
+                     + mm.fixed_per_pixel)
+        sweep = h * w * per_pixel * es + D * 9 * 8
+        return int(inputs + features + max(mm.margin * feature_stage, mm.allocator_slack_bytes + mm.margin * sweep))
+    if isinstance(model, ZNCCSweep):
+        hz, wz = round(H * model.scale), round(W * model.scale)
+        gray = N * H * W * mm.zncc_per_input * es + N * hz * wz * es
+        planes = hz * wz * (chunk * mm.zncc_per_plane + mm.fixed_per_pixel) * es
+        return int(inputs + mm.allocator_slack_bytes + mm.margin * (gray + planes))
+    reg = getattr(model, "regularizer", None)
+    if hasattr(model, "feature_net") and isinstance(reg, nn.Module):  # a full cost volume (cnn3d)
+        C = model.feature_net.out_channels
+        base = next((m.out_channels for m in reg.modules() if isinstance(m, nn.Conv3d)), 1)
+        pad = lambda n: n + (-n) % 8  # noqa: E731 - the U-Net pads D, h and w to multiples of 8
+        features = N * C * h * w * es
+        feature_stage = N * H * W * mm.feature_stage * es  # all views in one batch
+        volume = D * h * w * C * es
+        unet = pad(D) * pad(h) * pad(w) * (2 * C + 3 * base + mm.volume_per_voxel_extra) * es
+        return int(inputs + features + mm.allocator_slack_bytes + mm.margin * max(feature_stage, volume + unet))
+    raise InputError(f"no memory model for {type(model).__name__}")
+
+
+def refinement_memory_bytes(H: int, W: int, N: int, upsample: int, photo_scale: float | None = 0.5,
+                            element_size: int = 4) -> int:
+    """Peak bytes of the variational refinement (:func:`rmvsnet.pipeline.refine.refine`) of one view of H×W
+    with N − 1 sources: its depth grid is (H/4·upsample)×(W/4·upsample), its photo grid ``photo_scale``·H×W
+    (never coarser than the depth grid); the images themselves are counted by the sweep's estimate.
+
+    Example:
+        >>> refinement_memory_bytes(512, 640, 3, 2) < refinement_memory_bytes(512, 640, 3, 8)
+        True
+    """
+    mm = MEMORY_MODEL
+    s = FEATURE_STRIDE
+    grid = (H // s) * upsample * (W // s) * upsample
+    photo = grid if photo_scale is None else max(grid, round(H * photo_scale) * round(W * photo_scale))
+    S = max(1, N - 1)
+    per = grid * mm.refine_per_grid_pixel + photo * (mm.refine_per_photo_pixel + S * mm.refine_per_photo_pixel_source)
+    return int(mm.allocator_slack_bytes + mm.margin * per * element_size)

@@ -9,6 +9,7 @@ Every file is written atomically; a view whose outputs all exist is skipped (res
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -22,7 +23,7 @@ from rmvsnet.geometry import depth_hypotheses, intrinsics_scale, num_depth_from_
 from rmvsnet.pipeline.refine import RefinementConfig, RefinementInputs, refine
 
 __all__ = ["DepthOptions", "ViewDepth", "check_memory", "check_views", "choose_num_depth", "estimate_view_depth",
-           "run_depth", "view_outputs"]
+           "planned_num_depth", "planned_size", "run_depth", "view_outputs"]
 
 FEATURE_SCALE = 0.25  # the network predicts at 1/4 resolution
 
@@ -77,23 +78,69 @@ class ViewDepth:
 
 def choose_num_depth(scene: Scene, view: LoadedView, opts: DepthOptions) -> int:
     """D from the flag, the cam file's DEPTH_NUM, or the resolution formula (in that order)."""
-    cam = scene.views[view.id].cam
+    return _num_depth(scene, view.id, view.K, view.E, view.depth_min, view.depth_max, opts)
+
+
+def _num_depth(scene: Scene, vid: int, K: np.ndarray, E: np.ndarray, dmin: float, dmax: float,
+               opts: DepthOptions) -> int:
+    """:func:`choose_num_depth` for K (3, 3) at the image resolution the network sees, E (4, 4)."""
+    cam = scene.views[vid].cam
     if opts.num_depth is not None and not opts.auto_depth:
         d = int(opts.num_depth)
     elif cam.depth_num is not None and not opts.auto_depth:
         d = int(cam.depth_num)
     else:
-        K = torch.from_numpy(intrinsics_scale(torch.from_numpy(view.K), FEATURE_SCALE).numpy())[None]
-        d = int(num_depth_from_resolution(K, torch.from_numpy(view.E)[None],
-                                          torch.tensor([view.depth_min], dtype=torch.float64),
-                                          torch.tensor([view.depth_max], dtype=torch.float64))[0])
-    where = None if opts.num_depth is not None and not opts.auto_depth else scene.views[view.id].cam_path
+        Kf = intrinsics_scale(torch.from_numpy(np.asarray(K, dtype=np.float64)), FEATURE_SCALE)[None]
+        d = int(num_depth_from_resolution(Kf, torch.from_numpy(np.asarray(E, dtype=np.float64))[None],
+                                          torch.tensor([dmin], dtype=torch.float64),
+                                          torch.tensor([dmax], dtype=torch.float64))[0])
+    where = None if opts.num_depth is not None and not opts.auto_depth else scene.views[vid].cam_path
     if d < 2:
         raise InputError(f"number of depth planes must be >= 2, got {d}", where)
     if d > opts.max_num_depth:
         raise InputError(f"D={d} depth planes exceed the limit of {opts.max_num_depth} (time grows with D; memory "
                          "does not); pass a smaller --num-depth", where)
     return d
+
+
+#: the smallest image side the network takes (after --scale)
+MIN_IMAGE_SIDE = 16
+
+
+def planned_size(scene: Scene, vid: int, scale: float) -> tuple[int, int]:
+    """(H, W) that view ``vid`` will have once loaded (resized by ``scale``, cropped to multiples of 4), from
+    the image's header alone; an InputError naming the image and ``--scale`` when that leaves less than
+    16×16 pixels, or when ``scale`` is not a finite positive number."""
+    from rmvsnet.data.io import image_size
+
+    path = scene.views[vid].image_path
+    if not (math.isfinite(scale) and scale > 0):
+        raise InputError(f"--scale must be a finite number > 0, got {scale}")
+    W0, H0 = image_size(path, decode=False)
+    W, H = (round(W0 * scale), round(H0 * scale)) if scale != 1.0 else (W0, H0)
+    H, W = H - H % 4, W - W % 4
+    if min(H, W) < MIN_IMAGE_SIDE:
+        least = MIN_IMAGE_SIDE / min(W0, H0)
+        raise InputError(f"--scale {scale:g} makes this {W0}x{H0} image {max(W, 0)}x{max(H, 0)}; at least "
+                         f"{MIN_IMAGE_SIDE}x{MIN_IMAGE_SIDE} is needed (expected --scale >= {least:.3g})", path)
+    return H, W
+
+
+def planned_num_depth(scene: Scene, vid: int, opts: DepthOptions) -> int:
+    """The D that :func:`estimate_view_depth` will use for reference ``vid``, from its cam file alone."""
+    v = scene.views[vid]
+    H, W = planned_size(scene, vid, opts.scale)
+    from rmvsnet.data.io import image_size
+
+    W0, H0 = image_size(v.image_path, decode=False)
+    K = np.asarray(v.cam.intrinsic, dtype=np.float64) * np.array([[v.intrinsic_scale] * 3] * 2 + [[1, 1, 1]])
+    if opts.scale != 1.0:
+        K = intrinsics_scale(torch.from_numpy(K), round(W0 * opts.scale) / W0, round(H0 * opts.scale) / H0).numpy()
+    try:
+        dmin, dmax = v.cam.depth_range(opts.num_depth)
+    except InputError as e:
+        raise InputError(e.message, v.cam_path) from None
+    return _num_depth(scene, vid, K, v.cam.extrinsic, float(dmin), float(dmax), opts)
 
 
 def view_outputs(out: Path, vid: int, refine: bool) -> list[Path]:
@@ -121,6 +168,8 @@ def estimate_view_depth(scene: Scene, ref: int, model: torch.nn.Module, opts: De
     """Run the model (and the refinement) for one reference view."""
     src = scene.source_ids(ref, opts.num_views)
     ids = [ref] + src
+    for v in ids:  # a --scale that shrinks an image to nothing fails before it is read
+        planned_size(scene, v, opts.scale)
     views = [scene.load_view(v, scale=opts.scale, with_depth=False, num_depth=opts.num_depth) for v in ids]
     check_views(scene, views, ids)
     D = choose_num_depth(scene, views[0], opts)
@@ -162,22 +211,87 @@ def available_memory_bytes(device: torch.device | str = "cpu") -> int | None:
 
 def check_memory(H: int, W: int, N: int, D: int, opts: DepthOptions, where=None, model: torch.nn.Module | None = None,
                  device: torch.device | str = "cpu") -> None:
-    """Without a budget or tile, fail when one piece of H×W×N (streaming, D planes) is estimated to need
-    more than 90 % of the memory the device has (CUDA's free memory, or the CPU's available memory), naming
-    ``--max-memory`` (with a budget, tiling fits it). The estimate is the backend's that will run."""
-    from rmvsnet.inference import choose_backend, estimate_memory_bytes
+    """Refuse, before anything is allocated, a view of H×W with N views and D planes whose inference or
+    refinement is estimated (:func:`rmvsnet.inference.estimate_model_memory_bytes`,
+    :func:`~rmvsnet.inference.refinement_memory_bytes`; the backend's that will run) not to fit: more than
+    90 % of the memory the device has (CUDA's free memory, or the CPU's available memory), or, with
+    ``--max-memory``, a budget that even the smallest tile exceeds. The one-line message names the options
+    that make it fit (``--max-memory``, ``--scale``, ``--views``, ``--num-depth``, ``--upsample``) with values."""
+    from rmvsnet.inference import (
+        DEFAULT_OVERLAP,
+        choose_backend,
+        choose_tile,
+        estimate_model_memory_bytes,
+        memory_kw,
+        refinement_memory_bytes,
+        sweepable,
+    )
 
-    if opts.tile is not None or opts.max_memory_gb is not None:
-        return
-    native = model is not None and choose_backend(model, device, _dtype(model), opts.backend) == "native"
-    need = estimate_memory_bytes(H, W, N, D, opts.chunk, native=native)
+    chunk = max(1, min(opts.chunk, D))
     avail = available_memory_bytes(device)
-    if avail is not None and need > 0.9 * avail:
-        on = "" if torch.device(device).type == "cpu" else f" on {device}"
+    limit = None if avail is None else 0.9 * avail
+    on = "" if torch.device(device).type == "cpu" else f" on {device}"
+    have = "" if avail is None else f" but {avail / 1e9:.1f} GB are available{on}"
+    tiled = opts.tile is not None or opts.max_memory_gb is not None
+    if model is None:
+        from rmvsnet.models import build_model
+
+        model = build_model("gru")
+    streaming = sweepable(model)
+    tileable = streaming and bool(getattr(model, "tileable", True))
+    name = getattr(model, "regularizer_name", type(model).__name__)
+    if tiled and not streaming:
+        raise InputError(f"tiled inference (--max-memory/--tile) needs a streaming regularizer (gru, spatial, wta), "
+                         f"not {name}")
+    if tiled and not tileable:
+        raise InputError(f"the {name} model normalises over whole planes and cannot be tiled (--max-memory/--tile)")
+    native = streaming and choose_backend(model, device, _dtype(model), opts.backend) == "native"
+
+    def smaller_scale(need: float, room: float) -> str:
+        s = opts.scale * math.sqrt(max(room, 1.0) / need)  # memory grows with the pixels
+        s = float(f"{s:.2g}") if s >= 0.01 else s
+        return f"--scale {s:g}" if s * min(H, W) / opts.scale >= MIN_IMAGE_SIDE else "a smaller --scale"
+
+    tile = opts.tile
+    if opts.max_memory_gb is not None and tile is None:
+        try:
+            tile = choose_tile(H, W, N, D, chunk, opts.max_memory_gb, DEFAULT_OVERLAP,
+                               **memory_kw(model, _dtype(model).itemsize, None, native))
+        except InputError as e:
+            raise InputError(f"{e.message}; raise --max-memory or reduce --scale / --views", where) from None
+    need = estimate_model_memory_bytes(model, H, W, N, D, chunk, tile, element_size=_dtype(model).itemsize,
+                                       native=native)
+    if limit is not None and need > limit:
+        if tileable and tile is None:
+            raise InputError(
+                f"{W}x{H} with {N} views needs about {need / 1e9:.1f} GB in one piece{have}; pass --max-memory "
+                f"{max(0.5, int(avail * 0.8 / 1e8) / 10):g} to sweep it in tiles (or reduce --scale / --views)", where)
+        if tileable:
+            raise InputError(
+                f"{W}x{H} with {N} views needs about {need / 1e9:.1f} GB with these tiles{have}; pass a smaller "
+                f"--max-memory (e.g. {max(0.1, int(avail * 0.8 / 1e8) / 10):g}) or --tile", where)
+        more_planes = estimate_model_memory_bytes(model, H, W, N, 2 * D, chunk, None,
+                                                  element_size=_dtype(model).itemsize)
+        grows = ", --num-depth (its memory grows with D)" if more_planes > 1.1 * need else ""
         raise InputError(
-            f"{W}x{H} with {N} views needs about {need / 1e9:.1f} GB in one piece but {avail / 1e9:.1f} GB "
-            f"are available{on}; pass --max-memory {max(0.5, int(avail * 0.8 / 1e8) / 10):g} to sweep it in tiles "
-            "(or reduce --scale / --views)", where)
+            f"{W}x{H} with {N} views and the {name} regularizer needs about {need / 1e9:.1f} GB{have}; it cannot be "
+            f"tiled: reduce {smaller_scale(need, 0.8 * avail)}, --views{grows}, or use --regularizer gru with "
+            "--max-memory", where)
+    if opts.refine:
+        ref_cfg = opts.refinement
+        room = opts.max_memory_gb * 1e9 if opts.max_memory_gb is not None else limit
+        if avail is not None and opts.max_memory_gb is not None:
+            room = min(room, limit)
+        rneed = N * 3 * H * W * 4 + refinement_memory_bytes(H, W, N, int(ref_cfg.upsample), ref_cfg.photo_scale)
+        if room is not None and rneed > room:
+            up = int(ref_cfg.upsample)
+            fits = [u for u in range(up - 1, 0, -1)
+                    if N * 3 * H * W * 4 + refinement_memory_bytes(H, W, N, u, ref_cfg.photo_scale) <= room]
+            fix = f"--upsample {fits[0]}" if fits else smaller_scale(rneed, room)
+            budget = f"than --max-memory {opts.max_memory_gb:g}" if opts.max_memory_gb is not None and \
+                room < (limit or float("inf")) else f"than the {room / 0.9e9:.1f} GB available{on}"
+            raise InputError(f"the refinement of {W}x{H} at --upsample {up} needs about {rneed / 1e9:.1f} GB, more "
+                             f"{budget}; pass {fix} or --no-refine", where)
 
 
 def _dtype(model: torch.nn.Module) -> torch.dtype:
@@ -202,10 +316,11 @@ def _infer(model: torch.nn.Module, imgs: torch.Tensor, K: torch.Tensor, E: torch
     """
     from rmvsnet.inference import EngineOptions, infer
 
-    if _is_streaming(model):
-        _, N, _, H, W = imgs.shape
-        check_memory(H, W, N, hyp.shape[1], opts, where, model, imgs.device)
-    engine = EngineOptions(backend=opts.backend, chunk=opts.chunk, tile=opts.tile, max_memory_gb=opts.max_memory_gb)
+    _, N, _, H, W = imgs.shape
+    D = hyp.shape[1]
+    check_memory(H, W, N, D, opts, where, model, imgs.device)
+    engine = EngineOptions(backend=opts.backend, chunk=max(1, min(opts.chunk, D)), tile=opts.tile,
+                           max_memory_gb=opts.max_memory_gb)
     try:
         return infer(model, imgs, K, E, hyp, engine)
     except InputError as e:  # a budget too small even for the smallest tile: name the view it was for
@@ -270,17 +385,14 @@ def run_depth(scene: Scene, out: str | Path, refs: list[int] | None, model: torc
 
     device = resolve_device(opts.device)
     model.to(device)
-    if _is_streaming(model):  # a view too large for memory fails now, naming --max-memory
-        from rmvsnet.data.io import image_size
-
-        for r in refs:
-            W0, H0 = image_size(scene.views[r].image_path, decode=False)
-            if opts.scale != 1.0:
-                W0, H0 = round(W0 * opts.scale), round(H0 * opts.scale)
-            # D only adds its homographies (72 bytes a plane) to the streaming peak: 256 stands in for the
-            # cam file's or the resolution formula's D, known only once the view is loaded
-            check_memory(H0 - H0 % 4, W0 - W0 % 4, 1 + len(scene.source_ids(r, opts.num_views)),
-                         opts.num_depth or 256, opts, scene.views[r].image_path, model, device)
+    # a view too large for memory (or shrunk to nothing by --scale) fails now, from the image headers alone,
+    # for every regularizer, naming the options that make it fit
+    for r in refs:
+        H, W = planned_size(scene, r, opts.scale)
+        for v in scene.source_ids(r, opts.num_views):
+            planned_size(scene, v, opts.scale)
+        check_memory(H, W, 1 + len(scene.source_ids(r, opts.num_views)), planned_num_depth(scene, r, opts), opts,
+                     scene.views[r].image_path, model, device)
     for sub in ("depths", "cams"):  # an unwritable output fails now, not after the first view
         prepare_output_folder(out / sub)
     done = []

@@ -29,8 +29,8 @@ import torch
 
 from rmvsnet.errors import InputError
 
-__all__ = ["voxel_downsample", "nearest_distances", "evaluate_clouds", "depth_metrics", "default_tau",
-           "evaluate_depth_folder"]
+__all__ = ["MAX_VOXELS_PER_AXIS", "min_voxel_size", "voxel_downsample", "nearest_distances", "evaluate_clouds",
+           "depth_metrics", "default_tau", "evaluate_depth_folder"]
 
 #: DTU's evaluation settings, in mm.
 DTU_DOWNSAMPLE = 0.2
@@ -54,6 +54,24 @@ def _cloud(points: np.ndarray):
     return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
 
 
+#: voxel indices per axis that the downsampling takes (Open3D indexes voxels with 32-bit integers)
+MAX_VOXELS_PER_AXIS = 2**30
+
+
+def min_voxel_size(points) -> float:
+    """The smallest voxel edge :func:`voxel_downsample` takes for ``points`` (N, 3): the cloud's largest
+    extent over :data:`MAX_VOXELS_PER_AXIS`.
+
+    Example:
+        >>> min_voxel_size(np.array([[0.0, 0, 0], [2.0**30, 1, 0]]))
+        1.0
+    """
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if len(pts) == 0:
+        return 0.0
+    return float((pts.max(0) - pts.min(0)).max()) / MAX_VOXELS_PER_AXIS
+
+
 def voxel_downsample(points, voxel: float) -> np.ndarray:
     """Replace the points in each voxel of edge ``voxel`` by their centroid (Open3D's
     ``voxel_down_sample``; the grid starts half a voxel below the cloud's minimum corner).
@@ -68,9 +86,13 @@ def voxel_downsample(points, voxel: float) -> np.ndarray:
         >>> sorted(voxel_downsample(np.array([[0, 0, 0], [0.04, 0, 0], [0.5, 0, 0]]), 0.1)[:, 0].round(3).tolist())
         [0.02, 0.5]
     """
-    if not voxel > 0:
-        raise InputError(f"downsampling voxel size must be > 0, got {voxel}")
+    if not (voxel > 0 and math.isfinite(voxel)):
+        raise InputError(f"downsampling voxel size must be a finite number > 0, got {voxel}")
     pts = _points(points, "points")
+    if voxel < min_voxel_size(pts):
+        raise InputError(f"downsampling voxel size {voxel:g} is too small for a cloud "
+                         f"{min_voxel_size(pts) * MAX_VOXELS_PER_AXIS:.6g} across (at most 2^30 voxels per axis); "
+                         f"expected at least {min_voxel_size(pts):.3g}")
     return np.asarray(_cloud(pts).voxel_down_sample(float(voxel)).points)
 
 
