@@ -42,6 +42,9 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from memory import peak_rss_mb, rss_mb, synthetic_rig  # noqa: E402
 
+#: The paper's Table 2 sizes (R-MVSNet, CVPR 2019): DTU 1600×1200 at D = 256 and 512, Tanks and Temples
+#: 1920×1056 at D ≈ 900, ETH3D 928×480 at D ≈ 350 (``--rows paper``).
+PAPER_ROWS = "1600x1200:256,1600x1200:512,1920x1056:900,928x480:350"
 CROP_TILE = 32  # feature pixels of the central tile in the decay measurement
 DECAY_OVERLAPS = (0, 4, 8, 16, 24, 32, 48)
 DECAY_RADII = (0, 1, 2, 4, 8, 12, 16, 24, 32, 48)
@@ -64,7 +67,8 @@ def child(cfg: dict) -> dict:
     depths = depth_hypotheses(425.0, 935.0, D).float()
     tile = cfg.get("tile")
     backend = cfg.get("backend", "auto")
-    native = choose_backend(model, images.device, images.dtype, backend) == "native"  # as rmvsnet depth chooses
+    chosen = choose_backend(model, images.device, images.dtype, backend)  # as rmvsnet depth chooses
+    native = chosen == "native"
     if tile is None and cfg.get("budget_gb") is not None:
         tile = choose_tile(H, W, N, D, cfg["chunk"], cfg["budget_gb"], native=native)
     t0, c0 = time.perf_counter(), time.process_time()
@@ -75,7 +79,7 @@ def child(cfg: dict) -> dict:
     return {
         "peak_mb": peak_rss_mb(), "base_mb": base, "seconds": seconds, "cpu_seconds": cpu, "tile": tile,
         "estimate_mb": estimate_memory_bytes(H, W, N, D, cfg["chunk"], tile, native=native) / 2**20,
-        "mean_prob": float(out["prob"].mean()), "load": os.getloadavg()[0], **timings,
+        "mean_prob": float(out["prob"].mean()), "load": os.getloadavg()[0], "backend": chosen, **timings,
     }
 
 
@@ -119,26 +123,27 @@ def measure_rows(args: argparse.Namespace, rows: list[tuple[int, int, int]]) -> 
     tiles = [int(t) for t in args.tiles.split(",")] if args.tiles else [None]
     print(f"# Tiled streaming inference: N={args.views}, chunk {args.chunk}, {args.threads} thread(s), budget "
           f"{args.budget_gb} GB (when no tile is given), fresh process per row, random weights")
-    print("| size | D | planes swept | tile (px) | tiles | peak MB | base MB | peak - base MB | model MB | wall s "
-          "| CPU s | features CPU s | sweep CPU s / plane | CPU s / view at D (extrapolated) | load |")
-    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print("| size | D | backend | planes swept | tile (px) | tiles | peak MB | base MB | peak - base MB | model MB "
+          "| wall s | CPU s | features CPU s | sweep CPU s / plane | CPU s / view at D (extrapolated) | load |")
+    print("|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     results = []
     for W, H, D in rows:
         for tile in tiles:
             measured = []
             for p in planes:
                 cfg = dict(width=W, height=H, depth=D, views=args.views, chunk=args.chunk, threads=args.threads,
-                           budget_gb=args.budget_gb, tile=tile, max_planes=p)
+                           budget_gb=args.budget_gb, tile=tile, max_planes=p, backend=args.backend)
                 r = {**cfg, **run_child(cfg, args.timeout)}  # the child's tile (budget's choice) wins
                 results.append(r)
                 if "error" in r:
-                    print(f"| {W}x{H} | {D} | {p or D} | {tile or '-'} | {r['error']} |", flush=True)
+                    print(f"| {W}x{H} | {D} | {args.backend} | {p or D} | {tile or '-'} | {r['error']} |", flush=True)
                     continue
                 measured.append(r)
                 swept = p or D
                 per_plane = r["sweep_cpu_s"] / swept
-                print(f"| {W}x{H} | {D} | {swept} | {r['tile'] or 'one'} | {r['tiles']} | {r['peak_mb']:.0f} | "
-                      f"{r['base_mb']:.0f} | {r['peak_mb'] - r['base_mb']:.0f} | {r['estimate_mb']:.0f} | "
+                print(f"| {W}x{H} | {D} | {r['backend']} | {swept} | {r['tile'] or 'one'} | {r['tiles']} | "
+                      f"{r['peak_mb']:.0f} | {r['base_mb']:.0f} | {r['peak_mb'] - r['base_mb']:.0f} | "
+                      f"{r['estimate_mb']:.0f} | "
                       f"{r['seconds']:.0f} | {r['cpu_seconds']:.0f} | {r['features_cpu_s']:.0f} | {per_plane:.2f} | "
                       f"{r['features_cpu_s'] + D * per_plane:.0f}{'' if swept == D else ' (extrap.)'} | "
                       f"{r['load']:.1f} |", flush=True)
@@ -249,7 +254,7 @@ def decay(args: argparse.Namespace) -> None:
 # ---------------------------------------------------------------------------------------------- main
 def parse_rows(text: str) -> list[tuple[int, int, int]]:
     rows = []
-    for item in text.split(","):
+    for item in text.replace("paper", PAPER_ROWS).split(","):
         size, _, d = item.partition(":")
         w, h = size.lower().split("x")
         rows.append((int(w), int(h), int(d or 256)))
@@ -258,7 +263,9 @@ def parse_rows(text: str) -> list[tuple[int, int, int]]:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--rows", default="1600x1200:256,6000x4000:256", help="WxH:D,...")
+    ap.add_argument("--rows", default="1600x1200:256,6000x4000:256",
+                    help="WxH:D,... ('paper': the paper's Table 2 sizes)")
+    ap.add_argument("--backend", default="auto", choices=["auto", "torch", "native"])
     ap.add_argument("--views", type=int, default=5)
     ap.add_argument("--chunk", type=int, default=4)
     ap.add_argument("--threads", type=int, default=1)

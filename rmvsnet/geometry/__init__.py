@@ -1,4 +1,5 @@
-"""Pure, batched, differentiable geometry for multi-view stereo (Kornia underneath).
+"""Pure, batched, differentiable geometry for multi-view stereo (Kornia underneath: cameras are
+``kornia.geometry.camera.PinholeCamera`` or (K, E) tensors, warps are Kornia's ``warp_perspective`` / ``remap``).
 
 Nothing here reads files or knows about models. Shapes are documented and checked at the door.
 """
@@ -12,11 +13,15 @@ from rmvsnet.geometry.cameras import (
     project,
     relative_pose,
     similarity_from_points,
+    take_cameras,
     to_pinhole_camera,
 )
 from rmvsnet.geometry.homography import (
+    BEHIND_CAMERA_EPS,
     homography_source_coords,
     plane_sweep_homographies,
+    plane_sweep_samples,
+    remap_to_planes,
     warp_to_plane,
     warp_to_planes,
 )
@@ -35,6 +40,7 @@ from rmvsnet.geometry.reprojection import (
 from rmvsnet.geometry.view_selection import select_source_views, view_selection_scores
 
 __all__ = [
+    "BEHIND_CAMERA_EPS",
     "backproject",
     "camera_centers",
     "depth_hypotheses",
@@ -48,12 +54,15 @@ __all__ = [
     "nearest_hypothesis_index",
     "num_depth_from_resolution",
     "plane_sweep_homographies",
+    "plane_sweep_samples",
     "project",
+    "remap_to_planes",
     "relative_pose",
     "similarity_from_points",
     "reproject_depth",
     "sample_map",
     "select_source_views",
+    "take_cameras",
     "view_selection_scores",
     "to_pinhole_camera",
     "warp_to_plane",

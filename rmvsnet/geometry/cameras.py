@@ -8,6 +8,10 @@ Convention:
     * Pixel centres are at integer coordinates (as in Kornia): pixel (0, 0) covers [-0.5, 0.5]².
       Resizing an image by factor ``s`` therefore maps ``u' = s·(u + 0.5) − 0.5``, so
       ``f' = s·f`` and ``c' = s·(c + 0.5) − 0.5``. Cropping at ``(x0, y0)`` maps ``c' = c − x0``.
+    * A camera is either a :class:`kornia.geometry.camera.PinholeCamera` (intrinsics (B, 4, 4) with ``K`` in
+      its top-left block, extrinsics (B, 4, 4) world→camera: Kornia's convention is the one above) or the
+      pair of tensors ``K`` (B, 3, 3), ``E`` (B, 4, 4). Functions that take cameras accept either form per
+      camera (:func:`take_cameras`); the plane sweep builds its homographies from the ``PinholeCamera``.
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ from kornia.geometry.camera import PinholeCamera
 from kornia.geometry.conversions import convert_points_to_homogeneous
 from kornia.geometry.linalg import transform_points
 
+from rmvsnet.errors import InputError
 from rmvsnet.geometry._checks import check_shape
 
 __all__ = [
@@ -28,6 +33,7 @@ __all__ = [
     "project",
     "relative_pose",
     "similarity_from_points",
+    "take_cameras",
     "to_pinhole_camera",
 ]
 
@@ -73,11 +79,11 @@ def intrinsics_crop(K: torch.Tensor, x0: float, y0: float) -> torch.Tensor:
     return out
 
 
-def relative_pose(E_ref: torch.Tensor, E_src: torch.Tensor) -> torch.Tensor:
+def relative_pose(E_ref: torch.Tensor | PinholeCamera, E_src: torch.Tensor | PinholeCamera) -> torch.Tensor:
     """Pose that maps reference-camera coordinates to source-camera coordinates.
 
     Args:
-        E_ref, E_src: (B, 4, 4) world→camera extrinsics.
+        E_ref, E_src: (B, 4, 4) world→camera extrinsics, or the ``PinholeCamera`` s that hold them.
 
     Returns:
         (B, 4, 4) ``E_src @ E_ref⁻¹`` (ref camera → src camera).
@@ -87,8 +93,11 @@ def relative_pose(E_ref: torch.Tensor, E_src: torch.Tensor) -> torch.Tensor:
         >>> torch.allclose(relative_pose(E, E), E)
         True
     """
+    E_ref = E_ref.extrinsics if isinstance(E_ref, PinholeCamera) else E_ref
+    E_src = E_src.extrinsics if isinstance(E_src, PinholeCamera) else E_src
     check_shape(E_ref, ["B", 4, 4], "E_ref")
     check_shape(E_src, ["B", 4, 4], "E_src")
+    # a general inverse, not Rᵀ: cam.txt rotations are rounded and not exactly orthonormal
     return E_src @ torch.linalg.inv(E_ref)
 
 
@@ -143,12 +152,14 @@ def similarity_from_points(src: torch.Tensor, dst: torch.Tensor) -> tuple[torch.
     return scale, R, t
 
 
-def project(points: torch.Tensor, K: torch.Tensor, E: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def project(
+    points: torch.Tensor, K: torch.Tensor | PinholeCamera, E: torch.Tensor | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Project world points into a camera.
 
     Args:
         points: (B, N, 3) world points.
-        K: (B, 3, 3) intrinsics. E: (B, 4, 4) world→camera extrinsics.
+        K: (B, 3, 3) intrinsics and E: (B, 4, 4) world→camera extrinsics, or K a ``PinholeCamera`` (E None).
 
     Returns:
         pixels (B, N, 2) as (u, v) and z-depths (B, N). Points behind the camera get their
@@ -161,20 +172,22 @@ def project(points: torch.Tensor, K: torch.Tensor, E: torch.Tensor) -> tuple[tor
         ([[[10.0, 5.0]]], [[2.0]])
     """
     check_shape(points, ["B", "N", 3], "points")
-    check_shape(K, ["B", 3, 3], "K")
-    check_shape(E, ["B", 4, 4], "E")
+    (camera,), _ = take_cameras((K,) if E is None else (K, E), 1)
+    K, E = camera.camera_matrix, camera.extrinsics
     cam = transform_points(E, points)  # (B, N, 3)
     z = cam[..., 2]
     pix = cam @ K.transpose(-1, -2)  # K acts on rays; dividing by z gives pixels
     return pix[..., :2] / pix[..., 2:3], z
 
 
-def backproject(pixels: torch.Tensor, depth: torch.Tensor, K: torch.Tensor, E: torch.Tensor) -> torch.Tensor:
+def backproject(
+    pixels: torch.Tensor, depth: torch.Tensor, K: torch.Tensor | PinholeCamera, E: torch.Tensor | None = None
+) -> torch.Tensor:
     """Lift pixels with z-depths to world points (inverse of :func:`project`).
 
     Args:
         pixels: (B, N, 2) (u, v). depth: (B, N) z-depths.
-        K: (B, 3, 3). E: (B, 4, 4) world→camera.
+        K: (B, 3, 3) and E: (B, 4, 4) world→camera, or K a ``PinholeCamera`` (E None).
 
     Returns:
         (B, N, 3) world points.
@@ -186,14 +199,20 @@ def backproject(pixels: torch.Tensor, depth: torch.Tensor, K: torch.Tensor, E: t
     """
     check_shape(pixels, ["B", "N", 2], "pixels")
     check_shape(depth, ["B", "N"], "depth")
-    rays = convert_points_to_homogeneous(pixels) @ torch.linalg.inv(K).transpose(-1, -2)
+    (camera,), _ = take_cameras((K,) if E is None else (K, E), 1)
+    E = camera.extrinsics
+    rays = convert_points_to_homogeneous(pixels) @ camera.intrinsics_inverse()[:, :3, :3].transpose(-1, -2)
     rays = rays / rays[..., 2:3]  # unit z
     cam = rays * depth[..., None]
     return transform_points(torch.linalg.inv(E), cam)
 
 
-def to_pinhole_camera(K: torch.Tensor, E: torch.Tensor, height: int, width: int) -> PinholeCamera:
+def to_pinhole_camera(K: torch.Tensor, E: torch.Tensor, height: int = 0, width: int = 0) -> PinholeCamera:
     """Wrap (K, E) in a :class:`kornia.geometry.camera.PinholeCamera` (same conventions).
+
+    Args:
+        K: (B, 3, 3) intrinsics. E: (B, 4, 4) world→camera extrinsics.
+        height, width: image size in pixels (0: not known; nothing here reads it).
 
     Example:
         >>> cam = to_pinhole_camera(torch.eye(3)[None], torch.eye(4)[None], 4, 6)
@@ -202,7 +221,11 @@ def to_pinhole_camera(K: torch.Tensor, E: torch.Tensor, height: int, width: int)
     """
     check_shape(K, ["B", 3, 3], "K")
     check_shape(E, ["B", 4, 4], "E")
-    B = K.shape[0]
+    B = max(K.shape[0], E.shape[0])
+    if K.shape[0] != E.shape[0] and 1 not in (K.shape[0], E.shape[0]):
+        raise InputError(f"K and E must have the same batch size (or one of 1), got {tuple(K.shape)} and "
+                         f"{tuple(E.shape)}")
+    K, E = K.expand(B, 3, 3), E.expand(B, 4, 4)
     K4 = torch.eye(4, dtype=K.dtype, device=K.device).repeat(B, 1, 1)
     K4[:, :3, :3] = K
     h = torch.full((B,), float(height), dtype=K.dtype, device=K.device)
@@ -218,5 +241,29 @@ def from_pinhole_camera(camera: PinholeCamera) -> tuple[torch.Tensor, torch.Tens
         >>> K.shape, E.shape
         (torch.Size([1, 3, 3]), torch.Size([1, 4, 4]))
     """
-    return camera.intrinsics[:, :3, :3], camera.extrinsics
+    return camera.camera_matrix, camera.extrinsics
 
+
+def take_cameras(args: tuple, count: int) -> tuple[list[PinholeCamera], tuple]:
+    """Read ``count`` cameras from the front of ``args``, each a ``PinholeCamera`` or a pair ``K`` (B, 3, 3),
+    ``E`` (B, 4, 4) (wrapped with :func:`to_pinhole_camera`); returns the cameras and the remaining args.
+
+    Example:
+        >>> cam = to_pinhole_camera(torch.eye(3)[None], torch.eye(4)[None])
+        >>> cams, rest = take_cameras((cam, torch.eye(3)[None], torch.eye(4)[None], "depths"), 2)
+        >>> [type(c).__name__ for c in cams], rest
+        (['PinholeCamera', 'PinholeCamera'], ('depths',))
+    """
+    cams: list[PinholeCamera] = []
+    i = 0
+    for k in range(count):
+        if i < len(args) and isinstance(args[i], PinholeCamera):
+            cams.append(args[i])
+            i += 1
+        elif i + 1 < len(args) and isinstance(args[i], torch.Tensor) and isinstance(args[i + 1], torch.Tensor):
+            cams.append(to_pinhole_camera(args[i], args[i + 1]))
+            i += 2
+        else:
+            raise TypeError(f"camera {k + 1} of {count}: expected a kornia PinholeCamera or tensors K (B, 3, 3), "
+                            f"E (B, 4, 4), got {[type(a).__name__ for a in args[i : i + 2]]}")
+    return cams, tuple(args[i:])

@@ -1,11 +1,12 @@
 """The engine's backends: how one crop's plane sweep computes its features, its variance cost for a chunk
 of planes and the regularizer's step on that chunk. Two implement the same equations:
 
-* :class:`TorchBackend`, the reference: any device and dtype, plain torch ops (``grid_sample`` for the
-  warp); the regularizer is the model's own ``step_chunk``. Its cost (:func:`torch_crop_cost`) samples
-  each source once for all planes of a chunk (planes stacked along the grid's height, no per-plane
-  copies), zeroes invalid samples through the grid and accumulates the variance sums in place (~2× faster
-  than :func:`rmvsnet.models.cost.variance_cost`, tested against it).
+* :class:`TorchBackend`, the reference: any device and dtype, differentiable torch ops, built on Kornia: the
+  crop's cameras are ``kornia.geometry.camera.PinholeCamera`` s, the plane homographies come from them and
+  each source is warped with Kornia's ``remap`` (:func:`rmvsnet.geometry.remap_to_planes`: one call for all
+  planes of a chunk, stacked along the height); the regularizer is the model's own ``step_chunk``. Its cost
+  (:func:`torch_crop_cost`) accumulates the variance sums in place (tested against
+  :func:`rmvsnet.models.cost.variance_cost`).
 * :class:`NativeBackend`, the speed path on a CPU: the native kernels (:mod:`rmvsnet.inference.native_step`):
   warp, sampling and variance in one C pass over channels-last features, the ConvGRU's element-wise work
   fused around its convolutions; features channels-last with the BatchNorms folded in.
@@ -25,16 +26,16 @@ from dataclasses import dataclass
 from typing import Any, Protocol
 
 import torch
-import torch.nn.functional as F
+from kornia.geometry.camera import PinholeCamera
 from torch import nn
 
-from rmvsnet.geometry import homography_source_coords, plane_sweep_homographies
+from rmvsnet.geometry import remap_to_planes, to_pinhole_camera
 from rmvsnet.inference.features import tiled_features
 from rmvsnet.inference.native_step import NativeGRUStep, channels_last_view, native_cost
 from rmvsnet.inference.tiles import BEHIND_CAMERA_EPS
 from rmvsnet.models.gru import GRURegularizer
 
-__all__ = ["Backend", "CropSweep", "CropViews", "NativeBackend", "TorchBackend", "make_backend",
+__all__ = ["Backend", "CropSweep", "CropViews", "NativeBackend", "TorchBackend", "crop_cameras", "make_backend",
            "torch_crop_cost"]
 
 
@@ -78,47 +79,37 @@ class Backend(Protocol):
 
 
 # ---------------------------------------------------------------------------------------------- torch backend
-#: Normalised grid coordinate of masked samples: all four bilinear taps fall outside the map.
-OUTSIDE = -4.0
+def crop_cameras(crop: CropViews) -> tuple[PinholeCamera, ...]:
+    """Kornia ``PinholeCamera`` s of a crop: the reference first, then each source window (batch 1)."""
+    cams = [to_pinhole_camera(crop.K_ref[None], crop.E_ref[None], *crop.ref.shape[-2:])]
+    for src, K, E in zip(crop.sources, crop.K_srcs, crop.E_srcs, strict=True):
+        cams.append(to_pinhole_camera(K[None], E[None], *src.shape[-2:]))
+    return tuple(cams)
 
 
-def _normalized_grid(coords: torch.Tensor, height: int, width: int) -> torch.Tensor:
-    """Pixel (u, v) → grid_sample's [-1, 1] with ``align_corners=True``."""
-    scale = coords.new_tensor([2.0 / max(width - 1, 1), 2.0 / max(height - 1, 1)])
-    return coords * scale - 1.0
-
-
-def torch_crop_cost(crop: CropViews, depths: torch.Tensor) -> torch.Tensor:
+def torch_crop_cost(crop: CropViews, depths: torch.Tensor,
+                    cameras: tuple[PinholeCamera, ...] | None = None) -> torch.Tensor:
     """Variance cost of one crop on ``c`` planes: depths (c,) → (1, C, c, h, w).
 
     Same arithmetic as :func:`rmvsnet.models.cost.variance_cost` (zero for samples outside a source or
-    behind it), but each source is sampled ONCE for all c planes (its planes stacked along the grid's
-    height) instead of being replicated c times, invalid samples are zeroed through the grid (no
-    C-channel mask product) and the sums are accumulated in place.
+    behind it; each source warped by :func:`rmvsnet.geometry.remap_to_planes` through the crop's Kornia
+    cameras, ``cameras`` = :func:`crop_cameras` when given), with the sums accumulated in place.
     """
     ref = crop.ref
     C, h, w = ref.shape
     c = depths.shape[0]
     n = 1 + len(crop.sources)
+    cams = crop_cameras(crop) if cameras is None else cameras
     # clone, not contiguous(): for c = 1 the expanded view is already contiguous, and contiguous() would
     # return the reference features themselves, which the in-place sums below would then overwrite
     total = ref[:, None].expand(C, c, h, w).clone(memory_format=torch.contiguous_format)  # (C, c, h, w)
     total_sq = (ref * ref)[:, None].expand(C, c, h, w).contiguous()
-    for src, K_src, E_src in zip(crop.sources, crop.K_srcs, crop.E_srcs, strict=True):
-        hs, ws = src.shape[-2:]
-        H = plane_sweep_homographies(crop.K_ref[None], crop.E_ref[None], K_src[None], E_src[None], depths[None])
-        coords, z = homography_source_coords(H, h, w)  # (1, c, h, w, 2), (1, c, h, w)
-        u, v = coords[..., 0], coords[..., 1]
-        valid = (z > BEHIND_CAMERA_EPS) & (u >= 0) & (u <= ws - 1) & (v >= 0) & (v <= hs - 1)
-        grid = _normalized_grid(coords, hs, ws)
-        # invalid samples go far outside the map, where zero padding makes them exactly 0: the mask is
-        # applied to the 2-channel grid instead of the C-channel warp
-        grid = grid.masked_fill_(~valid[..., None], OUTSIDE).reshape(1, c * h, w, 2).to(src.dtype)
-        warped = F.grid_sample(src[None], grid, mode="bilinear", padding_mode="zeros", align_corners=True)
-        warped = warped.view(C, c, h, w)
+    for src, cam in zip(crop.sources, cams[1:], strict=True):
+        warped, _ = remap_to_planes(src[None], cams[0], cam, depths[None], out_size=(h, w))
+        warped = warped[0]  # (C, c, h, w)
         total.add_(warped)
         total_sq.addcmul_(warped, warped)
-        del warped, grid, coords, z, valid
+        del warped
     total.div_(n)
     total_sq.div_(n).addcmul_(total, total, value=-1.0)  # E[x²] − E[x]²
     return total_sq[None]
@@ -162,11 +153,12 @@ def compiled_advance(reg: GRURegularizer) -> AdvanceFn:
 class _TorchSweep:
     def __init__(self, regularizer: nn.Module, crop: CropViews, advance: AdvanceFn | None):
         self.reg, self.crop, self.advance = regularizer, crop, advance
+        self.cameras = crop_cameras(crop)  # once per crop: the sweep's projections go through them
         self.state: Any = None
         self.started = False
 
     def cost(self, depths: torch.Tensor) -> torch.Tensor:
-        return torch_crop_cost(self.crop, depths)
+        return torch_crop_cost(self.crop, depths, self.cameras)
 
     def step(self, cost: torch.Tensor) -> torch.Tensor:
         if not self.started:
@@ -185,7 +177,8 @@ class _TorchSweep:
 
 
 class TorchBackend:
-    """The reference backend: torch ops on any device; the regularizer's own ``step_chunk``.
+    """The reference backend: torch ops on any device, Kornia's cameras and warp; the regularizer's own
+    ``step_chunk``.
 
     Args:
         compile_step: run a ConvGRU's cells through ``torch.compile`` (:func:`compiled_advance`; a few seconds

@@ -1,7 +1,8 @@
 """Variance cost of N ≥ 2 views on the reference camera's fronto-parallel planes.
 
-The source feature maps are warped onto the planes ``z = d`` with the plane-induced homography
-(:func:`rmvsnet.geometry.warp_to_planes`); the reference features are used unwarped. The cost of a
+The source feature maps are warped onto the planes ``z = d`` with the plane-induced homography through
+Kornia's camera and warp (:func:`rmvsnet.geometry.remap_to_planes`, which the tests check against Kornia's
+``warp_perspective`` and a float64 per-pixel projection); the reference features are used unwarped. The cost of a
 channel is the variance over the N views, computed as the mean of squares minus the square of the
 mean, accumulated view by view so only two running sums of the output size are held.
 
@@ -15,7 +16,7 @@ from __future__ import annotations
 import torch
 
 from rmvsnet.errors import InputError
-from rmvsnet.geometry import warp_to_planes
+from rmvsnet.geometry import remap_to_planes, to_pinhole_camera
 
 __all__ = ["variance_cost"]
 
@@ -53,8 +54,10 @@ def variance_cost(features: torch.Tensor, K_feat: torch.Tensor, E: torch.Tensor,
     ref = features[:, 0, :, None]  # (B, C, 1, h, w), the same on every plane
     total = ref.expand(B, C, depths.shape[1], h, w)
     total_sq = total * total
+    ref_cam = to_pinhole_camera(K_feat[:, 0], E[:, 0], h, w)
     for v in range(1, N):
-        warped, _ = warp_to_planes(features[:, v], K_feat[:, 0], E[:, 0], K_feat[:, v], E[:, v], depths)
+        src_cam = to_pinhole_camera(K_feat[:, v], E[:, v], h, w)
+        warped, _ = remap_to_planes(features[:, v], ref_cam, src_cam, depths)
         total = total + warped
         total_sq = total_sq + warped * warped
     mean = total / N

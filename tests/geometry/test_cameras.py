@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 import torch
 from _cameras import look_at
 
@@ -78,3 +79,21 @@ def test_kornia_pinhole_camera_interop_projects_the_same():
     assert torch.allclose(ours[0], theirs, atol=1e-9)
     K2, E2 = from_pinhole_camera(cam)
     assert torch.allclose(K2, K, atol=1e-12) and torch.allclose(E2, E, atol=1e-12)
+
+
+def test_geometry_functions_accept_pinhole_cameras():
+    """project / backproject / relative_pose take a Kornia PinholeCamera in place of (K, E): same values as
+    the tensors, and Kornia's own PinholeCamera.project agrees."""
+    K = torch.tensor([[[400.0, 0.3, 320], [0, 410.0, 240], [0, 0, 1]]], dtype=torch.float64)
+    E = torch.from_numpy(look_at([1, 2, -6], [0, 0, 0]))[None]
+    E2 = torch.from_numpy(look_at([-1, 1, -5], [0.2, 0, 0]))[None]
+    cam, cam2 = to_pinhole_camera(K, E, 480, 640), to_pinhole_camera(K, E2, 480, 640)
+    pts = torch.tensor([[[0.1, 0.2, 0.3], [-0.5, 0.1, 0.2], [0.4, -0.3, -0.1]]], dtype=torch.float64)
+    (uv_t, z_t), (uv_c, z_c) = project(pts, K, E), project(pts, cam)
+    assert torch.allclose(uv_c, uv_t, atol=1e-12) and torch.allclose(z_c, z_t, atol=1e-12)
+    assert torch.allclose(uv_c[0], cam.project(pts[0]), atol=1e-9)
+    back = backproject(uv_c, z_c, cam)
+    assert torch.allclose(back, pts, atol=1e-9) and torch.allclose(back, backproject(uv_t, z_t, K, E), atol=1e-12)
+    assert torch.allclose(relative_pose(cam, cam2), relative_pose(E, E2), atol=1e-12)
+    with pytest.raises(TypeError, match="PinholeCamera"):
+        project(pts, "not a camera")

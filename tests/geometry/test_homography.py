@@ -1,10 +1,19 @@
-"""Plane-sweep warp against an explicit float64 back-project / transform / project of every pixel."""
+"""Plane-sweep warps (Kornia's ``warp_perspective``, the reference, and Kornia's ``remap`` over stacked planes,
+the sweep's path) against an explicit float64 back-project / transform / project of every pixel (no Kornia),
+against each other, with Kornia ``PinholeCamera`` s or (K, E) tensors, and by gradcheck."""
 
 import numpy as np
+import pytest
 import torch
 from kornia.geometry.transform import warp_perspective
 
-from rmvsnet.geometry import plane_sweep_homographies, warp_to_plane, warp_to_planes
+from rmvsnet.geometry import (
+    plane_sweep_homographies,
+    remap_to_planes,
+    to_pinhole_camera,
+    warp_to_plane,
+    warp_to_planes,
+)
 from rmvsnet.geometry.homography import homography_source_coords
 
 
@@ -76,15 +85,78 @@ def test_warp_samples_the_source_pixel_it_projects_to(two_cameras):
     assert np.abs(got[mask[0].numpy()] - want[mask[0].numpy()]).max() < 1e-6
 
 
-def test_gradcheck_wrt_features_and_depths(two_cameras):
+def _bilinear(img, u, v):
+    """Bilinear sample of img (C, H, W) at one point, zero outside (numpy, float64)."""
+    C, H, W = img.shape
+    x0, y0 = int(np.floor(u)), int(np.floor(v))
+    out = np.zeros(C)
+    for dy in (0, 1):
+        for dx in (0, 1):
+            x, y = x0 + dx, y0 + dy
+            if 0 <= x < W and 0 <= y < H:
+                out += (1 - abs(u - x)) * (1 - abs(v - y)) * img[:, y, x]
+    return out
+
+
+@pytest.mark.parametrize("warp", [warp_to_planes, remap_to_planes], ids=["warp_perspective", "remap"])
+@pytest.mark.parametrize("cameras", ["pinhole", "tensors"])
+def test_warps_match_bruteforce_projection_and_sampling(two_cameras, warp, cameras):
+    """Random features (not a ramp: the sampling itself is checked), 2 planes, a source of another size."""
+    K_ref, E_ref, K_src, E_src = two_cameras
+    H, W, Hs, Ws = 12, 16, 10, 14
+    g = torch.Generator().manual_seed(0)
+    src = torch.rand(1, 3, Hs, Ws, generator=g, dtype=torch.float64)
+    K_ref, K_src = K_ref.clone(), K_src.clone()
+    K_ref[:, :2] /= 4
+    K_src[:, :2] /= 4
+    depths = torch.tensor([[4.6, 5.4]], dtype=torch.float64)
+    args = ((to_pinhole_camera(K_ref, E_ref, H, W), to_pinhole_camera(K_src, E_src, Hs, Ws))
+            if cameras == "pinhole" else (K_ref, E_ref, K_src, E_src))
+    out, mask = warp(src, *args, depths, out_size=(H, W))
+    assert out.shape == (1, 3, 2, H, W) and mask.shape == (1, 2, H, W)
+    worst = 0.0
+    for i, d in enumerate(depths[0].tolist()):
+        uv = _bruteforce_coords(K_ref, E_ref, K_src, E_src, d, H, W)
+        for y in range(H):
+            for x in range(W):
+                u, v = uv[y, x]
+                inside = 0 <= u <= Ws - 1 and 0 <= v <= Hs - 1
+                assert bool(mask[0, i, y, x]) == inside
+                want = _bilinear(src[0].numpy(), u, v) if inside else np.zeros(3)
+                worst = max(worst, float(np.abs(out[0, :, i, y, x].numpy() - want).max()))
+    print(f"{warp.__name__} ({cameras}) vs float64 brute force: max |diff| {worst:.1e}")
+    assert worst < 1e-9
+    assert 0.2 < mask.float().mean() < 1.0
+
+
+def test_remap_sweep_matches_warp_perspective_in_float32(two_cameras):
+    """The sweep's warp against the reference, float32, 8 planes of 32 channels: equal masks but for samples
+    within rounding of the source's edge, values to the coordinates' float32 rounding (warp_perspective
+    normalises and inverts H in float32: up to ~1e-5 px at 64 px) times the noise's gradient (≤ 1 per px):
+    1e-4 (measured 1.8e-5)."""
+    K_ref, E_ref, K_src, E_src = (t.float() for t in two_cameras)
+    src = torch.rand(1, 32, 48, 64, generator=torch.Generator().manual_seed(1))
+    depths = torch.linspace(4.0, 6.5, 8)[None]
+    a, ma = remap_to_planes(src, K_ref, E_ref, K_src, E_src, depths)
+    b, mb = warp_to_planes(src, K_ref, E_ref, K_src, E_src, depths)
+    assert (ma == mb).all()
+    diff = (a - b).abs().max().item()
+    print(f"remap_to_planes vs warp_to_planes, float32: max |diff| {diff:.1e}")
+    assert diff < 1e-4
+    assert (a.abs().sum(1)[~ma] == 0).all()
+
+
+@pytest.mark.parametrize("warp", [warp_to_planes, remap_to_planes], ids=["warp_perspective", "remap"])
+def test_gradcheck_wrt_features_depths_and_intrinsics(two_cameras, warp):
     K_ref, E_ref, K_src, E_src = two_cameras
     src = torch.rand(1, 2, 6, 8, dtype=torch.float64, requires_grad=True)
     depths = torch.tensor([[4.9, 5.3]], dtype=torch.float64, requires_grad=True)
     K_ref, K_src = K_ref.clone(), K_src.clone()
     K_ref[:, :2] /= 8
     K_src[:, :2] /= 8  # keep most samples inside the tiny image
+    K_src.requires_grad_(True)
 
-    def f(x, d):
-        return warp_to_planes(x, K_ref, E_ref, K_src, E_src, d)[0]
+    def f(x, d, k):
+        return warp(x, to_pinhole_camera(K_ref, E_ref), to_pinhole_camera(k, E_src), d)[0]
 
-    assert torch.autograd.gradcheck(f, (src, depths), atol=1e-6)
+    assert torch.autograd.gradcheck(f, (src, depths, K_src), atol=1e-6)
