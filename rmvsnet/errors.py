@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import os
 
-__all__ = ["InputError", "MEMORY_HINT", "is_out_of_memory", "memory_error_message"]
+__all__ = ["InputError", "MEMORY_HINT", "RunNotice", "is_out_of_memory", "memory_error_message"]
 
 #: What to do when a run does not fit in memory: the options of ``rmvsnet depth`` / ``reconstruct``
 #: that shrink the peak (memory does not grow with D: the regularization streams over depth).
@@ -35,6 +35,12 @@ class InputError(ValueError):
         self.path = None if path is None else os.fspath(path)
         self.message = message
         super().__init__(message if self.path is None else f"{self.path}: {message}")
+
+
+class RunNotice(UserWarning):
+    """Something a user should know about a run that still succeeds (a view recomputed because its maps
+    were made otherwise, a depth range that misses the scene): the CLI prints it as one line,
+    ``rmvsnet: warning: <message>``."""
 
 
 def is_out_of_memory(exc: BaseException) -> bool:

@@ -10,6 +10,8 @@ names the options that shrink the run: ``--scale``, ``--chunk``, ``--views``); a
 (a bad option value names the option and its range, also on one line) and jsonargparse/LightningCLI usage
 errors. Everything else is an internal bug and keeps its traceback.
 Ctrl-C exits with 130 after one line (completed outputs are kept; a re-run resumes).
+A :class:`rmvsnet.errors.RunNotice` (a run that succeeds but deserves a look) is one line on stderr,
+``rmvsnet: warning: <message>``.
 """
 
 from __future__ import annotations
@@ -21,11 +23,12 @@ import importlib
 import importlib.metadata
 import os
 import sys
+import warnings
 from collections.abc import Callable
 
 from rmvsnet.cli._common import ArgumentParser, HelpFormatter
 from rmvsnet.configs import available as available_configs
-from rmvsnet.errors import InputError, is_out_of_memory, memory_error_message
+from rmvsnet.errors import InputError, RunNotice, is_out_of_memory, memory_error_message
 
 # subcommand -> module; the Lightning subcommands are handed to LightningCLI untouched.
 COMMANDS = {
@@ -181,10 +184,25 @@ def user_error_message(exc: BaseException) -> str | None:
     return None
 
 
+def _print_notices(show: Callable) -> Callable:
+    """A ``warnings.showwarning`` that prints a :class:`RunNotice` as one line and hands others to ``show``."""
+
+    def showwarning(message, category, filename, lineno, file=None, line=None):
+        if issubclass(category, RunNotice):
+            print(f"rmvsnet: warning: {' '.join(str(message).split())}", file=sys.stderr)
+        else:
+            show(message, category, filename, lineno, file, line)
+
+    return showwarning
+
+
 def _guard(fn: Callable[[], int | None], debug: bool) -> int:
     """Run a command; user errors become one line on stderr and exit code 2 (module docstring)."""
     try:
-        rc = fn()
+        with warnings.catch_warnings():
+            warnings.simplefilter("always", RunNotice)
+            warnings.showwarning = _print_notices(warnings.showwarning)
+            rc = fn()
         return 0 if rc is None else int(rc)
     except KeyboardInterrupt:
         if debug:

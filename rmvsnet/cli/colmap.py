@@ -6,6 +6,9 @@ import argparse
 
 from rmvsnet.cli._common import float_range, int_range, num_depth_type
 
+#: what a converted scene holds (``colmap`` and ``sfm`` write it)
+SCENE_WRITES = ("images", "cams", "pair.txt", "views.json")
+
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser(
@@ -29,7 +32,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     from rmvsnet.data.colmap_import import DEPTH_MARGIN, colmap_to_scene
+    from rmvsnet.data.outputs import check_output_folder
 
+    # the scene written must not land on the model or the images (-o PROJECT with PROJECT/images)
+    check_output_folder(args.out, inputs=[args.sparse, args.images], writes=SCENE_WRITES)
     margin = DEPTH_MARGIN if args.depth_margin is None else args.depth_margin
     report = colmap_to_scene(args.sparse, args.images, args.out, num_depth=args.num_depth,
                              num_sources=args.num_sources, depth_margin=margin)

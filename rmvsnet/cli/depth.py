@@ -21,8 +21,9 @@ def add_parser(sub) -> None:
 def run(args: argparse.Namespace) -> int:
     engine_device(args)  # --device cuda without CUDA fails before anything is read
     from rmvsnet.data.scene import Scene
-    from rmvsnet.pipeline.depth import run_depth
+    from rmvsnet.pipeline.depth import check_depth_output, run_depth
 
+    check_depth_output(args.scene, args.out)  # -o SCENE (or around it) is refused before anything is read
     opts = depth_options(args)
     apply_engine_options(args, opts)
     scene = Scene.from_folder(args.scene)

@@ -28,6 +28,11 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     from rmvsnet.data.colmap_export import export_colmap_dense
+    from rmvsnet.data.outputs import check_output_folder, scene_inputs
+
+    roots, inputs = scene_inputs(args.scene)
+    check_output_folder(args.out, roots, [*inputs, args.depths],
+                        writes=("images", "sparse", "stereo", "patch-match.cfg", "fusion.cfg"))
     kinds = (args.kind,) if args.kind else ("refined", "init")
     types = ("geometric", "photometric") if args.photometric else ("geometric",)
     report = export_colmap_dense(args.scene, args.depths, args.out, depth_kinds=kinds,

@@ -67,6 +67,10 @@ def run(args: argparse.Namespace) -> int:
                                  say=lambda line: print(line, file=sys.stderr))
         print(res.summary())
         return 0
+    from rmvsnet.pipeline.depth import check_depth_output
+    from rmvsnet.pipeline.reconstruct import RECONSTRUCT_WRITES
+
+    check_depth_output(args.scene, args.out, RECONSTRUCT_WRITES)  # before the scene is read
     scene = Scene.from_folder(args.scene)
     model = load_model(args.regularizer, args.weights)
     res = reconstruct(scene, args.out, model, opts)

@@ -37,8 +37,13 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
+    from rmvsnet.cli.colmap import SCENE_WRITES
+    from rmvsnet.data.outputs import check_output_folder
     from rmvsnet.pipeline.sfm import run_sfm
 
+    check_output_folder(args.out, inputs=[args.images], writes=(*SCENE_WRITES, "colmap"))
+    if args.work_dir:
+        check_output_folder(args.work_dir, inputs=[args.images])
     report = run_sfm(args.images, args.work_dir or Path(args.out) / "colmap", args.out,
                      camera_model=args.camera_model, single_camera=not args.per_image_camera,
                      max_image_size=args.max_image_size, num_depth=args.num_depth, num_sources=args.num_sources,

@@ -3,8 +3,11 @@ hypotheses, run the model (streaming), optionally refine, and write MVSNet-compa
 
 Outputs in ``OUT/depths/``: ``{v:08d}_init.pfm`` and ``{v:08d}_prob.pfm`` at 1/4 of the image
 resolution (the network's), ``{v:08d}_refined.pfm`` (1/4 × upsample) when refining, colour-mapped
-PNGs of each, and ``OUT/cams/{v:08d}_cam.txt`` with K at the ``_init`` resolution.
-Every file is written atomically; a view whose outputs all exist is skipped (resume).
+PNGs of each, ``OUT/cams/{v:08d}_cam.txt`` with K at the ``_init`` resolution, and last
+``OUT/depths/{v:08d}_record.json``, what produced them (:mod:`rmvsnet.pipeline.provenance`).
+Every file is written atomically. A re-run reuses a view only when its record matches the inputs, the
+model and the options of the run (resume); otherwise it recomputes it, saying why. An output folder
+that would write over or around the scene is refused first (:func:`check_depth_output`).
 """
 
 from __future__ import annotations
@@ -20,12 +23,25 @@ from rmvsnet.data.io import CamFile, read_pfm, write_cam, write_pfm
 from rmvsnet.data.scene import LoadedView, Scene
 from rmvsnet.errors import InputError
 from rmvsnet.geometry import depth_hypotheses, intrinsics_scale, num_depth_from_resolution
+from rmvsnet.pipeline.provenance import (
+    PINNED_WARN_FRACTION,
+    model_identity,
+    notice,
+    notice_plans,
+    pinned_fraction,
+    plan_view,
+    record_path,
+    view_identity,
+    write_record,
+)
 from rmvsnet.pipeline.refine import RefinementConfig, RefinementInputs, refine
 
-__all__ = ["DepthOptions", "ViewDepth", "check_memory", "check_views", "choose_num_depth", "estimate_view_depth",
-           "planned_num_depth", "planned_size", "run_depth", "view_outputs"]
+__all__ = ["DEPTH_WRITES", "DepthOptions", "ViewDepth", "check_depth_output", "check_memory", "check_views",
+           "choose_num_depth", "estimate_view_depth", "planned_num_depth", "planned_size", "run_depth", "view_outputs"]
 
 FEATURE_SCALE = 0.25  # the network predicts at 1/4 resolution
+#: what ``run_depth`` writes in its output folder
+DEPTH_WRITES = ("depths", "cams")
 
 
 @dataclass
@@ -74,6 +90,7 @@ class ViewDepth:
     depth_max: float
     num_depth: int
     refined: np.ndarray | None = None
+    pinned: float | None = None  # fraction of pixels won by the first or last plane (provenance.pinned_fraction)
 
 
 def choose_num_depth(scene: Scene, view: LoadedView, opts: DepthOptions) -> int:
@@ -144,9 +161,35 @@ def planned_num_depth(scene: Scene, vid: int, opts: DepthOptions) -> int:
 
 
 def view_outputs(out: Path, vid: int, refine: bool) -> list[Path]:
+    """The maps and the cam of a view (what :func:`read_view_depth` reads)."""
     d = out / "depths"
     names = [f"{vid:08d}_init.pfm", f"{vid:08d}_prob.pfm"] + ([f"{vid:08d}_refined.pfm"] if refine else [])
     return [d / n for n in names] + [out / "cams" / f"{vid:08d}_cam.txt"]
+
+
+def _recorded_outputs(out: Path, vid: int, refine: bool) -> list[Path]:
+    """Every file :func:`write_view_depth` writes for a view: its maps, their PNGs and the cam."""
+    d, stem = out / "depths", f"{vid:08d}"
+    pngs = [d / f"{stem}_init.png", d / f"{stem}_prob.png"] + ([d / f"{stem}_refined.png"] if refine else [])
+    return view_outputs(out, vid, refine) + pngs
+
+
+def check_depth_output(scene: Scene | str | Path, out: str | Path, writes: tuple[str, ...] = DEPTH_WRITES,
+                       own_scene: bool = False) -> None:
+    """Refuse an output folder that would write over or around the scene's inputs
+    (:func:`rmvsnet.data.outputs.check_output_folder`): the scene folder itself, a parent of it, a folder
+    inside its images/, cams/, depths/ ..., or one whose ``writes`` lead onto its files. ``scene`` is a
+    :class:`Scene` or, before it is read, its folder. ``own_scene``: the scene was made by this same run
+    inside ``out`` (structure from motion into ``OUT/scene``).
+
+    Raises:
+        InputError: naming ``out`` and the input it would write over.
+    """
+    from rmvsnet.data.outputs import check_output_folder, scene_inputs
+
+    roots, inputs = scene_inputs(scene)
+    root = scene.root if isinstance(scene, Scene) else Path(scene)
+    check_output_folder(out, roots, inputs, writes, own=[root] if own_scene else ())
 
 
 def check_views(scene: Scene, views: list[LoadedView], ids: list[int]) -> None:
@@ -198,8 +241,12 @@ def estimate_view_depth(scene: Scene, ref: int, model: torch.nn.Module, opts: De
             E_ref=E[:, 0].double(), K_src=K[:, 1:].double(), E_src=E[:, 1:].double(), depth=depth[None].float(),
             interval=interval[None].float(), valid=(depth > 0)[None]), opts.refinement)[0]
     clean = lambda t: torch.nan_to_num(t.float(), nan=0.0, posinf=0.0, neginf=0.0).cpu().numpy()  # noqa: E731
+    index = res.get("index")
+    if index is None:  # a model that returns no plane index: the first hypothesis at or beyond the depth
+        index = torch.searchsorted(hyp[0].contiguous(), depth.contiguous()).clamp_max(D - 1)
+    pinned = pinned_fraction(index[0] if index.dim() == 3 else index, D, depth > 0)
     return ViewDepth(ref, clean(depth), clean(prob).clip(0, 1), Kd.numpy(), views[0].E, dmin, dmax, D,
-                     None if refined is None else clean(refined))
+                     None if refined is None else clean(refined), pinned)
 
 
 def available_memory_bytes(device: torch.device | str = "cpu") -> int | None:
@@ -361,16 +408,25 @@ def read_view_depth(out: Path, vid: int) -> ViewDepth:
 
 
 def run_depth(scene: Scene, out: str | Path, refs: list[int] | None, model: torch.nn.Module, opts: DepthOptions,
-              progress: bool = True) -> list[int]:
-    """Depth for each reference view (default all), skipping views already complete in ``out``.
+              progress: bool = True, own_scene: bool = False) -> list[int]:
+    """Depth for each reference view (default all), reusing the views in ``out`` whose record matches
+    (module docstring); a recomputed view gets one :class:`~rmvsnet.pipeline.provenance.RunNotice` saying
+    why, and views whose depth range seems to miss the scene one warning (:func:`warn_missed_ranges`).
+
+    Args:
+        own_scene: the scene was made by this run inside ``out`` (:func:`check_depth_output`).
 
     Returns:
         the view ids processed or found complete.
+
+    Raises:
+        InputError: ``out`` would write over the scene, or holds another scene's maps; or a bad input.
     """
     from tqdm import tqdm
 
     from rmvsnet.data.io import prepare_output_folder
 
+    check_depth_output(scene, out, own_scene=own_scene)  # before anything is written
     out = Path(out)
     refs = scene.ids if not refs else refs
     if opts.num_depth is not None and not opts.auto_depth and not 2 <= opts.num_depth <= opts.max_num_depth:
@@ -393,13 +449,50 @@ def run_depth(scene: Scene, out: str | Path, refs: list[int] | None, model: torc
             planned_size(scene, v, opts.scale)
         check_memory(H, W, 1 + len(scene.source_ids(r, opts.num_views)), planned_num_depth(scene, r, opts), opts,
                      scene.views[r].image_path, model, device)
-    for sub in ("depths", "cams"):  # an unwritable output fails now, not after the first view
+    # provenance: which views can be reused (a folder of another scene is refused before any write)
+    model_id, digests = model_identity(model), {}
+    identities = {r: view_identity(scene, r, model_id, opts, digests) for r in refs}
+    plans = {r: plan_view(out, r, identities[r], _recorded_outputs(out, r, opts.refine)) for r in refs}
+    for sub in DEPTH_WRITES:  # an unwritable output fails now, not after the first view
         prepare_output_folder(out / sub)
-    done = []
+    notice_plans([plans[r] for r in refs])
+    done, pinned = [], {}
     for r in tqdm(refs, desc="depth", unit="view", disable=not progress):
-        if all(p.exists() for p in view_outputs(out, r, opts.refine)):
+        if plans[r].reuse:
+            pinned[r] = plans[r].pinned
             done.append(r)
             continue
-        write_view_depth(out, estimate_view_depth(scene, r, model, opts))
+        record_path(out, r).unlink(missing_ok=True)  # the old record goes first: a killed rewrite is never reused
+        vd = estimate_view_depth(scene, r, model, opts)
+        write_view_depth(out, vd)
+        write_record(out, r, identities[r], _recorded_outputs(out, r, opts.refine),
+                     {"depth_min": vd.depth_min, "depth_max": vd.depth_max, "num_depth": vd.num_depth,
+                      "pinned_fraction": vd.pinned})
+        pinned[r] = vd.pinned
         done.append(r)
+    warn_missed_ranges(scene, pinned, opts)
     return done
+
+
+def warn_missed_ranges(scene: Scene, pinned: dict[int, float | None], opts: DepthOptions) -> list[int]:
+    """One warning naming the views whose depth range seems to miss the scene, and their ranges.
+
+    The heuristic is cheap and needs no ground truth: when the surface lies all in front of or all behind
+    the hypotheses, the first or the last plane wins almost everywhere; with the surface inside the range
+    they win at about 2/D of the pixels (plus background). A view is named when more than
+    :data:`~rmvsnet.pipeline.provenance.PINNED_WARN_FRACTION` of its pixels are won by an end plane.
+
+    Returns:
+        the views named.
+    """
+    bad = [v for v, f in pinned.items() if f is not None and f > PINNED_WARN_FRACTION]
+    if bad:
+        def rng(v: int) -> str:
+            lo, hi = scene.views[v].cam.depth_range(opts.num_depth)
+            return f"view {v} [{lo:g}, {hi:g}]"
+
+        more = f" and {len(bad) - 5} more" if len(bad) > 5 else ""
+        notice(f"the depth range seems to miss the scene in {len(bad)} of {len(pinned)} views: "
+               f"{', '.join(rng(v) for v in bad[:5])}{more} (the first or last depth plane wins at most pixels); "
+               "check DEPTH_MIN and the depth range in their cam files")
+    return bad

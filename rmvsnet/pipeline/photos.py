@@ -97,14 +97,17 @@ def reconstruct_photos(
         say: called with SfM's progress lines.
 
     Raises:
-        InputError: ``out`` lies inside ``photos`` (its images would be taken as photos), or
-            ``out/scene`` was made from other photos.
+        InputError: ``out`` lies inside ``photos`` (its images would be taken as photos), is or contains
+            it (:func:`rmvsnet.data.outputs.check_output_folder`), or ``out/scene`` was made from other photos.
     """
+    from rmvsnet.data.outputs import check_output_folder
+    from rmvsnet.pipeline.reconstruct import RECONSTRUCT_WRITES
     from rmvsnet.pipeline.sfm import run_sfm
 
     photos, out = Path(photos), Path(out)
     if out.resolve().is_relative_to(photos.resolve()):
         raise InputError(f"output folder {out} is inside the photos folder; pass an -o outside it", photos)
+    check_output_folder(out, inputs=[photos], writes=(SCENE_DIR, *RECONSTRUCT_WRITES))  # not a parent of it either
     names = _photo_names(photos)
     scene_dir = out / SCENE_DIR
     done = scene_dir / DONE_FILE
@@ -126,6 +129,6 @@ def reconstruct_photos(
                 "skipped": rep.conversion.skipped}
         write_text(done, json.dumps(info, indent=2) + "\n")
     scene = Scene.from_folder(scene_dir)
-    res = reconstruct(scene, out, model, opts, progress=progress)
+    res = reconstruct(scene, out, model, opts, progress=progress, own_scene=True)
     return PhotosResult(scene_dir, len(names), int(info["num_registered"]), reused, res,
                         list(info["unregistered"]), dict(info["skipped"]))

@@ -17,8 +17,9 @@ import torch
 import torch.nn.functional as F
 
 from rmvsnet.data.scene import Scene
+from rmvsnet.errors import RunNotice
 from rmvsnet.geometry import intrinsics_scale
-from rmvsnet.pipeline.depth import DepthOptions, read_view_depth, run_depth
+from rmvsnet.pipeline.depth import DEPTH_WRITES, DepthOptions, check_depth_output, read_view_depth, run_depth
 from rmvsnet.pipeline.filtering import geometric_filter, photometric_mask
 from rmvsnet.pipeline.fusion import FusedCloud, FusionConfig, fuse_depth_maps
 from rmvsnet.pipeline.pictures import render_point_cloud, save_png
@@ -29,7 +30,11 @@ from rmvsnet.pipeline.refine import RefinementConfig
 #: sweep's softmax confidences are flatter (median ≈ 0.1 on synthetic ring scenes), so 0.1.
 PROB_THRESHOLDS = {"gru": 0.3, "spatial": 0.3, "wta": 0.3, "cnn3d": 0.8, "zncc": 0.1}
 
-__all__ = ["PROB_THRESHOLDS", "ReconstructOptions", "ReconstructResult", "reconstruct", "fuse_scene"]
+__all__ = ["PROB_THRESHOLDS", "RECONSTRUCT_WRITES", "ReconstructOptions", "ReconstructResult", "reconstruct",
+           "fuse_scene"]
+
+#: what ``reconstruct`` writes in its output folder
+RECONSTRUCT_WRITES = (*DEPTH_WRITES, "fused.ply", "fused.png")
 
 
 @dataclass
@@ -115,16 +120,26 @@ def _write_empty_ply(path: Path) -> None:
 
 
 def reconstruct(scene: Scene, out: str | Path, model: torch.nn.Module, opts: ReconstructOptions | None = None,
-                progress: bool = True) -> ReconstructResult:
-    """Depth maps for every view, then filtering and fusion into ``out/fused.ply``."""
+                progress: bool = True, own_scene: bool = False) -> ReconstructResult:
+    """Depth maps for every view (reusing those whose record matches), then filtering and fusion into
+    ``out/fused.ply``.
+
+    Args:
+        own_scene: the scene was made by this run inside ``out`` (structure from motion into ``OUT/scene``).
+
+    Raises:
+        InputError: ``out`` would write over or around the scene (:func:`check_depth_output`), or a bad input.
+    """
     opts = opts or ReconstructOptions()
+    check_depth_output(scene, out, RECONSTRUCT_WRITES, own_scene=own_scene)
     out = Path(out)
-    views = run_depth(scene, out, None, model, opts.depth, progress=progress)
+    views = run_depth(scene, out, None, model, opts.depth, progress=progress, own_scene=own_scene)
     cloud = fuse_scene(scene, out, views, opts)
     ply = out / "fused.ply"
     if len(cloud.points) == 0:
         warnings.warn("fusion kept no point: every pixel was filtered out (lower --prob-thresh or "
-                      "--min-consistent, or check the depth range); writing an empty fused.ply", stacklevel=2)
+                      "--min-consistent, or check the depth range); writing an empty fused.ply", RunNotice,
+                      stacklevel=2)
         _write_empty_ply(ply)
     else:
         write_ply(ply, cloud.points, cloud.colors)

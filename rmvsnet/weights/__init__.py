@@ -73,12 +73,16 @@ def load_pretrained(regularizer: str = "gru", path: str | os.PathLike | None = N
     """The model with the shipped weights (or those at ``path``), in eval mode.
 
     Raises:
-        InputError: no weights are shipped for ``regularizer`` or the file belongs to another model.
+        InputError: no weights are shipped for ``regularizer``, the file belongs to another model, or a
+            ``path`` is given for the ``zncc`` sweep, which has none.
     """
     from rmvsnet.models import build_model
 
     model = build_model(regularizer)
-    if regularizer == "zncc":
+    if regularizer == "zncc":  # a classical sweep: weights given for it would be silently ignored
+        if path is not None:
+            raise InputError("--weights was given but the 'zncc' regularizer has no weights; leave out --weights, "
+                             "or pick the --regularizer these weights are for", path)
         return model.eval()
     p = Path(path) if path is not None else shipped_path(regularizer)
     if path is None and not p.exists():

@@ -3,12 +3,13 @@ resumes and ends with exactly the files of an uninterrupted run.
 
 Temp files: :func:`rmvsnet.data.io.atomic_path` writes ``.{name}.{pid}-{random}{suffix}`` beside the
 target and renames it; only a SIGKILL mid-write can leave one behind (an orphan), and the next write
-of the same file removes it. The view being written when the kill came is incomplete (its cam.txt,
+of the same file removes it. The view being written when the kill came is incomplete (its record,
 written last, is missing), so the re-run rewrites it and every orphan goes.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import signal
@@ -68,6 +69,8 @@ def check_complete(out: Path) -> list[Path]:
             assert png_is_complete(p), p
         elif p.name.endswith("_cam.txt"):
             assert cam_is_complete(p), p
+        elif p.name.endswith("_record.json"):  # the view's provenance, written last: a whole JSON object
+            assert isinstance(json.loads(p.read_text()), dict), p
         else:
             raise AssertionError(f"unexpected output {p}")
     return temps
