@@ -9,8 +9,9 @@
 
 Every variant includes computing the homographies, the coordinates and the mask from the cameras (Kornia
 ``PinholeCamera`` s). DTU-like 2-view rig (``benchmarks/memory.py``), features at the given size (e.g.
-160×128 features = a 640×512 image), medians of ``--repeats`` interleaved runs, forward only, and forward +
-backward (gradient w.r.t. the features, as in training) with ``--backward``. Prints the largest difference of
+160×128 features = a 640×512 image), process CPU milliseconds per call (a loaded machine does not inflate
+them; with 1 thread they are the call's cost), medians of ``--repeats`` interleaved runs, forward only, and
+forward + backward (gradient w.r.t. the features, as in training) with ``--backward``. Prints the largest difference of
 the variants from the reference.
 
 Usage::
@@ -21,6 +22,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import sys
 import time
@@ -67,7 +69,8 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     modes = ["forward"] + (["forward+backward"] if args.backward else [])
-    print(f"plane-sweep warp, {args.channels} channels, float32, {args.threads} thread(s), median of {args.repeats}")
+    print(f"plane-sweep warp, {args.channels} channels, float32, {args.threads} thread(s), median of {args.repeats}, "
+          f"load {os.getloadavg()[0]:.1f}")
     print(f"{'features':>9} {'planes':>6} {'mode':>16} | " + " | ".join(f"{k:>34}" for k in VARIANTS)
           + " | max |diff| vs reference")
     for size in args.sizes.split(","):
@@ -87,12 +90,12 @@ def main(argv: list[str] | None = None) -> int:
                 for _ in range(args.repeats + 1):  # the first round warms up
                     for name, fn in VARIANTS.items():
                         x = src.clone().requires_grad_(mode != "forward")
-                        t0 = time.perf_counter()
+                        t0 = time.process_time()
                         out = fn(x, *cams, depths)[0]
                         if mode != "forward":
                             out.square().sum().backward()
-                        times[name].append(time.perf_counter() - t0)
-                cells = " | ".join(f"{statistics.median(t[1:]) * 1e3:31.1f} ms" for t in times.values())
+                        times[name].append(time.process_time() - t0)
+                cells = " | ".join(f"{statistics.median(t[1:]) * 1e3:27.1f} CPU ms" for t in times.values())
                 print(f"{w:>4}x{h:<4} {chunk:>6} {mode:>16} | {cells} | "
                       + ", ".join(f"{d:.1e}" for d in diffs[1:]), flush=True)
     return 0
