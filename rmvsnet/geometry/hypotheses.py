@@ -8,10 +8,11 @@ index 0 → D−1 (near → far), "backward" order D−1 → 0.
 from __future__ import annotations
 
 import torch
+from kornia.geometry.camera import PinholeCamera
 
 from rmvsnet.errors import InputError
 from rmvsnet.geometry._checks import check_shape
-from rmvsnet.geometry.cameras import backproject
+from rmvsnet.geometry.cameras import backproject, take_cameras
 
 __all__ = ["depth_hypotheses", "nearest_hypothesis_index", "num_depth_from_resolution"]
 
@@ -97,7 +98,7 @@ def nearest_hypothesis_index(
 
 
 def num_depth_from_resolution(
-    K: torch.Tensor, E: torch.Tensor, depth_min: torch.Tensor, depth_max: torch.Tensor
+    *camera_and_range: PinholeCamera | torch.Tensor,
 ) -> torch.Tensor:
     """Number of inverse-depth planes that matches the image resolution (paper supplementary).
 
@@ -105,7 +106,8 @@ def num_depth_from_resolution(
     and ``D = (1/d_min − 1/d_max) / (1/d_min − 1/(d_min + ρ))``.
 
     Args:
-        K: (B, 3, 3). E: (B, 4, 4). depth_min, depth_max: (B,).
+        camera_and_range: ``camera, depth_min, depth_max``: the camera a ``PinholeCamera`` or K (B, 3, 3),
+            E (B, 4, 4); depth_min, depth_max (B,).
 
     Returns:
         (B,) int64, at least 2.
@@ -116,13 +118,18 @@ def num_depth_from_resolution(
         ...     torch.tensor([1.0], dtype=torch.float64), torch.tensor([3.0], dtype=torch.float64)).tolist()
         [67]
     """
-    check_shape(K, ["B", 3, 3], "K")
+    (camera,), rest = take_cameras(camera_and_range, 1)
+    if len(rest) != 2:
+        raise TypeError(f"num_depth_from_resolution: expected camera, depth_min, depth_max; got {len(rest)} "
+                        "arguments after the camera")
+    depth_min, depth_max = rest
+    K = camera.camera_matrix
     B = K.shape[0]
     cx, cy = K[:, 0, 2], K[:, 1, 2]
     pix = torch.stack([torch.stack([cx, cy], -1), torch.stack([cx + 1, cy], -1)], 1)  # (B, 2, 2)
     dmin = torch.as_tensor(depth_min, dtype=K.dtype, device=K.device).reshape(-1).expand(B)
     dmax = torch.as_tensor(depth_max, dtype=K.dtype, device=K.device).reshape(-1).expand(B)
-    pts = backproject(pix, dmin[:, None].expand(B, 2), K, E)
+    pts = backproject(pix, dmin[:, None].expand(B, 2), camera)
     rho = (pts[:, 0] - pts[:, 1]).norm(dim=-1)
     d = (1 / dmin - 1 / dmax) / (1 / dmin - 1 / (dmin + rho))
     return d.round().long().clamp_min(2)

@@ -2,18 +2,20 @@
 filtering (MVSNet criteria).
 
 Convention: depth maps are (B, H, W) z-depths with 0 meaning "no depth"; pixel centres at integers;
-world→camera extrinsics (see :mod:`rmvsnet.geometry.cameras`).
+world→camera extrinsics (see :mod:`rmvsnet.geometry.cameras`). Each camera argument is a Kornia
+``PinholeCamera`` or the pair ``K`` (B, 3, 3), ``E`` (B, 4, 4).
 """
 
 from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
+from kornia.geometry.camera import PinholeCamera
 from kornia.geometry.conversions import normalize_pixel_coordinates
 from kornia.geometry.grid import create_meshgrid
 
 from rmvsnet.geometry._checks import check_shape
-from rmvsnet.geometry.cameras import backproject, project
+from rmvsnet.geometry.cameras import backproject, project, take_cameras
 
 __all__ = ["depth_to_points", "reproject_depth", "sample_map", "geometric_consistency"]
 
@@ -23,11 +25,11 @@ def _pixels(B: int, H: int, W: int, like: torch.Tensor) -> torch.Tensor:
     return g.reshape(1, H * W, 2).expand(B, H * W, 2)
 
 
-def depth_to_points(depth: torch.Tensor, K: torch.Tensor, E: torch.Tensor) -> torch.Tensor:
+def depth_to_points(depth: torch.Tensor, *camera: PinholeCamera | torch.Tensor) -> torch.Tensor:
     """Back-project every pixel of a depth map to world coordinates.
 
     Args:
-        depth: (B, H, W) z-depths. K: (B, 3, 3). E: (B, 4, 4) world→camera.
+        depth: (B, H, W) z-depths. camera: a ``PinholeCamera`` or K (B, 3, 3), E (B, 4, 4) world→camera.
 
     Returns:
         (B, H, W, 3) world points (meaningless where depth is 0; mask with ``depth > 0``).
@@ -38,18 +40,19 @@ def depth_to_points(depth: torch.Tensor, K: torch.Tensor, E: torch.Tensor) -> to
         [1.0, 0.0, 2.0]
     """
     check_shape(depth, ["B", "H", "W"], "depth")
+    (cam,), _ = take_cameras(camera, 1)
     B, H, W = depth.shape
-    pts = backproject(_pixels(B, H, W, depth), depth.reshape(B, H * W), K, E)
+    pts = backproject(_pixels(B, H, W, depth), depth.reshape(B, H * W), cam)
     return pts.reshape(B, H, W, 3)
 
 
 def reproject_depth(
-    depth_ref: torch.Tensor, K_ref: torch.Tensor, E_ref: torch.Tensor, K_src: torch.Tensor, E_src: torch.Tensor
+    depth_ref: torch.Tensor, *cameras: PinholeCamera | torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Where each reference pixel's 3D point lands in the source camera.
 
     Args:
-        depth_ref: (B, H, W). K_ref, K_src: (B, 3, 3). E_ref, E_src: (B, 4, 4).
+        depth_ref: (B, H, W). cameras: ``ref, src``, each a ``PinholeCamera`` or K (B, 3, 3), E (B, 4, 4).
 
     Returns:
         source pixel coordinates (B, H, W, 2) as (u, v) and source z-depths (B, H, W).
@@ -60,9 +63,10 @@ def reproject_depth(
         >>> uv[0, 2, 1].tolist(), z[0, 2, 1].item()
         ([1.0, 2.0], 2.0)
     """
+    (ref, src), _ = take_cameras(cameras, 2)
     B, H, W = depth_ref.shape
-    pts = depth_to_points(depth_ref, K_ref, E_ref).reshape(B, H * W, 3)
-    uv, z = project(pts, K_src, E_src)
+    pts = depth_to_points(depth_ref, ref).reshape(B, H * W, 3)
+    uv, z = project(pts, src)
     return uv.reshape(B, H, W, 2), z.reshape(B, H, W)
 
 
@@ -76,11 +80,7 @@ def sample_map(values: torch.Tensor, coords: torch.Tensor, mode: str = "bilinear
 
 def geometric_consistency(
     depth_ref: torch.Tensor,
-    K_ref: torch.Tensor,
-    E_ref: torch.Tensor,
-    depth_src: torch.Tensor,
-    K_src: torch.Tensor,
-    E_src: torch.Tensor,
+    *args: PinholeCamera | torch.Tensor | float,
     reproj_px: float = 1.0,
     rel_depth: float = 0.01,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -91,7 +91,8 @@ def geometric_consistency(
     p is consistent when ``|p − p′| < reproj_px`` and ``|d′ − d| / d < rel_depth``.
 
     Args:
-        depth_ref: (B, H, W). depth_src: (B, Hs, Ws). Cameras as in :func:`reproject_depth`.
+        depth_ref: (B, H, W), then ``ref_camera, depth_src, src_camera[, reproj_px[, rel_depth]]``: depth_src
+            (B, Hs, Ws); each camera a ``PinholeCamera`` or K (B, 3, 3), E (B, 4, 4).
 
     Returns:
         mask (B, H, W) bool, reprojected depth d′ (B, H, W), pixel error (B, H, W) and relative
@@ -103,18 +104,29 @@ def geometric_consistency(
         >>> bool(geometric_consistency(d, K, E, d, K, E)[0].all())
         True
     """
+    (ref,), rest = take_cameras(args, 1)
+    if not rest:
+        raise TypeError("geometric_consistency: expected depth_src after the reference camera")
+    depth_src, rest = rest[0], rest[1:]
+    (src,), rest = take_cameras(rest, 1)
+    if len(rest) > 2:
+        raise TypeError(f"geometric_consistency: {len(rest)} arguments after the cameras, expected ≤ 2")
+    if len(rest) >= 1:
+        reproj_px = float(rest[0])
+    if len(rest) == 2:
+        rel_depth = float(rest[1])
     check_shape(depth_ref, ["B", "H", "W"], "depth_ref")
     check_shape(depth_src, ["B", "H", "W"], "depth_src")
     B, H, W = depth_ref.shape
     Hs, Ws = depth_src.shape[-2:]
-    uv, z = reproject_depth(depth_ref, K_ref, E_ref, K_src, E_src)
+    uv, z = reproject_depth(depth_ref, ref, src)
     inside = (z > 0) & (uv[..., 0] >= 0) & (uv[..., 0] <= Ws - 1) & (uv[..., 1] >= 0) & (uv[..., 1] <= Hs - 1)
     # Nearest sampling where any bilinear neighbour is empty would blend surfaces; use both.
     d_lin = sample_map(depth_src[:, None], uv)[:, 0]
     valid_src = sample_map((depth_src > 0)[:, None].to(depth_src.dtype), uv)[:, 0] > 0.999
     d_s = torch.where(valid_src, d_lin, torch.zeros_like(d_lin))
-    pts = backproject(uv.reshape(B, H * W, 2), d_s.reshape(B, H * W), K_src, E_src)
-    uv_back, z_back = project(pts, K_ref, E_ref)
+    pts = backproject(uv.reshape(B, H * W, 2), d_s.reshape(B, H * W), src)
+    uv_back, z_back = project(pts, ref)
     uv_back, z_back = uv_back.reshape(B, H, W, 2), z_back.reshape(B, H, W)
     pix = _pixels(B, H, W, depth_ref).reshape(B, H, W, 2)
     err_px = (uv_back - pix).norm(dim=-1)

@@ -49,3 +49,25 @@ def test_geometric_consistency_of_exact_sphere_depths(two_cameras):
     bad, *_ = geometric_consistency(d_ref, K, E_ref, d_src * 1.05, K, E_src)
     assert bad[seen].double().mean().item() < 0.05
     assert z.shape == (1, H, W) and uv.shape == (1, H, W, 2)
+
+
+def test_reprojection_accepts_pinhole_cameras():
+    """depth_to_points / reproject_depth / geometric_consistency / num_depth_from_resolution with Kornia
+    PinholeCameras give the tensors' values."""
+    from rmvsnet.geometry import num_depth_from_resolution, to_pinhole_camera
+
+    K = torch.tensor([[[20.0, 0, 7.5], [0, 20.0, 5.5], [0, 0, 1]]], dtype=torch.float64)
+    E_ref = torch.eye(4, dtype=torch.float64)[None]
+    E_src = E_ref.clone()
+    E_src[0, 0, 3] = -0.2
+    d = 2.0 + torch.rand(1, 12, 16, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    ref, src = to_pinhole_camera(K, E_ref), to_pinhole_camera(K, E_src)
+    assert torch.allclose(depth_to_points(d, ref), depth_to_points(d, K, E_ref), atol=1e-12)
+    for a, b in zip(reproject_depth(d, ref, src), reproject_depth(d, K, E_ref, K, E_src), strict=True):
+        assert torch.allclose(a, b, atol=1e-12)
+    cam = geometric_consistency(d, ref, d, src, 0.5, 0.02)
+    ten = geometric_consistency(d, K, E_ref, d, K, E_src, reproj_px=0.5, rel_depth=0.02)
+    assert (cam[0] == ten[0]).all() and torch.allclose(cam[1], ten[1], atol=1e-12)
+    assert 0 < cam[0].float().mean() < 1  # some pixels pass, some fail
+    lo, hi = torch.tensor([1.0], dtype=torch.float64), torch.tensor([3.0], dtype=torch.float64)
+    assert num_depth_from_resolution(ref, lo, hi).tolist() == num_depth_from_resolution(K, E_ref, lo, hi).tolist()
