@@ -1,6 +1,10 @@
-"""The depth engine's two backends side by side: seconds per plane of the sweep (and the feature stage)
-through :func:`rmvsnet.inference.infer`, interleaved (torch, native, torch, ...), medians; and the backend
-that ``auto`` picks on this machine (:func:`rmvsnet.inference.choose_backend`, measured once and cached).
+"""The depth engine's two backends side by side: process CPU seconds per plane of the sweep (wall in the
+table too; CPU time is the fair measure on a shared machine) and of the feature stage through
+:func:`rmvsnet.inference.infer`, interleaved (torch, native, torch, ...), medians; against the conv floor
+(the regularizer's direct-convolution FLOPs per plane at this machine's best sustained channels-last conv
+rate, measured before and after: ``benchmarks/flops.py``); and the backend that ``auto`` picks here
+(:func:`rmvsnet.inference.choose_backend`, measured once and cached). Prints the native kernels' build
+(instruction set and flags) and the load average.
 
 Usage::
 
@@ -20,6 +24,7 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from flops import conv_throughput, regularizer_flops  # noqa: E402
 from memory import synthetic_rig  # noqa: E402
 
 from rmvsnet import native  # noqa: E402
@@ -47,8 +52,20 @@ def main(argv: list[str] | None = None) -> int:
     planes = args.planes or args.depth
     names = ["torch", "native"] if native.available() else ["torch"]
     cpu = (native.cpu_key().splitlines() or ["?"])[0].split(":", 1)[-1].strip()
+    if native.available():
+        isa_flags = " ".join(f for f in native.build_flags() if f.startswith(("-m", "-D")))
+        build = f"native kernels: {native.isa()} ({isa_flags})"
+    else:
+        build = f"native kernels unavailable ({native.disabled_reason()})"
     print(f"# {W}x{H}, D={args.depth} ({planes} planes swept per run), {args.views} views, {args.threads} "
-          f"thread(s), {cpu}, torch {torch.__version__}, load {os.getloadavg()[0]:.1f}")
+          f"thread(s), {cpu}, torch {torch.__version__}, {build}, load {os.getloadavg()[0]:.1f}")
+
+    def floor_rate() -> float:
+        rate = max(c for name, (_, c) in conv_throughput(args.threads).items() if name.endswith("CL"))
+        torch.set_num_threads(args.threads)
+        return rate
+
+    rates = [floor_rate()]
     runs: dict[str, list[dict]] = {n: [] for n in names}
     for n in names:  # warm-up (oneDNN primitives, the kernels' build)
         infer(model, images, K, E, depths, backend=n, max_planes=4)
@@ -57,12 +74,22 @@ def main(argv: list[str] | None = None) -> int:
             tm: dict[str, float] = {}
             infer(model, images, K, E, depths, backend=n, max_planes=planes, timings=tm)
             runs[n].append(tm)
-    print("| backend | sweep s / plane (median) | each run | features s (median) |")
-    print("|---|---:|---:|---:|")
+    rates.append(floor_rate())
+    gflop = regularizer_flops(model, H // 4, W // 4)[0] / 1e9
+    floor = gflop / statistics.mean(rates)
+    print(f"conv floor: {gflop:.2f} GFLOP per plane (the regularizer's direct convolutions) at "
+          f"{statistics.mean(rates):.1f} GFLOP/CPU-s (best channels-last rate, {rates[0]:.1f} before and "
+          f"{rates[1]:.1f} after) = {floor:.4f} CPU s per plane\n")
+    print("| backend | sweep CPU s / plane (median) | each run | wall s / plane (median) | features CPU s (median) "
+          "| / floor |")
+    print("|---|---:|---|---:|---:|---:|")
     for n in names:
-        per = [r["sweep_s"] / planes for r in runs[n]]
-        feat = statistics.median(r["features_s"] for r in runs[n])
-        print(f"| {n} | {statistics.median(per):.4f} | {', '.join(f'{p:.4f}' for p in per)} | {feat:.2f} |")
+        per = [r["sweep_cpu_s"] / planes for r in runs[n]]
+        wall = statistics.median(r["sweep_s"] / planes for r in runs[n])
+        feat = statistics.median(r["features_cpu_s"] for r in runs[n])
+        med = statistics.median(per)
+        print(f"| {n} | {med:.4f} | {', '.join(f'{p:.4f}' for p in per)} | {wall:.4f} | {feat:.2f} | "
+              f"{med / floor:.2f} |")
     t0 = time.perf_counter()
     pick = choose_backend(model, "cpu", torch.float32, "auto")
     probe = measure_backends(model) if native.available() else {}

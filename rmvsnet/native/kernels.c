@@ -248,12 +248,21 @@ DEFINE_COPY(f64, double)
 #define WINO_RB2 8
 #define WINO_RB1 16
 #define WINO4_TILES 32
+/* the planar cells' gates (2K outputs) in one conv */
+#define PLANAR_SPLIT_GATES 0
 #else
 /* 16 registers: at most 12 accumulators, leaving room for the loaded inputs and the broadcast weight */
+#ifndef NV_OF
 #define NV_OF(CO) ((CO) <= 2 ? 4 : (CO) <= 6 ? 2 : 1)
+#endif
 #define WINO_RB2 6
 #define WINO_RB1 12
 #define WINO4_TILES 36
+/* the planar cells' gates as two convs of K outputs (r's, u's): 2K = 8 outputs would need 16 accumulators
+   for 2 vectors of pixels, or reload each tap's pixels for every 8 weights with 1 */
+#ifndef PLANAR_SPLIT_GATES
+#define PLANAR_SPLIT_GATES 1
+#endif
 #endif
 /* the float64 instantiations exist for the tests' exactness checks: built at -O1, they cost a third of
    the compile time they would at -O3 */
@@ -300,16 +309,18 @@ static inline v_f64 vrelu_f64(v_f64 x) { for (int l = 0; l < VL; ++l) x[l] = x[l
 
 
 /* acc[n][co], output pixels off + n*VL + [0, VL) (off = y*rs + x0): bias + 3x3 cross-correlation of CI
-   input planes in[ci], weights Wt laid out (ci, ky, kx, co) */
+   input planes in[ci], weights Wt laid out (ci, ky, kx, ldw) of which the first CO outputs are computed
+   (ldw = CO, or Wt offset into a wider layout: one half of the gates) */
 #define DEFINE_CONV3(SFX, T, CO)                                                                       \
     OPT_##SFX static inline void conv3_##SFX##_##CO(const T *const *in, int64_t CI, int64_t off, int64_t rs,    \
-                                          const T *Wt, const T *bias, v_##SFX acc[NV_OF(CO)][CO])      \
+                                          const T *Wt, int64_t ldw, const T *bias,                     \
+                                          v_##SFX acc[NV_OF(CO)][CO])                                  \
     {                                                                                                  \
         enum { NV = NV_OF(CO) };                                                                       \
         for (int n = 0; n < NV; ++n)                                                                   \
             for (int co = 0; co < CO; ++co) acc[n][co] = (v_##SFX){0} + bias[co];                      \
         for (int64_t ci = 0; ci < CI; ++ci) {                                                          \
-            const T *p = in[ci] + off, *wc = Wt + ci * 9 * CO;                                         \
+            const T *p = in[ci] + off, *wc = Wt + ci * 9 * ldw;                                        \
             _Pragma("GCC unroll 3")                                                                    \
             for (int dy = 0; dy < 3; ++dy) {                                                           \
                 _Pragma("GCC unroll 3")                                                                \
@@ -320,7 +331,7 @@ static inline v_f64 vrelu_f64(v_f64 x) { for (int l = 0; l < VL; ++l) x[l] = x[l
                     for (int n = 0; n < NV; ++n) x[n] = *(const u_##SFX *)(q + n * VL);                \
                     _Pragma("GCC unroll 8")                                                            \
                     for (int co = 0; co < CO; ++co) {                                                  \
-                        const T wv = wc[(dy * 3 + dx) * CO + co];                                      \
+                        const T wv = wc[(dy * 3 + dx) * ldw + co];                                     \
                         _Pragma("GCC unroll 4")                                                        \
                         for (int n = 0; n < NV; ++n) acc[n][co] += wv * x[n];                          \
                     }                                                                                  \
@@ -339,7 +350,7 @@ DEFINE_CONV3_ALL(f64, double)
    gates: r, u = sigmoid(conv([x, h])); rh = r * h; then h <- u * h + (1 - u) * tanh(conv([x, rh])) */
 #define PLANAR_CELL_BODY(SFX, T, KK)                                                                   \
     {                                                                                                  \
-        enum { NG = NV_OF(2 * KK) * VL, NC = NV_OF(KK) * VL };                                         \
+        enum { NG = (PLANAR_SPLIT_GATES ? NV_OF(KK) : NV_OF(2 * KK)) * VL, NC = NV_OF(KK) * VL };       \
         const int64_t CI = X + KK, wg = CEIL(w, NG), wc = CEIL(w, NC);                                 \
         _Pragma("omp parallel num_threads(nthreads)")                                                  \
         {                                                                                              \
@@ -349,14 +360,28 @@ DEFINE_CONV3_ALL(f64, double)
             _Pragma("omp for schedule(static)")                                                        \
             for (int64_t y = 0; y < hgt; ++y) {                                                        \
                 for (int64_t x0 = 0; x0 < wg; x0 += NG) {                                              \
-                    v_##SFX acc[NV_OF(2 * KK)][2 * KK];                                                \
-                    conv3_##SFX##_##KK##x2(in, CI, y * rs + x0, rs, Wg, bg, acc);                      \
-                    for (int k = 0; k < KK; ++k)                                                       \
-                        for (int n = 0; n < NV_OF(2 * KK); ++n) {                                      \
-                            const int64_t o = k * ps + y * rs + x0 + n * VL;                           \
-                            *(u_##SFX *)(rh + o) = vsigmoid_##SFX(acc[n][k]) * *(const u_##SFX *)(h + o); \
-                            *(u_##SFX *)(u + o) = vsigmoid_##SFX(acc[n][KK + k]);                      \
-                        }                                                                              \
+                    if (PLANAR_SPLIT_GATES) { /* r's and u's convs apart: KK outputs each */           \
+                        v_##SFX acc[NV_OF(KK)][KK];                                                    \
+                        conv3_##SFX##_##KK(in, CI, y * rs + x0, rs, Wg, 2 * KK, bg, acc);              \
+                        for (int k = 0; k < KK; ++k)                                                   \
+                            for (int n = 0; n < NV_OF(KK); ++n) {                                      \
+                                const int64_t o = k * ps + y * rs + x0 + n * VL;                       \
+                                *(u_##SFX *)(rh + o) = vsigmoid_##SFX(acc[n][k]) * *(const u_##SFX *)(h + o); \
+                            }                                                                          \
+                        conv3_##SFX##_##KK(in, CI, y * rs + x0, rs, Wg + KK, 2 * KK, bg + KK, acc);    \
+                        for (int k = 0; k < KK; ++k)                                                   \
+                            for (int n = 0; n < NV_OF(KK); ++n)                                        \
+                                *(u_##SFX *)(u + k * ps + y * rs + x0 + n * VL) = vsigmoid_##SFX(acc[n][k]); \
+                    } else {                                                                           \
+                        v_##SFX acc[NV_OF(2 * KK)][2 * KK];                                            \
+                        conv3_##SFX##_##KK##x2(in, CI, y * rs + x0, rs, Wg, 2 * KK, bg, acc);          \
+                        for (int k = 0; k < KK; ++k)                                                   \
+                            for (int n = 0; n < NV_OF(2 * KK); ++n) {                                  \
+                                const int64_t o = k * ps + y * rs + x0 + n * VL;                       \
+                                *(u_##SFX *)(rh + o) = vsigmoid_##SFX(acc[n][k]) * *(const u_##SFX *)(h + o); \
+                                *(u_##SFX *)(u + o) = vsigmoid_##SFX(acc[n][KK + k]);                  \
+                            }                                                                          \
+                    }                                                                                  \
                 }                                                                                      \
                 for (int k = 0; k < KK; ++k)                                                           \
                     for (int64_t i = w; i < wg; ++i) rh[k * ps + y * rs + i] = 0;                      \
@@ -366,7 +391,7 @@ DEFINE_CONV3_ALL(f64, double)
             for (int64_t y = 0; y < hgt; ++y) {                                                        \
                 for (int64_t x0 = 0; x0 < wc; x0 += NC) {                                              \
                     v_##SFX acc[NV_OF(KK)][KK];                                                        \
-                    conv3_##SFX##_##KK(in, CI, y * rs + x0, rs, Wc, bc, acc);                          \
+                    conv3_##SFX##_##KK(in, CI, y * rs + x0, rs, Wc, KK, bc, acc);                      \
                     for (int k = 0; k < KK; ++k)                                                       \
                         for (int n = 0; n < NV_OF(KK); ++n) {                                          \
                             const int64_t o = k * ps + y * rs + x0 + n * VL;                           \
@@ -425,7 +450,7 @@ DEFINE_PLANAR_CELL(f64, double)
             for (int64_t y = 0; y < hgt; ++y)                                                          \
                 for (int64_t x0 = 0; x0 < w; x0 += NS) {                                               \
                     v_##SFX acc[NV_OF(1)][1];                                                          \
-                    conv3_##SFX##_1(in, K, y * rs + x0, rs, Wt, b, acc);                               \
+                    conv3_##SFX##_1(in, K, y * rs + x0, rs, Wt, 1, b, acc);                            \
                     T a[NS] __attribute__((aligned(64)));                                              \
                     for (int n = 0; n < NV_OF(1); ++n) *(v_##SFX *)(a + n * VL) = acc[n][0];           \
                     const int64_t m = w - x0 < NS ? w - x0 : NS;                                       \
