@@ -264,6 +264,9 @@ class MVSDataModule(pl.LightningDataModule):
         if not h.predict_scene or not h.predict_out:
             raise InputError("predict needs a scene and an output folder: pass --data.predict_scene SCENE "
                              "--data.predict_out OUT (see configs/predict.yaml)")
+        from rmvsnet.pipeline.depth import check_depth_output
+
+        check_depth_output(h.predict_scene, h.predict_out, ("depths", "cams", "logs"))  # never over the scene
         if h.predict_num_depth is not None and h.predict_num_depth < 2:
             raise InputError(f"data.predict_num_depth must be at least 2, got {h.predict_num_depth}")
         ds = ViewPredictionDataset(h.predict_scene, num_views=h.test_num_views, num_depth=h.predict_num_depth,

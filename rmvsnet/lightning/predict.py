@@ -11,8 +11,9 @@
   (:func:`rmvsnet.inference.infer`, the code ``rmvsnet depth`` runs, with the same backend choice) →
   one :class:`~rmvsnet.pipeline.depth.ViewDepth` per batch item.
 * :class:`DepthPredictionWriter`: writes each view's outputs with
-  :func:`rmvsnet.pipeline.depth.write_view_depth` (every file atomic, the cam file last) as soon as
-  its batch ends, and keeps a per-rank log ``OUT/logs/predict_rank{r}.txt`` (one ``rank view`` line
+  :func:`rmvsnet.pipeline.depth.write_view_depth` (every file atomic, the cam file last), then its
+  record (:mod:`rmvsnet.pipeline.provenance`, so that ``rmvsnet depth`` / ``reconstruct`` reuse the maps),
+  as soon as its batch ends, and keeps a per-rank log ``OUT/logs/predict_rank{r}.txt`` (one ``rank view`` line
   per view this run wrote, rewritten atomically; empty when every view was already complete).
 
 Usage::
@@ -45,9 +46,11 @@ from rmvsnet.pipeline.depth import (
     ViewDepth,
     check_views,
     choose_num_depth,
+    recorded_outputs,
     view_outputs,
     write_view_depth,
 )
+from rmvsnet.pipeline.provenance import model_identity, record_path, view_identity, write_record
 
 __all__ = [
     "DepthPredictionWriter",
@@ -119,6 +122,16 @@ class ViewPredictionDataset(Dataset):
             "depth_min": torch.tensor(v0.depth_min, dtype=torch.float64),
             "depth_max": torch.tensor(v0.depth_max, dtype=torch.float64),
         }
+
+
+def _prediction_dataset(trainer: pl.Trainer) -> ViewPredictionDataset | None:
+    """The :class:`ViewPredictionDataset` being predicted (None for another dataset)."""
+    loaders = trainer.predict_dataloaders
+    for dl in loaders if isinstance(loaders, list | tuple) else [loaders]:
+        ds = getattr(dl, "dataset", None)
+        if isinstance(ds, ViewPredictionDataset):
+            return ds
+    return None
 
 
 class ViewShardSampler(Sampler[int]):
@@ -256,6 +269,7 @@ class DepthPredictionWriter(BasePredictionWriter):
         self._given_dir = Path(output_dir) if output_dir is not None else None
         self.output_dir = self._given_dir  # resolved again at each predict start
         self.written: list[int] = []
+        self._model_id: dict | None = None  # the model's identity for the records, computed once
 
     def log_path(self, rank: int) -> Path:
         if self.output_dir is None:
@@ -271,6 +285,7 @@ class DepthPredictionWriter(BasePredictionWriter):
                              "--data.predict_out OUT")
         self.output_dir = Path(out)
         self.written = []
+        self._model_id = None
         # the log lists this run's views, even none: with nothing left to predict (resume) Lightning
         # skips the predict loop and its hooks, but not setup
         write_text(self.log_path(trainer.global_rank), "")
@@ -295,7 +310,16 @@ class DepthPredictionWriter(BasePredictionWriter):
         for vd in prediction:
             if vd.view in self.written:  # never twice from this process
                 continue
+            ds = _prediction_dataset(trainer)
+            record_path(self.output_dir, vd.view).unlink(missing_ok=True)
             write_view_depth(self.output_dir, vd)
+            if ds is not None:  # what made the maps, as rmvsnet depth records it (no refinement here)
+                if self._model_id is None:
+                    self._model_id = model_identity(getattr(pl_module, "model", pl_module))
+                write_record(self.output_dir, vd.view, view_identity(ds.scene, vd.view, self._model_id, ds.opts),
+                             recorded_outputs(self.output_dir, vd.view, False),
+                             {"depth_min": vd.depth_min, "depth_max": vd.depth_max, "num_depth": vd.num_depth,
+                              "pinned_fraction": vd.pinned})
             self.written.append(vd.view)
         rank = trainer.global_rank
         write_text(self.log_path(rank), "".join(f"{rank} {v}\n" for v in self.written))

@@ -37,7 +37,8 @@ from rmvsnet.pipeline.provenance import (
 from rmvsnet.pipeline.refine import RefinementConfig, RefinementInputs, refine
 
 __all__ = ["DEPTH_WRITES", "DepthOptions", "ViewDepth", "check_depth_output", "check_memory", "check_views",
-           "choose_num_depth", "estimate_view_depth", "planned_num_depth", "planned_size", "run_depth", "view_outputs"]
+           "choose_num_depth", "estimate_view_depth", "planned_num_depth", "planned_size", "recorded_outputs",
+           "run_depth", "view_outputs"]
 
 FEATURE_SCALE = 0.25  # the network predicts at 1/4 resolution
 #: what ``run_depth`` writes in its output folder
@@ -167,7 +168,7 @@ def view_outputs(out: Path, vid: int, refine: bool) -> list[Path]:
     return [d / n for n in names] + [out / "cams" / f"{vid:08d}_cam.txt"]
 
 
-def _recorded_outputs(out: Path, vid: int, refine: bool) -> list[Path]:
+def recorded_outputs(out: Path, vid: int, refine: bool) -> list[Path]:
     """Every file :func:`write_view_depth` writes for a view: its maps, their PNGs and the cam."""
     d, stem = out / "depths", f"{vid:08d}"
     pngs = [d / f"{stem}_init.png", d / f"{stem}_prob.png"] + ([d / f"{stem}_refined.png"] if refine else [])
@@ -452,7 +453,7 @@ def run_depth(scene: Scene, out: str | Path, refs: list[int] | None, model: torc
     # provenance: which views can be reused (a folder of another scene is refused before any write)
     model_id, digests = model_identity(model), {}
     identities = {r: view_identity(scene, r, model_id, opts, digests) for r in refs}
-    plans = {r: plan_view(out, r, identities[r], _recorded_outputs(out, r, opts.refine)) for r in refs}
+    plans = {r: plan_view(out, r, identities[r], recorded_outputs(out, r, opts.refine)) for r in refs}
     for sub in DEPTH_WRITES:  # an unwritable output fails now, not after the first view
         prepare_output_folder(out / sub)
     notice_plans([plans[r] for r in refs])
@@ -465,7 +466,7 @@ def run_depth(scene: Scene, out: str | Path, refs: list[int] | None, model: torc
         record_path(out, r).unlink(missing_ok=True)  # the old record goes first: a killed rewrite is never reused
         vd = estimate_view_depth(scene, r, model, opts)
         write_view_depth(out, vd)
-        write_record(out, r, identities[r], _recorded_outputs(out, r, opts.refine),
+        write_record(out, r, identities[r], recorded_outputs(out, r, opts.refine),
                      {"depth_min": vd.depth_min, "depth_max": vd.depth_max, "num_depth": vd.num_depth,
                       "pinned_fraction": vd.pinned})
         pinned[r] = vd.pinned

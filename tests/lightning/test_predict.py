@@ -152,3 +152,34 @@ def test_dataset_checks_images_as_depth_does(scene, tmp_path):
     with pytest.raises(InputError, match="share one image size") as e:
         ViewPredictionDataset(bad, num_views=3, num_depth=8)
     assert e.value.path == str(img)
+
+
+def test_predicted_maps_carry_the_record_that_depth_reuses(scene, tmp_path, capsys):
+    """A view written by DepthPredictionWriter gets the record ``rmvsnet depth`` writes (same scene, model and
+    options), so ``rmvsnet depth`` / ``reconstruct`` on that folder reuse it instead of recomputing."""
+    import pytorch_lightning as pl
+
+    from rmvsnet.cli import main
+    from rmvsnet.lightning.predict import ViewPredictionDataModule
+
+    class Module(pl.LightningModule):
+        def __init__(self):
+            super().__init__()
+            self.model = build_model("zncc")
+
+        def predict_step(self, batch, batch_idx):
+            return predict_views(self.model, batch)
+
+    out = tmp_path / "out"
+    trainer = pl.Trainer(accelerator="cpu", devices=1, use_distributed_sampler=False, logger=False,
+                         enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False,
+                         callbacks=[DepthPredictionWriter(out)])
+    trainer.predict(Module(), datamodule=ViewPredictionDataModule(scene, num_views=3, num_depth=8, views=[0, 1]),
+                    return_predictions=False)
+    assert all((out / "depths" / f"{v:08d}_record.json").is_file() for v in (0, 1))
+    stamps = {p: p.stat().st_mtime_ns for p in (out / "depths").iterdir()}
+    capsys.readouterr()
+    assert main(["depth", str(scene), "-o", str(out), "--regularizer", "zncc", "--no-refine", "--num-depth", "8",
+                 "--views", "3", "--ref", "0", "1"]) == 0
+    assert "recomputing" not in capsys.readouterr().err
+    assert {p: p.stat().st_mtime_ns for p in (out / "depths").iterdir()} == stamps
