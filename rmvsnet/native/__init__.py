@@ -365,7 +365,7 @@ def copy_channels_(dst: torch.Tensor, src: torch.Tensor) -> None:
 
 
 # ------------------------------------------------------------------------------------------------ planar maps
-#: zero columns before x = 0 in a planar map's rows (one vector: the rows stay aligned)
+#: zero columns before x = 0 in a planar map's rows (64 bytes of float32: the rows stay aligned for every VL)
 _PLANAR_LEFT = 16
 #: widest hidden state of :func:`planar_cell_`
 PLANAR_MAX_HIDDEN = 4
