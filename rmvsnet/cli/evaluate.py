@@ -197,7 +197,14 @@ def _run_default(args, read_ply) -> dict:
     if downsample is not None and downsample < min_voxel_size(pred):
         raise InputError(f"--downsample {downsample:g} is too small for this cloud (at most 2^30 voxels per axis); "
                          f"expected --downsample >= {min_voxel_size(pred):.3g}", args.pred)
-    tau = args.tau if args.tau is not None else default_tau(gt)
+    tau = args.tau
+    if tau is None:
+        try:
+            tau = default_tau(gt)
+        except InputError:
+            raise InputError(f"the {len(gt)} ground-truth point(s) span a bounding box of zero size, so the default "
+                             "tau (0.5% of its diagonal) is 0; expected points spread over the scene, or give --tau",
+                             args.gt) from None
     cloud = evaluate_clouds(pred, gt, tau=tau, downsample=downsample, max_dist=max_dist)
     result = {k: cloud[k] for k in CLOUD_KEYS}
     result.update({k: cloud[k] for k in cloud if k not in CLOUD_KEYS})
@@ -219,7 +226,13 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("--depths and --scene go together (the run's depth folder and the scene with GT depths)")
     protocol = _check_options(args)
     runner = {None: _run_default, "dtu": _run_dtu, "tanks": _run_tanks, "eth3d": _run_eth3d}[protocol]
-    result = runner(args, read_ply)
+    try:
+        result = runner(args, read_ply)
+    except InputError as e:  # the metrics' checks know the clouds, not their files: name them
+        if e.path is not None:
+            raise
+        raise InputError(f"{e.message} (comparing with {args.gt or args.dtu or args.tanks or args.eth3d})",
+                         args.pred) from None
     if args.depths is not None:
         depth = evaluate_depth_folder(args.depths, args.scene)
         result["depth"] = depth

@@ -42,6 +42,11 @@ def _exists(path: Path, what: str) -> Path:
     return path
 
 
+def _text(path: Path, what: str) -> str:
+    """The file's text; a UTF-8 byte-order mark at its start (Windows editors write one) is dropped."""
+    return _exists(path, what).read_text(encoding="utf-8-sig", errors="replace")
+
+
 def _loadmat(path: Path, what: str) -> dict:
     _exists(path, what)
     try:
@@ -156,7 +161,7 @@ def read_trajectory_log(path: str | os.PathLike) -> np.ndarray:
     """
     path = Path(path)
     what = "a trajectory .log (per camera: a line of 3 integers, then 4 lines of a 4x4 camera-to-world pose)"
-    lines = [ln.split() for ln in _exists(path, what).read_text(errors="replace").splitlines() if ln.strip()]
+    lines = [ln.split() for ln in _text(path, what).splitlines() if ln.strip()]
     if not lines or len(lines) % 5:
         raise InputError(f"{len(lines)} non-empty lines, not a multiple of 5; expected {what}", path)
     poses = np.empty((len(lines) // 5, 4, 4))
@@ -191,7 +196,7 @@ def read_alignment(path: str | os.PathLike) -> np.ndarray:
     to the ground truth's."""
     path = Path(path)
     what = "a 4x4 alignment matrix (16 numbers, row-major)"
-    return _matrix4(path, _exists(path, what).read_text(errors="replace"), what)
+    return _matrix4(path, _text(path, what), what)
 
 
 _AXES = {"X": 0, "Y": 1, "Z": 2}
@@ -225,7 +230,7 @@ def read_crop_volume(path: str | os.PathLike) -> CropVolume:
     what = ("a crop volume .json (SelectionPolygonVolume with orthogonal_axis, axis_min, axis_max and a "
             "bounding_polygon of at least 3 points)")
     try:
-        d = json.loads(_exists(path, what).read_text(errors="replace"))
+        d = json.loads(_text(path, what))
     except json.JSONDecodeError as e:
         raise InputError(f"not valid JSON ({e.msg} at line {e.lineno}); expected {what}", path) from None
     if not isinstance(d, dict):
@@ -259,7 +264,7 @@ def read_frame_mapping(path: str | os.PathLike) -> np.ndarray:
     """
     path = Path(path)
     what = "a frame mapping (sampled count, total count, then lines 'k frame' with 1-based frames)"
-    lines = [ln.split() for ln in _exists(path, what).read_text(errors="replace").splitlines() if ln.strip()]
+    lines = [ln.split() for ln in _text(path, what).splitlines() if ln.strip()]
     try:
         n, total = int(lines[0][0]), int(lines[1][0])
         frames = np.array([int(r[1]) for r in lines[2 : 2 + n]], dtype=np.int64)
@@ -314,7 +319,7 @@ def read_meshlab_project(path: str | os.PathLike) -> list[tuple[Path, np.ndarray
     path = Path(path)
     what = "a MeshLab project (.mlp) with MeshGroup/MLMesh entries, each with a filename and an MLMatrix44"
     try:
-        root = ET.fromstring(_exists(path, what).read_text(errors="replace"))
+        root = ET.fromstring(_text(path, what))
     except ET.ParseError as e:
         raise InputError(f"not valid XML ({e}); expected {what}", path) from None
     group = root.find("MeshGroup") if root.tag == "MeshLabProject" else None

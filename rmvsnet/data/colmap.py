@@ -18,8 +18,11 @@ Convention (pixel centres):
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
+import tempfile
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -133,6 +136,30 @@ def _find_model_dir(sparse_dir: Path) -> Path:
     raise InputError(f"no COLMAP model here: missing {', '.join(missing)}", sparse_dir)
 
 
+_BOM = b"\xef\xbb\xbf"
+
+
+@contextlib.contextmanager
+def _without_bom(folder: Path) -> Iterator[Path]:
+    """``folder``, or a temporary copy of its files with the UTF-8 byte-order mark taken off the text files
+    that start with one (Windows editors write it; COLMAP's text reader rejects the line it is on)."""
+    texts = [p for p in folder.iterdir() if p.suffix.lower() == ".txt" and p.is_file()]
+
+    def starts_with_bom(p: Path) -> bool:
+        with open(p, "rb") as f:
+            return f.read(len(_BOM)) == _BOM
+
+    if not any(starts_with_bom(p) for p in texts):
+        yield folder
+        return
+    with tempfile.TemporaryDirectory(prefix="rmvsnet-model-") as tmp:
+        for p in folder.iterdir():
+            if p.is_file():
+                raw = p.read_bytes()
+                (Path(tmp) / p.name).write_bytes(raw[len(_BOM):] if p in texts and raw.startswith(_BOM) else raw)
+        yield Path(tmp)
+
+
 def read_model(sparse_dir: str | os.PathLike):
     """Read a COLMAP model (binary or text; ``sparse/`` with a single ``0/`` inside is accepted).
 
@@ -144,7 +171,8 @@ def read_model(sparse_dir: str | os.PathLike):
     folder = _find_model_dir(Path(sparse_dir))
     rec = pycolmap.Reconstruction()
     try:
-        rec.read(str(folder))
+        with _without_bom(folder) as readable:
+            rec.read(str(readable))
     except Exception as e:  # pycolmap raises ValueError/RuntimeError with COLMAP's check message
         raise InputError(f"unreadable COLMAP model ({str(e).strip()[:200]}); expected cameras, images and "
                          "points3D written by COLMAP", folder) from None

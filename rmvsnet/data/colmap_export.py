@@ -18,7 +18,7 @@ import torch
 from PIL import Image
 
 from rmvsnet.data.colmap import write_colmap_array
-from rmvsnet.data.io import read_cam, read_pfm, write_image, write_text
+from rmvsnet.data.io import read_cam, read_image, read_pfm, write_image, write_text
 from rmvsnet.data.scene import Scene
 from rmvsnet.errors import InputError
 from rmvsnet.geometry import intrinsics_scale
@@ -119,7 +119,7 @@ def _resize_nearest(a: np.ndarray, H: int, W: int) -> np.ndarray:
 
 def _image_on_grid(path: Path, K_img: np.ndarray, K_d: np.ndarray, Wd: int, Hd: int) -> np.ndarray:
     """The image resampled (area average) onto the depth map's pixel grid, from the two intrinsics."""
-    img = Image.open(path).convert("RGB")
+    img = Image.fromarray((read_image(path) * 255 + 0.5).astype(np.uint8))  # any mode, 16-bit included
     ax, ay = K_img[0, 0] / K_d[0, 0], K_img[1, 1] / K_d[1, 1]  # image pixels per depth pixel
     # depth-pixel edges -0.5 and Wd - 0.5 in image coordinates (centres at integers), then PIL's edge coordinates
     x0, y0 = (-0.5 - K_d[0, 2]) * ax + K_img[0, 2] + 0.5, (-0.5 - K_d[1, 2]) * ay + K_img[1, 2] + 0.5

@@ -173,6 +173,8 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[
 
     Raises:
         InputError: the folder cannot be created or written, or ``path`` is a directory.
+        OSError: writing failed (a full disk, a quota); its ``filename`` is ``path``, so the error line
+            names the file being written, not the temp file or none.
 
     Example:
         >>> import tempfile, pathlib
@@ -208,6 +210,11 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[
             os.replace(tmp, path)
         except IsADirectoryError:
             raise InputError("is a directory; expected a file path to write", path) from None
+    except OSError as e:
+        # a failed write (a full disk, a quota) carries no file name, or the hidden temp file's: name the target
+        if e.errno is None or e.filename not in (None, str(tmp), tmp):
+            raise
+        raise type(e)(e.errno, e.strerror or os.strerror(e.errno), str(path)) from None
     finally:
         if tmp.exists():
             tmp.unlink()
@@ -231,7 +238,7 @@ def _read_text(path: str | os.PathLike, what: str) -> str:
     except OSError as e:
         raise InputError(f"cannot read ({e.strerror or e.__class__.__name__}); expected {what}", path) from None
     try:
-        return raw.decode("utf-8")
+        return raw.decode("utf-8-sig")  # -sig: a byte-order mark (Windows editors write one) is not text
     except UnicodeDecodeError as e:
         raise InputError(f"not a text file (undecodable byte at offset {e.start}); expected {what}", path) from None
 
@@ -573,26 +580,77 @@ def write_pfm(path: str | os.PathLike, array: np.ndarray) -> None:
 # ----------------------------------------------------------------------------- images
 
 
+#: Pillow modes read through ``Image.convert("RGB")`` (8 bits per channel; alpha is dropped, not composited)
+_MODES_8BIT = ("1", "L", "P", "PA", "LA", "La", "RGB", "RGBA", "RGBa", "RGBX", "CMYK", "YCbCr", "LAB", "HSV")
+#: Pillow's 16-bit grayscale modes (the value range is 0..65535)
+_MODES_16BIT = ("I;16", "I;16L", "I;16B", "I;16N")
+_IMAGE_WHAT = "a PNG, JPEG, TIFF or BMP image"
+
+
+def _check_mode(im: Image.Image, path) -> None:
+    if im.mode not in _MODES_8BIT + _MODES_16BIT + ("I", "F"):
+        raise InputError(f"unsupported image mode {im.mode!r}; expected 8/16-bit gray, gray+alpha, palette, RGB, "
+                         "RGBA or CMYK (or 32-bit float gray in [0, 1])", path)
+
+
+def _image_rgb(im: Image.Image, path) -> np.ndarray:
+    """(H, W, 3) float32 in [0, 1] from a loaded Pillow image of any supported mode (:func:`read_image`)."""
+    _check_mode(im, path)
+    if im.mode in _MODES_8BIT:
+        return np.asarray(im.convert("RGB"), dtype=np.float32) / 255.0
+    gray = np.asarray(im)
+    if im.mode in _MODES_16BIT:
+        gray = gray.astype(np.float32) / 65535.0
+    elif im.mode == "I":  # 32-bit integers: how Pillow holds 16-bit data from some files
+        lo, hi = (int(gray.min()), int(gray.max())) if gray.size else (0, 0)
+        if lo < 0 or hi > 65535:
+            raise InputError(f"32-bit integer image with values {lo}..{hi}; expected 16-bit values 0..65535 (or an "
+                             "8/16-bit image)", path)
+        gray = gray.astype(np.float32) / 65535.0
+    else:  # "F": 32-bit float
+        gray = gray.astype(np.float32)
+        if gray.size and not (np.isfinite(gray).all() and gray.min() >= 0 and gray.max() <= 1):
+            raise InputError(f"float image with values {np.nanmin(gray):g}..{np.nanmax(gray):g} (or non-finite); "
+                             "expected finite values in [0, 1]", path)
+    return np.repeat(gray[..., None], 3, axis=2)
+
+
 def read_image(path: str | os.PathLike) -> np.ndarray:
-    """Read an image as (H, W, 3) float32 in [0, 1]."""
+    """Read an image as (H, W, 3) float32 in [0, 1], whatever its mode.
+
+    8-bit modes (gray, 1-bit, palette, RGB, CMYK, ...) are converted to RGB by Pillow and divided by
+    255; an alpha channel (RGBA, gray+alpha, palette with transparency) is dropped, the colour taken as
+    stored, not composited on a background. 16-bit grayscale is divided by 65535; 16-bit RGB(A) files
+    reach us as 8 bits per channel (Pillow decodes them so), which loses at most 1/255. A float TIFF
+    must hold values in [0, 1]. Any other mode is refused with a message naming the file and mode.
+
+    Example:
+        >>> import tempfile, pathlib
+        >>> p = pathlib.Path(tempfile.mkdtemp()) / "g16.png"
+        >>> Image.fromarray(np.full((2, 3), 32768, np.uint16)).save(p)  # 16-bit gray, half way up
+        >>> read_image(p)[0, 0].round(4).tolist()
+        [0.5, 0.5, 0.5]
+    """
     try:
         with Image.open(path) as im:
             im.load()
-            arr = np.asarray(im.convert("RGB"), dtype=np.float32) / 255.0
+            return _image_rgb(im, path)
     except FileNotFoundError:
-        raise InputError("file not found; expected an image", path) from None
+        raise InputError(f"file not found; expected {_IMAGE_WHAT}", path) from None
     except IsADirectoryError:
-        raise InputError("is a directory; expected an image", path) from None
+        raise InputError(f"is a directory; expected {_IMAGE_WHAT}", path) from None
     except PermissionError:
-        raise InputError("permission denied; expected a readable image", path) from None
+        raise InputError(f"permission denied; expected a readable {_IMAGE_WHAT}", path) from None
     except (UnidentifiedImageError, OSError, SyntaxError, ValueError, Image.DecompressionBombError) as e:
-        raise InputError(f"unreadable or truncated image ({e.__class__.__name__}); expected PNG/JPEG", path) from None
-    return arr
+        if isinstance(e, InputError):
+            raise
+        raise InputError(f"unreadable or truncated image ({e.__class__.__name__}); expected {_IMAGE_WHAT}",
+                         path) from None
 
 
 def image_size(path: str | os.PathLike, decode: bool = True) -> tuple[int, int]:
-    """(W, H) of an image; with ``decode`` the whole file is decoded, so a truncated or corrupt file
-    fails here (validation) rather than later.
+    """(W, H) of an image; with ``decode`` the whole file is decoded and its mode checked, so a
+    truncated, corrupt or unsupported file fails here (validation) rather than later.
 
     Example:
         >>> import tempfile, pathlib
@@ -604,15 +662,22 @@ def image_size(path: str | os.PathLike, decode: bool = True) -> tuple[int, int]:
         with Image.open(path) as im:
             if decode:
                 im.load()
+                if im.mode in ("I", "F"):  # accepted by value range: check the values
+                    _image_rgb(im, path)
+                else:
+                    _check_mode(im, path)
             return im.size
     except FileNotFoundError:
-        raise InputError("file not found; expected an image", path) from None
+        raise InputError(f"file not found; expected {_IMAGE_WHAT}", path) from None
     except IsADirectoryError:
-        raise InputError("is a directory; expected an image", path) from None
+        raise InputError(f"is a directory; expected {_IMAGE_WHAT}", path) from None
     except PermissionError:
-        raise InputError("permission denied; expected a readable image", path) from None
+        raise InputError(f"permission denied; expected a readable {_IMAGE_WHAT}", path) from None
     except (UnidentifiedImageError, OSError, SyntaxError, ValueError, Image.DecompressionBombError) as e:
-        raise InputError(f"unreadable or truncated image ({e.__class__.__name__}); expected PNG/JPEG", path) from None
+        if isinstance(e, InputError):
+            raise
+        raise InputError(f"unreadable or truncated image ({e.__class__.__name__}); expected {_IMAGE_WHAT}",
+                         path) from None
 
 
 def write_image(path: str | os.PathLike, image: np.ndarray, quality: int = 95) -> None:

@@ -7,6 +7,9 @@ Plain layout (what ``rmvsnet synth`` and ``rmvsnet colmap`` write)::
     SCENE/depths/{v:08d}.pfm       (optional ground truth; 0 = no surface)
     SCENE/masks/{v:08d}.png        (optional)
 
+Image suffixes (.png, .jpg, .jpeg, .tif, .tiff, .bmp) and the .pfm / .png of depths and masks are matched
+without regard to case (``00000000.PNG`` is found).
+
 Convention: ``Scene.load_view`` returns intrinsics at the resolution of the returned image; images
 are cropped at the bottom/right to a multiple of ``multiple`` (4 for the network), which leaves K
 unchanged, after an optional resize by ``scale`` (K scaled with the integer pixel-centre rule).
@@ -38,7 +41,8 @@ from rmvsnet.geometry import intrinsics_scale
 
 __all__ = ["View", "Scene", "LoadedView", "IMAGE_SUFFIXES"]
 
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+#: image suffixes a scene may use, matched without regard to case (``.PNG``, ``.Jpg`` ...)
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
 
 
 @dataclass
@@ -73,10 +77,19 @@ def _ids_text(ids: list[int], limit: int = 10) -> str:
     return " ".join(map(str, ids[:limit])) + (f" ... ({len(ids)} in all)" if len(ids) > limit else "")
 
 
-def _find_image(folder: Path, stem: str) -> Path | None:
+def _folder_index(folder: Path) -> dict[str, Path]:
+    """Lower-case file name -> path of the files in ``folder`` (empty when it does not exist), so that
+    ``00000000.PNG`` or ``.Jpg`` is found like ``.png`` on case-sensitive file systems too."""
+    try:
+        return {e.name.lower(): Path(e.path) for e in os.scandir(folder) if not e.name.startswith(".")}
+    except OSError:
+        return {}
+
+
+def _find_image(index: dict[str, Path], stem: str) -> Path | None:
     for suf in IMAGE_SUFFIXES:
-        p = folder / f"{stem}{suf}"
-        if p.exists():
+        p = index.get(f"{stem}{suf}")
+        if p is not None:
             return p
     return None
 
@@ -123,17 +136,17 @@ class Scene:
         pair_path = root / "pair.txt"
         pairs = read_pair(pair_path)
         views = {}
+        images, depths, masks = (_folder_index(root / d) for d in ("images", "depths", "masks"))
         for vid, srcs in pairs.items():
             stem = f"{vid:08d}"
-            img = _find_image(root / "images", stem)
+            img = _find_image(images, stem)
             if img is None:
                 raise InputError(f"pair.txt names view {vid} but there is no image; expected "
-                                 f"images/{stem}.png or .jpg", root / "images" / f"{stem}.png")
+                                 f"images/{stem}.png or .jpg (or .jpeg/.tif/.tiff/.bmp, any case)",
+                                 root / "images" / f"{stem}.png")
             cam_path = root / "cams" / f"{stem}_cam.txt"
-            dp = root / "depths" / f"{stem}.pfm"
-            mp = root / "masks" / f"{stem}.png"
-            views[vid] = View(vid, img, cam_path, read_cam(cam_path), srcs,
-                              dp if dp.exists() else None, mp if mp.exists() else None)
+            views[vid] = View(vid, img, cam_path, read_cam(cam_path), srcs, depths.get(f"{stem}.pfm"),
+                              masks.get(f"{stem}.png"))
         scene = cls(root, views, pair_path=pair_path)
         if validate:
             scene.validate(pair_path)
@@ -165,8 +178,9 @@ class Scene:
         pair_path = root / "cams" / "pair.txt"
         pairs = read_pair(pair_path)
         views = {}
+        images = _folder_index(root / "blended_images")
         for vid, srcs in pairs.items():
-            img = _find_image(root / "blended_images", f"{vid:08d}") or root / "blended_images" / f"{vid:08d}.jpg"
+            img = _find_image(images, f"{vid:08d}") or root / "blended_images" / f"{vid:08d}.jpg"
             cam_path = root / "cams" / f"{vid:08d}_cam.txt"
             dp = root / "rendered_depth_maps" / f"{vid:08d}.pfm"
             views[vid] = View(vid, img, cam_path, read_cam(cam_path), srcs, dp if dp.exists() else None)

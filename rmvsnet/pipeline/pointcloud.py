@@ -1,4 +1,4 @@
-"""Point clouds on disk: binary PLY via Open3D, written atomically.
+"""Point clouds on disk: binary PLY (rmvsnet.data.ply), written atomically; other formats read with Open3D.
 
 Written files hold ``float x y z`` (float32), optional ``float nx ny nz`` and ``uchar red green
 blue`` — the layout DTU / Tanks and Temples tools and MeshLab read.
@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from rmvsnet.data.io import atomic_path
+from rmvsnet.data.ply import read_ply_file, write_ply_file
 from rmvsnet.errors import InputError
 
 __all__ = ["write_ply", "read_ply"]
@@ -32,7 +32,7 @@ def _o3d():
 
 
 def write_ply(path: str | os.PathLike, points, colors=None, normals=None) -> None:
-    """Write a coloured point cloud as binary PLY, atomically.
+    """Write a coloured point cloud as binary PLY, atomically (:func:`rmvsnet.data.ply.write_ply_file`).
 
     Args:
         path: output ``.ply`` path (folders are created).
@@ -48,42 +48,39 @@ def write_ply(path: str | os.PathLike, points, colors=None, normals=None) -> Non
         >>> pts.tolist(), cols[0].tolist()
         ([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]], [1.0, 0.0, 0.0])
     """
-    o3d = _o3d()
     pts = _as_numpy(points, "points", np.float32)
-    cloud = o3d.t.geometry.PointCloud(o3d.core.Tensor(pts))
+    c = None
     if colors is not None:
         c = colors.detach().cpu().numpy() if isinstance(colors, torch.Tensor) else np.asarray(colors)
         if c.shape != pts.shape:
             raise ValueError(f"colors must have shape {pts.shape}, got {c.shape}")
         if c.dtype != np.uint8:
             c = (np.clip(c, 0, 1) * 255 + 0.5).astype(np.uint8)
-        cloud.point.colors = o3d.core.Tensor(np.ascontiguousarray(c))
+    n = None
     if normals is not None:
         n = _as_numpy(normals, "normals", np.float32)
         if n.shape != pts.shape:
             raise ValueError(f"normals must have shape {pts.shape}, got {n.shape}")
-        cloud.point.normals = o3d.core.Tensor(n)
-    with atomic_path(path) as tmp:  # keeps the .ply suffix, which Open3D reads the format from
-        if not o3d.t.io.write_point_cloud(str(tmp), cloud, write_ascii=False):
-            raise OSError(f"{path}: Open3D could not write the point cloud")
+    write_ply_file(path, pts, c, n)
 
 
 def read_ply(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray | None]:
-    """Read a point cloud (PLY, or any format Open3D reads by suffix).
+    """Read a point cloud: PLY with :func:`rmvsnet.data.ply.read_ply_file` (strict: a truncated or
+    malformed file is an error, never made-up points), any other format Open3D reads by suffix.
 
     Returns:
         points (N, 3) float64 and colors (N, 3) float64 in [0, 1] (None when the file has none).
 
     Raises:
-        InputError naming the file when it is missing, unreadable, holds no points or holds
+        InputError naming the file when it is missing, unreadable, malformed, holds no points or holds
         non-finite coordinates.
     """
     path = Path(path)
+    if path.suffix.lower() == ".ply" or path.is_dir():
+        return read_ply_file(path)
     what = "a point cloud (.ply)"
     if not path.exists():
         raise InputError(f"file not found; expected {what}", path)
-    if path.is_dir():
-        raise InputError(f"is a directory; expected {what}", path)
     o3d = _o3d()
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
         cloud = o3d.io.read_point_cloud(str(path))
