@@ -2,8 +2,9 @@
 scikit-image ships (``skimage.data.stereo_motorcycle()``, 741×500, GT disparity of the left view,
 inf = invalid), written as a two-view scene in the plain layout.
 
-Calibration (Middlebury 2014's calib.txt scaled to the size scikit-image ships): f = 994.978, cx = 311.193, cy = 254.877, doffs = 31.086
-(the right camera's cx is cx + doffs), baseline 193.001 mm; depth = f·B / (d + doffs), x_R = x_L − d.
+Calibration (Middlebury 2014's calib.txt scaled to the size scikit-image ships): f = 994.978, cx = 311.193,
+cy = 254.877, doffs = 31.086 (the right camera's cx is cx + doffs), baseline 193.001 mm;
+depth = f·B / (d + doffs), x_R = x_L − d.
 Depths are in millimetres.
 """
 
