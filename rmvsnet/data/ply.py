@@ -65,7 +65,7 @@ def _parse_header(raw: bytes, path) -> tuple[str, list[_Element], int]:
         line = line.rstrip(b"\r")
         words = line.split()
         if num == 1:
-            if line != b"ply":
+            if line.strip() != b"ply":
                 raise InputError(f"first line is {line[:20]!r}; expected {_WHAT}", path)
             continue
         if not words or words[0] in (b"comment", b"obj_info"):
