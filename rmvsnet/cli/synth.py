@@ -57,9 +57,15 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rmvsnet.data.synthetic import describe_scene, generate_scene
+    from rmvsnet.data.synthetic import describe_scene, generate_scene, render_memory_bytes
+    from rmvsnet.inference import device_memory_bytes
 
     size = parse_size(args.size)
+    need, avail = render_memory_bytes(size, args.supersample), device_memory_bytes("cpu")
+    if avail is not None and need > 0.9 * avail:  # refused before anything is rendered or written
+        raise InputError(f"--size {size[0]}x{size[1]} with --supersample {args.supersample} needs about "
+                         f"{need / 1e9:.1f} GB to render a view but {avail / 1e9:.1f} GB are available; pass a smaller "
+                         "--size or --supersample")
     out = generate_scene(args.out, seed=args.seed, num_views=args.views, size=size, kind=args.kind,
                          num_depth=args.num_depth, image_format="jpg" if args.jpg else "png",
                          photometric_jitter=0.0 if args.no_jitter else 1.0, supersample=args.supersample,

@@ -84,7 +84,7 @@ class MemoryModel:
     margin: float = 1.1
     allocator_slack_bytes: int = 128 * 2**20
     #: per input pixel of the authors' UNet feature net (full resolution, GroupNorm)
-    feature_stage_unet: float = 120.0
+    feature_stage_unet: float = 200.0
     #: the authors' GroupNorm ConvGRU: temporaries per pixel in units of the first cell's width
     cell_maps_gn: float = 14.0
     #: per voxel of the 3D U-Net's padded volume beyond its copy of the cost (2·C) and its first level's

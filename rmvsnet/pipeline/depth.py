@@ -295,10 +295,18 @@ def check_memory(H: int, W: int, N: int, D: int, opts: DepthOptions, where=None,
         raise InputError(f"the {name} model normalises over whole planes and cannot be tiled (--max-memory/--tile)")
     native = streaming and choose_backend(model, device, _dtype(model), opts.backend) == "native"
 
-    def smaller_scale(need: float, room: float) -> str:
-        s = opts.scale * math.sqrt(max(room, 1.0) / need)  # memory grows with the pixels
-        s = float(f"{s:.2g}") if s >= 0.01 else s
-        return f"--scale {s:g}" if s * min(H, W) / opts.scale >= MIN_IMAGE_SIDE else "a smaller --scale"
+    def smaller_scale(estimate, need: float, room: float) -> str:
+        """The largest --scale (two significant digits) whose ``estimate(H, W)`` fits in ``room``."""
+        s = opts.scale * math.sqrt(max(room, 1.0) / need)  # memory grows with the pixels: the first guess
+        for _ in range(100):
+            s = float(f"{s:.2g}")
+            h, w = (int(n / opts.scale * s) // 4 * 4 for n in (H, W))
+            if min(h, w) < MIN_IMAGE_SIDE:
+                break
+            if estimate(h, w) <= room:
+                return f"--scale {s:g}"
+            s *= 0.9
+        return "a smaller --scale"
 
     tile = opts.tile
     if opts.max_memory_gb is not None and tile is None:
@@ -307,8 +315,15 @@ def check_memory(H: int, W: int, N: int, D: int, opts: DepthOptions, where=None,
                                **memory_kw(model, _dtype(model).itemsize, None, native))
         except InputError as e:
             raise InputError(f"{e.message}; raise --max-memory or reduce --scale / --views", where) from None
-    need = estimate_model_memory_bytes(model, H, W, N, D, chunk, tile, element_size=_dtype(model).itemsize,
-                                       native=native)
+    def sweep_need(h: int, w: int) -> int:
+        return estimate_model_memory_bytes(model, h, w, N, D, chunk, tile, element_size=_dtype(model).itemsize,
+                                           native=native)
+
+    def refine_need(h: int, w: int) -> int:
+        cfg = opts.refinement
+        return N * 3 * h * w * 4 + refinement_memory_bytes(h, w, N, int(cfg.upsample), cfg.photo_scale)
+
+    need = sweep_need(H, W)
     if limit is not None and need > limit:
         if tileable and tile is None:
             raise InputError(
@@ -323,19 +338,19 @@ def check_memory(H: int, W: int, N: int, D: int, opts: DepthOptions, where=None,
         grows = ", --num-depth (its memory grows with D)" if more_planes > 1.1 * need else ""
         raise InputError(
             f"{W}x{H} with {N} views and the {name} regularizer needs about {need / 1e9:.1f} GB{have}; it cannot be "
-            f"tiled: reduce {smaller_scale(need, 0.8 * avail)}, --views{grows}, or use --regularizer gru with "
+            f"tiled: reduce {smaller_scale(sweep_need, need, limit)}, --views{grows}, or use --regularizer gru with "
             "--max-memory", where)
     if opts.refine:
         ref_cfg = opts.refinement
         room = opts.max_memory_gb * 1e9 if opts.max_memory_gb is not None else limit
         if avail is not None and opts.max_memory_gb is not None:
             room = min(room, limit)
-        rneed = N * 3 * H * W * 4 + refinement_memory_bytes(H, W, N, int(ref_cfg.upsample), ref_cfg.photo_scale)
+        rneed = refine_need(H, W)
         if room is not None and rneed > room:
             up = int(ref_cfg.upsample)
             fits = [u for u in range(up - 1, 0, -1)
                     if N * 3 * H * W * 4 + refinement_memory_bytes(H, W, N, u, ref_cfg.photo_scale) <= room]
-            fix = f"--upsample {fits[0]}" if fits else smaller_scale(rneed, room)
+            fix = f"--upsample {fits[0]}" if fits else smaller_scale(refine_need, rneed, room)
             budget = f"than --max-memory {opts.max_memory_gb:g}" if opts.max_memory_gb is not None and \
                 room < (limit or float("inf")) else f"than the {room / 0.9e9:.1f} GB available{on}"
             raise InputError(f"the refinement of {W}x{H} at --upsample {up} needs about {rneed / 1e9:.1f} GB, more "

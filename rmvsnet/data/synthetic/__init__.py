@@ -31,6 +31,7 @@ from rmvsnet.data.synthetic.generate import (
     describe_scene,
     generate_scene,
     point_visibility,
+    render_memory_bytes,
     surface_samples,
 )
 from rmvsnet.data.synthetic.render import (
@@ -76,6 +77,7 @@ __all__ = [
     "depth_range",
     "describe_scene",
     "generate_scene",
+    "render_memory_bytes",
     "look_at",
     "make_cameras",
     "pinhole_rays",

@@ -24,7 +24,8 @@ from rmvsnet.data.synthetic.scenes import (
 from rmvsnet.errors import InputError
 from rmvsnet.geometry.view_selection import select_source_views, view_selection_scores
 
-__all__ = ["generate_scene", "surface_samples", "point_visibility", "depth_range", "describe_scene", "DEFAULTS"]
+__all__ = ["generate_scene", "surface_samples", "point_visibility", "depth_range", "describe_scene", "DEFAULTS",
+           "render_memory_bytes"]
 
 DEFAULTS = {
     "photometric_jitter": 1.0,  # 0/False: identical camera response in every view; 1/True: modest variation
@@ -44,6 +45,23 @@ DEFAULTS = {
     "baseline_scale": 1.0,  # multiply the spacing of neighbouring cameras
 }
 _VIS_EPS = 1e-3  # relative slack at the end of a visibility ray (the sample lies on the surface it ends on)
+#: peak bytes of :func:`generate_scene` per sub-pixel ray of one view (its rays, hits, shading and textures)
+#: and what does not grow with the size (the scene, the GT samples): measured peak RSS − start, 2 views, 1000
+#: GT points: 132 MiB at 320x256 x2², 437 MiB at 640x512 x2², 1466 MiB at 640x512 x4² (274-326 B a ray)
+RENDER_BYTES_PER_RAY = 400
+RENDER_BYTES_FIXED = 64 * 2**20
+
+
+def render_memory_bytes(size: tuple[int, int], supersample: int = 2) -> int:
+    """Estimated peak bytes of :func:`generate_scene` at ``size`` (W, H): views are rendered one at a time,
+    so the peak grows with the sub-pixel rays of one view, W·H·supersample², not with the number of views.
+
+    Example:
+        >>> render_memory_bytes((640, 512), 4) / 2**30 > 1.4  # 1466 MiB measured
+        True
+    """
+    W, H = size
+    return int(RENDER_BYTES_FIXED + RENDER_BYTES_PER_RAY * W * H * int(supersample) ** 2)
 
 
 def _triangle_table(scene: SyntheticScene) -> dict:
