@@ -2,6 +2,11 @@
 visibility fusion switched off one at a time, on held-out synthetic scenes, with the shipped weights.
 
     python benchmarks/postprocess.py --seeds 9200 --kinds ring --size 320x256
+    python benchmarks/postprocess.py --seeds 61101,61102 --kinds ring,objects --table3   # the paper's rows
+
+``--table3`` gives the paper's cumulative rows (raw union, + photometric filter, + geometric filter,
++ refinement, full pipeline) and the F-score at τ = 0.5 % and 1 % of each scene's depth range (the cam
+files' range of view 0) next to the table at τ = 0.5 % of the GT's bounding-box diagonal.
     python benchmarks/postprocess.py --seeds 9200,9201 --upsample 2 --min-consistent 2   # other settings
 
 ``--tune`` instead sweeps the full pipeline's settings over comma lists (``--prob-thresh 0.1,0.3
@@ -39,6 +44,17 @@ VARIANTS = {
 }
 
 
+# The paper's Table 3 rows, each adding one stage to the one above
+TABLE3 = {
+    "raw union of the network's depth maps": {"refine": False, "photometric_filter": False,
+                                              "geometric_filter": False, "visibility_fusion": False},
+    "+ photometric filter": {"refine": False, "geometric_filter": False, "visibility_fusion": False},
+    "+ geometric filter": {"refine": False, "visibility_fusion": False},
+    "+ refinement": {"visibility_fusion": False},
+    "full pipeline (+ visibility fusion; defaults)": {},
+}
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--seeds", default="9200")
@@ -52,6 +68,7 @@ def main() -> None:
     p.add_argument("--rel-depth", default="0.01", help="geometric filter's relative depth (comma list with --tune)")
     p.add_argument("--upsample", default="2", help="refinement's upsampling (comma list with --tune)")
     p.add_argument("--tune", action="store_true", help="sweep the full pipeline's settings instead of the ablation")
+    p.add_argument("--table3", action="store_true", help="the paper's cumulative rows, F at 0.5 %% / 1 %% of the range")
     a = p.parse_args()
     W, H = map(int, a.size.split("x"))
     model = load_pretrained("gru")
@@ -60,18 +77,47 @@ def main() -> None:
     settings = dict(prob_thresh=float(a.prob_thresh), min_consistent=int(a.min_consistent),
                     rel_depth=float(a.rel_depth))
     up = int(a.upsample)
-    rows = {k: [] for k in VARIANTS}
+    variants = TABLE3 if a.table3 else VARIANTS
+    rows = {k: [] for k in variants}
+    ranged = {k: [] for k in variants}
     for kind in a.kinds.split(","):
         for seed in map(int, a.seeds.split(",")):
             scene, gt, tau = _scene(a, kind, seed, W, H)
-            for name, change in VARIANTS.items():
+            v0 = scene.load_view(scene.views[0].id, with_depth=False, num_depth=a.num_depth)
+            rng = v0.depth_max - v0.depth_min
+            for name, change in variants.items():
                 refine = change.get("refine", True)
                 rest = {k: v for k, v in change.items() if k != "refine"}
-                rows[name].append(_run(a, model, scene, gt, tau, f"{kind}_{seed}", refine, up if refine else 1,
-                                       {**settings, **rest}))
+                res = _run(a, model, scene, gt, tau, f"{kind}_{seed}", refine, up if refine else 1,
+                           {**settings, **rest}, extra_taus=(0.005 * rng, 0.01 * rng) if a.table3 else ())
+                rows[name].append(res[:2])
+                ranged[name].append((f"{kind} {seed}", res[2] if len(res) > 2 else None))
     print(f"\nheld-out synthetic scenes {a.kinds} seeds {a.seeds}, {W}x{H}, {a.views} views, D={a.num_depth}; "
           f"tau = 0.5% of the GT diagonal, distances capped at 20 tau; {settings}, upsample {up}")
     _table("variant", rows)
+    if a.table3:
+        _range_table(ranged)
+
+
+def _range_table(ranged: dict) -> None:
+    """F-score at τ = 0.5 % / 1 % of the depth range, per scene and averaged."""
+    scenes = [s for s, _ in next(iter(ranged.values()))]
+    print("\nF-score at τ = 0.5 % / 1 % of the depth range (precision / recall at 1 %)\n")
+    print("| variant | " + " | ".join(scenes) + " | mean F 0.5 % | mean F 1 % |")
+    print("|---|" + "---|" * (len(scenes) + 2))
+    for name, rs in ranged.items():
+        cells, f05, f1 = [], [], []
+        for _, r in rs:
+            if r is None:
+                cells.append("no points")
+                f05.append(0.0)
+                f1.append(0.0)
+                continue
+            a, b = r
+            cells.append(f"{a['fscore']:.3f} / {b['fscore']:.3f} ({b['precision']:.2f} / {b['recall']:.2f})")
+            f05.append(a["fscore"])
+            f1.append(b["fscore"])
+        print(f"| {name} | " + " | ".join(cells) + f" | {np.mean(f05):.3f} | {np.mean(f1):.3f} |")
 
 
 def _scene(a, kind: str, seed: int, W: int, H: int):
@@ -82,7 +128,7 @@ def _scene(a, kind: str, seed: int, W: int, H: int):
     return Scene.from_folder(root), gt, 0.005 * float(np.linalg.norm(gt.max(0) - gt.min(0)))
 
 
-def _run(a, model, scene, gt, tau, tag: str, refine: bool, upsample: int, change: dict):
+def _run(a, model, scene, gt, tau, tag: str, refine: bool, upsample: int, change: dict, extra_taus=()):
     """Depth maps (cached per refine/upsample setting in ``a.work``), then filters and fusion."""
     dopts = DepthOptions(num_views=5, num_depth=a.num_depth, refine=refine,
                          refinement=RefinementConfig(upsample=upsample))
@@ -93,7 +139,11 @@ def _run(a, model, scene, gt, tau, tag: str, refine: bool, upsample: int, change
         ropts = dataclasses.replace(ropts, depth=dopts)
     cloud = fuse_scene(scene, out, views, ropts)
     pts = np.asarray(cloud.points)
-    return (evaluate_clouds(pts, gt, tau=tau, max_dist=20 * tau) if len(pts) else None), len(pts)
+    res = (evaluate_clouds(pts, gt, tau=tau, max_dist=20 * tau) if len(pts) else None), len(pts)
+    if extra_taus:
+        res = res + ((tuple(evaluate_clouds(pts, gt, tau=t, max_dist=20 * t) for t in extra_taus)
+                      if len(pts) else None),)
+    return res
 
 
 def _table(first: str, rows: dict, order=None) -> None:

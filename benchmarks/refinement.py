@@ -46,18 +46,19 @@ def _scene_root(scenes_dir: str, kind: str, seed: int, size: tuple[int, int], vi
     return root
 
 
-def network_case(root: str, ref: int, regularizer: str, num_depth: int, num_views: int = 5) -> dict:
+def network_case(root: str, ref: int, regularizer: str, num_depth: int, num_views: int = 5,
+                 weights: str | None = None) -> dict:
     """The network's depth of view ``ref`` (cached) and the inputs the refinement needs."""
     from rmvsnet.data.scene import Scene
     from rmvsnet.pipeline.depth import DepthOptions, estimate_view_depth
 
     scene = Scene.from_folder(root)
-    cache = os.path.join(root, f"net_{regularizer}_{ref}.npz")
+    cache = os.path.join(root, f"net_{weights or regularizer}_{ref}.npz")
     if not os.path.exists(cache):
         from rmvsnet.cli._common import load_model
 
         t = time.process_time()
-        vd = estimate_view_depth(scene, ref, load_model(regularizer, None),
+        vd = estimate_view_depth(scene, ref, load_model(regularizer, weights),
                                  DepthOptions(num_views=num_views, num_depth=num_depth))
         np.savez(cache, depth=vd.depth, seconds=time.process_time() - t)
     z = np.load(cache)
@@ -148,6 +149,24 @@ def class_metrics(init: torch.Tensor, out: torch.Tensor, gt: torch.Tensor, class
     return res
 
 
+def _view_job(job: tuple) -> list:
+    """One reference view: the network (cached), then the refinement at ×1 and ×2 and its metrics."""
+    a, cfg_kwargs, (kind, seed, ref) = job
+    torch.set_num_threads(a.threads)
+    size = tuple(int(x) for x in a.size.lower().split("x"))
+    root = _scene_root(a.scenes_dir, kind, seed, size, a.views, a.num_depth)
+    c = network_case(root, ref, a.regularizer, a.num_depth, weights=a.weights)
+    res = []
+    for f in (1, 2):
+        gt, classes = gt_and_classes(c, kind, seed, f)
+        t = time.process_time()
+        out = refine(refinement_inputs(c), RefinementConfig(upsample=f, **cfg_kwargs))[0].double()
+        dt = time.process_time() - t
+        res.append((f, class_metrics(upsampled_initial(c["depth"], f), out, gt, classes, c["dmax"] - c["dmin"]),
+                    c["net_seconds"], dt))
+    return res
+
+
 def accuracy(a: argparse.Namespace, cfg_kwargs: dict) -> None:
     size = tuple(int(x) for x in a.size.lower().split("x"))
     rows = {1: [], 2: []}
@@ -160,22 +179,22 @@ def accuracy(a: argparse.Namespace, cfg_kwargs: dict) -> None:
     print("|---|---|---|---|---|---|---|")
     scenes = ([(k, int(s)) for k, s in (x.split(":") for x in a.scenes.split(","))] if a.scenes else
               [(k, int(s)) for k in a.kinds.split(",") for s in a.seeds.split(",")])
-    for kind, seed in scenes:
-        root = _scene_root(a.scenes_dir, kind, seed, size, a.views, a.num_depth)
-        for ref in (int(r) for r in a.refs.split(",")):
-            c = network_case(root, ref, a.regularizer, a.num_depth)
-            for f in (1, 2):
-                gt, classes = gt_and_classes(c, kind, seed, f)
-                t = time.process_time()
-                out = refine(refinement_inputs(c), RefinementConfig(upsample=f, **cfg_kwargs))[0].double()
-                dt = time.process_time() - t
-                m = class_metrics(upsampled_initial(c["depth"], f), out, gt, classes, c["dmax"] - c["dmin"])
-                rows[f].append(m)
-                r = m["all"]
-                print(f"| {kind} {seed} / {ref} | {f} | {r['med0']:.5f} → {r['med1']:.5f} "
-                      f"({r['med1'] / r['med0']:.3f}) "
-                      f"| {r['w1'][0]:.3f} → {r['w1'][1]:.3f} | {r['w025'][0]:.3f} → {r['w025'][1]:.3f} "
-                      f"| {c['net_seconds']:.1f} | {dt:.1f} |", flush=True)
+    jobs = [(kind, seed, int(r)) for kind, seed in scenes for r in a.refs.split(",")]
+    if a.jobs > 1:  # one process per view, each single-threaded
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(a.jobs) as pool:
+            results = list(pool.map(_view_job, [(a, cfg_kwargs, j) for j in jobs]))
+    else:
+        results = [_view_job((a, cfg_kwargs, j)) for j in jobs]
+    for (kind, seed, ref), res in zip(jobs, results, strict=True):
+        for f, m, net_s, dt in res:
+            rows[f].append(m)
+            r = m["all"]
+            print(f"| {kind} {seed} / {ref} | {f} | {r['med0']:.5f} → {r['med1']:.5f} "
+                  f"({r['med1'] / r['med0']:.3f}) "
+                  f"| {r['w1'][0]:.3f} → {r['w1'][1]:.3f} | {r['w025'][0]:.3f} → {r['w025'][1]:.3f} "
+                  f"| {net_s:.1f} | {dt:.1f} |", flush=True)
     print("\nPer class, median over the views of the near-pixel median ratio (after / before), and the mean "
           "change of the fraction within 1 % / 0.25 % of the range:\n")
     print("| class | ×1 ratio | ×1 Δ≤1 % | ×1 Δ≤0.25 % | ×2 ratio | ×2 Δ≤1 % | ×2 Δ≤0.25 % |")
@@ -279,6 +298,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--network", action="store_true", help="--speed: time the network in the same run")
     p.add_argument("--repeats", type=int, default=2)
     p.add_argument("--regularizer", default="gru", help="gru (shipped weights) or zncc")
+    p.add_argument("--weights", help="named weights instead of the regularizer's shipped ones (authors-dtu)")
     p.add_argument("--seeds", default="61001,61002", help="scene seeds (40000-49999 are the tuning seeds)")
     p.add_argument("--kinds", default="ring,walk")
     p.add_argument("--scenes", help="KIND:SEED,... instead of every kind with every seed")
@@ -287,6 +307,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--views", type=int, default=6, help="views per generated scene")
     p.add_argument("--num-depth", type=int, default=192)
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--jobs", type=int, default=1, help="reference views measured in parallel processes")
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="RefinementConfig overrides")
     p.add_argument("--scenes-dir", default=os.path.join(tempfile.gettempdir(), "rmvsnet_refinement_scenes"))
     a = p.parse_args(argv)
@@ -294,7 +315,8 @@ def main(argv: list[str] | None = None) -> int:
     cfg_kwargs = {}
     for kv in a.set:
         k, v = kv.split("=", 1)
-        cfg_kwargs[k] = None if v == "None" else type(getattr(RefinementConfig, k) or 1.0)(v)
+        d = getattr(RefinementConfig, k)
+        cfg_kwargs[k] = None if v == "None" else (int(v) if d is None else type(d)(v))
     if a.speed:
         speed(a, cfg_kwargs)
     else:

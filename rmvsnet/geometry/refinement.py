@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
-from kornia.filters import box_blur
+from kornia.filters import box_blur, spatial_gradient
 
 from rmvsnet.errors import InputError
 from rmvsnet.geometry._checks import check_shape
@@ -45,6 +45,8 @@ __all__ = [
     "photometric_cost",
     "photometric_energy",
     "photometric_energy_and_gradient",
+    "source_gradients",
+    "view_weights",
     "smoothness_weights",
     "smoothness_energy",
     "smoothness_energy_and_gradient",
@@ -194,6 +196,28 @@ def photometric_cost(
     return torch.where(counts, 1 - corr, torch.zeros_like(corr)), counts
 
 
+def view_weights(cost: torch.Tensor, counts: torch.Tensor, best: int | None = None) -> torch.Tensor:
+    """Per-pixel weights of the views in the photo energy (B, S, H, W): ``1/S`` where a view counts, or,
+    with ``best = k < S``, ``1/k`` for the k counting views of lowest cost at that pixel and 0 for the rest
+    (an occluded source costs more than those that see the point; selection is a constant of each step).
+
+    Args:
+        cost: (B, S, H, W) from :func:`photometric_cost`. counts: its (B, S, H, W) mask. best: k or None.
+
+    Example:
+        >>> cost = torch.tensor([0.1, 0.9, 0.2]).reshape(1, 3, 1, 1); counts = torch.ones_like(cost, dtype=torch.bool)
+        >>> view_weights(cost, counts, 2).flatten().tolist()  # the two best views, each 1/2
+        [0.5, 0.0, 0.5]
+    """
+    S = cost.shape[1]
+    if best is None or best >= S:
+        return counts.to(cost.dtype) / S
+    c = torch.where(counts, cost.detach(), torch.full_like(cost, float("inf")))
+    idx = c.topk(best, dim=1, largest=False).indices
+    sel = torch.zeros_like(counts).scatter_(1, idx, True) & counts
+    return sel.to(cost.dtype) / best
+
+
 def photometric_energy(
     depth: torch.Tensor,
     ref_image: torch.Tensor,
@@ -204,20 +228,42 @@ def photometric_energy(
     window: int = 5,
     eps: float = 3e-3,
     min_fraction: float = 0.5,
+    best: int | None = None,
 ) -> torch.Tensor:
-    """The photo term ``(1/S) Σ_i Σ_p C_i(p)`` per batch element (B,), differentiable (autograd reference).
+    """The photo term ``Σ_p Σ_i w_i(p) C_i(p)`` per batch element (B,), differentiable (autograd reference);
+    ``w`` from :func:`view_weights` (``1/S``: the paper's Σ_i over the S sources, divided by S).
 
-    Arguments as in :func:`photometric_cost`.
+    Arguments as in :func:`photometric_cost`; ``best`` as in :func:`view_weights`.
     """
-    cost, _ = photometric_cost(depth, ref_image, src_images, A, b, valid, window, eps, min_fraction)
-    return cost.sum(dim=(2, 3)).mean(dim=1)
+    cost, counts = photometric_cost(depth, ref_image, src_images, A, b, valid, window, eps, min_fraction)
+    return (view_weights(cost, counts, best) * cost).sum(dim=(1, 2, 3))
+
+
+def source_gradients(src_images: torch.Tensor) -> torch.Tensor:
+    """Image gradients of the sources for the photo term's analytic gradient: (B, S, C, 2, Hs, Ws), x then y.
+
+    Kornia's central differences (``spatial_gradient(mode="diff")``, normalised: a ramp of slope s gives s;
+    borders replicated), so ``∂I/∂u`` at a sub-pixel point is the bilinear sample of a smooth gradient
+    image instead of the piecewise-constant derivative of the bilinear interpolation itself.
+
+    Example:
+        >>> ramp = torch.arange(5.0).repeat(4, 1)[None, None, None]  # I = x: ∂I/∂x = 1, ∂I/∂y = 0
+        >>> g = source_gradients(ramp)
+        >>> g.shape, g[0, 0, 0, 0, 1:-1, 1:-1].unique().tolist(), float(g[0, 0, 0, 1].abs().max())
+        (torch.Size([1, 1, 1, 2, 4, 5]), [1.0], 0.0)
+    """
+    check_shape(src_images, ["B", "S", "C", "Hs", "Ws"], "src_images")
+    B, S, C, Hs, Ws = src_images.shape
+    g = spatial_gradient(src_images.reshape(B * S, C, Hs, Ws), mode="diff", order=1, normalized=True)
+    return g.reshape(B, S, C, 2, Hs, Ws)
 
 
 def _bilinear_with_gradient(
-    src: torch.Tensor, u: torch.Tensor, v: torch.Tensor, inside: torch.Tensor
+    src: torch.Tensor, u: torch.Tensor, v: torch.Tensor, inside: torch.Tensor, grads: torch.Tensor | None = None
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Bilinear samples of ``src`` (N, C, Hs, Ws) at (u, v) (N, H, W) and their exact derivatives along
-    u and v (the interpolation's, piecewise linear); each (N, C, H, W), 0 where not ``inside``."""
+    """Bilinear samples of ``src`` (N, C, Hs, Ws) at (u, v) (N, H, W) and their derivatives along u and v,
+    each (N, C, H, W), 0 where not ``inside``: the interpolation's own (exact, piecewise linear) or, given
+    ``grads`` (N, C, 2, Hs, Ws) from :func:`source_gradients`, the bilinear samples of those."""
     N, C, Hs, Ws = src.shape
     H, W = u.shape[-2:]
     uc = torch.where(inside, u, torch.zeros_like(u))
@@ -227,17 +273,23 @@ def _bilinear_with_gradient(
     fx, fy = (uc - x0)[:, None], (vc - y0)[:, None]  # (N, 1, H, W)
     x1 = 1 if Ws > 1 else 0
     y1 = Ws if Hs > 1 else 0
-    idx = (y0 * Ws + x0).long().reshape(N, 1, H * W).expand(N, C, H * W)
+    Ct = C if grads is None else 3 * C
+    idx = (y0 * Ws + x0).long().reshape(N, 1, H * W).expand(N, Ct, H * W)
     flat = src.reshape(N, C, Hs * Ws)
-    g = lambda k: flat.gather(2, idx + k).reshape(N, C, H, W)  # noqa: E731
+    if grads is not None:
+        flat = torch.cat([flat, grads.transpose(1, 2).reshape(N, 2 * C, Hs * Ws)], dim=1)  # x then y
+    g = lambda k: flat.gather(2, idx + k).reshape(N, Ct, H, W)  # noqa: E731
     i00, i01, i10, i11 = g(0), g(x1), g(y1), g(y1 + x1)
     top = i00 + fx * (i01 - i00)
     bot = i10 + fx * (i11 - i10)
+    m = inside[:, None]
+    zero = torch.zeros((), dtype=src.dtype, device=src.device)
+    if grads is not None:
+        val, gu, gv = (top + fy * (bot - top)).split([C, C, C], dim=1)
+        return torch.where(m, val, zero), torch.where(m, gu, zero), torch.where(m, gv, zero)
     val = top + fy * (bot - top)
     gu = (i01 - i00) + fy * ((i11 - i10) - (i01 - i00))
     gv = bot - top
-    m = inside[:, None]
-    zero = torch.zeros((), dtype=src.dtype, device=src.device)
     return torch.where(m, val, zero), torch.where(m, gu, zero), torch.where(m, gv, zero)
 
 
@@ -253,11 +305,13 @@ def photometric_energy_and_gradient(
     min_fraction: float = 0.5,
     rows: tuple[int, int] | None = None,
     edges: tuple[bool, bool] = (True, True),
+    src_grads: torch.Tensor | None = None,
+    best: int | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """:func:`photometric_energy` and its gradient w.r.t. ``depth``, analytically (no autograd).
 
     For one view, with window sums Σ over the box around p, ``n = Σ m``, means ``ma = Σ m a / n`` etc.,
-    ``s = sqrt(va·vb + eps²)``, ``corr = cov / s``, and ``γ(p) = −[view counts at p] / (S·n(p))``:
+    ``s = sqrt(va·vb + eps²)``, ``corr = cov / s``, and ``γ(p) = −w(p) / n(p)`` (w from :func:`view_weights`):
 
         ∂E/∂b_c(q) = m(q)·[a_c(q)·Σ(γ/s) − Σ(γ·ma_c/s) − b_c(q)·Σ(γβ) + Σ(γβ·mb_c)],  β = cov·va/s³,
 
@@ -269,6 +323,11 @@ def photometric_energy_and_gradient(
         rows = (r0, r1), the rows of the band (0-based, in the band) whose energy and gradient are
         wanted; the band must hold ``2·(window // 2)`` rows of context on each side of them, except
         where ``edges`` says that side is the map's own edge (top, bottom).
+        src_grads: optional (B, S, C, 2, Hs, Ws) from :func:`source_gradients`: ``∂I/∂u, ∂I/∂v`` are then
+            bilinear samples of these image gradients (smooth in u, v) instead of the exact derivative of
+            the bilinear interpolation (piecewise constant, the gradient of this energy to rounding). The
+            two agree to second order in the image's smoothness; docs/RESULTS.md (issue #16) says which
+            the refinement uses and why.
 
     Returns:
         energy (B,) over the wanted rows, gradient (B, r1 − r0, W) (the whole map without ``rows``).
@@ -285,8 +344,9 @@ def photometric_energy_and_gradient(
     u, v, _, du, dv = project_depth(d, A.to(dt), b.to(dt))
     inside = _inside(u, v, Hs, Ws) & ok[:, None]  # (B, S, H, W)
     N = B * S
+    grads = None if src_grads is None else src_grads.reshape(N, C, 2, Hs, Ws).to(dt)
     bw, gu, gv = _bilinear_with_gradient(src_images.reshape(N, C, Hs, Ws).to(dt), u.reshape(N, H, W),
-                                         v.reshape(N, H, W), inside.reshape(N, H, W))
+                                         v.reshape(N, H, W), inside.reshape(N, H, W), grads)
     m = inside.reshape(N, 1, H, W).to(dt)
     a = ref_image.to(dt)[:, None].expand(B, S, C, H, W).reshape(N, C, H, W)
     am = a * m  # warped samples are 0 where m is 0 already
@@ -304,9 +364,10 @@ def photometric_energy_and_gradient(
     counts = (m > 0) & (n >= min_fraction * count - 1e-6)  # (N, 1, H, W)
     wanted = torch.zeros_like(counts)
     wanted[..., r0:r1, :] = True
-    cost = torch.where(counts & wanted, 1 - cov / s, torch.zeros_like(s))
-    energy = cost.reshape(B, S, -1).sum(2).mean(1)
-    gamma = torch.where(counts, -1.0 / (S * n), torch.zeros_like(n))  # ∂E/∂corr / n
+    cost = torch.where(counts, 1 - cov / s, torch.zeros_like(s))
+    wv = view_weights(cost.reshape(B, S, H, W), counts.reshape(B, S, H, W), best).reshape(N, 1, H, W)
+    energy = torch.where(wanted, wv * cost, torch.zeros_like(cost)).reshape(B, -1).sum(1)
+    gamma = -wv / n  # ∂E/∂corr / n
     ga = gamma / s
     gb = gamma * cov * va / s**3
     back = _window_sum(torch.cat([ga, ga * ma, gb, gb * mb], dim=1), window)

@@ -19,7 +19,10 @@ Convention:
       pixels). The photo term is evaluated on its own grid, ``photo_scale`` × the image size (the
       images are resized to it, antialiased when shrinking, K follows with integer pixel centres), with
       the refined depth upsampled bilinearly to it; it is never coarser than the depth grid, and
-      ``photo_scale = None`` uses the depth grid itself.
+      ``photo_scale = None`` uses the depth grid itself. With ``upsample > 1`` and ``coarse_iterations``,
+      the first ``coarse_iterations`` of the ``iterations`` steps run on the input grid (fewer unknowns per
+      photo pixel: a less noisy start), then that result is upsampled and the other steps run on the finer
+      grid, the clamp and the step schedule restarting there.
     * **Intensities.** Images in [0, 1]; the smoothness weights scale them by ``intensity_scale``
       (8 with σ = 10: w = 1/e at ΔI ≈ 0.4 of the range).
     * The analytic gradient runs in float32 a band of ``band_rows`` rows at a time (every temporary
@@ -30,7 +33,7 @@ Convention:
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 import torch.nn.functional as F
@@ -46,6 +49,7 @@ from rmvsnet.geometry.refinement import (
     smoothness_energy,
     smoothness_energy_and_gradient,
     smoothness_weights,
+    source_gradients,
 )
 
 __all__ = ["RefinementConfig", "RefinementInputs", "refine", "refinement_energy"]
@@ -82,6 +86,13 @@ class RefinementConfig:
             the ZNCC window's in-image pixels.
         smoothness_unit_quantile: u_ref (module Convention) is this quantile of the per-pixel units.
         band_rows: rows of the photo grid per band of the analytic gradient.
+        image_gradient: the sources' ∂I/∂u, ∂I/∂v in the analytic gradient: "exact" (the derivative of
+            the bilinear interpolation: the energy's own gradient) or "kornia" (bilinear samples of
+            Kornia's central-difference image gradients, smooth in the sample position).
+        best_views: at each pixel only this many sources, those of lowest photo cost, count (None: all).
+        coarse_iterations: with upsample > 1, the first this many of the ``iterations`` steps run on the
+            input grid, the rest on the upsampled grid from that result (0: all on the upsampled grid, the
+            previous behaviour; the split was measured in docs/RESULTS.md, issue #16).
     """
 
     iterations: int = 20
@@ -101,6 +112,9 @@ class RefinementConfig:
     min_window_fraction: float = 0.5
     smoothness_unit_quantile: float = 0.5
     band_rows: int = 32
+    image_gradient: str = "exact"
+    best_views: int | None = None
+    coarse_iterations: int = 10
 
     def __post_init__(self) -> None:
         if self.iterations < 0:
@@ -123,6 +137,12 @@ class RefinementConfig:
             raise InputError(f"upsample_mode must be 'bilinear' or 'nearest', got {self.upsample_mode!r}")
         if self.photo_scale is not None and not self.photo_scale > 0:
             raise InputError(f"photo_scale must be > 0 or None, got {self.photo_scale}")
+        if self.image_gradient not in ("exact", "kornia"):
+            raise InputError(f"image_gradient must be 'exact' or 'kornia', got {self.image_gradient!r}")
+        if self.best_views is not None and self.best_views < 1:
+            raise InputError(f"best_views must be >= 1 or None, got {self.best_views}")
+        if self.coarse_iterations < 0:
+            raise InputError(f"coarse_iterations must be >= 0, got {self.coarse_iterations}")
         if self.band_rows < 1:
             raise InputError(f"band_rows must be >= 1, got {self.band_rows}")
 
@@ -247,6 +267,7 @@ class _Problem:
     src: torch.Tensor  # (B, S, C, Hs', Ws')
     A: torch.Tensor  # (B, S, 3, Hp, Wp)
     b: torch.Tensor  # (B, S, 3)
+    src_grads: torch.Tensor | None = None  # (B, S, C, 2, Hs', Ws') with image_gradient="kornia"
 
 
 def _prepare(inputs: RefinementInputs, cfg: RefinementConfig, dtype: torch.dtype) -> _Problem:
@@ -297,8 +318,9 @@ def _prepare(inputs: RefinementInputs, cfg: RefinementConfig, dtype: torch.dtype
     ref_grid = _resize_images(inputs.ref_image.to(dtype), grid)
     weights = smoothness_weights(ref_grid, cfg.sigma, cfg.intensity_scale, ok_r,
                                  torch.where(ok_r, D0, torch.zeros_like(D0)), 2 * cfg.max_offset * iv)
+    grads = source_gradients(src) if cfg.image_gradient == "kornia" else None
     return _Problem(ok_r, D0, rho0, unit_rho, step_rho, lo, hi, smooth_unit, step_scale, weights, ref, src,
-                    A.to(dtype), b.to(dtype))
+                    A.to(dtype), b.to(dtype), grads)
 
 
 def _photo_grad_banded(P: _Problem, Dp: torch.Tensor, okp: torch.Tensor, cfg: RefinementConfig) -> torch.Tensor:
@@ -311,7 +333,8 @@ def _photo_grad_banded(P: _Problem, Dp: torch.Tensor, okp: torch.Tensor, cfg: Re
         a0, a1 = max(0, r0 - ctx), min(Hp, r1 + ctx)
         _, g = photometric_energy_and_gradient(
             Dp[:, a0:a1], P.ref[..., a0:a1, :], P.src, P.A[..., a0:a1, :], P.b, okp[:, a0:a1], cfg.window,
-            cfg.zncc_eps, cfg.min_window_fraction, rows=(r0 - a0, r1 - a0), edges=(a0 == 0, a1 == Hp))
+            cfg.zncc_eps, cfg.min_window_fraction, rows=(r0 - a0, r1 - a0), edges=(a0 == 0, a1 == Hp),
+            src_grads=P.src_grads, best=cfg.best_views)
         grad[:, r0:r1] = g
     return grad
 
@@ -323,7 +346,7 @@ def refinement_energy(depth: torch.Tensor, P: _Problem, cfg: RefinementConfig) -
     Dp = _upsample_valid(depth, ok, photo, "bilinear")
     okp = _valid_up(ok, photo)
     e = photometric_energy(torch.where(okp, Dp, torch.zeros_like(Dp)), P.ref, P.src, P.A, P.b, okp, cfg.window,
-                           cfg.zncc_eps, cfg.min_window_fraction)
+                           cfg.zncc_eps, cfg.min_window_fraction, cfg.best_views)
     if cfg.smoothness > 0:
         e = e + cfg.smoothness * smoothness_energy(depth, P.weights, P.smooth_unit)
     return e
@@ -367,6 +390,11 @@ def refine(
         raise InputError(f"gradient must be 'analytic' or 'autograd', got {gradient!r}")
     if create_graph and gradient != "autograd":
         raise InputError("create_graph needs gradient='autograd'")
+    if cfg.coarse_iterations and cfg.upsample > 1:  # the first steps on the input grid (module Convention)
+        n = min(int(cfg.coarse_iterations), int(cfg.iterations))
+        coarse = refine(inputs, replace(cfg, upsample=1, iterations=n, coarse_iterations=0), gradient, create_graph)
+        inputs = replace(inputs, depth=coarse)
+        cfg = replace(cfg, iterations=int(cfg.iterations) - n, coarse_iterations=0)
     out_dtype = inputs.depth.dtype
     dtype = torch.float32 if gradient == "analytic" else out_dtype
     if create_graph:

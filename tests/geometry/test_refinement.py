@@ -19,8 +19,16 @@ from rmvsnet.geometry.refinement import (
     smoothness_energy,
     smoothness_energy_and_gradient,
     smoothness_weights,
+    source_gradients,
+    view_weights,
 )
 from rmvsnet.geometry.reprojection import reproject_depth
+
+
+# Kornia's central differences vs the exact derivative of the bilinear interpolation, relative L2 over the map
+# (they differ at the replicated image border, where Kornia's is half the one-sided difference, and between
+# pixel centres, where the exact one is piecewise constant)
+KORNIA_REL_TOL = 0.25
 
 
 def _rotation(rx: float, ry: float) -> torch.Tensor:
@@ -132,6 +140,46 @@ def test_photo_gradient_matches_central_differences():
         assert abs(fd - g[0, y, x].item()) <= 1e-5 * max(1.0, abs(fd)), (y, x, fd, g[0, y, x].item())
         checked += abs(fd) > 1e-3
     assert checked >= 3
+
+
+def test_kornia_image_gradients_against_autograd():
+    """Kornia's central-difference image gradients sampled bilinearly, in place of the exact derivative of the
+    bilinear interpolation: on smooth images the analytic gradient stays within a stated tolerance of autograd's
+    exact one (float64), and it is not the exact one (the two paths differ)."""
+    v = _views(H=40, W=48, seed=0)
+    g = torch.Generator().manual_seed(1)
+    img = torch.rand(3, 3, 8, 10, generator=g, dtype=torch.float64)  # ~5 px per random sample: smooth
+    img = F.interpolate(img, size=(40, 48), mode="bicubic", align_corners=False).clamp(0, 1)
+    ref, src = img[:1], img[1:][None]
+    A, b = _ab(v)
+    d = v["depth"].clone().requires_grad_(True)
+    (gr,) = torch.autograd.grad(photometric_energy(d, ref, src, A, b).sum(), d)
+    e, gk = photometric_energy_and_gradient(v["depth"], ref, src, A, b, src_grads=source_gradients(src))
+    assert e.item() == pytest.approx(photometric_energy(v["depth"], ref, src, A, b).item(), rel=1e-12)
+    rel = ((gk - gr).norm() / gr.norm()).item()
+    cos = F.cosine_similarity(gk.flatten(), gr.flatten(), dim=0).item()
+    print(f"kornia vs autograd: relative L2 difference {rel:.3f}, cosine {cos:.4f}")  # measured 0.170, 0.9867
+    assert rel < KORNIA_REL_TOL and cos > 0.98
+    assert rel > 1e-3  # a different derivative, not the exact path by accident
+
+
+@pytest.mark.parametrize("best", [1, 2])
+def test_best_view_gradient_equals_autograd(best):
+    v = _views(S=3, seed=5)
+    A, b = _ab(v)
+    d = v["depth"].clone().requires_grad_(True)
+    e = photometric_energy(d, v["ref"], v["src"], A, b, best=best)
+    (g,) = torch.autograd.grad(e.sum(), d)
+    e2, g2 = photometric_energy_and_gradient(v["depth"], v["ref"], v["src"], A, b, best=best)
+    assert e2.item() == pytest.approx(e.item(), rel=1e-12)
+    assert (g - g2).abs().max().item() <= 1e-10 * g.abs().max().item()
+    # the selection: at each pixel the mean of the `best` lowest per-view costs, by a sort
+    cost, counts = photometric_cost(v["depth"], v["ref"], v["src"], A, b)
+    c = torch.where(counts, cost, torch.full_like(cost, float("inf"))).sort(dim=1).values[:, :best]
+    want = torch.where(torch.isfinite(c), c, torch.zeros_like(c)).sum() / best
+    assert e.item() == pytest.approx(want.item(), rel=1e-12)
+    assert e.item() < photometric_energy(v["depth"], v["ref"], v["src"], A, b).item()  # the worst views left out
+    assert torch.equal(view_weights(cost, counts, None), counts.double() / 3)
 
 
 def test_bands_give_the_whole_map():
