@@ -24,7 +24,6 @@ from rmvsnet.geometry.refinement import (
 )
 from rmvsnet.geometry.reprojection import reproject_depth
 
-
 # Kornia's central differences vs the exact derivative of the bilinear interpolation, relative L2 over the map
 # (they differ at the replicated image border, where Kornia's is half the one-sided difference, and between
 # pixel centres, where the exact one is piecewise constant)
