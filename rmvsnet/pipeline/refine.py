@@ -8,7 +8,8 @@ Convention:
       RMS over the sources that see p of ``|∂(source pixel)/∂D|`` on the photo grid. One unit of x moves
       the source projections by ``unit_pixels`` (or less where one whole interval moves them less); the
       step λ applies to x, so nothing depends on the units of depth. After every step x is clamped so
-      the depth stays within ``±max_offset`` plane steps and at most ``max_depth_ratio·D₀``.
+      the depth stays within ``±max_offset`` plane steps and at most ``max_depth_ratio·D₀`` of the map that
+      stage started from (with ``coarse_iterations``, up to ``±2·max_offset`` of the input in all).
     * **Smoothness unit.** The smoothness is taken in units ``v = min(max(u(p), u(p')), u_ref)``, u_ref
       the ``smoothness_unit_quantile`` of u over the valid pixels: in units of x where units are small,
       in depth units (the paper's (D(p) − D(p'))²) above u_ref, so far, coarsely measured pixels lean on
@@ -65,7 +66,7 @@ class RefinementConfig:
         iterations: gradient-descent steps (paper: 20).
         step: initial step λ(0) on the normalised offset x (paper: 10).
         decay: step decay, λ(t) = decay·λ(t−1) (paper: 0.9).
-        max_offset: the depth stays within ±max_offset plane steps of the initial map.
+        max_offset: each stage's depth stays within ±max_offset plane steps of the map it started from.
         smoothness: λ_s, weight of the smoothness term (the paper gives the form, not the weight).
         sigma: σ of the smoothness weights (paper: 10), on the intensity scale below.
         intensity_scale: factor from [0, 1] images to the scale σ refers to (8: w = 1/e at ΔI ≈ 0.4 of
@@ -381,8 +382,8 @@ def refine(
         >>> img = torch.rand(1, 3, 16, 16)
         >>> inp = RefinementInputs(img, img[:, None], K, E, K[:, None], Es[:, None], torch.full((1, 4, 4), 2.0), 0.05)
         >>> out = refine(inp, RefinementConfig(upsample=2))
-        >>> inv_step = 0.05 / 2.0**2  # ±max_offset = 2 plane steps, in inverse depth
-        >>> out.shape, bool(((1 / out - 1 / 2.0).abs() <= 2 * inv_step + 1e-6).all())
+        >>> inv_step = 0.05 / 2.0**2  # ±max_offset = 2 plane steps per stage, in inverse depth; two stages at ×2
+        >>> out.shape, bool(((1 / out - 1 / 2.0).abs() <= 2 * 2 * inv_step + 1e-6).all())
         (torch.Size([1, 8, 8]), True)
     """
     cfg = config or RefinementConfig()
