@@ -196,8 +196,9 @@ class Scene:
         Checks, in this order: every source id in pair.txt names a view of the scene; every camera
         is valid (:func:`rmvsnet.data.io.validate_cam`) and has a depth range; every image decodes
         completely (a truncated file fails here, not after hours of compute) and its principal point
-        lies inside it; a view and its sources share one image size (the views of a sample are
-        stacked), the odd one out being named; ground-truth depth PFMs have a complete header and
+        lies inside it (views may differ in size: ``depth`` and ``reconstruct`` keep each view's own;
+        :meth:`check_one_size` is the check for callers that stack a sample's views, e.g. training);
+        ground-truth depth PFMs have a complete header and
         data, one channel and the image's size. Non-finite GT depths are allowed: they mean "no
         ground truth" (as 0 does) wherever GT is read.
 
@@ -220,17 +221,6 @@ class Scene:
                 raise InputError(
                     f"principal point ({K[0, 2]:.1f}, {K[1, 2]:.1f}) lies outside the {W}x{H} image "
                     f"{v.image_path.name}; the camera does not match the image size", v.cam_path)
-        common = Counter(sizes.values())
-        for vid, v in self.views.items():
-            for s, _ in v.sources:
-                if sizes[s] != sizes[vid]:
-                    odd = s if common[sizes[s]] <= common[sizes[vid]] else vid
-                    other = vid if odd == s else s
-                    (w, h), (W, H) = sizes[odd], sizes[other]
-                    raise InputError(
-                        f"image is {w}x{h} but view {other} ({self.views[other].image_path.name}), which it is paired "
-                        f"with, is {W}x{H}; views used together must share one image size (resize the image and "
-                        "scale its cam's K)", self.views[odd].image_path)
         for vid, v in self.views.items():
             if v.depth_path is not None:
                 W, H = sizes[vid]
@@ -241,6 +231,27 @@ class Scene:
                 if (w, h) != (W, H) and v.intrinsic_scale == 1.0:
                     raise InputError(f"depth map is {w}x{h} but the image {v.image_path.name} is {W}x{H}; expected "
                                      "the same size", v.depth_path)
+
+    def check_one_size(self) -> None:
+        """For callers that stack a sample's views into one tensor (training, ``predict``): a view and its
+        sources share one image size, the odd one out being named.
+
+        Raises:
+            InputError: naming the odd image.
+        """
+
+        sizes = {vid: image_size(v.image_path, decode=False) for vid, v in self.views.items()}
+        common = Counter(sizes.values())
+        for vid, v in self.views.items():
+            for s, _ in v.sources:
+                if sizes[s] != sizes[vid]:
+                    odd = s if common[sizes[s]] <= common[sizes[vid]] else vid
+                    other = vid if odd == s else s
+                    (w, h), (W, H) = sizes[odd], sizes[other]
+                    raise InputError(
+                        f"image is {w}x{h} but view {other} ({self.views[other].image_path.name}), which it is paired "
+                        f"with, is {W}x{H}; views stacked together must share one image size (resize the image and "
+                        "scale its cam's K)", self.views[odd].image_path)
 
     def source_ids(self, ref: int, num_views: int) -> list[int]:
         """The ``num_views − 1`` best source views of ``ref`` (pair.txt order)."""

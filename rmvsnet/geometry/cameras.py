@@ -31,6 +31,8 @@ __all__ = [
     "intrinsics_crop",
     "intrinsics_scale",
     "project",
+    "quarter_turn",
+    "quarter_turns_to_match",
     "relative_pose",
     "similarity_from_points",
     "take_cameras",
@@ -77,6 +79,70 @@ def intrinsics_crop(K: torch.Tensor, x0: float, y0: float) -> torch.Tensor:
     out[..., 0, 2] = K[..., 0, 2] - x0
     out[..., 1, 2] = K[..., 1, 2] - y0
     return out
+
+
+def quarter_turn(K: torch.Tensor, E: torch.Tensor, height: int, width: int, turns: int = 1
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
+    """The camera of an (height, width) image turned 90° clockwise ``turns`` times (``torch.rot90(img,
+    -turns, (-2, -1))``): the camera rolls about its optical axis, nothing else changes.
+
+    One clockwise turn maps pixel (u, v) to (height − 1 − v, u) (pixel centres at integers) and camera
+    coordinates (x, y, z) to (−y, x, z): ``K' = [[fy, s', H − 1 − cy], [0, fx, cx], [0, 0, 1]]`` (zero skew
+    assumed) and ``E' = R_z E``.
+
+    Args:
+        K: (*, 3, 3) zero-skew intrinsics of the image. E: (*, 4, 4) world→camera. turns: any integer.
+
+    Returns:
+        (K', E') of the turned image (of size (width, height) for an odd number of turns).
+
+    Example:
+        >>> K = torch.tensor([[100.0, 0, 60], [0, 90.0, 40], [0, 0, 1]]); E = torch.eye(4)
+        >>> K1, E1 = quarter_turn(K, E, 96, 128)
+        >>> K1[:2].tolist(), E1[:2, :2].tolist()
+        ([[90.0, 0.0, 55.0], [0.0, 100.0, 60.0]], [[0.0, -1.0], [1.0, 0.0]])
+        >>> K4, E4 = quarter_turn(K, E, 96, 128, turns=4)
+        >>> bool(torch.allclose(K4, K) and torch.allclose(E4, E))
+        True
+    """
+    check_shape(K, ["*", 3, 3], "K")
+    check_shape(E, ["*", 4, 4], "E")
+    R = torch.zeros(4, 4, dtype=E.dtype, device=E.device)
+    R[0, 1], R[1, 0], R[2, 2], R[3, 3] = -1, 1, 1, 1
+    for _ in range(turns % 4):
+        K2 = torch.zeros_like(K)
+        K2[..., 0, 0], K2[..., 0, 2] = K[..., 1, 1], height - 1 - K[..., 1, 2]
+        K2[..., 1, 1], K2[..., 1, 2] = K[..., 0, 0], K[..., 0, 2]
+        K2[..., 2, 2] = 1
+        K, E = K2, R @ E
+        height, width = width, height
+    return K, E
+
+
+def quarter_turns_to_match(E_ref: torch.Tensor, E_src: torch.Tensor) -> torch.Tensor:
+    """Clockwise quarter turns of the source image (:func:`quarter_turn`) that best align its roll with the
+    reference camera's: learned features and ZNCC windows are not rotation invariant, so a portrait
+    photo among landscape ones matches only once turned like them.
+
+    The roll is the angle θ of the reference's x axis seen in the source camera (``R_src R_refᵀ e_x``,
+    its x and y); a turn adds 90°, so ``round(−θ / 90°) mod 4`` turns bring it nearest to 0.
+
+    Args:
+        E_ref, E_src: (*, 4, 4) world→camera.
+
+    Returns:
+        (*) int64 in 0..3.
+
+    Example:
+        >>> E = torch.eye(4); _, E1 = quarter_turn(torch.eye(3), E, 8, 8)   # the source turned once
+        >>> int(quarter_turns_to_match(E, E)), int(quarter_turns_to_match(E, E1))
+        (0, 3)
+    """
+    check_shape(E_ref, ["*", 4, 4], "E_ref")
+    check_shape(E_src, ["*", 4, 4], "E_src")
+    x = (E_src[..., :3, :3] @ E_ref[..., :3, :3].transpose(-1, -2))[..., :, 0]  # ref's x axis, source frame
+    theta = torch.atan2(x[..., 1], x[..., 0])
+    return torch.round(-theta / (torch.pi / 2)).long() % 4
 
 
 def relative_pose(E_ref: torch.Tensor | PinholeCamera, E_src: torch.Tensor | PinholeCamera) -> torch.Tensor:

@@ -134,8 +134,15 @@ def _in_image_count(H: int, W: int, window: int, like: torch.Tensor) -> torch.Te
     return _window_sum(torch.ones(1, 1, H, W, dtype=like.dtype, device=like.device), window)[0, 0]
 
 
-def _inside(u: torch.Tensor, v: torch.Tensor, Hs: int, Ws: int) -> torch.Tensor:
-    return (u >= 0) & (u <= Ws - 1) & (v >= 0) & (v <= Hs - 1)
+def _inside(u: torch.Tensor, v: torch.Tensor, Hs: int, Ws: int, src_sizes: torch.Tensor | None = None) -> torch.Tensor:
+    """(B, S, H, W) samples within each source: the (Hs, Ws) map, or its top-left (h_i, w_i) of ``src_sizes``
+    (B, S, 2) when the sources are of different sizes, padded to one."""
+    if src_sizes is None:
+        return (u >= 0) & (u <= Ws - 1) & (v >= 0) & (v <= Hs - 1)
+    check_shape(src_sizes, [u.shape[0], u.shape[1], 2], "src_sizes")
+    hs = src_sizes[..., 0, None, None].to(u.dtype)
+    ws = src_sizes[..., 1, None, None].to(u.dtype)
+    return (u >= 0) & (u <= ws - 1) & (v >= 0) & (v <= hs - 1)
 
 
 def photometric_cost(
@@ -148,6 +155,7 @@ def photometric_cost(
     window: int = 5,
     eps: float = 3e-3,
     min_fraction: float = 0.5,
+    src_sizes: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Per-view, per-pixel photo cost ``1 − ZNCC`` of the sources warped through ``depth`` (differentiable).
 
@@ -155,6 +163,9 @@ def photometric_cost(
         depth: (B, H, W) reference z-depths (0 = none). ref_image: (B, C, H, W). src_images: (B, S, C, Hs, Ws).
         A, b: :func:`projection_coefficients` for the (H, W) grid. valid: optional (B, H, W) bool.
         window: odd box size. eps: variance regulariser. min_fraction: see the module Convention.
+        src_sizes: optional (B, S, 2) (h, w) of each source within ``src_images`` when sources of different
+            sizes are zero-padded (bottom, right) to one (Hs, Ws): samples beyond a source's own size
+            count as outside it.
 
     Returns:
         cost (B, S, H, W) in [0, 2], exactly 0 where a view does not count, and that mask (B, S, H, W).
@@ -176,7 +187,7 @@ def photometric_cost(
     d = torch.where(ok, depth, torch.ones_like(depth))
     u, v, _, _, _ = project_depth(d, A.to(d.dtype), b.to(d.dtype))
     with torch.no_grad():
-        m = (_inside(u, v, Hs, Ws) & ok[:, None]).to(depth.dtype)  # (B, S, H, W)
+        m = (_inside(u, v, Hs, Ws, src_sizes) & ok[:, None]).to(depth.dtype)  # (B, S, H, W)
     grid = torch.stack([2 * u / max(Ws - 1, 1) - 1, 2 * v / max(Hs - 1, 1) - 1], -1).reshape(B * S, H, W, 2)
     warped = F.grid_sample(src_images.reshape(B * S, C, Hs, Ws).to(depth.dtype), grid, mode="bilinear",
                            padding_mode="zeros", align_corners=True).reshape(B, S, C, H, W)
@@ -229,13 +240,15 @@ def photometric_energy(
     eps: float = 3e-3,
     min_fraction: float = 0.5,
     best: int | None = None,
+    src_sizes: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """The photo term ``Σ_p Σ_i w_i(p) C_i(p)`` per batch element (B,), differentiable (autograd reference);
     ``w`` from :func:`view_weights` (``1/S``: the paper's Σ_i over the S sources, divided by S).
 
     Arguments as in :func:`photometric_cost`; ``best`` as in :func:`view_weights`.
     """
-    cost, counts = photometric_cost(depth, ref_image, src_images, A, b, valid, window, eps, min_fraction)
+    cost, counts = photometric_cost(depth, ref_image, src_images, A, b, valid, window, eps, min_fraction,
+                                   src_sizes)
     return (view_weights(cost, counts, best) * cost).sum(dim=(1, 2, 3))
 
 
@@ -307,6 +320,7 @@ def photometric_energy_and_gradient(
     edges: tuple[bool, bool] = (True, True),
     src_grads: torch.Tensor | None = None,
     best: int | None = None,
+    src_sizes: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """:func:`photometric_energy` and its gradient w.r.t. ``depth``, analytically (no autograd).
 
@@ -342,7 +356,7 @@ def photometric_energy_and_gradient(
         ok = ok & valid.bool()
     d = torch.where(ok, depth, torch.ones_like(depth))
     u, v, _, du, dv = project_depth(d, A.to(dt), b.to(dt))
-    inside = _inside(u, v, Hs, Ws) & ok[:, None]  # (B, S, H, W)
+    inside = _inside(u, v, Hs, Ws, src_sizes) & ok[:, None]  # (B, S, H, W)
     N = B * S
     grads = None if src_grads is None else src_grads.reshape(N, C, 2, Hs, Ws).to(dt)
     bw, gu, gv = _bilinear_with_gradient(src_images.reshape(N, C, Hs, Ws).to(dt), u.reshape(N, H, W),

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
@@ -82,30 +83,34 @@ def sweepable(model: nn.Module) -> bool:
     return hasattr(model, "feature_net") and isinstance(reg, nn.Module) and bool(getattr(reg, "streaming", False))
 
 
-def crop_views(feats: torch.Tensor, K_feat: torch.Tensor, E: torch.Tensor, depths: torch.Tensor,
-               crop: tuple[int, int, int, int] | None = None) -> CropViews:
+def crop_views(feats: torch.Tensor | Sequence[torch.Tensor], K_feat: torch.Tensor, E: torch.Tensor,
+               depths: torch.Tensor, crop: tuple[int, int, int, int] | None = None) -> CropViews:
     """The reference crop (y0, y1, x0, x1) of one sample's features (N, C, h, w) and each source's window
-    (views, not copies), with cropped feature-resolution intrinsics K_feat (N, 3, 3); E (N, 4, 4)."""
-    N, _, h, w = feats.shape
+    (views, not copies), with cropped feature-resolution intrinsics K_feat (N, 3, 3); E (N, 4, 4).
+    ``feats`` may also be N maps (C, h_v, w_v) of different sizes: each source's window lies in its own map."""
+    N = len(feats)
+    h, w = feats[0].shape[-2:]
     y0, y1, x0, x1 = (0, h, 0, w) if crop is None else crop
     sources, K_srcs = [], []
     for v in range(1, N):
-        sy0, sy1, sx0, sx1 = source_window(K_feat[0], E[0], K_feat[v], E[v], depths, (y0, y1, x0, x1), (h, w))
-        sources.append(feats[v, :, sy0:sy1, sx0:sx1])
+        src_size = tuple(feats[v].shape[-2:])
+        sy0, sy1, sx0, sx1 = source_window(K_feat[0], E[0], K_feat[v], E[v], depths, (y0, y1, x0, x1), src_size)
+        sources.append(feats[v][:, sy0:sy1, sx0:sx1])
         K_srcs.append(intrinsics_crop(K_feat[v], sx0, sy0))
-    return CropViews(feats[0, :, y0:y1, x0:x1], tuple(sources), intrinsics_crop(K_feat[0], x0, y0), E[0],
+    return CropViews(feats[0][:, y0:y1, x0:x1], tuple(sources), intrinsics_crop(K_feat[0], x0, y0), E[0],
                      tuple(K_srcs), tuple(E[v] for v in range(1, N)))
 
 
 def sweep_features(
-    model: nn.Module, feats: torch.Tensor, K_feat: torch.Tensor, E: torch.Tensor, depths: torch.Tensor,
-    backend: Backend, direction: str = "forward", chunk: int = 4, crop: tuple[int, int, int, int] | None = None,
-    max_planes: int | None = None,
+    model: nn.Module, feats: torch.Tensor | Sequence[torch.Tensor], K_feat: torch.Tensor, E: torch.Tensor,
+    depths: torch.Tensor, backend: Backend, direction: str = "forward", chunk: int = 4,
+    crop: tuple[int, int, int, int] | None = None, max_planes: int | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The sweep loop: one sample's crop over the planes, on precomputed features.
 
     Args:
-        model: a :func:`sweepable` model. feats: (N, C, h, w) in the backend's layout (view 0 the reference).
+        model: a :func:`sweepable` model. feats: (N, C, h, w) in the backend's layout (view 0 the reference),
+            or N maps (C, h_v, w_v) of the views' own sizes.
         K_feat: (N, 3, 3) feature-resolution intrinsics. E: (N, 4, 4). depths: (D,) ascending.
         backend: :class:`~rmvsnet.inference.backends.TorchBackend` or ``NativeBackend``.
         direction, chunk: sweep order and planes per step. crop: (y0, y1, x0, x1) feature pixels (all).
@@ -118,7 +123,7 @@ def sweep_features(
         raise InputError(f"direction must be one of {DIRECTIONS}, got {direction!r}")
     if chunk < 1:
         raise InputError(f"chunk must be at least 1, got {chunk}")
-    order = torch.arange(depths.shape[0], device=feats.device)
+    order = torch.arange(depths.shape[0], device=depths.device)
     if direction == "backward":
         order = order.flip(0)
     if max_planes is not None:
@@ -132,9 +137,24 @@ def sweep_features(
     return best[0], index[0], lse[0]
 
 
+def _check_view_list(model: nn.Module, views: list[torch.Tensor]) -> None:
+    """N (B, 3, H_v, W_v) views of different sizes: one batch size, sizes multiples of the feature stride, and
+    a model the engine sweeps (non-streaming models take one stacked tensor)."""
+    if not sweepable(model):
+        name = getattr(model, "regularizer_name", type(model).__name__)
+        raise InputError(f"views of different sizes need a streaming regularizer (gru, spatial, wta), not {name}; "
+                         "resize the images to one size")
+    for v in views:
+        if v.dim() != 4 or v.shape[1] != 3 or v.shape[0] != views[0].shape[0]:
+            raise InputError(f"each view must be (B, 3, H, W) with one B, got {[tuple(x.shape) for x in views]}")
+        if v.shape[-2] % FEATURE_STRIDE or v.shape[-1] % FEATURE_STRIDE:
+            raise InputError(f"image height and width must be multiples of {FEATURE_STRIDE}, got "
+                             f"{v.shape[-2]}x{v.shape[-1]}")
+
+
 def infer(
-    model: nn.Module, images: torch.Tensor, K: torch.Tensor, E: torch.Tensor, depths: torch.Tensor,
-    options: EngineOptions | None = None, *, timings: dict[str, float] | None = None, **overrides,
+    model: nn.Module, images: torch.Tensor | Sequence[torch.Tensor], K: torch.Tensor, E: torch.Tensor,
+    depths: torch.Tensor, options: EngineOptions | None = None, *, timings: dict[str, float] | None = None, **overrides,
 ) -> dict[str, torch.Tensor]:
     """Winner-take-all depth and probability of each reference view, through the engine.
 
@@ -143,7 +163,10 @@ def infer(
             here; ``cnn3d`` runs its own ``infer``), any model with ``feature_net`` and a streaming
             ``regularizer`` (``tileable`` False: untiled, torch backend), or one with an ``infer`` of
             RMVSNet's signature (the ZNCC sweep).
-        images: (B, N, 3, H, W). K: (B, N, 3, 3) full resolution. E: (B, N, 4, 4). depths: (B, D) ascending.
+        images: (B, N, 3, H, W), or N tensors (B, 3, H_v, W_v) for views of different sizes (each view's
+            features at its own size; each source sampled within its own image; outputs at the reference's
+            size; streaming regularizers only). K: (B, N, 3, 3) full resolution, each view's for its size.
+            E: (B, N, 4, 4). depths: (B, D) ascending.
         options: :class:`EngineOptions`; ``overrides`` replace its fields (``infer(..., tile=256)``).
         timings: if given, receives the process CPU seconds of the stages (``features_cpu_s``,
             ``sweep_cpu_s``), their wall seconds (``features_s``, ``sweep_s``), the tile (``tile_px``,
@@ -169,6 +192,14 @@ def infer(
 
     opts = dataclasses.replace(options or EngineOptions(), **overrides)
     tiled = opts.tile is not None or opts.max_memory_gb is not None
+    views = None  # per-view images when their sizes differ
+    if not isinstance(images, torch.Tensor):
+        views = list(images)
+        if len({tuple(v.shape) for v in views}) <= 1:
+            images, views = torch.stack(views, 1), None
+        else:
+            _check_view_list(model, views)
+            images = views[0][:, None].expand(-1, len(views), -1, -1, -1)  # the reference's shape, for the checks
     if not sweepable(model):
         if tiled:
             name = getattr(model, "regularizer_name", type(model).__name__)
@@ -212,7 +243,11 @@ def infer(
     K_feat = intrinsics_scale(K, 1.0 / FEATURE_STRIDE)
     clock = (time.perf_counter(), time.process_time())
     with torch.no_grad():
-        feats = backend.features(model, images, feature_tile)  # (B, N, C, h, w)
+        if views is None:
+            feats = backend.features(model, images, feature_tile)  # (B, N, C, h, w)
+        else:  # each view at its own size: B lists of N maps (C, h_v, w_v)
+            per_view = [backend.features(model, v[:, None], feature_tile)[:, 0] for v in views]
+            feats = [[f[b] for f in per_view] for b in range(B)]
         after_features = (time.perf_counter(), time.process_time())
         num_tiles = 0
         depth = images.new_empty(B, h, w)

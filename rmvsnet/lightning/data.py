@@ -52,8 +52,11 @@ def open_scene(spec: SceneSpec | str, light: int | None = None) -> Scene:
     if isinstance(spec, str):
         spec = SceneSpec(spec)
     if spec.scan is not None:
-        return Scene.dtu_train(spec.root, spec.scan, light if light is not None else (spec.light or 3))
-    return Scene.from_folder(spec.root)
+        scene = Scene.dtu_train(spec.root, spec.scan, light if light is not None else (spec.light or 3))
+    else:
+        scene = Scene.from_folder(spec.root)
+    scene.check_one_size()  # training batches stack a sample's views
+    return scene
 
 
 class MVSDataset(Dataset):

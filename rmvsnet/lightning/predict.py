@@ -93,6 +93,7 @@ class ViewPredictionDataset(Dataset):
         if num_views < 2:
             raise InputError(f"num_views must be at least 2, got {num_views}")
         self.scene = Scene.from_folder(scene_dir)
+        self.scene.check_one_size()  # a sample's views are stacked into one tensor
         self.opts = DepthOptions(num_views=num_views, num_depth=num_depth, auto_depth=auto_depth,
                                  inverse_depth=inverse_depth, scale=scale)
         ids = list(views) if views else [v for v in self.scene.ids if self.scene.views[v].sources]

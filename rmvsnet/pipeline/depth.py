@@ -22,7 +22,13 @@ import torch
 from rmvsnet.data.io import CamFile, read_pfm, write_cam, write_pfm
 from rmvsnet.data.scene import LoadedView, Scene
 from rmvsnet.errors import InputError
-from rmvsnet.geometry import depth_hypotheses, intrinsics_scale, num_depth_from_resolution
+from rmvsnet.geometry import (
+    depth_hypotheses,
+    intrinsics_scale,
+    num_depth_from_resolution,
+    quarter_turn,
+    quarter_turns_to_match,
+)
 from rmvsnet.pipeline.provenance import (
     PINNED_WARN_FRACTION,
     model_identity,
@@ -34,7 +40,7 @@ from rmvsnet.pipeline.provenance import (
     view_identity,
     write_record,
 )
-from rmvsnet.pipeline.refine import RefinementConfig, RefinementInputs, refine
+from rmvsnet.pipeline.refine import RefinementConfig, RefinementInputs, padded_sources, refine
 
 __all__ = ["DEPTH_WRITES", "DepthOptions", "ViewDepth", "check_depth_output", "check_memory", "check_views",
            "choose_num_depth", "estimate_view_depth", "planned_num_depth", "planned_size", "recorded_outputs",
@@ -194,18 +200,42 @@ def check_depth_output(scene: Scene | str | Path, out: str | Path, writes: tuple
 
 
 def check_views(scene: Scene, views: list[LoadedView], ids: list[int]) -> None:
-    """The loaded views of one sample (reference first) share one size, are finite and at least 16×16."""
-    H, W = views[0].image.shape[:2]
-    for v in views[1:]:
-        if v.image.shape[:2] != (H, W):
-            raise InputError(
-                f"image is {v.image.shape[1]}x{v.image.shape[0]} but reference view {ids[0]} is {W}x{H}; "
-                "all views of a sample must share one size", scene.views[v.id].image_path)
+    """The loaded views of one sample (reference first) are finite and at least 16×16. Their sizes may
+    differ (portrait and landscape photos): each view keeps its own size and intrinsics."""
     for v in views:
         if not np.isfinite(v.image).all():
             raise InputError("image contains non-finite values", scene.views[v.id].image_path)
-    if H < 16 or W < 16:
-        raise InputError(f"image is {W}x{H}; at least 16x16 is needed", scene.views[ids[0]].image_path)
+        H, W = v.image.shape[:2]
+        if H < 16 or W < 16:
+            raise InputError(f"image is {W}x{H}; at least 16x16 is needed", scene.views[v.id].image_path)
+
+
+def turn_to_majority(views: list[LoadedView], scene_E: list[np.ndarray] | None = None
+                     ) -> tuple[list[torch.Tensor], list[torch.Tensor], list[torch.Tensor], int]:
+    """Images (3, H_v, W_v), K and E (float64) of a sample's views, each turned by quarter turns
+    (:func:`rmvsnet.geometry.quarter_turn`) so that all share the roll most of the scene's cameras
+    ``scene_E`` (world→camera; default: the sample's) have, and the reference's turns. Learned features
+    and ZNCC windows are not rotation invariant: an image stored sideways (pixels rotated) among upright
+    ones is matched only once turned like them (:func:`rmvsnet.geometry.quarter_turns_to_match`); ties keep
+    the reference's orientation. The turns permute pixels exactly; K and E follow."""
+    E_ref = torch.from_numpy(views[0].E).double()
+    turns_to = lambda E: int(quarter_turns_to_match(E_ref, torch.from_numpy(np.asarray(E)).double()))  # noqa: E731
+    to_ref = [0] + [turns_to(v.E) for v in views[1:]]
+    votes = to_ref if scene_E is None else [turns_to(E) for E in scene_E]
+    counts = [votes.count(k) for k in range(4)]
+    major = max(range(4), key=lambda k: (counts[k], k == 0))
+    imgs, Ks, Es = [], [], []
+    for v, t in zip(views, to_ref, strict=True):
+        img = torch.from_numpy(v.image).permute(2, 0, 1)
+        K, E = torch.from_numpy(v.K).double(), torch.from_numpy(v.E).double()
+        turns = (t - major) % 4
+        if turns:
+            K, E = quarter_turn(K, E, img.shape[-2], img.shape[-1], turns)
+            img = torch.rot90(img, -turns, (-2, -1)).contiguous()
+        imgs.append(img)
+        Ks.append(K)
+        Es.append(E)
+    return imgs, Ks, Es, (-major) % 4
 
 
 def estimate_view_depth(scene: Scene, ref: int, model: torch.nn.Module, opts: DepthOptions) -> ViewDepth:
@@ -221,15 +251,20 @@ def estimate_view_depth(scene: Scene, ref: int, model: torch.nn.Module, opts: De
     param = next(iter(model.parameters()), None)
     dtype = param.dtype if param is not None else torch.float32
     device = param.device if param is not None else torch.device("cpu")
-    imgs = torch.from_numpy(np.stack([v.image for v in views])).permute(0, 3, 1, 2)[None].to(device, dtype)
-    K = torch.from_numpy(np.stack([v.K for v in views]))[None].to(device, dtype)
-    E = torch.from_numpy(np.stack([v.E for v in views]))[None].to(device, dtype)
+    # (1, 3, H_v, W_v) per view: views of different sizes are passed to the engine one by one
+    per_view, Ks, Es, ref_turns = turn_to_majority(views, [scene.views[v].cam.extrinsic for v in scene.ids])
+    same_size = len({tuple(t.shape) for t in per_view}) == 1
+    per_view = [t[None].to(device, dtype) for t in per_view]
+    imgs = torch.stack(per_view, 1) if same_size else per_view
+    K = torch.stack(Ks)[None].to(device, dtype)
+    E = torch.stack(Es)[None].to(device, dtype)
     hyp = depth_hypotheses(dmin, dmax, D, inverse=opts.inverse_depth).to(device, dtype)
     with torch.no_grad():
         res = _infer(model, imgs, K, E, hyp, opts, scene.views[ref].image_path)
     depth = res["depth"][0]
     prob = res["prob"][0]
-    Kd = intrinsics_scale(K[0, 0].double(), depth.shape[1] / imgs.shape[-1], depth.shape[0] / imgs.shape[-2])
+    H, W = per_view[0].shape[-2:]
+    Kd = intrinsics_scale(K[0, 0].double(), depth.shape[1] / W, depth.shape[0] / H)  # the turned reference's
     refined = None
     if opts.refine:
         if opts.inverse_depth:  # plane spacing at each pixel: d² · Δ(1/d)
@@ -237,16 +272,24 @@ def estimate_view_depth(scene: Scene, ref: int, model: torch.nn.Module, opts: De
         else:
             interval = torch.full_like(depth, (dmax - dmin) / (D - 1)).double()
         # the refinement works in float32 (analytic gradient); K and E stay float64 for the projection
+        src_images, src_sizes = padded_sources(per_view[1:])
         refined = refine(RefinementInputs(
-            ref_image=imgs[:, 0].float(), src_images=imgs[:, 1:].float(), K_ref=K[:, 0].double(),
+            ref_image=per_view[0].float(), src_images=src_images.float(), K_ref=K[:, 0].double(),
             E_ref=E[:, 0].double(), K_src=K[:, 1:].double(), E_src=E[:, 1:].double(), depth=depth[None].float(),
-            interval=interval[None].float(), valid=(depth > 0)[None]), opts.refinement)[0]
+            interval=interval[None].float(), valid=(depth > 0)[None], src_sizes=src_sizes), opts.refinement)[0]
+    if ref_turns:  # back to the reference's own orientation, and its K at the depth resolution
+        h, w = depth.shape
+        Kd, _ = quarter_turn(Kd, E[0, 0].double().cpu(), h, w, -ref_turns)
+        unturn = lambda t: None if t is None else torch.rot90(t, ref_turns, (-2, -1))  # noqa: E731
+        depth, prob, refined = unturn(depth), unturn(prob), unturn(refined)
+        if res.get("index") is not None:
+            res = {**res, "index": unturn(res["index"])}
     clean = lambda t: torch.nan_to_num(t.float(), nan=0.0, posinf=0.0, neginf=0.0).cpu().numpy()  # noqa: E731
     index = res.get("index")
     if index is None:  # a model that returns no plane index: the first hypothesis at or beyond the depth
         index = torch.searchsorted(hyp[0].contiguous(), depth.contiguous()).clamp_max(D - 1)
     pinned = pinned_fraction(index[0] if index.dim() == 3 else index, D, depth > 0)
-    return ViewDepth(ref, clean(depth), clean(prob).clip(0, 1), Kd.numpy(), views[0].E, dmin, dmax, D,
+    return ViewDepth(ref, clean(depth), clean(prob).clip(0, 1), Kd.cpu().numpy(), views[0].E, dmin, dmax, D,
                      None if refined is None else clean(refined), pinned)
 
 
@@ -368,20 +411,22 @@ def _is_streaming(model: torch.nn.Module) -> bool:
     return sweepable(model)
 
 
-def _infer(model: torch.nn.Module, imgs: torch.Tensor, K: torch.Tensor, E: torch.Tensor, hyp: torch.Tensor,
-           opts: DepthOptions, where) -> dict[str, torch.Tensor]:
+def _infer(model: torch.nn.Module, imgs: torch.Tensor | list[torch.Tensor], K: torch.Tensor, E: torch.Tensor,
+           hyp: torch.Tensor, opts: DepthOptions, where) -> dict[str, torch.Tensor]:
     """The network's inference through the engine (:func:`rmvsnet.inference.infer`), tiled when a budget or
     tile is given.
 
-    Shapes: imgs (1, N, 3, H, W), K (1, N, 3, 3), E (1, N, 4, 4), hyp (1, D); returns depth/prob (1, H/4, W/4).
+    Shapes: imgs (1, N, 3, H, W) or N views (1, 3, H_v, W_v) of different sizes, K (1, N, 3, 3), E (1, N, 4, 4),
+    hyp (1, D); returns depth/prob (1, H/4, W/4) of the reference.
     Without a budget, a run whose estimated peak exceeds the memory available fails up front with a
     message naming ``--max-memory`` (the image would not fit in one piece) instead of being killed.
     """
     from rmvsnet.inference import EngineOptions, infer
 
-    _, N, _, H, W = imgs.shape
+    ref = imgs[:, 0] if isinstance(imgs, torch.Tensor) else imgs[0]
+    H, W = ref.shape[-2:]
     D = hyp.shape[1]
-    check_memory(H, W, N, D, opts, where, model, imgs.device)
+    check_memory(H, W, len(K[0]), D, opts, where, model, ref.device)
     engine = EngineOptions(backend=opts.backend, chunk=max(1, min(opts.chunk, D)), tile=opts.tile,
                            max_memory_gb=opts.max_memory_gb)
     try:

@@ -73,6 +73,11 @@ def _colours_at(scene: Scene, vid: int, scale: float, h: int, w: int) -> torch.T
     return F.interpolate(img, size=(h, w), mode="area")[0]  # (3, h, w)
 
 
+def _pad_to(x: torch.Tensor, h: int, w: int) -> torch.Tensor:
+    """(..., h0, w0) → (..., h, w), zeros at the bottom and right."""
+    return F.pad(x, (0, w - x.shape[-1], 0, h - x.shape[-2]))
+
+
 def fuse_scene(scene: Scene, out: str | Path, views: list[int], opts: ReconstructOptions) -> FusedCloud:
     """Filter and fuse the depth maps already written in ``out`` for ``views``."""
     out = Path(out)
@@ -87,11 +92,14 @@ def fuse_scene(scene: Scene, out: str | Path, views: list[int], opts: Reconstruc
         depths.append(torch.from_numpy(d))
         probs.append(p)
         Ks.append(K)
-    shapes = {tuple(d.shape) for d in depths}
-    if len(shapes) != 1:  # different image sizes across views: fuse at a common size is not defined
-        raise ValueError(f"depth maps of different sizes cannot be fused together: {sorted(shapes)}")
-    D = torch.stack(depths).double()
-    P = torch.stack(probs).double()
+    # Views of different sizes (portrait and landscape photos) keep their own sizes: each map is padded at the
+    # bottom and right with depth 0 ("no depth"), which the filters and fusion treat as a pixel outside the
+    # view (sampling a source needs all its bilinear taps to hold a depth), so pixel coordinates, K and every
+    # test are the view's own.
+    sizes = [tuple(d.shape) for d in depths]
+    h, w = max(s[0] for s in sizes), max(s[1] for s in sizes)
+    D = torch.stack([_pad_to(d, h, w) for d in depths]).double()
+    P = torch.stack([_pad_to(p, h, w) for p in probs]).double()
     K = torch.stack(Ks).double()
     E = torch.from_numpy(np.stack([vd.E for vd in vds])).double()
     index = {v: i for i, v in enumerate(views)}
@@ -105,8 +113,8 @@ def fuse_scene(scene: Scene, out: str | Path, views: list[int], opts: Reconstruc
                              min_consistent=opts.min_consistent, valid=mask)
         mask &= g.mask
         fused_depth = torch.where(g.mask, g.mean_depth, D)
-    h, w = D.shape[-2:]
-    colours = torch.stack([_colours_at(scene, v, opts.depth.scale, h, w) for v in views]).double()
+    colours = torch.stack([_pad_to(_colours_at(scene, v, opts.depth.scale, *hw), h, w)
+                           for v, hw in zip(views, sizes, strict=True)]).double()
     cfg = opts.fusion if opts.visibility_fusion else FusionConfig(**{**opts.fusion.__dict__, "visibility": False})
     return fuse_depth_maps(fused_depth, colours, K, E, sources, mask, cfg)
 

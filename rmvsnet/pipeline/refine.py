@@ -53,7 +53,7 @@ from rmvsnet.geometry.refinement import (
     source_gradients,
 )
 
-__all__ = ["RefinementConfig", "RefinementInputs", "refine", "refinement_energy"]
+__all__ = ["RefinementConfig", "RefinementInputs", "padded_sources", "refine", "refinement_energy"]
 
 _QUANTILE_MAX = 1 << 24
 
@@ -161,6 +161,8 @@ class RefinementInputs:
         interval: (B,), a float or (B, h, w): one depth-plane step at each pixel (for inverse-depth
             planes ``ι ≈ d²·(1/d_min − 1/d_max)/(D − 1)``); sets the units of the step and the clamp.
         valid: optional (B, h, w) bool; pixels outside it (and with depth 0) come back as 0.
+        src_sizes: optional (B, S, 2) int (h_i, w_i): sources of different sizes, each zero-padded at the
+            bottom and right to (Hs, Ws) (:func:`padded_sources`); K_src is each source's for its own size.
     """
 
     ref_image: torch.Tensor
@@ -172,6 +174,7 @@ class RefinementInputs:
     depth: torch.Tensor
     interval: torch.Tensor | float
     valid: torch.Tensor | None = None
+    src_sizes: torch.Tensor | None = None
 
     def check(self) -> None:
         check_shape(self.depth, ["B", "H", "W"], "depth")
@@ -195,6 +198,12 @@ class RefinementInputs:
         if self.valid is not None and tuple(self.valid.shape) != tuple(self.depth.shape):
             raise InputError(f"valid must be (B, h, w) like depth {tuple(self.depth.shape)}, "
                              f"got {tuple(self.valid.shape)}")
+        if self.src_sizes is not None:
+            check_shape(self.src_sizes, [B, S, 2], "src_sizes")
+            Hs, Ws = self.src_images.shape[-2:]
+            if bool((self.src_sizes < 1).any() | (self.src_sizes[..., 0] > Hs).any()
+                    | (self.src_sizes[..., 1] > Ws).any()):
+                raise InputError(f"src_sizes must lie within src_images' {Hs}x{Ws}, got {self.src_sizes.tolist()}")
 
 
 def _positive_map(value: torch.Tensor | float, depth: torch.Tensor, ok: torch.Tensor, name: str) -> torch.Tensor:
@@ -239,6 +248,25 @@ def _resize_images(images: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
     return F.interpolate(images, size=size, mode="bilinear", align_corners=False, antialias=shrink)
 
 
+def padded_sources(views: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """Source images (B, C, H_i, W_i) → (B, S, C, Hs, Ws) and, when their sizes differ, ``src_sizes``
+    (B, S, 2): each zero-padded at the bottom and right to the largest (pixel coordinates unchanged).
+
+    Example:
+        >>> x, sizes = padded_sources([torch.ones(1, 3, 4, 6), torch.ones(1, 3, 6, 4)])
+        >>> tuple(x.shape), sizes.tolist(), float(x[0, 1, 0, 0, 5])
+        ((1, 2, 3, 6, 6), [[[4, 6], [6, 4]]], 0.0)
+    """
+    if len({tuple(v.shape) for v in views}) <= 1:
+        return torch.stack(views, 1), None
+    Hs, Ws = max(v.shape[-2] for v in views), max(v.shape[-1] for v in views)
+    out = views[0].new_zeros(views[0].shape[0], len(views), views[0].shape[1], Hs, Ws)
+    for j, v in enumerate(views):
+        out[:, j, :, : v.shape[-2], : v.shape[-1]] = v
+    sizes = torch.tensor([[v.shape[-2], v.shape[-1]] for v in views], dtype=torch.long, device=out.device)
+    return out, sizes[None].expand(out.shape[0], -1, -1).contiguous()
+
+
 def _unit_reference(unit: torch.Tensor, valid: torch.Tensor, quantile: float) -> torch.Tensor:
     """Per batch element, the ``quantile`` of ``unit`` over the valid pixels → (B, 1, 1) (1 where none)."""
     refs = []
@@ -269,6 +297,7 @@ class _Problem:
     A: torch.Tensor  # (B, S, 3, Hp, Wp)
     b: torch.Tensor  # (B, S, 3)
     src_grads: torch.Tensor | None = None  # (B, S, C, 2, Hs', Ws') with image_gradient="kornia"
+    src_sizes: torch.Tensor | None = None  # (B, S, 2) each source's own size within src (padded), if they differ
 
 
 def _prepare(inputs: RefinementInputs, cfg: RefinementConfig, dtype: torch.dtype) -> _Problem:
@@ -294,18 +323,38 @@ def _prepare(inputs: RefinementInputs, cfg: RefinementConfig, dtype: torch.dtype
     photo = grid if ps is None else (max(1, round(H * ps)), max(1, round(W * ps)))
     if photo[0] * photo[1] < grid[0] * grid[1]:  # never coarser than the refinement grid
         photo = grid
-    src_size = (max(1, round(Hs * photo[0] / H)), max(1, round(Ws * photo[1] / W)))
     ref = _resize_images(inputs.ref_image.to(dtype), photo)
-    src = _resize_images(inputs.src_images.to(dtype).reshape(B * S, C, Hs, Ws), src_size).reshape(B, S, C, *src_size)
     Kr = intrinsics_scale(inputs.K_ref.double(), photo[1] / W, photo[0] / H)
-    Ks = intrinsics_scale(inputs.K_src.double(), src_size[1] / Ws, src_size[0] / Hs)
+    src_sizes = None
+    if inputs.src_sizes is None:
+        src_size = (max(1, round(Hs * photo[0] / H)), max(1, round(Ws * photo[1] / W)))
+        src = _resize_images(inputs.src_images.to(dtype).reshape(B * S, C, Hs, Ws), src_size)
+        src = src.reshape(B, S, C, *src_size)
+        Ks = intrinsics_scale(inputs.K_src.double(), src_size[1] / Ws, src_size[0] / Hs)
+    else:  # each source resized from its own size by the reference's photo-grid ratio, then padded again
+        own = inputs.src_sizes.tolist()
+        new = [[(max(1, round(h0 * photo[0] / H)), max(1, round(w0 * photo[1] / W))) for h0, w0 in row] for row in own]
+        src_size = (max(n[0] for row in new for n in row), max(n[1] for row in new for n in row))
+        src = inputs.src_images.new_zeros(B, S, C, *src_size, dtype=dtype)
+        Ks = inputs.K_src.double().clone()
+        for i in range(B):
+            for j in range(S):
+                (h0, w0), (h1, w1) = own[i][j], new[i][j]
+                own_image = inputs.src_images[i, j, None, :, :h0, :w0].to(dtype)
+                src[i, j, :, :h1, :w1] = _resize_images(own_image, (h1, w1))[0]
+                Ks[i, j] = intrinsics_scale(Ks[i, j], w1 / w0, h1 / h0)
+        src_sizes = torch.tensor(new, dtype=torch.long, device=src.device)
     A, b = projection_coefficients(Kr, inputs.E_ref.double(), Ks, inputs.E_src.double(), photo)
 
     # px of motion on the photo grid per unit depth, RMS over the sources that see the pixel
     with torch.no_grad():
         Dp = _upsample_valid(D0, ok_r, photo, "bilinear")
         u, v, _, du, dv = project_depth(Dp.double(), A, b)
-        seen = (u >= 0) & (u <= src_size[1] - 1) & (v >= 0) & (v <= src_size[0] - 1)
+        if src_sizes is None:
+            seen = (u >= 0) & (u <= src_size[1] - 1) & (v >= 0) & (v <= src_size[0] - 1)
+        else:
+            hs, ws = src_sizes[..., 0, None, None], src_sizes[..., 1, None, None]
+            seen = (u >= 0) & (u <= ws - 1) & (v >= 0) & (v <= hs - 1)
         sq = torch.where(seen, du**2 + dv**2, torch.zeros_like(du)).sum(1) / seen.sum(1).clamp_min(1)
         rate = F.interpolate(sq.sqrt()[:, None], size=grid, mode="bilinear", align_corners=False,
                              antialias=photo[0] > grid[0])[:, 0].to(dtype)
@@ -321,7 +370,7 @@ def _prepare(inputs: RefinementInputs, cfg: RefinementConfig, dtype: torch.dtype
                                  torch.where(ok_r, D0, torch.zeros_like(D0)), 2 * cfg.max_offset * iv)
     grads = source_gradients(src) if cfg.image_gradient == "kornia" else None
     return _Problem(ok_r, D0, rho0, unit_rho, step_rho, lo, hi, smooth_unit, step_scale, weights, ref, src,
-                    A.to(dtype), b.to(dtype), grads)
+                    A.to(dtype), b.to(dtype), grads, src_sizes)
 
 
 def _photo_grad_banded(P: _Problem, Dp: torch.Tensor, okp: torch.Tensor, cfg: RefinementConfig) -> torch.Tensor:
@@ -335,7 +384,7 @@ def _photo_grad_banded(P: _Problem, Dp: torch.Tensor, okp: torch.Tensor, cfg: Re
         _, g = photometric_energy_and_gradient(
             Dp[:, a0:a1], P.ref[..., a0:a1, :], P.src, P.A[..., a0:a1, :], P.b, okp[:, a0:a1], cfg.window,
             cfg.zncc_eps, cfg.min_window_fraction, rows=(r0 - a0, r1 - a0), edges=(a0 == 0, a1 == Hp),
-            src_grads=P.src_grads, best=cfg.best_views)
+            src_grads=P.src_grads, best=cfg.best_views, src_sizes=P.src_sizes)
         grad[:, r0:r1] = g
     return grad
 
@@ -347,7 +396,7 @@ def refinement_energy(depth: torch.Tensor, P: _Problem, cfg: RefinementConfig) -
     Dp = _upsample_valid(depth, ok, photo, "bilinear")
     okp = _valid_up(ok, photo)
     e = photometric_energy(torch.where(okp, Dp, torch.zeros_like(Dp)), P.ref, P.src, P.A, P.b, okp, cfg.window,
-                           cfg.zncc_eps, cfg.min_window_fraction, cfg.best_views)
+                           cfg.zncc_eps, cfg.min_window_fraction, cfg.best_views, src_sizes=P.src_sizes)
     if cfg.smoothness > 0:
         e = e + cfg.smoothness * smoothness_energy(depth, P.weights, P.smooth_unit)
     return e

@@ -216,7 +216,8 @@ CASES = [
     ("image-missing", remove(f"images/{LAST:08d}.png"), "no image"),
     ("image-unreadable", write_file(f"images/{LAST:08d}.png", b"this is not a png"), "unreadable"),
     ("image-truncated", truncate(f"images/{LAST:08d}.png", 0.6), "truncated"),
-    ("image-smaller-than-its-cam", resize_image(LAST, (32, 24)), "share one image size"),
+    # views may differ in size (each keeps its own K, tests/pipeline/test_mixed_sizes.py); an image shrunk
+    # without its K shows as a principal point outside it (the next case)
     ("image-tiny-principal-point-outside", lambda s: (resize_image(LAST, (16, 12))(s), cam_path(s))[-1],
      "principal point"),
     ("image-is-directory",
