@@ -47,7 +47,8 @@ def write_upright_photo(src: str | os.PathLike, dst: str | os.PathLike, quality:
     Cameras often store pixels as the sensor read them and put the turn in the EXIF orientation tag;
     viewers apply it, COLMAP does not. A photo with a tag other than 1 is transposed
     (``PIL.ImageOps.exif_transpose``) and re-encoded in ``dst``'s format (JPEG at ``quality``); the
-    tag is dropped. Any other photo is copied byte for byte.
+    orientation tag is dropped, the rest of the EXIF block (camera make, model, focal length: COLMAP's
+    focal-length prior) kept. Any other photo is copied byte for byte.
 
     Returns:
         True when the pixels were turned.
@@ -68,7 +69,9 @@ def write_upright_photo(src: str | os.PathLike, dst: str | os.PathLike, quality:
     fmt = Image.registered_extensions().get(dst.suffix.lower(), "PNG")
     if fmt == "JPEG" and up.mode not in ("RGB", "L"):
         up = up.convert("RGB")
+    exif = up.getexif()
+    exif.pop(EXIF_ORIENTATION, None)
     up.info.pop("exif", None)
     with atomic_path(dst) as tmp:
-        up.save(tmp, format=fmt, **({"quality": quality} if fmt == "JPEG" else {}))
+        up.save(tmp, format=fmt, exif=exif.tobytes(), **({"quality": quality} if fmt == "JPEG" else {}))
     return True

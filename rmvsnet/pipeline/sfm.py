@@ -25,6 +25,17 @@ __all__ = ["SfmReport", "run_sfm"]
 logger = logging.getLogger(__name__)
 
 SFM_MARKER = ".rmvsnet-sfm"  # marks a work folder that run_sfm may overwrite
+EXHAUSTIVE_MAX_VIEWS = 30  # matcher "auto": all pairs up to this many photos, else sequential
+SEQUENTIAL_OVERLAP = 10  # sequential matching: each photo with the next this many
+MIN_FEATURES = 50  # fewer SIFT features: a photo is reported as textureless
+#: Second mapping attempt (COLMAP's defaults in brackets): registration with fewer matches and inliers.
+RELAXED = {"min_num_matches": 8,  # [15] verified matches for a pair to count
+           "init_min_num_inliers": 50,  # [100] inliers of the initial pair
+           "abs_pose_min_num_inliers": 15,  # [30] 2D-3D inliers to register a photo
+           "abs_pose_min_inlier_ratio": 0.15,  # [0.25]
+           "max_reg_trials": 6,  # [3] registration attempts per photo
+           "init_min_tri_angle": 8.0}  # [16] degrees, initial pair
+EXIF_IFD, EXIF_MAKE, EXIF_MODEL, EXIF_FOCAL_LENGTH = 0x8769, 0x010F, 0x0110, 0x920A  # EXIF tags
 
 
 @dataclass
@@ -40,14 +51,14 @@ class SfmReport:
     seconds: dict[str, float]
     conversion: ConversionReport
     unregistered: list[str] = field(default_factory=list)
+    reasons: dict[str, str] = field(default_factory=dict)  # why each unregistered photo was left out
+    attempts: int = 1  # mapping runs (2: the relaxed second attempt ran)
 
     def summary(self) -> str:
         t = ", ".join(f"{k} {v:.1f} s" for k, v in self.seconds.items())
         lines = [f"SfM registered {self.num_registered}/{self.num_images} images in {self.num_models} model(s) "
                  f"(mean reprojection error {self.reprojection_error:.3f} px; {t})"]
-        if self.unregistered:
-            lines.append(f"not registered (left out): {', '.join(self.unregistered[:10])}"
-                         + (" ..." if len(self.unregistered) > 10 else ""))
+        lines += [f"not registered: {n} ({self.reasons.get(n, 'no pose found')})" for n in self.unregistered]
         return "\n".join(lines + [self.conversion.summary()])
 
 
@@ -85,12 +96,77 @@ def _upright_photos(images_dir: Path, names: list[str], staging: Path) -> Path:
     return staging
 
 
+def _same_camera(images_dir: Path, names: list[str]) -> bool:
+    """Whether the photos look like one camera: one image size and one EXIF make, model and focal length."""
+    from PIL import Image
+
+    keys = set()
+    for n in names:
+        try:
+            with Image.open(images_dir / n) as im:
+                exif = im.getexif()
+                sub = exif.get_ifd(EXIF_IFD)
+                keys.add((im.size, exif.get(EXIF_MAKE), exif.get(EXIF_MODEL), sub.get(EXIF_FOCAL_LENGTH)))
+        except Exception:  # PIL raises many types for broken files; COLMAP reports unreadable photos
+            return False
+        if len(keys) > 1:
+            return False
+    return True
+
+
+def _relaxed(mapping):
+    """A copy of the mapper options with lower registration thresholds (second attempt)."""
+    import copy
+
+    m = copy.deepcopy(mapping)
+    m.min_num_matches = RELAXED["min_num_matches"]
+    m.mapper.init_min_num_inliers = RELAXED["init_min_num_inliers"]
+    m.mapper.abs_pose_min_num_inliers = RELAXED["abs_pose_min_num_inliers"]
+    m.mapper.abs_pose_min_inlier_ratio = RELAXED["abs_pose_min_inlier_ratio"]
+    m.mapper.max_reg_trials = RELAXED["max_reg_trials"]
+    m.mapper.init_min_tri_angle = RELAXED["init_min_tri_angle"]
+    return m
+
+
+def _why_unregistered(db_path: Path, names: list[str], registered: set[str]) -> dict[str, str]:
+    """One line per photo SfM left out: no features, no verified match, or matched but not posed."""
+    import pycolmap
+
+    db = pycolmap.Database.open(str(db_path))
+    try:
+        images = {im.image_id: im.name for im in db.read_all_images()}
+        best: dict[str, tuple[int, str]] = {}
+        for pair_id, tvg in zip(*db.read_two_view_geometries(), strict=False):
+            a, b = pycolmap.pair_id_to_image_pair(pair_id)
+            n = int(len(tvg.inlier_matches))
+            for x, y in ((a, b), (b, a)):
+                if images.get(x) and n > best.get(images[x], (0, ""))[0]:
+                    best[images[x]] = (n, images.get(y, "?"))
+        keypoints = {name: int(db.num_keypoints_for_image(iid)) for iid, name in images.items()}
+    finally:
+        db.close()
+    out = {}
+    for n in names:
+        if n in registered:
+            continue
+        k = keypoints.get(n, 0)
+        m, other = best.get(n, (0, ""))
+        if k < MIN_FEATURES:
+            out[n] = f"only {k} SIFT features (textureless, blurred or too small)"
+        elif m == 0:
+            out[n] = f"{k} features, but no geometrically verified match with any other photo (no overlap?)"
+        else:
+            out[n] = (f"{k} features, best {m} verified matches (with {other}), but no pose could be estimated "
+                      "against the model (too little overlap with the registered photos, or a wide baseline)")
+    return out
+
+
 def run_sfm(
     images_dir: str | os.PathLike,
     work_dir: str | os.PathLike,
     out_dir: str | os.PathLike,
     camera_model: str = "SIMPLE_RADIAL",
-    single_camera: bool = True,
+    shared_intrinsics: str = "auto",
     max_image_size: int = 3200,
     num_depth: int | None = None,
     num_sources: int = 10,
@@ -98,26 +174,35 @@ def run_sfm(
     verbose: bool = False,
     progress: Callable[[str], None] | None = None,
     seed: int = 0,
+    matcher: str = "auto",
+    retry: bool = True,
 ) -> SfmReport:
     """Photos → rmvsnet scene with pycolmap on the CPU.
 
-    Stages: SIFT feature extraction, exhaustive matching, incremental mapping (the model with the
-    most registered images is kept), undistortion to pinhole (``pycolmap.undistort_images``), then
-    :func:`colmap_to_scene`. COLMAP's files stay in ``work_dir`` (``database.db``, ``sparse/``,
-    ``undistorted/``; ``upright/``, photos turned by their EXIF orientation, which COLMAP ignores,
-    when any has one) for users who continue in COLMAP; ``work_dir`` must be new, empty or one an
-    earlier run wrote (its contents are replaced). Photos SfM cannot register are left out, listed
-    in the report and logged as a warning.
+    Stages: SIFT feature extraction (the EXIF focal length, when a photo has one, is COLMAP's prior),
+    matching with guided matching (exhaustive up to ``EXHAUSTIVE_MAX_VIEWS`` photos, else sequential
+    in name order), incremental mapping (the model with the most registered images is kept); when
+    photos are left out, a second mapping attempt with relaxed thresholds (:data:`RELAXED`) that
+    continues from that model (registering into it; its poses are refined, not replaced); undistortion
+    to pinhole (``pycolmap.undistort_images``), then :func:`colmap_to_scene`. COLMAP's files stay in
+    ``work_dir`` (``database.db``, ``sparse/``, ``undistorted/``; ``upright/``, photos turned by their
+    EXIF orientation, which COLMAP ignores, when any has one) for users who continue in COLMAP;
+    ``work_dir`` must be new, empty or one an earlier run wrote (its contents are replaced). Photos SfM
+    cannot register are left out, each named with the reason in the report and a warning.
 
     Args:
         images_dir: folder of photos (sub-folders allowed).
         work_dir: folder for COLMAP's files. out_dir: scene folder to write.
         camera_model: COLMAP model estimated during SfM (undistortion makes it pinhole afterwards).
-        single_camera: all photos share one camera (one device, fixed zoom); else one per image.
+        shared_intrinsics: ``yes``: all photos share one camera (one device, fixed zoom); ``no``: one
+            camera per photo; ``auto``: shared when all photos have one size and the same EXIF make,
+            model and focal length.
         max_image_size: feature extraction downsizes larger images to this.
         num_depth, num_sources, depth_margin: passed to :func:`colmap_to_scene`.
         verbose: show COLMAP's own log. progress: called with one line per stage.
         seed: COLMAP's random seed (RANSAC), for repeatable runs.
+        matcher: ``exhaustive``, ``sequential`` (photos in name order, e.g. a video or a walk) or ``auto``.
+        retry: run the relaxed second attempt when photos are left out.
     """
     import pycolmap
 
@@ -134,6 +219,10 @@ def run_sfm(
     except KeyError:
         raise InputError(f"unknown COLMAP camera model {camera_model!r}; choose one of "
                          f"{', '.join(m for m in pycolmap.CameraModelId.__members__ if m != 'INVALID')}") from None
+    if shared_intrinsics not in ("auto", "yes", "no"):
+        raise InputError(f"shared intrinsics must be auto, yes or no, got {shared_intrinsics!r}")
+    if matcher not in ("auto", "exhaustive", "sequential"):
+        raise InputError(f"matcher must be auto, exhaustive or sequential, got {matcher!r}")
     marker = work_dir / SFM_MARKER
     if work_dir.is_dir() and any(work_dir.iterdir()) and not marker.exists():
         raise InputError("work folder exists and was not made by rmvsnet sfm; its database.db, sparse/ and "
@@ -168,14 +257,26 @@ def run_sfm(
         extraction = pycolmap.FeatureExtractionOptions()
         extraction.max_image_size = max_image_size
         extraction.use_gpu = False
-        mode = pycolmap.CameraMode.SINGLE if single_camera else pycolmap.CameraMode.PER_IMAGE
-        stage("features", f"[1/5] extracting SIFT features from {len(names)} images",
+        shared = shared_intrinsics == "yes" or (shared_intrinsics == "auto" and _same_camera(colmap_images, names))
+        mode = pycolmap.CameraMode.SINGLE if shared else pycolmap.CameraMode.PER_IMAGE
+        stage("features", f"[1/5] extracting SIFT features from {len(names)} images "
+              f"({'one shared camera' if shared else 'one camera per photo'})",
               lambda: pycolmap.extract_features(db, colmap_images, image_names=names, camera_mode=mode,
                                                 reader_options=reader, extraction_options=extraction, device=cpu))
         matching = pycolmap.FeatureMatchingOptions()
         matching.use_gpu = False
-        stage("matching", f"[2/5] matching all {len(names) * (len(names) - 1) // 2} image pairs",
-              lambda: pycolmap.match_exhaustive(db, matching_options=matching, device=cpu))
+        matching.guided_matching = True
+        exhaustive = matcher == "exhaustive" or (matcher == "auto" and len(names) <= EXHAUSTIVE_MAX_VIEWS)
+        if exhaustive:
+            stage("matching", f"[2/5] matching all {len(names) * (len(names) - 1) // 2} image pairs",
+                  lambda: pycolmap.match_exhaustive(db, matching_options=matching, device=cpu))
+        else:
+            pairing = pycolmap.SequentialPairingOptions()
+            pairing.overlap = SEQUENTIAL_OVERLAP
+            pairing.loop_detection = False  # needs a vocabulary tree file
+            stage("matching", f"[2/5] matching each photo with the next {SEQUENTIAL_OVERLAP} (name order)",
+                  lambda: pycolmap.match_sequential(db, matching_options=matching, pairing_options=pairing,
+                                                    device=cpu))
         mapping = pycolmap.IncrementalPipelineOptions()
         mapping.random_seed = seed
         models = stage("mapping", "[3/5] incremental mapping",
@@ -185,18 +286,40 @@ def run_sfm(
                              "too few or too textureless (run with --verbose for COLMAP's log)", images_dir)
         best = max(models, key=lambda k: models[k].num_reg_images())
         rec = models[best]
+        attempts = 1
+        if retry and rec.num_reg_images() < len(names):
+            # continue from the largest model with lower thresholds: the left-out photos (and those of the
+            # smaller models) are registered into it, a merge that keeps one frame
+            retry_root = work_dir / "sparse_retry"
+            if retry_root.exists():
+                shutil.rmtree(retry_root)
+            retry_root.mkdir()
+            more = stage("mapping_retry", f"[3/5] {len(names) - rec.num_reg_images()} photo(s) left out: "
+                         "mapping again with relaxed thresholds",
+                         lambda: pycolmap.incremental_mapping(db, colmap_images, retry_root, options=_relaxed(mapping),
+                                                              input_path=sparse_root / str(best)))
+            attempts = 2
+            if more:
+                k = max(more, key=lambda k: more[k].num_reg_images())
+                if more[k].num_reg_images() > rec.num_reg_images():
+                    shutil.rmtree(sparse_root / str(best))
+                    shutil.move(retry_root / str(k), sparse_root / str(best))
+                    rec = more[k]
+            shutil.rmtree(retry_root, ignore_errors=True)
         if len(models) > 1:
             logger.warning("SfM split the photos into %d models; keeping model %s with %d of %d images",
                            len(models), best, rec.num_reg_images(), len(names))
         model_dir = sparse_root / str(best)
-        unregistered = sorted(set(names) - {im.name for im in rec.images.values() if im.has_pose})
-        if unregistered:
-            logger.warning("SfM could not register %d of %d photos; left out: %s", len(unregistered), len(names),
-                           ", ".join(unregistered[:10]) + (" ..." if len(unregistered) > 10 else ""))
+        registered = {im.name for im in rec.images.values() if im.has_pose}
+        reasons = _why_unregistered(db, names, registered)
+        unregistered = sorted(reasons)
+        for n in unregistered:
+            logger.warning("SfM could not register %s: %s", n, reasons[n])
         stage("undistortion", "[4/5] undistorting to pinhole",
               lambda: pycolmap.undistort_images(undist, model_dir, colmap_images))
     conversion = stage("conversion", "[5/5] writing the scene",
                        lambda: colmap_to_scene(undist / "sparse", undist / "images", out_dir, num_depth=num_depth,
                                                num_sources=num_sources, depth_margin=depth_margin))
     return SfmReport(work_dir, model_dir, len(names), rec.num_reg_images(), len(models),
-                     float(rec.compute_mean_reprojection_error()), seconds, conversion, unregistered)
+                     float(rec.compute_mean_reprojection_error()), seconds, conversion, unregistered, reasons,
+                     attempts)

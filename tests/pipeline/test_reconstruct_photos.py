@@ -124,6 +124,7 @@ def test_exif_rotated_photo_is_written_upright(tmp_path, tag, transpose):
     stored = Image.fromarray(up).transpose(transpose)
     exif = Image.Exif()
     exif[0x0112] = tag
+    exif[0x0110] = "TestCam"  # camera model: kept (with the focal length, COLMAP's prior)
     src = tmp_path / "sideways.jpg"
     stored.save(src, quality=95, exif=exif)
     assert Image.open(src).size == (h, w)
@@ -131,7 +132,7 @@ def test_exif_rotated_photo_is_written_upright(tmp_path, tag, transpose):
     assert write_upright_photo(src, dst) is True
     with Image.open(dst) as im:
         assert im.size == (w, h)
-        assert im.getexif().get(0x0112, 1) == 1
+        assert im.getexif().get(0x0112, 1) == 1 and im.getexif().get(0x0110) == "TestCam"
     diff = np.abs(read_image(dst) - up.astype(np.float32) / 255)
     assert diff.mean() < 0.03  # two JPEG encodings at quality 95
     # the wrong turn is far off (the check can tell)

@@ -1,0 +1,85 @@
+"""Photos only → ``run_sfm`` (pycolmap, CPU) on generated scenes of several kinds: how many views register and
+how close the cameras are to the ground truth after the similarity that best maps the SfM camera centres
+onto the GT ones (``similarity_from_points``). Rotation error: the angle of R_gt R_sfmᵀ after alignment,
+per view; position error: distance of the aligned centre to the GT centre, over the spread (mean distance of
+the GT centres to their centroid). Prints a markdown table.
+
+    python benchmarks/sfm_cameras.py --kinds objects,walk,wide,ring --views 8,30 --seeds 0 --size 640x512
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from rmvsnet.data.io import read_cam
+from rmvsnet.data.synthetic import generate_scene
+from rmvsnet.geometry import camera_centers, similarity_from_points
+from rmvsnet.pipeline.sfm import run_sfm
+
+
+def camera_errors(gt_dir: Path, sfm_dir: Path) -> tuple[int, float, float]:
+    """(views compared, max rotation error in degrees, max centre error / spread) after alignment."""
+    names = json.loads((sfm_dir / "views.json").read_text())
+    keys = sorted(names, key=int)
+    stems = [names[k]["name"].rsplit(".", 1)[0] for k in keys]
+    E_sfm = torch.from_numpy(np.stack([read_cam(sfm_dir / "cams" / f"{int(k):08d}_cam.txt").extrinsic
+                                       for k in keys])).double()
+    E_gt = torch.from_numpy(np.stack([read_cam(gt_dir / "cams" / f"{s}_cam.txt").extrinsic for s in stems])).double()
+    C_sfm, C_gt = camera_centers(E_sfm), camera_centers(E_gt)
+    s, R, t = similarity_from_points(C_sfm[None], C_gt[None])
+    spread = float((C_gt - C_gt.mean(0)).norm(dim=-1).mean())
+    pos = float((s[0] * C_sfm @ R[0].T + t[0] - C_gt).norm(dim=-1).max()) / spread
+    # world_gt = s R world_sfm + t, so R_cam_gt ≈ R_cam_sfm Rᵀ
+    dR = E_gt[:, :3, :3] @ (E_sfm[:, :3, :3] @ R[0].T).transpose(-1, -2)
+    cos = ((dR.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1)
+    return len(keys), float(torch.rad2deg(torch.arccos(cos)).max()), pos
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--kinds", default="objects,walk,wide,ring")
+    p.add_argument("--views", default="8", help="comma-separated view counts")
+    p.add_argument("--seeds", default="0")
+    p.add_argument("--size", default="640x512")
+    p.add_argument("--matcher", default="auto", choices=("auto", "exhaustive", "sequential"))
+    p.add_argument("--shared-intrinsics", default="auto", choices=("auto", "yes", "no"))
+    p.add_argument("--no-retry", action="store_true", help="no second mapping attempt with relaxed thresholds")
+    p.add_argument("--work", default=os.path.join(tempfile.gettempdir(), "rmvsnet_sfm_cameras"))
+    a = p.parse_args()
+    W, H = map(int, a.size.split("x"))
+    rows = []
+    for kind in a.kinds.split(","):
+        for V in map(int, a.views.split(",")):
+            for seed in map(int, a.seeds.split(",")):
+                root = Path(a.work) / f"{kind}_{V}_{seed}_{W}x{H}"
+                gt_dir = root / "scene"
+                if not (gt_dir / "pair.txt").exists():
+                    generate_scene(gt_dir, seed=seed, num_views=V, size=(W, H), kind=kind, gt_samples=2000)
+                t0 = time.time()
+                rep = run_sfm(gt_dir / "images", root / "colmap", root / "sfm_scene", matcher=a.matcher,
+                              shared_intrinsics=a.shared_intrinsics, retry=not a.no_retry, progress=lambda _: None)
+                secs = time.time() - t0
+                n, rot, pos = camera_errors(gt_dir, root / "sfm_scene")
+                rows.append((kind, V, seed, rep.num_registered, len(rep.conversion.views), rot, pos,
+                             rep.reprojection_error, rep.attempts, secs))
+                print(rows[-1], flush=True)
+    print(f"\n{W}x{H}, matcher {a.matcher}, shared intrinsics {a.shared_intrinsics}, "
+          f"retry {'off' if a.no_retry else 'on'}")
+    print("| kind | views | seed | registered | in scene | max rotation error (°) | max centre error / spread | "
+          "reprojection (px) | attempts | SfM s |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for kind, V, seed, reg, n, rot, pos, rep_err, att, secs in rows:
+        print(f"| {kind} | {V} | {seed} | {reg}/{V} | {n} | {rot:.3f} | {100 * pos:.2f} % | {rep_err:.3f} | {att} | "
+              f"{secs:.0f} |")
+
+
+if __name__ == "__main__":
+    main()
