@@ -44,6 +44,9 @@ def add_parser(sub) -> None:
     p.add_argument("--no-photometric", action="store_true", help="skip the photometric filter (ablation)")
     p.add_argument("--no-geometric", action="store_true", help="skip the geometric filter (ablation)")
     p.add_argument("--no-visibility", action="store_true", help="plain union instead of visibility fusion (ablation)")
+    from rmvsnet.cli.sfm import add_sfm_arguments
+
+    add_sfm_arguments(p, prefix="sfm-")  # used when SCENE is a folder of photos
 
 
 def run(args: argparse.Namespace) -> int:
@@ -63,8 +66,10 @@ def run(args: argparse.Namespace) -> int:
     )
     photos = find_photos(args.scene)
     if photos is not None:
+        from rmvsnet.cli.sfm import sfm_options
+
         res = reconstruct_photos(photos, args.out, load_model(args.regularizer, args.weights), opts,
-                                 say=lambda line: print(line, file=sys.stderr))
+                                 sfm_options=sfm_options(args), say=lambda line: print(line, file=sys.stderr))
         print(res.summary())
         return 0
     from rmvsnet.pipeline.depth import check_depth_output

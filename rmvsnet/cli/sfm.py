@@ -10,11 +10,28 @@ from rmvsnet.cli._common import SEED, int_range, num_depth_type
 CAMERA_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV", "FULL_OPENCV")
 
 
+def add_sfm_arguments(p: argparse.ArgumentParser, prefix: str = "") -> None:
+    """The SfM choices ``sfm`` and ``reconstruct`` (given photos) share; ``prefix`` names them there."""
+    p.add_argument(f"--{prefix}matcher", dest="sfm_matcher", choices=("auto", "exhaustive", "sequential"),
+                   default="auto", help="feature matching: all pairs, or each photo with the next 10 in name order "
+                   "(a video, a walk); auto: all pairs up to 30 photos")
+    p.add_argument("--shared-intrinsics", choices=("auto", "yes", "no"), default="auto",
+                   help="one camera for all photos (one device, fixed zoom); auto: when all have one size and the "
+                   "same EXIF make, model and focal length")
+
+
+def sfm_options(args: argparse.Namespace) -> dict:
+    """run_sfm keyword arguments from :func:`add_sfm_arguments`' options."""
+    shared = "no" if getattr(args, "per_image_camera", False) else args.shared_intrinsics
+    return {"matcher": args.sfm_matcher, "shared_intrinsics": shared}
+
+
 def add_parser(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser(
         "sfm",
         help="structure from motion on a folder of photos (pycolmap, CPU), then convert to a scene",
-        description="Run COLMAP's SIFT extraction, exhaustive matching, incremental mapping and undistortion "
+        description="Run COLMAP's SIFT extraction, matching, incremental mapping (again with relaxed thresholds "
+        "when photos are left out) and undistortion "
         "(pycolmap, CPU) on IMAGES_DIR, then write the scene to SCENE (images/, cams/, pair.txt, views.json). "
         "COLMAP's files stay in SCENE/colmap/. Next: rmvsnet reconstruct SCENE -o OUT.",
     )
@@ -22,8 +39,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("-o", "--out", required=True, metavar="SCENE", help="scene folder to write")
     p.add_argument("--camera-model", choices=CAMERA_MODELS, default="SIMPLE_RADIAL",
                    help="camera model estimated by SfM; undistortion makes it pinhole")
+    add_sfm_arguments(p)
     p.add_argument("--per-image-camera", action="store_true",
-                   help="one camera per photo (zoom, several devices); default: all photos share one camera")
+                   help="the same as --shared-intrinsics no (one camera per photo: zoom, several devices)")
     p.add_argument("--max-image-size", type=int_range(16, 1 << 16), default=3200,
                    help="feature extraction downsizes larger photos to this")
     p.add_argument("--work-dir", help="folder for COLMAP's files (default: SCENE/colmap)")
@@ -45,7 +63,7 @@ def run(args: argparse.Namespace) -> int:
     if args.work_dir:
         check_output_folder(args.work_dir, inputs=[args.images])
     report = run_sfm(args.images, args.work_dir or Path(args.out) / "colmap", args.out,
-                     camera_model=args.camera_model, single_camera=not args.per_image_camera,
+                     camera_model=args.camera_model, **sfm_options(args),
                      max_image_size=args.max_image_size, num_depth=args.num_depth, num_sources=args.num_sources,
                      verbose=args.verbose, seed=args.seed, progress=lambda line: print(line, file=sys.stderr))
     print(report.summary())

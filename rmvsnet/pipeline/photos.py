@@ -61,10 +61,12 @@ class PhotosResult:
     reused: bool
     result: ReconstructResult
     unregistered: list[str] = field(default_factory=list)
+    reasons: dict[str, str] = field(default_factory=dict)  # why SfM left each unregistered photo out
     skipped: dict[str, str] = field(default_factory=dict)
 
     def summary(self) -> str:
-        lines = [f"not registered: {n} (structure from motion found no pose for it)" for n in self.unregistered]
+        lines = [f"not registered: {n} ({self.reasons.get(n, 'structure from motion found no pose for it')})"
+                 for n in self.unregistered]
         lines += [f"left out: {n} ({why})" for n, why in self.skipped.items()]
         r = self.result
         lines.append(f"{self.num_registered}/{self.num_photos} photos registered"
@@ -126,9 +128,10 @@ def reconstruct_photos(
     else:
         rep = run_sfm(photos, scene_dir / "colmap", scene_dir, progress=say, **(sfm_options or {}))
         info = {"photos": names, "num_registered": rep.num_registered, "unregistered": rep.unregistered,
+                "reasons": rep.reasons,
                 "skipped": rep.conversion.skipped}
         write_text(done, json.dumps(info, indent=2) + "\n")
     scene = Scene.from_folder(scene_dir)
     res = reconstruct(scene, out, model, opts, progress=progress, own_scene=True)
     return PhotosResult(scene_dir, len(names), int(info["num_registered"]), reused, res,
-                        list(info["unregistered"]), dict(info["skipped"]))
+                        list(info["unregistered"]), dict(info["skipped"]), dict(info.get("reasons", {})))
