@@ -1,8 +1,8 @@
 """Photos only → ``run_sfm`` (pycolmap, CPU) on generated scenes of several kinds: how many views register and
-how close the cameras are to the ground truth after the similarity that best maps the SfM camera centres
-onto the GT ones (``similarity_from_points``). Rotation error: the angle of R_gt R_sfmᵀ after alignment,
-per view; position error: distance of the aligned centre to the GT centre, over the spread (mean distance of
-the GT centres to their centroid). Prints a markdown table.
+how close the cameras are to the ground truth. Position error: distance of each SfM centre, mapped by the
+similarity that best maps the SfM camera centres onto the GT ones (``similarity_from_points``), to its GT
+centre, over the spread (mean distance of the GT centres to their centroid). Rotation error: the angle of
+R_gt (R_sfm G)ᵀ per view, G the least-squares global rotation (gauge-free). Prints a markdown table.
 
     python benchmarks/sfm_cameras.py --kinds objects,walk,wide,ring --views 8,30 --seeds 0 --size 640x512
 """
@@ -37,8 +37,11 @@ def camera_errors(gt_dir: Path, sfm_dir: Path) -> tuple[int, float, float]:
     s, R, t = similarity_from_points(C_sfm[None], C_gt[None])
     spread = float((C_gt - C_gt.mean(0)).norm(dim=-1).mean())
     pos = float((s[0] * C_sfm @ R[0].T + t[0] - C_gt).norm(dim=-1).max()) / spread
-    # world_gt = s R world_sfm + t, so R_cam_gt ≈ R_cam_sfm Rᵀ
-    dR = E_gt[:, :3, :3] @ (E_sfm[:, :3, :3] @ R[0].T).transpose(-1, -2)
+    # rotations gauge-free: after the best global rotation G (R_gt ≈ R_sfm G, least squares over the views;
+    # the centres' similarity pins the rotation poorly when they lie near a line or an arc)
+    U, _, Vt = torch.linalg.svd((E_sfm[:, :3, :3].transpose(-1, -2) @ E_gt[:, :3, :3]).sum(0))
+    G = U @ torch.diag(torch.tensor([1.0, 1.0, float(torch.det(U @ Vt))], dtype=U.dtype)) @ Vt
+    dR = E_gt[:, :3, :3] @ (E_sfm[:, :3, :3] @ G).transpose(-1, -2)
     cos = ((dR.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1)
     return len(keys), float(torch.rad2deg(torch.arccos(cos)).max()), pos
 

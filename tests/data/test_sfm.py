@@ -87,7 +87,7 @@ def test_sfm_registers_every_view_in_name_order(sfm_run):
     assert (sfm_run["root"] / "scene" / "colmap" / "database.db").exists()
     assert "[1/5]" in sfm_run["stderr"] and "[5/5]" in sfm_run["stderr"]  # stage lines
     assert "fusion.cc" not in sfm_run["stderr"] + sfm_run["stdout"]  # COLMAP's own log stays quiet
-    assert "not registered (left out): zz_blank.png" in sfm_run["stdout"]
+    assert "not registered: zz_blank.png (only 0 SIFT features" in sfm_run["stdout"]  # named, with the reason
 
 
 def test_sfm_recovers_the_cameras(sfm_run):

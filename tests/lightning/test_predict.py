@@ -149,6 +149,7 @@ def test_dataset_checks_images_as_depth_does(scene, tmp_path):
     shutil.copytree(scene, bad)
     img = bad / "images" / "00000001.png"
     Image.open(img).resize((32, 24)).save(img)
+    (bad / "depths" / "00000001.pfm").unlink(missing_ok=True)  # else its GT depth's size fails first
     with pytest.raises(InputError, match="share one image size") as e:
         ViewPredictionDataset(bad, num_views=3, num_depth=8)
     assert e.value.path == str(img)
