@@ -156,7 +156,7 @@ def test_mixed_size_scene_reconstructs_as_well_as_the_same_size_scene(scenes, tm
     s, m = metrics["same"], metrics["mixed"]
     print({k: (round(s[k], 4), round(m[k], 4)) for k in ("accuracy", "completeness", "fscore")})
     # the same metric as the same-size scene; the crop removes 19 % of view 2's pixels, so the mixed cloud may be
-    # a little less complete (measured: F 0.315 vs 0.340, accuracy 0.0161 vs 0.0157, 871 vs 968 points)
+    # a little less complete (measured: F 0.333 vs 0.361, accuracy 0.0149 vs 0.0144)
     assert s["fscore"] > 0.25
     assert m["fscore"] >= 0.85 * s["fscore"]
     assert m["accuracy"] <= 1.25 * s["accuracy"]
