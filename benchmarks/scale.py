@@ -204,9 +204,9 @@ def decay(args: argparse.Namespace) -> None:
         torch.manual_seed(0)
         model = RMVSNet().eval()
         if weights:
-            from rmvsnet.weights import load_state
+            from rmvsnet.weights import load_state_into
 
-            model.load_state_dict(load_state(weights, "gru"))
+            load_state_into(model, weights, "gru")
         with torch.no_grad():
             for p in model.regularizer.parameters():
                 p.mul_(gain)

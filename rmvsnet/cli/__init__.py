@@ -40,6 +40,7 @@ COMMANDS = {
     "colmap": "rmvsnet.cli.colmap",
     "sfm": "rmvsnet.cli.sfm",
     "export-colmap": "rmvsnet.cli.export_colmap",
+    "export-weights": "rmvsnet.cli.export_weights",
 }
 LIGHTNING_COMMANDS = ("fit", "validate", "test", "predict")
 EXIT_USER_ERROR = 2

@@ -39,10 +39,22 @@ from rmvsnet.data.io import (
 from rmvsnet.errors import InputError
 from rmvsnet.geometry import intrinsics_scale
 
-__all__ = ["View", "Scene", "LoadedView", "IMAGE_SUFFIXES"]
+__all__ = ["View", "Scene", "LoadedView", "IMAGE_SUFFIXES", "MAX_CAMERA_MAGNITUDE", "MAX_FIELD_OF_VIEW_DEG",
+           "MIN_DEPTH", "MIN_DISPARITY_PX", "check_camera_values"]
 
 #: image suffixes a scene may use, matched without regard to case (``.PNG``, ``.Jpg`` ...)
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
+#: largest magnitude of a camera number (extrinsic, intrinsic, depth range): the network computes in float32
+#: (max 3.4e38), where 1e39 is inf and the products and squares of numbers beyond ~1e15 overflow
+MAX_CAMERA_MAGNITUDE = 1e12
+#: smallest DEPTH_MIN: inverse-depth hypotheses and plane homographies divide by it
+MIN_DEPTH = 1e-12
+#: widest field of view (across the image width or height) a pinhole K may give: fx = 1e-30 px would be 180°
+MAX_FIELD_OF_VIEW_DEG = 179.0
+#: the depth range must move some pixel of a view by at least this much (image pixels) in one of its source
+#: views; below it every depth hypothesis sees the same thing and the "depth" is a constant guess
+MIN_DISPARITY_PX = 1.0
+_PARALLAX_SAMPLES = 8  # depths along each tested ray (part of the range may lie behind a source)
 
 
 @dataclass
@@ -196,7 +208,8 @@ class Scene:
         Checks, in this order: every source id in pair.txt names a view of the scene; every camera
         is valid (:func:`rmvsnet.data.io.validate_cam`) and has a depth range; every image decodes
         completely (a truncated file fails here, not after hours of compute) and its principal point
-        lies inside it (views may differ in size: ``depth`` and ``reconstruct`` keep each view's own;
+        lies inside it; the camera values suit float32 and give parallax
+        (:func:`check_camera_values`) (views may differ in size: ``depth`` and ``reconstruct`` keep each view's own;
         :meth:`check_one_size` is the check for callers that stack a sample's views, e.g. training);
         ground-truth depth PFMs have a complete header and
         data, one channel and the image's size. Non-finite GT depths are allowed: they mean "no
@@ -216,11 +229,12 @@ class Scene:
         sizes: dict[int, tuple[int, int]] = {}
         for vid, v in self.views.items():
             W, H = sizes[vid] = image_size(v.image_path, decode=True)
-            K = v.cam.intrinsic * np.array([[v.intrinsic_scale] * 3] * 2 + [[1, 1, 1]])
+            K = self.image_intrinsic(vid)
             if not (0 < K[0, 2] < W and 0 < K[1, 2] < H):
                 raise InputError(
                     f"principal point ({K[0, 2]:.1f}, {K[1, 2]:.1f}) lies outside the {W}x{H} image "
                     f"{v.image_path.name}; the camera does not match the image size", v.cam_path)
+        check_camera_values(self, sizes)
         for vid, v in self.views.items():
             if v.depth_path is not None:
                 W, H = sizes[vid]
@@ -252,6 +266,11 @@ class Scene:
                         f"image is {w}x{h} but view {other} ({self.views[other].image_path.name}), which it is paired "
                         f"with, is {W}x{H}; views stacked together must share one image size (resize the image and "
                         "scale its cam's K)", self.views[odd].image_path)
+
+    def image_intrinsic(self, vid: int) -> np.ndarray:
+        """View ``vid``'s K (3, 3) at the resolution of its image file: the cam file's, times ``intrinsic_scale``."""
+        v = self.views[vid]
+        return v.cam.intrinsic * np.array([[v.intrinsic_scale] * 3] * 2 + [[1, 1, 1]])
 
     def source_ids(self, ref: int, num_views: int) -> list[int]:
         """The ``num_views − 1`` best source views of ``ref`` (pair.txt order)."""
@@ -306,3 +325,101 @@ class Scene:
         except InputError as e:
             raise InputError(e.message, v.cam_path) from None
         return LoadedView(vid, img, K.numpy(), v.cam.extrinsic.copy(), float(dmin), float(dmax), depth)
+
+
+def check_camera_values(scene: Scene, sizes: dict[int, tuple[int, int]]) -> None:
+    """Check the values of every camera of ``scene`` at once (vectorised) for what would run in float32 as
+    NaN or as a degenerate projection, and come out as a plausible constant depth map with exit code 0.
+
+    Per view: every number of E, K and the depth range within ±:data:`MAX_CAMERA_MAGNITUDE` (a translation of
+    1e39 is finite in float64 but inf in float32) and DEPTH_MIN ≥ :data:`MIN_DEPTH`; a field of view below
+    :data:`MAX_FIELD_OF_VIEW_DEG` (fx = 1e-30 is no pinhole camera); some source view sees part of the depth
+    range in front of it; and parallax: along the rays of the image corners and principal point (the range
+    sampled at 8 inverse depths), the part of the range in front of a source moves across at least
+    :data:`MIN_DISPARITY_PX` of it in at least one source (identical or absurdly distant cameras see none).
+    Views whose d_max comes only from ``--num-depth`` skip the last two checks. The structural checks (finite,
+    orthonormal R, fx > 0, d_min < d_max) are :func:`rmvsnet.data.io.validate_cam`'s.
+
+    Args:
+        scene: its cams read and validated. sizes: view id -> (W, H) of its image file.
+
+    Raises:
+        InputError: naming the first offending view's cam file.
+    """
+    ids = sorted(scene.views)
+    if not ids:
+        return
+    n = len(ids)
+    cams = [scene.views[v].cam for v in ids]
+    E = np.stack([c.extrinsic for c in cams])  # (N, 4, 4)
+    K = np.stack([scene.image_intrinsic(v) for v in ids])  # (N, 3, 3)
+    dmin = np.array([c.depth_min for c in cams], dtype=np.float64)
+    dmax = np.array([np.nan if c.depth_max is None else c.depth_max for c in cams], dtype=np.float64)
+    WH = np.array([sizes[v] for v in ids], dtype=np.float64)  # (N, 2)
+
+    def where(i) -> Path:
+        return scene.views[ids[int(i)]].cam_path
+
+    numbers = np.concatenate([E.reshape(n, 16), np.stack([c.intrinsic for c in cams]).reshape(n, 9),
+                              np.stack([dmin, np.nan_to_num(dmax)], 1)], 1)  # (N, 27), as in the files
+    too_big = np.abs(numbers) > MAX_CAMERA_MAGNITUDE
+    if too_big.any():
+        i, j = np.argwhere(too_big)[0]
+        what = "extrinsic" if j < 16 else "intrinsic" if j < 25 else "depth range"
+        raise InputError(f"{what} value {numbers[i, j]:g} exceeds {MAX_CAMERA_MAGNITUDE:g} in magnitude, beyond what "
+                         "float32 (max 3.4e38) computes with; expected a camera in scene units (rescale the scene)",
+                         where(i))
+    if (dmin < MIN_DEPTH).any():
+        i = np.argmax(dmin < MIN_DEPTH)
+        raise InputError(f"DEPTH_MIN {dmin[i]:g} is below {MIN_DEPTH:g}, beyond what float32 computes with "
+                         "(hypotheses divide by it); expected a depth range in scene units", where(i))
+    with np.errstate(divide="ignore", over="ignore"):
+        fov = np.degrees(2 * np.arctan(WH / 2 / np.stack([K[:, 0, 0], K[:, 1, 1]], 1)))  # (N, 2)
+    if (fov >= MAX_FIELD_OF_VIEW_DEG).any():
+        i, j = np.argwhere(fov >= MAX_FIELD_OF_VIEW_DEG)[0]
+        raise InputError(f"{'fx' if j == 0 else 'fy'}={K[i, j, j]:g} px gives a {fov[i, j]:.1f}° field of view "
+                         f"across the {int(WH[i, j])}-px image {scene.views[ids[i]].image_path.name}; expected a "
+                         f"pinhole K in pixels of this image (field of view < {MAX_FIELD_OF_VIEW_DEG:g}°)", where(i))
+
+    # parallax, for every (view, source) pair at once
+    index = {v: i for i, v in enumerate(ids)}
+    pairs = np.array([(index[v], index[s]) for v in ids for s, _ in scene.views[v].sources if s in index],
+                     dtype=np.int64).reshape(-1, 2)
+    pairs = pairs[np.isfinite(dmax[pairs[:, 0]])]
+    if len(pairs) == 0:
+        return
+    r, s = pairs[:, 0], pairs[:, 1]
+    W, H, cx, cy = WH[r, 0], WH[r, 1], K[r, 0, 2], K[r, 1, 2]
+    zero = np.zeros_like(W)
+    u = np.stack([zero, W - 1, zero, W - 1, cx], 1)  # (P, 5): the corners and the principal point
+    v = np.stack([zero, zero, H - 1, H - 1, cy], 1)
+    rays = np.einsum("pij,pkj->pki", np.linalg.inv(K[r]), np.stack([u, v, np.ones_like(u)], -1))  # (P, 5, 3), z = 1
+    t = np.linspace(0.0, 1.0, _PARALLAX_SAMPLES)
+    depth = 1 / (1 / dmin[r, None] + t * (1 / dmax[r, None] - 1 / dmin[r, None]))  # (P, S), inverse-depth spaced
+    rel = E[s] @ np.linalg.inv(E[r])  # (P, 4, 4): reference camera -> source camera
+    X = np.einsum("pij,pkdj->pkdi", rel[:, :3, :3], rays[:, :, None] * depth[:, None, :, None]) \
+        + rel[:, None, None, :3, 3]  # (P, 5, S, 3) in the source camera
+    x = np.einsum("pij,pkdj->pkdi", K[s], X)
+    seen = X[..., 2] > 0  # in front of the source
+    with np.errstate(divide="ignore", invalid="ignore"):
+        px = np.where(seen[..., None], x[..., :2] / x[..., 2:], np.nan)  # (P, 5, S, 2)
+        span = np.linalg.norm(np.nanmax(px, 2) - np.nanmin(px, 2), axis=-1)  # (P, 5): collinear: first to last
+    span = np.where(seen.sum(2) >= 2, span, -np.inf).max(1)  # (P,)
+    best = np.full(n, -np.inf)
+    np.maximum.at(best, r, span)
+    checked = np.zeros(n, bool)
+    checked[r] = True
+    srcs = lambda i: ", ".join(str(ids[j]) for j in s[r == i][:5])  # noqa: E731
+    behind = checked & (best == -np.inf)
+    if behind.any():
+        i = int(np.argmax(behind))
+        raise InputError(f"view {ids[i]}'s depth range {dmin[i]:g}..{dmax[i]:g} lies behind every one of its source "
+                         f"cameras ({srcs(i)}); expected source views that see it (check the extrinsics: "
+                         "world->camera)", where(i))
+    flat = checked & (best < MIN_DISPARITY_PX)
+    if flat.any():
+        i = int(np.argmax(flat))
+        raise InputError(
+            f"view {ids[i]}'s depth range {dmin[i]:g}..{dmax[i]:g} moves its pixels by at most {best[i]:.2g} px in its "
+            f"source views ({srcs(i)}): no parallax, so depth cannot be told apart; expected cameras that see the "
+            f"depth range shift by >= {MIN_DISPARITY_PX:g} px (not identical, not absurdly far apart)", where(i))

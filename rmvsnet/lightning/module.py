@@ -92,10 +92,10 @@ class RMVSNetModule(pl.LightningModule):
         self.save_hyperparameters()
         self.model = build_model(regularizer)
         if init_weights:
-            from rmvsnet.weights import load_state, shipped_path
+            from rmvsnet.weights import load_state_into, shipped_path
 
             path = shipped_path(regularizer) if init_weights == "shipped" else init_weights
-            self.model.load_state_dict(load_state(path, regularizer))
+            load_state_into(self.model, path, regularizer)
 
     def forward(self, batch: dict, direction: str = "forward") -> dict:
         """The engine's winner-take-all (``depth``, ``prob``, ``index``), as ``rmvsnet depth`` runs it; in

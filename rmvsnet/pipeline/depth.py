@@ -42,9 +42,9 @@ from rmvsnet.pipeline.provenance import (
 )
 from rmvsnet.pipeline.refine import RefinementConfig, RefinementInputs, padded_sources, refine
 
-__all__ = ["DEPTH_WRITES", "DepthOptions", "ViewDepth", "check_depth_output", "check_memory", "check_views",
-           "choose_num_depth", "estimate_view_depth", "planned_num_depth", "planned_size", "recorded_outputs",
-           "run_depth", "view_outputs"]
+__all__ = ["DEPTH_WRITES", "DepthOptions", "ViewDepth", "check_depth_output", "check_finite_output", "check_memory",
+           "check_views", "choose_num_depth", "estimate_view_depth", "planned_num_depth", "planned_size",
+           "recorded_outputs", "run_depth", "view_outputs"]
 
 FEATURE_SCALE = 0.25  # the network predicts at 1/4 resolution
 #: what ``run_depth`` writes in its output folder
@@ -284,13 +284,39 @@ def estimate_view_depth(scene: Scene, ref: int, model: torch.nn.Module, opts: De
         depth, prob, refined = unturn(depth), unturn(prob), unturn(refined)
         if res.get("index") is not None:
             res = {**res, "index": unturn(res["index"])}
-    clean = lambda t: torch.nan_to_num(t.float(), nan=0.0, posinf=0.0, neginf=0.0).cpu().numpy()  # noqa: E731
+    where = scene.views[ref].image_path
+    out = {}
+    for name, t in (("depth", depth), ("probability", prob), ("refined depth", refined)):
+        if t is not None:
+            out[name] = t.float().cpu().numpy()
+            check_finite_output(f"view {ref}'s {name} map", out[name], where)
     index = res.get("index")
     if index is None:  # a model that returns no plane index: the first hypothesis at or beyond the depth
         index = torch.searchsorted(hyp[0].contiguous(), depth.contiguous()).clamp_max(D - 1)
     pinned = pinned_fraction(index[0] if index.dim() == 3 else index, D, depth > 0)
-    return ViewDepth(ref, clean(depth), clean(prob).clip(0, 1), Kd.cpu().numpy(), views[0].E, dmin, dmax, D,
-                     None if refined is None else clean(refined), pinned)
+    return ViewDepth(ref, out["depth"], out["probability"].clip(0, 1), Kd.cpu().numpy(), views[0].E, dmin, dmax, D,
+                     out.get("refined depth"), pinned)
+
+
+def check_finite_output(what: str, values: np.ndarray | torch.Tensor, where=None) -> None:
+    """Fail loudly instead of writing an output (a depth, probability or refined map, fused points) that holds
+    NaN or inf: such values come from broken weights or cameras, and a map "cleaned" of them looks plausible.
+
+    Raises:
+        InputError: one line naming ``what`` (e.g. "view 3's depth map"), how many values are bad, and ``where``.
+
+    Example:
+        >>> check_finite_output("view 0's depth map", np.array([1.0, np.nan]))  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        rmvsnet.errors.InputError: view 0's depth map has 1 non-finite values (NaN or inf) of 2; nothing was ...
+    """
+    values = values.detach().cpu().numpy() if isinstance(values, torch.Tensor) else np.asarray(values)
+    finite = np.isfinite(values)
+    if not finite.all():
+        raise InputError(f"{what} has {int((~finite).sum())} non-finite values (NaN or inf) of {finite.size}; "
+                         "nothing was written for it; expected finite results (check the weights and the "
+                         "cameras)", where)
 
 
 def available_memory_bytes(device: torch.device | str = "cpu") -> int | None:

@@ -19,7 +19,14 @@ import torch.nn.functional as F
 from rmvsnet.data.scene import Scene
 from rmvsnet.errors import RunNotice
 from rmvsnet.geometry import intrinsics_scale
-from rmvsnet.pipeline.depth import DEPTH_WRITES, DepthOptions, check_depth_output, read_view_depth, run_depth
+from rmvsnet.pipeline.depth import (
+    DEPTH_WRITES,
+    DepthOptions,
+    check_depth_output,
+    check_finite_output,
+    read_view_depth,
+    run_depth,
+)
 from rmvsnet.pipeline.filtering import geometric_filter, photometric_mask
 from rmvsnet.pipeline.fusion import FusedCloud, FusionConfig, fuse_depth_maps
 from rmvsnet.pipeline.pictures import render_point_cloud, save_png
@@ -150,6 +157,7 @@ def reconstruct(scene: Scene, out: str | Path, model: torch.nn.Module, opts: Rec
                       stacklevel=2)
         _write_empty_ply(ply)
     else:
+        check_finite_output("the fused point cloud", cloud.points, ply)
         write_ply(ply, cloud.points, cloud.colors)
     # picture of the cloud from the first view's camera, at the image resolution
     v0 = scene.load_view(views[0], scale=opts.depth.scale, with_depth=False)

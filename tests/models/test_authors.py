@@ -192,7 +192,7 @@ def test_shipped_weights_load_strictly():
     fresh = AuthorsRMVSNet()
     missing, unexpected = fresh.load_state_dict(state, strict=True)
     assert not missing and not unexpected
-    meta = torch.load(shipped_path("authors-dtu"), map_location="cpu", weights_only=False)["meta"]
+    meta = torch.load(shipped_path("authors-dtu"), map_location="cpu", weights_only=True)["meta"]
     # the sha256 of the authors' PyTorch port (RMVSNet-pretrained.pth) the file was converted from
     assert meta["source_sha256"] == "544dca49d1ebc560615e2ea0ac6ef0101ab7489c46e92e4a3b591155f4eec331"
     assert (ROOT / "rmvsnet" / "weights" / "LICENSE.authors_dtu").read_text().count("Copyright (c) 2019") == 1

@@ -163,6 +163,11 @@ def write_pfm_raw(rel: str, header: bytes, data: bytes) -> Callable[[Path], Path
     return write_file(rel, header + data)
 
 
+def _same_camera_everywhere(scene: Path) -> None:
+    for v in range(LAST):
+        shutil.copy(cam_path(scene), cam_path(scene, v))
+
+
 PAIR_NO_SOURCE = "4\n0\n0\n1\n1 0 5.0\n2\n1 0 5.0\n3\n1 0 5.0\n"
 BODY = np.zeros((48, 64), "<f4").tobytes()
 
@@ -192,6 +197,15 @@ CASES = [
     ("cam-depth-only-min", edit_cam(_depth_line("1.5")), "only DEPTH_MIN"),
     ("cam-depth-too-many", edit_cam(_depth_line("1 2 3 4 5")), "expected 1-4"),
     ("cam-principal-point-outside", edit_cam(_set(6, 2, "200.0")), "principal point"),
+    # camera values float32 cannot compute with, or without parallax: they gave a constant depth and exit 0
+    ("cam-translation-beyond-float32", edit_cam(_set(1, 3, "1e39")), "float32"),
+    ("cam-focal-beyond-float32", edit_cam(_set(6, 0, "1e39")), "float32"),
+    ("cam-depth-max-beyond-float32", edit_cam(_depth_line("1.5 1e39")), "float32"),
+    ("cam-depth-min-tiny", edit_cam(_depth_line("1e-40 3.0")), "DEPTH_MIN"),
+    ("cam-focal-tiny", edit_cam(_set(6, 0, "1e-30")), "field of view"),
+    ("cam-fy-tiny", edit_cam(_set(7, 1, "1e-30")), "field of view"),
+    ("cam-absurdly-far-behind-its-sources", edit_cam(_set(3, 3, "1e11")), "lies behind every one of its source"),
+    ("cam-all-identical", lambda s: (_same_camera_everywhere(s), cam_path(s, 0))[-1], "no parallax"),
     ("cam-is-directory", lambda s: (cam_path(s).unlink(), cam_path(s).mkdir(), cam_path(s))[-1], "directory"),
     # pair.txt
     ("pair-missing", remove("pair.txt"), "not found"),
