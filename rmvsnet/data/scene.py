@@ -393,13 +393,14 @@ def check_camera_values(scene: Scene, sizes: dict[int, tuple[int, int]]) -> None
     zero = np.zeros_like(W)
     u = np.stack([zero, W - 1, zero, W - 1, cx], 1)  # (P, 5): the corners and the principal point
     v = np.stack([zero, zero, H - 1, H - 1, cy], 1)
-    rays = np.einsum("pij,pkj->pki", np.linalg.inv(K[r]), np.stack([u, v, np.ones_like(u)], -1))  # (P, 5, 3), z = 1
+    rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(K[r]).transpose(0, 2, 1)  # (P, 5, 3), z = 1
     t = np.linspace(0.0, 1.0, _PARALLAX_SAMPLES)
     depth = 1 / (1 / dmin[r, None] + t * (1 / dmax[r, None] - 1 / dmin[r, None]))  # (P, S), inverse-depth spaced
     rel = E[s] @ np.linalg.inv(E[r])  # (P, 4, 4): reference camera -> source camera
-    X = np.einsum("pij,pkdj->pkdi", rel[:, :3, :3], rays[:, :, None] * depth[:, None, :, None]) \
-        + rel[:, None, None, :3, 3]  # (P, 5, S, 3) in the source camera
-    x = np.einsum("pij,pkdj->pkdi", K[s], X)
+    P, S = len(r), _PARALLAX_SAMPLES
+    X = (rays[:, :, None] * depth[:, None, :, None]).reshape(P, 5 * S, 3)
+    X = (X @ rel[:, :3, :3].transpose(0, 2, 1) + rel[:, None, :3, 3]).reshape(P, 5, S, 3)  # in the source camera
+    x = (X.reshape(P, 5 * S, 3) @ K[s].transpose(0, 2, 1)).reshape(P, 5, S, 3)
     seen = X[..., 2] > 0  # in front of the source
     with np.errstate(divide="ignore", invalid="ignore"):
         px = np.where(seen[..., None], x[..., :2] / x[..., 2:], np.nan)  # (P, 5, S, 2)
