@@ -18,6 +18,7 @@ unchanged, after an optional resize by ``scale`` (K scaled with the integer pixe
 from __future__ import annotations
 
 import os
+import warnings
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -402,7 +403,8 @@ def check_camera_values(scene: Scene, sizes: dict[int, tuple[int, int]]) -> None
     X = (X @ rel[:, :3, :3].transpose(0, 2, 1) + rel[:, None, :3, 3]).reshape(P, 5, S, 3)  # in the source camera
     x = (X.reshape(P, 5 * S, 3) @ K[s].transpose(0, 2, 1)).reshape(P, 5, S, 3)
     seen = X[..., 2] > 0  # in front of the source
-    with np.errstate(divide="ignore", invalid="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # rays seen nowhere: all-NaN, ruled out below
         px = np.where(seen[..., None], x[..., :2] / x[..., 2:], np.nan)  # (P, 5, S, 2)
         span = np.linalg.norm(np.nanmax(px, 2) - np.nanmin(px, 2), axis=-1)  # (P, 5): collinear: first to last
     span = np.where(seen.sum(2) >= 2, span, -np.inf).max(1)  # (P,)

@@ -188,7 +188,7 @@ def test_depth_range_that_misses_the_scene_is_warned(template, tmp_path, capsys)
         p = scene / "cams" / f"{v:08d}_cam.txt"
         lines = p.read_text().splitlines()
         cam = read_cam(p)
-        lo = 20 * cam.depth_max
+        lo = 3 * cam.depth_max  # far enough to miss the surface, near enough for parallax (>= 1 px)
         lines[-1] = f"{lo} {lo / 10} 8 {2 * lo}"
         p.write_text("\n".join(lines) + "\n")
         ranges[v] = (lo, 2 * lo)
