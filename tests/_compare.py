@@ -1,4 +1,23 @@
-"""Comparisons of results from different code paths (tolerances, never exact equality)."""
+"""Comparisons of results from different code paths (tolerances, never exact equality), and the
+brute-force references they compare against."""
+
+import math
+
+import numpy as np
+
+
+def bilinear_at(img: np.ndarray, u: float, v: float) -> np.ndarray:
+    """Bilinear sample of ``img`` (C, H, W) at one point (u, v) in pixels, zero outside: numpy float64, the
+    per-pixel reference for the warps."""
+    C, H, W = img.shape
+    x0, y0 = math.floor(u), math.floor(v)
+    out = np.zeros(C)
+    for dy in (0, 1):
+        for dx in (0, 1):
+            x, y = x0 + dx, y0 + dy
+            if 0 <= x < W and 0 <= y < H:
+                out += (1 - abs(u - x)) * (1 - abs(v - y)) * img[:, y, x]
+    return out
 
 
 def assert_same_winner(index, want, scores, atol, label=""):

@@ -5,6 +5,7 @@ against each other, with Kornia ``PinholeCamera`` s or (K, E) tensors, and by gr
 import numpy as np
 import pytest
 import torch
+from _compare import bilinear_at
 from kornia.geometry.transform import warp_perspective
 
 from rmvsnet.geometry import (
@@ -85,17 +86,6 @@ def test_warp_samples_the_source_pixel_it_projects_to(two_cameras):
     assert np.abs(got[mask[0].numpy()] - want[mask[0].numpy()]).max() < 1e-6
 
 
-def _bilinear(img, u, v):
-    """Bilinear sample of img (C, H, W) at one point, zero outside (numpy, float64)."""
-    C, H, W = img.shape
-    x0, y0 = int(np.floor(u)), int(np.floor(v))
-    out = np.zeros(C)
-    for dy in (0, 1):
-        for dx in (0, 1):
-            x, y = x0 + dx, y0 + dy
-            if 0 <= x < W and 0 <= y < H:
-                out += (1 - abs(u - x)) * (1 - abs(v - y)) * img[:, y, x]
-    return out
 
 
 @pytest.mark.parametrize("warp", [warp_to_planes, remap_to_planes], ids=["warp_perspective", "remap"])
@@ -122,7 +112,7 @@ def test_warps_match_bruteforce_projection_and_sampling(two_cameras, warp, camer
                 u, v = uv[y, x]
                 inside = 0 <= u <= Ws - 1 and 0 <= v <= Hs - 1
                 assert bool(mask[0, i, y, x]) == inside
-                want = _bilinear(src[0].numpy(), u, v) if inside else np.zeros(3)
+                want = bilinear_at(src[0].numpy(), u, v) if inside else np.zeros(3)
                 worst = max(worst, float(np.abs(out[0, :, i, y, x].numpy() - want).max()))
     print(f"{warp.__name__} ({cameras}) vs float64 brute force: max |diff| {worst:.1e}")
     assert worst < 1e-9

@@ -10,6 +10,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from _compare import bilinear_at
 from _rigs import one_thread, ring_rig  # noqa: F401 - one_thread is autouse
 from kornia.geometry.camera import PinholeCamera
 
@@ -54,16 +55,6 @@ def test_depth_torch_backend_goes_through_kornia_camera_and_warp(tmp_path, capsy
     assert np.isfinite(depth).all() and (depth > 0).mean() > 0.9
 
 
-def _bilinear(img: np.ndarray, u: float, v: float) -> np.ndarray:
-    C, H, W = img.shape
-    x0, y0 = math.floor(u), math.floor(v)
-    out = np.zeros(C)
-    for dy in (0, 1):
-        for dx in (0, 1):
-            x, y = x0 + dx, y0 + dy
-            if 0 <= x < W and 0 <= y < H:
-                out += (1 - abs(u - x)) * (1 - abs(v - y)) * img[:, y, x]
-    return out
 
 
 def _reference_cost(feats, K, E, depths, crop):
@@ -83,7 +74,7 @@ def _reference_cost(feats, K, E, depths, crop):
                     q = K[v] @ (E[v] @ X)[:3]
                     u_, v_ = q[0] / q[2], q[1] / q[2]
                     ok = q[2] > 0 and 0 <= u_ <= w - 1 and 0 <= v_ <= h - 1
-                    vals.append(_bilinear(feats[v], u_, v_) if ok else np.zeros(C))
+                    vals.append(bilinear_at(feats[v], u_, v_) if ok else np.zeros(C))
                 out[:, i, y - y0, x - x0] = np.var(np.stack(vals), axis=0)
     return out
 
