@@ -99,18 +99,18 @@ def test_every_default_is_shown_once():
 def test_depth_help_shows_defaults(capsys):
     assert main(["depth", "--help"]) == 0
     text = " ".join(capsys.readouterr().out.split())  # unwrap
-    assert "views per reference incl. itself (default: 5)" in text
+    assert "views per reference incl. itself (range: integers 2..1024; default: 5)" in text
     assert "cost regularizer (default: gru)" in text
     assert "variational depth refinement (default: on)" in text
-    assert "depth planes per streaming step (default: 4)" in text
-    assert "(default: 1.0)" in text  # --scale
+    assert "depth planes per streaming step (at most D are used; range: integers 1..4096; default: 4)" in text
+    assert "range: (0, 64]; default: 1.0)" in text  # --scale: its range, then its default
     assert "--auto-depth D from the image resolution (paper supplementary) --uniform-depth" in text  # a flag: none
 
 
 def test_demo_options_without_help_text_still_show_their_default(capsys):
     assert main(["demo", "--help"]) == 0
     text = " ".join(capsys.readouterr().out.split())
-    assert re.search(r"--seed SEED .*\(default: 7\)", text)
+    assert re.search(r"--seed SEED scene seed \(range: integers 0\.\.4294967295; default: 7\)", text)
 
 
 # ---------------------------------------------------------------- configs

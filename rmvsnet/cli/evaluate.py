@@ -66,8 +66,9 @@ def add_parser(sub) -> None:
                    help="the prediction's camera trajectory (with --tanks; left out: the prediction is in the "
                         "scene's reference COLMAP frame)")
     p.add_argument("--name", default=None, help="Tanks and Temples scene name (with --tanks; left out: SCENE_DIR's)")
-    p.add_argument("--tolerances", type=NumberList(positive_float), default=ETH3D_TOLERANCES,
-                   help="ETH3D tolerances in metres, comma-separated")
+    p.add_argument("--tolerances", type=NumberList(positive_float), default=None,
+                   help="ETH3D tolerances in metres, comma-separated (with --eth3d; left out: "
+                        + ",".join(f"{t:g}" for t in ETH3D_TOLERANCES) + ")")
     p.add_argument("--json", action="store_true", help="also print one JSON line (the last line of stdout)")
     p.add_argument("--depths", default=None, metavar="OUT/depths",
                    help="depth folder of a run ({id:08d}_refined.pfm or _init.pfm); needs --scene")
@@ -100,6 +101,8 @@ def _check_options(args: argparse.Namespace) -> str | None:
                              "--eth3d PROJECT")
         if args.scan is not None or args.trajectory is not None or args.name is not None:
             raise InputError("--scan goes with --dtu, --trajectory and --name with --tanks")
+        if args.tolerances is not None:
+            raise InputError("--tolerances goes with --eth3d")
         return None
     if args.gt is not None:
         raise InputError(f"--{protocol} reads the ground truth from the benchmark's files; leave out GT.ply "
@@ -110,6 +113,8 @@ def _check_options(args: argparse.Namespace) -> str | None:
         raise InputError("--scan goes with --dtu")
     if protocol != "tanks" and (args.trajectory is not None or args.name is not None):
         raise InputError("--trajectory and --name go with --tanks")
+    if protocol != "eth3d" and args.tolerances is not None:
+        raise InputError("--tolerances goes with --eth3d")
     if protocol != "dtu" and args.max_dist is not None:
         raise InputError("--max-dist applies to the default comparison and --dtu")
     if args.downsample is not None or (protocol != "tanks" and args.tau is not None):
@@ -175,12 +180,12 @@ def _run_tanks(args, read_ply) -> dict:
 
 def _run_eth3d(args, read_ply) -> dict:
     from rmvsnet.data.benchmarks import eth3d_project, read_meshlab_project
-    from rmvsnet.pipeline.evaluation.eth3d import evaluate_eth3d
+    from rmvsnet.pipeline.evaluation.eth3d import ETH3D_TOLERANCES, evaluate_eth3d
 
     project = eth3d_project(args.eth3d)
     scans = [(read_ply(path)[0], T) for path, T in read_meshlab_project(project)]
     pred, _ = read_ply(args.pred)
-    r = evaluate_eth3d(pred, scans, args.tolerances)
+    r = evaluate_eth3d(pred, scans, ETH3D_TOLERANCES if args.tolerances is None else args.tolerances)
     print(f"ETH3D {project}: prediction {args.pred} ({r['n_pred']} points) vs {len(scans)} scans ({r['n_gt']} points)")
     print("  " + "tolerance".ljust(12) + "accuracy".rjust(12) + "completeness".rjust(14) + "f1".rjust(10))
     for t, a, c, f in zip(r["tolerances"], r["accuracy"], r["completeness"], r["f1"], strict=True):
@@ -206,6 +211,9 @@ def _run_default(args, read_ply) -> dict:
                              "tau (0.5% of its diagonal) is 0; expected points spread over the scene, or give --tau",
                              args.gt) from None
     cloud = evaluate_clouds(pred, gt, tau=tau, downsample=downsample, max_dist=max_dist)
+    if max_dist is not None and min(cloud["n_pred_used"], cloud["n_gt_used"]) == 0:
+        raise InputError(f"no distance between the clouds lies below --max-dist {max_dist:g}, so accuracy and "
+                         "completeness are undefined; expected a --max-dist above the clouds' spacing", args.pred)
     result = {k: cloud[k] for k in CLOUD_KEYS}
     result.update({k: cloud[k] for k in cloud if k not in CLOUD_KEYS})
     result["downsample"], result["max_dist"] = downsample, max_dist

@@ -245,3 +245,20 @@ def test_subprocess_exit_codes(template, tmp_path):
     ]:
         r = run_subprocess(argv)
         assert_user_error(r.returncode, r.stderr, names, out)
+
+
+def test_evaluate_options_that_would_be_ignored_or_leave_nothing(template, tmp_path, capsys):
+    """--tolerances without --eth3d was silently ignored; a --max-dist below every distance printed n/a
+    metrics with exit 0."""
+    from rmvsnet.pipeline.pointcloud import read_ply, write_ply
+
+    gt = template / "gt.ply"
+    rc, _, err = run_cli(capsys, ["evaluate", gt, gt, "--tolerances", "0.01,0.02"])
+    assert_user_error(rc, err, None, match="--tolerances goes with --eth3d")
+    shifted = tmp_path / "shifted.ply"
+    pts = read_ply(gt)[0]
+    write_ply(shifted, pts + 0.1 * (pts.max(0) - pts.min(0)))  # every distance is > 0
+    rc, _, err = run_cli(capsys, ["evaluate", shifted, gt, "--max-dist", "1e-30"])
+    assert_user_error(rc, err, shifted, match="--max-dist")
+    rc, out, _ = run_cli(capsys, ["evaluate", shifted, gt, "--max-dist", "1e30", "--json"])
+    assert rc == 0 and '"accuracy"' in out
