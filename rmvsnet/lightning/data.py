@@ -22,7 +22,7 @@ from torch.utils.data import DataLoader, Dataset, IterableDataset
 from rmvsnet.data.scene import Scene
 from rmvsnet.errors import InputError
 from rmvsnet.geometry import depth_hypotheses, intrinsics_crop
-from rmvsnet.lightning.predict import ViewPredictionDataset, view_prediction_dataloader
+from rmvsnet.lightning.predict import ViewPredictionDataset, predicting_model_id, view_prediction_dataloader
 
 __all__ = ["MVSDataset", "MVSDataModule", "SceneSpec", "depth_at_feature_resolution", "open_scene"]
 
@@ -274,7 +274,8 @@ class MVSDataModule(pl.LightningDataModule):
             raise InputError(f"data.predict_num_depth must be at least 2, got {h.predict_num_depth}")
         ds = ViewPredictionDataset(h.predict_scene, num_views=h.test_num_views, num_depth=h.predict_num_depth,
                                    views=h.predict_views, inverse_depth=h.predict_inverse_depth,
-                                   auto_depth=h.predict_auto_depth, scale=h.scale, skip_complete=h.predict_out)
+                                   auto_depth=h.predict_auto_depth, scale=h.scale, skip_complete=h.predict_out,
+                                   model_id=predicting_model_id(self))
         for sub in ("depths", "cams", "logs"):  # an unwritable output fails now, not after the first view
             prepare_output_folder(Path(h.predict_out) / sub)
         return ds

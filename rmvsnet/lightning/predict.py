@@ -50,7 +50,14 @@ from rmvsnet.pipeline.depth import (
     view_outputs,
     write_view_depth,
 )
-from rmvsnet.pipeline.provenance import model_identity, record_path, view_identity, write_record
+from rmvsnet.pipeline.provenance import (
+    model_identity,
+    notice_plans,
+    plan_view,
+    record_path,
+    view_identity,
+    write_record,
+)
 
 __all__ = [
     "DepthPredictionWriter",
@@ -60,6 +67,14 @@ __all__ = [
     "predict_views",
     "view_prediction_dataloader",
 ]
+
+
+def predicting_model_id(datamodule: pl.LightningDataModule) -> dict | None:
+    """The identity of the model the datamodule's trainer predicts with (its ``model`` attribute when it
+    wraps one, as :class:`~rmvsnet.lightning.module.RMVSNetModule` does), or None outside a trainer."""
+    trainer = getattr(datamodule, "trainer", None)
+    module = getattr(trainer, "lightning_module", None) if trainer is not None else None
+    return None if module is None else model_identity(getattr(module, "model", module))
 
 
 class ViewPredictionDataset(Dataset):
@@ -73,7 +88,10 @@ class ViewPredictionDataset(Dataset):
         inverse_depth: inverse-depth hypotheses (the test-time default) or uniform.
         auto_depth: always use the resolution formula for D.
         scale: resize factor of the images (K follows).
-        skip_complete: an output folder; views whose outputs are all there are left out (resume).
+        skip_complete: an output folder to resume: with ``model_id``, the views whose maps' records there
+            match this scene, model and options are left out (others are recomputed, with one notice per
+            reason, as ``rmvsnet depth`` does); without it, the views whose outputs all exist.
+        model_id: the predicting model's identity (:func:`rmvsnet.pipeline.provenance.model_identity`).
 
     Items: ``images`` (N, 3, H, W) float32 in [0, 1]; ``K`` (N, 3, 3) and ``E`` (N, 4, 4) float64;
     ``depths`` (D,) float64 ascending; ``view`` (), ``depth_min`` (), ``depth_max`` () tensors.
@@ -89,6 +107,7 @@ class ViewPredictionDataset(Dataset):
         auto_depth: bool = False,
         scale: float = 1.0,
         skip_complete: str | os.PathLike | None = None,
+        model_id: dict | None = None,
     ):
         if num_views < 2:
             raise InputError(f"num_views must be at least 2, got {num_views}")
@@ -100,7 +119,14 @@ class ViewPredictionDataset(Dataset):
         for v in ids:  # validate every view before computing any
             self.scene.source_ids(v, num_views)
         if skip_complete is not None:
-            ids = [v for v in ids if not all(p.exists() for p in view_outputs(Path(skip_complete), v, False))]
+            out = Path(skip_complete)
+            if model_id is None:  # no model to compare the records with: the outputs' presence decides
+                ids = [v for v in ids if not all(p.exists() for p in view_outputs(out, v, False))]
+            else:  # reuse only maps whose record matches (the writer records with these same options)
+                plans = [plan_view(out, v, view_identity(self.scene, v, model_id, self.opts),
+                                   recorded_outputs(out, v, False)) for v in ids]
+                notice_plans(plans)
+                ids = [p.view for p in plans if not p.reuse]
         self.views = ids
 
     def __len__(self) -> int:
@@ -195,7 +221,7 @@ class ViewPredictionDataModule(pl.LightningDataModule):
     def setup(self, stage: str | None = None) -> None:
         h = self.hparams
         self.dataset = ViewPredictionDataset(h.scene_dir, h.num_views, h.num_depth, h.views, h.inverse_depth,
-                                             h.auto_depth, h.scale, h.skip_complete)
+                                             h.auto_depth, h.scale, h.skip_complete, predicting_model_id(self))
 
     def predict_dataloader(self) -> DataLoader:
         if self.dataset is None:

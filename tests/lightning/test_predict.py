@@ -184,3 +184,38 @@ def test_predicted_maps_carry_the_record_that_depth_reuses(scene, tmp_path, caps
                  "--views", "3", "--ref", "0", "1"]) == 0
     assert "recomputing" not in capsys.readouterr().err
     assert {p: p.stat().st_mtime_ns for p in (out / "depths").iterdir()} == stamps
+
+
+def test_predict_resume_reuses_only_maps_whose_record_matches(scene, tmp_path):
+    """Resume (``skip_complete``) under a trainer: the same model and options reuse every view; maps made by
+    another model are recomputed with a notice, not trusted because the files exist (#19 item 3)."""
+    import pytorch_lightning as pl
+
+    from rmvsnet.errors import RunNotice
+    from rmvsnet.lightning.predict import ViewPredictionDataModule
+
+    class Module(pl.LightningModule):
+        def __init__(self, model):
+            super().__init__()
+            self.model = model
+
+        def predict_step(self, batch, batch_idx):
+            return predict_views(self.model, batch)
+
+    out = tmp_path / "out"
+
+    def run(model) -> list[int]:
+        writer = DepthPredictionWriter(out)
+        trainer = pl.Trainer(accelerator="cpu", devices=1, use_distributed_sampler=False, logger=False,
+                             enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False,
+                             callbacks=[writer])
+        dm = ViewPredictionDataModule(scene, num_views=3, num_depth=8, views=[0, 1], skip_complete=str(out))
+        trainer.predict(Module(model), datamodule=dm, return_predictions=False)
+        return sorted(writer.written)
+
+    zncc = build_model("zncc").eval()
+    assert run(zncc) == [0, 1]
+    assert run(zncc) == []  # same scene, model and options: both views reused
+    torch.manual_seed(0)
+    with pytest.warns(RunNotice, match="recomputing"):
+        assert run(build_model("wta").eval()) == [0, 1]
