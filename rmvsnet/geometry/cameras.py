@@ -124,8 +124,11 @@ def quarter_turns_to_match(E_ref: torch.Tensor, E_src: torch.Tensor) -> torch.Te
     reference camera's: learned features and ZNCC windows are not rotation invariant, so a portrait
     photo among landscape ones matches only once turned like them.
 
-    The roll is the angle θ of the reference's x axis seen in the source camera (``R_src R_refᵀ e_x``,
-    its x and y); a turn adds 90°, so ``round(−θ / 90°) mod 4`` turns bring it nearest to 0.
+    The roll is the angle θ by which the reference's y axis (image down), seen in the source camera
+    (``R_src R_refᵀ e_y``, its x and y), is turned from the source's own y axis; a turn adds 90°, so
+    ``round(−θ / 90°) mod 4`` turns bring it nearest to 0. The y axis, not the x axis: cameras around an
+    object differ by yaw about the vertical, which keeps the y axis (the x axis of a camera on the far
+    side of a ring points the other way, which is not a roll).
 
     Args:
         E_ref, E_src: (*, 4, 4) world→camera.
@@ -137,11 +140,14 @@ def quarter_turns_to_match(E_ref: torch.Tensor, E_src: torch.Tensor) -> torch.Te
         >>> E = torch.eye(4); _, E1 = quarter_turn(torch.eye(3), E, 8, 8)   # the source turned once
         >>> int(quarter_turns_to_match(E, E)), int(quarter_turns_to_match(E, E1))
         (0, 3)
+        >>> yaw = torch.eye(4); yaw[0, 0] = yaw[2, 2] = -1.0   # the camera on the far side of a ring: no turn
+        >>> int(quarter_turns_to_match(E, yaw))
+        0
     """
     check_shape(E_ref, ["*", 4, 4], "E_ref")
     check_shape(E_src, ["*", 4, 4], "E_src")
-    x = (E_src[..., :3, :3] @ E_ref[..., :3, :3].transpose(-1, -2))[..., :, 0]  # ref's x axis, source frame
-    theta = torch.atan2(x[..., 1], x[..., 0])
+    y = (E_src[..., :3, :3] @ E_ref[..., :3, :3].transpose(-1, -2))[..., :, 1]  # ref's y axis, source frame
+    theta = torch.atan2(-y[..., 0], y[..., 1])  # 0 for (0, 1, *), 90° for (-1, 0, *): one clockwise turn
     return torch.round(-theta / (torch.pi / 2)).long() % 4
 
 

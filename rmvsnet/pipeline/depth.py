@@ -210,18 +210,19 @@ def check_views(scene: Scene, views: list[LoadedView], ids: list[int]) -> None:
             raise InputError(f"image is {W}x{H}; at least 16x16 is needed", scene.views[v.id].image_path)
 
 
-def turn_to_majority(views: list[LoadedView], scene_E: list[np.ndarray] | None = None
+def turn_to_majority(views: list[LoadedView], scene_E: list[np.ndarray] | None = None, turn: bool = True
                      ) -> tuple[list[torch.Tensor], list[torch.Tensor], list[torch.Tensor], int]:
     """Images (3, H_v, W_v), K and E (float64) of a sample's views, each turned by quarter turns
     (:func:`rmvsnet.geometry.quarter_turn`) so that all share the roll most of the scene's cameras
     ``scene_E`` (world→camera; default: the sample's) have, and the reference's turns. Learned features
     and ZNCC windows are not rotation invariant: an image stored sideways (pixels rotated) among upright
     ones is matched only once turned like them (:func:`rmvsnet.geometry.quarter_turns_to_match`); ties keep
-    the reference's orientation. The turns permute pixels exactly; K and E follow."""
+    the reference's orientation. The turns permute pixels exactly; K and E follow. ``turn=False`` turns
+    nothing (the views as stored)."""
     E_ref = torch.from_numpy(views[0].E).double()
     turns_to = lambda E: int(quarter_turns_to_match(E_ref, torch.from_numpy(np.asarray(E)).double()))  # noqa: E731
-    to_ref = [0] + [turns_to(v.E) for v in views[1:]]
-    votes = to_ref if scene_E is None else [turns_to(E) for E in scene_E]
+    to_ref = [0] + [turns_to(v.E) if turn else 0 for v in views[1:]]
+    votes = (to_ref if scene_E is None else [turns_to(E) for E in scene_E]) if turn else [0]
     counts = [votes.count(k) for k in range(4)]
     major = max(range(4), key=lambda k: (counts[k], k == 0))
     imgs, Ks, Es = [], [], []
@@ -252,7 +253,9 @@ def estimate_view_depth(scene: Scene, ref: int, model: torch.nn.Module, opts: De
     dtype = param.dtype if param is not None else torch.float32
     device = param.device if param is not None else torch.device("cpu")
     # (1, 3, H_v, W_v) per view: views of different sizes are passed to the engine one by one
-    per_view, Ks, Es, ref_turns = turn_to_majority(views, [scene.views[v].cam.extrinsic for v in scene.ids])
+    # a non-streaming model stacks the views: one size in, so none is turned (a turn changes a size)
+    turn = _is_streaming(model) or len({v.image.shape for v in views}) > 1
+    per_view, Ks, Es, ref_turns = turn_to_majority(views, [scene.views[v].cam.extrinsic for v in scene.ids], turn)
     same_size = len({tuple(t.shape) for t in per_view}) == 1
     per_view = [t[None].to(device, dtype) for t in per_view]
     imgs = torch.stack(per_view, 1) if same_size else per_view

@@ -18,6 +18,7 @@ converted by ``scripts/convert_authors_weights.py``; MIT licence and attribution
 
 from __future__ import annotations
 
+import io
 import os
 import pathlib
 import pickle
@@ -60,8 +61,10 @@ def save_weights(path: str | os.PathLike, model: torch.nn.Module, regularizer: s
     from rmvsnet.data.io import atomic_path
 
     state = {k: v.detach().float().cpu() if v.is_floating_point() else v.cpu() for k, v in model.state_dict().items()}
-    with atomic_path(path) as tmp:
-        torch.save({"format": FORMAT, "regularizer": regularizer, "state_dict": state, "meta": meta or {}}, tmp)
+    buf = io.BytesIO()  # serialised in memory, written with Python's I/O: a full disk is an OSError naming `path`
+    torch.save({"format": FORMAT, "regularizer": regularizer, "state_dict": state, "meta": meta or {}}, buf)
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        f.write(buf.getvalue())
 
 
 def read_weights_file(path: str | os.PathLike, trust_pickle: bool = False):

@@ -248,3 +248,24 @@ def test_init_weights_of_training_are_checked(tmp_path):
     with pytest.raises(InputError, match="non-finite"):
         RMVSNetModule(regularizer=REG, init_weights=str(w))
 
+
+
+def test_a_full_disk_while_saving_weights_names_the_file(tmp_path, monkeypatch):
+    """torch.save onto a full disk raised torch's RuntimeError without a file name: the bytes now go
+    through Python's I/O, so the error is an OSError naming the target, and nothing is left behind."""
+    import builtins
+    import errno
+
+    import rmvsnet.weights as weights
+
+    real_open = builtins.open
+
+    def full_disk_open(file, mode="r", *args, **kwargs):
+        return real_open("/dev/full" if "w" in mode else file, mode, *args, **kwargs)
+
+    monkeypatch.setattr(weights, "open", full_disk_open, raising=False)  # only rmvsnet.weights' writes see it
+    target = tmp_path / "w.pt"
+    with pytest.raises(OSError) as e:
+        weights.save_weights(target, build_model("gru"), "gru")
+    assert e.value.errno == errno.ENOSPC and e.value.filename == str(target)
+    assert list(tmp_path.iterdir()) == []
