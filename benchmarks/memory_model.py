@@ -4,7 +4,8 @@ estimates (:func:`rmvsnet.inference.estimate_model_memory_bytes`) and what the i
 Each row runs :func:`rmvsnet.inference.infer` (torch backend, one thread, float32, CPU, the shipped weights)
 in a FRESH Python subprocess on random images of a small rig: a warm-up at 32×32 first (the allocator's and
 oneDNN's first buffers), then the resident set size is read ("base"), the inputs are made and the model runs
-once; "measured" is the peak RSS (``ru_maxrss``) − base, the inputs included, as in the estimate. The
+once; "measured" is the peak RSS (``VmHWM``; not ``ru_maxrss``, which Linux carries over from the parent
+process through exec) − base, the inputs included, as in the estimate. The
 pre-check refuses a run when the estimate exceeds 90 % of the available memory, so the estimate should not be
 below the measured peak; repeated runs of a row measure up to ~30 % apart on the shared test machine, and
 ``tests/robustness/test_memory_model.py`` runs the same rows and asserts 0.8 × measured ≤ estimate ≤
@@ -49,11 +50,13 @@ def inputs(H, W, D):
     return images, K, E, torch.linspace(2.0, 4.0, D)[None]
 opts = EngineOptions(backend="torch", chunk=chunk)
 rss = lambda: int(open("/proc/self/statm").read().split()[1]) * resource.getpagesize()
+# the peak of this process's own memory (VmHWM): ru_maxrss would carry over the parent's peak through exec
+hwm = lambda: next(int(ln.split()[1]) * 1024 for ln in open("/proc/self/status") if ln.startswith("VmHWM:"))
 with torch.no_grad():
     infer(model, *inputs(32, 32, 4), opts)  # warm-up: the allocator's and oneDNN's first buffers
     base = rss()
     infer(model, *inputs(H, W, D), opts)
-print(name, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 - base,
+print(name, hwm() - base,
       estimate_model_memory_bytes(model, H, W, N, D, chunk))
 """
 

@@ -189,9 +189,11 @@ RENDER = r"""
 import resource, tempfile
 from rmvsnet.data.synthetic import generate_scene, render_memory_bytes
 rss = lambda: int(open("/proc/self/statm").read().split()[1]) * resource.getpagesize()
+# the peak of this process's own memory (VmHWM): ru_maxrss would carry over the parent's peak through exec
+hwm = lambda: next(int(ln.split()[1]) * 1024 for ln in open("/proc/self/status") if ln.startswith("VmHWM:"))
 base = rss()
 generate_scene(tempfile.mkdtemp(), seed=0, num_views=2, size=(320, 256), supersample=2, gt_points=1000)
-print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 - base, render_memory_bytes((320, 256), 2))
+print(hwm() - base, render_memory_bytes((320, 256), 2))
 """
 
 
