@@ -460,9 +460,10 @@ def _infer(model: torch.nn.Module, imgs: torch.Tensor | list[torch.Tensor], K: t
                            max_memory_gb=opts.max_memory_gb)
     try:
         return infer(model, imgs, K, E, hyp, engine)
-    except InputError as e:  # a budget too small even for the smallest tile: name the view it was for
-        if e.path is None:
-            raise InputError(f"{e.message}; raise --max-memory or reduce --scale / --views", where) from None
+    except InputError as e:  # name the view it was for (and, for a budget too small even for the smallest
+        if e.path is None:    # tile, what to change)
+            hint = "; raise --max-memory or reduce --scale / --views" if "does not fit in" in e.message else ""
+            raise InputError(e.message + hint, where) from None
         raise
 
 
