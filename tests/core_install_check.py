@@ -93,7 +93,8 @@ def check_configs_and_cli() -> None:
     version = subprocess.run([exe, "--version"], capture_output=True, text=True, check=True).stdout
     assert version.startswith("rmvsnet "), version
     help_text = subprocess.run([exe, "depth", "--help"], capture_output=True, text=True, check=True).stdout
-    assert "(default: 5)" in help_text, help_text
+    assert "views per reference incl. itself (range: integers 2..1024; default: 5)" in " ".join(help_text.split()), \
+        help_text
     # training needs the train extra: one line naming it, exit code 2, no traceback
     r = subprocess.run([exe, "fit", "--config", "synthetic"], capture_output=True, text=True)
     assert r.returncode == 2 and "pip install 'rmvsnet[train]'" in r.stderr and "Traceback" not in r.stderr, r.stderr
