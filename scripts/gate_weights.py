@@ -3,8 +3,9 @@
 Compares two ``benchmarks/quality.py --json`` results run with the same settings: the candidate's row
 (``candidate``, from ``--weights``) against the shipped model's row (``gru`` by default). The candidate
 passes when its mean within-1 % over the synthetic families rises and no real-data figure (Motorcycle
-within 1 %, DTU mask coverage and in-hull fraction) falls by more than 0.02. Prints the comparison; exit
-code 0 = promote, 1 = keep the shipped weights.
+within 1 %, DTU mask coverage and in-hull fraction) falls by more than 0.02; a real figure missing from
+either run (e.g. the DTU photos not found) keeps the shipped weights. Prints the comparison; exit code
+0 = promote, 1 = keep the shipped weights.
 
     python benchmarks/quality.py --quick --models candidate --weights training/finetune_gru/last.ckpt --json cand.json
     python scripts/gate_weights.py cand.json shipped.json [--base-model gru]
@@ -35,8 +36,9 @@ def compare(cand: dict, base: dict) -> tuple[bool, list[str]]:
     for where, key in REAL_FIGURES:
         bv = base.get("real", {}).get(where, {}).get(key)
         cv = cand.get("real", {}).get(where, {}).get(key)
-        if bv is None or cv is None:
-            lines.append(f"{where} {key}: not in both runs (skipped)")
+        if bv is None or cv is None:  # a real row that was not measured cannot be shown not to fall
+            ok = False
+            lines.append(f"{where} {key}: not in both runs, so the rule cannot be checked (keep)")
             continue
         falls = cv < bv - REAL_TOLERANCE
         ok &= not falls

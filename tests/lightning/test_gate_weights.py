@@ -20,4 +20,4 @@ def test_promotes_only_when_synthetic_rises_and_no_real_row_falls_by_more_than_0
     assert not gate.compare(_row(0.60, 0.57, 0.45, 0.55), base)[0]  # Motorcycle falls by 0.03
     assert not gate.compare(_row(0.60, 0.60, 0.45, 0.52), base)[0]  # in-hull falls by 0.03
     ok, lines = gate.compare(_row(0.55, 0.60, 0.45, 0.55), {**base, "real": {}})
-    assert ok and any("skipped" in line for line in lines)  # a real row missing from one run is skipped
+    assert not ok and any("cannot be checked" in line for line in lines)  # a real row missing from one run keeps
