@@ -227,16 +227,11 @@ def write_text(path: str | os.PathLike, text: str) -> None:
 
 
 def _read_text(path: str | os.PathLike, what: str) -> str:
-    try:
-        raw = Path(path).read_bytes()
-    except FileNotFoundError:
-        raise InputError(f"file not found; expected {what}", path) from None
-    except IsADirectoryError:
-        raise InputError(f"is a directory; expected {what}", path) from None
-    except PermissionError:
-        raise InputError(f"permission denied; expected a readable {what}", path) from None
-    except OSError as e:
-        raise InputError(f"cannot read ({e.strerror or e.__class__.__name__}); expected {what}", path) from None
+    with open_binary(path, what) as f:
+        try:
+            raw = f.read()
+        except OSError as e:
+            raise InputError(f"cannot read ({e.strerror or e.__class__.__name__}); expected {what}", path) from None
     try:
         return raw.decode("utf-8-sig")  # -sig: a byte-order mark (Windows editors write one) is not text
     except UnicodeDecodeError as e:
@@ -510,13 +505,17 @@ def _pfm_header(f, path) -> tuple[int, int, int, float, int]:
     return w, h, 3 if header == b"PF" else 1, scale, f.tell()
 
 
-def _open_binary(path, what: str):
+def open_binary(path: str | os.PathLike, what: str):
+    """``open(path, "rb")``, with a missing, directory, unreadable or failing file as one
+    :class:`InputError` naming it and ``what`` was expected."""
     try:
         return open(path, "rb")
     except FileNotFoundError:
         raise InputError(f"file not found; expected {what}", path) from None
     except IsADirectoryError:
         raise InputError(f"is a directory; expected {what}", path) from None
+    except PermissionError:
+        raise InputError(f"permission denied; expected a readable {what}", path) from None
     except OSError as e:
         raise InputError(f"cannot read ({e.strerror or e.__class__.__name__}); expected {what}", path) from None
 
@@ -530,7 +529,7 @@ def read_pfm_shape(path: str | os.PathLike) -> tuple[int, int, int]:
         >>> write_pfm(p, np.zeros((3, 5), np.float32)); read_pfm_shape(p)
         (3, 5, 1)
     """
-    with _open_binary(path, "a PFM") as f:
+    with open_binary(path, "a PFM") as f:
         w, h, c, _, start = _pfm_header(f, path)
         size = os.fstat(f.fileno()).st_size
     need = w * h * c * 4
@@ -545,7 +544,7 @@ def read_pfm(path: str | os.PathLike) -> np.ndarray:
     Values are returned as stored, NaN and inf included (ground-truth readers treat them as "no
     depth"). Raises :class:`InputError` for a bad header, a zero size or missing data.
     """
-    with _open_binary(path, "a PFM") as f:
+    with open_binary(path, "a PFM") as f:
         try:
             w, h, c, scale, start = _pfm_header(f, path)
             need = w * h * c * 4

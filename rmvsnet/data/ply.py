@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rmvsnet.data.io import atomic_path
+from rmvsnet.data.io import atomic_path, open_binary
 from rmvsnet.errors import InputError
 
 __all__ = ["PLY_TYPES", "read_ply_file", "write_ply_file"]
@@ -249,17 +249,7 @@ def read_ply_file(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray | Non
         rmvsnet.errors.InputError: ...c.ply: line 2 of the body holds 2 values; expected 3 for element 'vertex'
     """
     path = Path(path)
-    try:
-        f = open(path, "rb")  # noqa: SIM115 - closed below, and InputErrors raised inside
-    except FileNotFoundError:
-        raise InputError(f"file not found; expected {_WHAT}", path) from None
-    except IsADirectoryError:
-        raise InputError(f"is a directory; expected {_WHAT}", path) from None
-    except PermissionError:
-        raise InputError(f"permission denied; expected a readable {_WHAT}", path) from None
-    except OSError as e:
-        raise InputError(f"cannot read ({e.strerror or e.__class__.__name__}); expected {_WHAT}", path) from None
-    with f:
+    with open_binary(path, _WHAT) as f:
         try:
             size = os.fstat(f.fileno()).st_size
             head = f.read(_HEADER_MAX)

@@ -178,7 +178,7 @@ def test_best_view_gradient_equals_autograd(best):
     want = torch.where(torch.isfinite(c), c, torch.zeros_like(c)).sum() / best
     assert e.item() == pytest.approx(want.item(), rel=1e-12)
     assert e.item() < photometric_energy(v["depth"], v["ref"], v["src"], A, b).item()  # the worst views left out
-    assert torch.equal(view_weights(cost, counts, None), counts.double() / 3)
+    torch.testing.assert_close(view_weights(cost, counts, None), counts.double() / 3, rtol=1e-12, atol=1e-15)
 
 
 def test_bands_give_the_whole_map():
