@@ -17,10 +17,10 @@ elif [ -f "$KEEP/last.ckpt" ]; then ckpt=(--ckpt_path "$KEEP/last.ckpt"); fi
 ( while sleep 300; do [ -f "$RUN" ] && cp "$RUN" "$KEEP/last.ckpt.tmp" && mv "$KEEP/last.ckpt.tmp" "$KEEP/last.ckpt"; done ) &
 saver=$!
 trap 'kill $saver 2>/dev/null; [ -f "$RUN" ] && cp "$RUN" "$KEEP/last.ckpt"' EXIT
-# each run's CPU time is appended to $KEEP/cpu_time.log when /usr/bin/time exists (the curve counts CPU hours)
+# NICE (default 15) sets the niceness. Each run's CPU time is appended to $KEEP/cpu_time.log when /usr/bin/time exists (the curve counts CPU hours)
 timer=()
 if [ -x /usr/bin/time ]; then
   timer=(/usr/bin/time -a -o "$KEEP/cpu_time.log" -f "$(date -u +%FT%TZ) start: %e s wall, %U s user, %S s sys")
 fi
-OMP_NUM_THREADS=$THREADS nice -n 15 "${timer[@]}" .venv/bin/rmvsnet fit --config "$CONFIG" "${ckpt[@]}" \
+OMP_NUM_THREADS=$THREADS nice -n ${NICE:-15} "${timer[@]}" .venv/bin/rmvsnet fit --config "$CONFIG" "${ckpt[@]}" \
   --trainer.enable_progress_bar false

@@ -4,7 +4,7 @@
 # scripts/train_background.sh runs this niced in the background and resumes from training/finetune_gru/last.ckpt.
 # Test regime: whole 320x256 images (80x64 feature maps), D = 128 inverse planes, N = 3, both sweep directions;
 # a fresh scene every 4 samples (seeds 0-39999), so no scene repeats. Validation: tuning seeds 40000+ at
-# 320x256, D = 128, 5 views (never the benchmark's held-out seeds >= 50000).
+# 320x256, D = 128, 5 views, one scene per benchmark family, every view (never the held-out seeds >= 50000).
 seed_everything: 0
 trainer:
   accelerator: cpu
@@ -12,7 +12,7 @@ trainer:
   max_steps: 100000
   val_check_interval: 100
   check_val_every_n_epoch: null
-  limit_val_batches: 8
+  limit_val_batches: 1.0
   log_every_n_steps: 5
   gradient_clip_val: 5.0
   num_sanity_val_steps: 0
@@ -54,11 +54,12 @@ data:
     samples_per_scene: 4
     seed_low: 0
     seed_high: 40000
-  synthetic_val:
-  - {seed: 40000, kind: ring, views: 6, size: [320, 256], gt_points: 5000}
-  - {seed: 40001, kind: walk, views: 6, size: [320, 256], gt_points: 5000}
-  - {seed: 40002, kind: ring, views: 6, size: [320, 256], gt_points: 5000}
-  - {seed: 40003, kind: walk, views: 6, size: [320, 256], gt_points: 5000}
+  synthetic_val:  # one tuning scene per benchmark family, every view a batch (25 batches)
+  - {seed: 40010, kind: objects, views: 5, size: [320, 256], gt_points: 5000}
+  - {seed: 40011, kind: walk, views: 5, size: [320, 256], gt_points: 5000}
+  - {seed: 40012, kind: wide, views: 5, size: [320, 256], gt_points: 5000}
+  - {seed: 40013, kind: lowtex, views: 5, size: [320, 256], gt_points: 5000}
+  - {seed: 40014, kind: repeat, views: 5, size: [320, 256], gt_points: 5000}
   num_views: 3
   test_num_views: 5
   num_depth: 128
