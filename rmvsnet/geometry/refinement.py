@@ -57,13 +57,15 @@ _MIN_DEPTH_FRACTION = 1e-3
 
 
 def projection_coefficients(
-    K_ref: torch.Tensor, E_ref: torch.Tensor, K_src: torch.Tensor, E_src: torch.Tensor, size: tuple[int, int]
+    K_ref: torch.Tensor, E_ref: torch.Tensor, K_src: torch.Tensor, E_src: torch.Tensor, size: tuple[int, int],
+    dtype: torch.dtype | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Per-pixel rays ``A`` (B, S, 3, H, W) and offsets ``b`` (B, S, 3): source point ``h = d·A + b``.
 
     Args:
         K_ref: (B, 3, 3) for the (H, W) grid ``size``. E_ref: (B, 4, 4) world→camera.
         K_src: (B, S, 3, 3). E_src: (B, S, 4, 4).
+        dtype: of ``A`` (default: the cameras'); the 3×3 products and ``b`` stay in the cameras' precision.
 
     Example:
         >>> K = torch.tensor([[[2.0, 0, 1], [0, 2.0, 1], [0, 0, 1]]]); E = torch.eye(4)[None]
@@ -79,6 +81,7 @@ def projection_coefficients(
     rel = E_src @ torch.linalg.inv(E_ref)[:, None]  # (B, S, 4, 4) reference → source
     M = K_src @ rel[..., :3, :3] @ torch.linalg.inv(K_ref)[:, None]  # (B, S, 3, 3)
     b = (K_src @ rel[..., :3, 3:])[..., 0]  # (B, S, 3)
+    M = M if dtype is None else M.to(dtype)
     ys, xs = torch.meshgrid(torch.arange(H, dtype=M.dtype, device=M.device),
                             torch.arange(W, dtype=M.dtype, device=M.device), indexing="ij")
     pix = torch.stack([xs, ys, torch.ones_like(xs)])  # (3, H, W)
@@ -132,6 +135,26 @@ def _window_sum(x: torch.Tensor, window: int) -> torch.Tensor:
 
 def _in_image_count(H: int, W: int, window: int, like: torch.Tensor) -> torch.Tensor:
     return _window_sum(torch.ones(1, 1, H, W, dtype=like.dtype, device=like.device), window)[0, 0]
+
+
+def _channel_dot(x: torch.Tensor, y: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
+    """Σ_c x_c·y_c over dim 2 of (B, S, C, H, W) (broadcasting), kept as (B, S, 1, H, W); one pass for C = 1."""
+    if x.shape[2] == 1 and y.shape[2] == 1:
+        return torch.mul(x, y) if out is None else torch.mul(x, y, out=out)
+    return torch.sum(x * y, 2, keepdim=True) if out is None else torch.sum(x * y, 2, keepdim=True, out=out)
+
+
+def _band_in_image_count(H: int, W: int, window: int, edges: tuple[bool, bool], like: torch.Tensor) -> torch.Tensor:
+    """(H, W) in-image pixels of each pixel's window in a band of H rows whose top / bottom is the map's edge
+    where ``edges`` says so (elsewhere the map goes on): the product of the row and column counts."""
+    r = window // 2
+    ys = torch.arange(H, dtype=like.dtype, device=like.device)
+    xs = torch.arange(W, dtype=like.dtype, device=like.device)
+    up = ys.clamp(max=r) if edges[0] else torch.full_like(ys, r)  # rows of the window above, in the map
+    down = (H - 1 - ys).clamp(max=r) if edges[1] else torch.full_like(ys, r)
+    ny = 1 + up + down
+    nx = (xs + r).clamp(max=W - 1) - (xs - r).clamp(min=0) + 1
+    return ny[:, None] * nx[None, :]
 
 
 def _inside(u: torch.Tensor, v: torch.Tensor, Hs: int, Ws: int, src_sizes: torch.Tensor | None = None) -> torch.Tensor:
@@ -306,6 +329,22 @@ def _bilinear_with_gradient(
     return torch.where(m, val, zero), torch.where(m, gu, zero), torch.where(m, gv, zero)
 
 
+def _box_sum(x: torch.Tensor, window: int) -> torch.Tensor:
+    """Sums over a ``window²`` box of (..., H, W), zero outside the map: separable shifted adds in place (the
+    same sums as :func:`_window_sum`, in another order; in place, so no temporaries: on a CPU this is faster
+    than Kornia's filter or a grouped convolution for the photo term's small windows, docs/RESULTS.md)."""
+    r = window // 2
+    y = x.clone()
+    for k in range(1, min(r, x.shape[-1] - 1) + 1):
+        y[..., k:] += x[..., :-k]
+        y[..., :-k] += x[..., k:]
+    z = y.clone()
+    for k in range(1, min(r, x.shape[-2] - 1) + 1):
+        z[..., k:, :] += y[..., :-k, :]
+        z[..., :-k, :] += y[..., k:, :]
+    return z
+
+
 def photometric_energy_and_gradient(
     depth: torch.Tensor,
     ref_image: torch.Tensor,
@@ -322,7 +361,7 @@ def photometric_energy_and_gradient(
     best: int | None = None,
     src_sizes: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """:func:`photometric_energy` and its gradient w.r.t. ``depth``, analytically (no autograd).
+    """:func:`photometric_energy` and its gradient w.r.t. ``depth``, analytically (no autograd graph).
 
     For one view, with window sums Σ over the box around p, ``n = Σ m``, means ``ma = Σ m a / n`` etc.,
     ``s = sqrt(va·vb + eps²)``, ``corr = cov / s``, and ``γ(p) = −w(p) / n(p)`` (w from :func:`view_weights`):
@@ -330,7 +369,10 @@ def photometric_energy_and_gradient(
         ∂E/∂b_c(q) = m(q)·[a_c(q)·Σ(γ/s) − Σ(γ·ma_c/s) − b_c(q)·Σ(γβ) + Σ(γβ·mb_c)],  β = cov·va/s³,
 
     (b the warped source, a the reference; the Σ are box sums around q, the adjoint of the forward
-    box), then ``∂E/∂d(q) = Σ_i Σ_c ∂E/∂b_c(q)·(∂I_c/∂u·∂u/∂d + ∂I_c/∂v·∂v/∂d)``.
+    box), then ``∂E/∂d(q) = Σ_i Σ_c ∂E/∂b_c(q)·(∂I_c/∂u·∂u/∂d + ∂I_c/∂v·∂v/∂d)``. The channel sums of the
+    second moments are taken before the box (``Σ_c`` commutes with it), and the last product is the adjoint
+    of the bilinear sampling w.r.t. the sample position (ATen's ``grid_sampler_2d_backward``: the exact
+    derivative of the interpolation), on the wanted rows only.
 
     Args:
         As in :func:`photometric_cost`, for a band of rows of a larger map when ``rows`` is given:
@@ -350,47 +392,82 @@ def photometric_energy_and_gradient(
     B, S, C, Hs, Ws = src_images.shape
     H, W = depth.shape[-2:]
     r0, r1 = (0, H) if rows is None else rows
+    rad = window // 2
+    q0, q1 = max(0, r0 - rad), min(H, r1 + rad)  # rows whose cost reaches the wanted rows' gradient
+    Q, R, N = q1 - q0, r1 - r0, B * S
     dt = depth.dtype
     ok = torch.isfinite(depth) & (depth > 0)
     if valid is not None:
         ok = ok & valid.bool()
-    d = torch.where(ok, depth, torch.ones_like(depth))
-    u, v, _, du, dv = project_depth(d, A.to(dt), b.to(dt))
-    inside = _inside(u, v, Hs, Ws, src_sizes) & ok[:, None]  # (B, S, H, W)
-    N = B * S
-    grads = None if src_grads is None else src_grads.reshape(N, C, 2, Hs, Ws).to(dt)
-    bw, gu, gv = _bilinear_with_gradient(src_images.reshape(N, C, Hs, Ws).to(dt), u.reshape(N, H, W),
-                                         v.reshape(N, H, W), inside.reshape(N, H, W), grads)
-    m = inside.reshape(N, 1, H, W).to(dt)
-    a = ref_image.to(dt)[:, None].expand(B, S, C, H, W).reshape(N, C, H, W)
-    am = a * m  # warped samples are 0 where m is 0 already
-    stats = _window_sum(torch.cat([am, bw, am * a, bw * bw, am * bw, m], dim=1), window)
-    sa, sb, saa, sbb, sab, n = stats.split([C, C, C, C, C, 1], dim=1)
-    n = n.clamp_min(1e-12)
-    ma, mb = sa / n, sb / n
-    cov = (sab / n - ma * mb).sum(1, keepdim=True)
-    va = (saa / n - ma * ma).sum(1, keepdim=True)
-    vb = (sbb / n - mb * mb).sum(1, keepdim=True)
-    s = torch.sqrt(va * vb + eps**2)
+    d = torch.where(ok, depth, torch.ones_like(depth))[:, None]  # (B, 1, H, W)
+    A = A.to(dt)
+    bb = b.to(dt)[..., None, None]  # (B, S, 3, 1, 1)
+    # the projection (project_depth's, in fewer passes): h = d·A + b, (u, v) = (h_0, h_1)/h_2 in front
+    hz = torch.addcmul(bb[:, :, 2], d, A[:, :, 2])  # (B, S, H, W)
+    front = hz > _MIN_DEPTH_FRACTION * d
+    iz = torch.where(front, hz, torch.ones_like(hz)).reciprocal_()
+    u = torch.addcmul(bb[:, :, 0], d, A[:, :, 0]).mul_(iz)
+    v = torch.addcmul(bb[:, :, 1], d, A[:, :, 1]).mul_(iz)
+    inside = _inside(u, v, Hs, Ws, src_sizes) & front & ok[:, None]  # (B, S, H, W)
+    src = src_images.reshape(N, C, Hs, Ws).to(dt)
+    if src_grads is None:
+        grid = torch.stack([u * (2 / max(Ws - 1, 1)) - 1, v * (2 / max(Hs - 1, 1)) - 1], -1).reshape(N, H, W, 2)
+        bw = F.grid_sample(src, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+    else:
+        grads = src_grads.reshape(N, C, 2, Hs, Ws).to(dt)
+        bw, gu, gv = _bilinear_with_gradient(src, u.reshape(N, H, W), v.reshape(N, H, W), inside.reshape(N, H, W),
+                                             grads)
+    m = inside.to(dt)[:, :, None]  # (B, S, 1, H, W)
+    bw = bw.reshape(B, S, C, H, W).mul_(m)
+    a = ref_image.to(dt)[:, None]  # (B, 1, C, H, W)
+    # window statistics: Σ m·a_c, Σ b_c, Σ m·|a|², Σ |b|², Σ a·b, Σ m (b is 0 where m is)
+    X = torch.empty(B, S, 2 * C + 4, H, W, dtype=dt, device=depth.device)
+    torch.mul(a, m, out=X[:, :, :C])
+    X[:, :, C:2 * C] = bw
+    torch.mul(_channel_dot(a, a), m, out=X[:, :, 2 * C:2 * C + 1])
+    _channel_dot(bw, bw, out=X[:, :, 2 * C + 1:2 * C + 2])
+    _channel_dot(a, bw, out=X[:, :, 2 * C + 2:2 * C + 3])
+    X[:, :, 2 * C + 3:] = m
+    stats = _box_sum(X, window)[..., q0:q1, :]
+    del X
+    sa, sb, saa, sbb, sab, n = stats.split([C, C, 1, 1, 1, 1], dim=2)
+    inv_n = n.clamp_min(1e-12).reciprocal()
+    ma, mb = sa * inv_n, sb * inv_n  # (B, S, C, Q, W)
+    cov = (sab * inv_n).sub_(_channel_dot(ma, mb))  # (B, S, 1, Q, W)
+    va = (saa * inv_n).sub_(_channel_dot(ma, ma))
+    vb = (sbb * inv_n).sub_(_channel_dot(mb, mb))
+    inv_s = torch.addcmul(torch.full_like(va, eps**2), va, vb).rsqrt_()
     # in-image counts of a band: the band's cut sides are not the map's edges
-    count = _in_image_count(H + (0 if edges[0] else window) + (0 if edges[1] else window), W, window, depth)
-    count = count[(0 if edges[0] else window):][:H]
-    counts = (m > 0) & (n >= min_fraction * count - 1e-6)  # (N, 1, H, W)
-    wanted = torch.zeros_like(counts)
-    wanted[..., r0:r1, :] = True
-    cost = torch.where(counts, 1 - cov / s, torch.zeros_like(s))
-    wv = view_weights(cost.reshape(B, S, H, W), counts.reshape(B, S, H, W), best).reshape(N, 1, H, W)
-    energy = torch.where(wanted, wv * cost, torch.zeros_like(cost)).reshape(B, -1).sum(1)
-    gamma = -wv / n  # ∂E/∂corr / n
-    ga = gamma / s
-    gb = gamma * cov * va / s**3
-    back = _window_sum(torch.cat([ga, ga * ma, gb, gb * mb], dim=1), window)
-    Sa, Sma, Sb, Smb = back.split([1, C, 1, C], dim=1)
-    dE_db = m * (a * Sa - Sma - bw * Sb + Smb)  # (N, C, H, W)
-    dbdd = gu * du.reshape(N, 1, H, W) + gv * dv.reshape(N, 1, H, W)
-    grad = (dE_db * dbdd).sum(1).reshape(B, S, H, W).sum(1)
-    grad = torch.where(ok, grad, torch.zeros_like(grad))
-    return energy, grad[:, r0:r1]
+    count = _band_in_image_count(H, W, window, edges, depth)[q0:q1]
+    counts = (m[..., q0:q1, :] > 0) & (n >= min_fraction * count - 1e-6)  # (B, S, 1, Q, W)
+    cost = torch.where(counts, 1 - cov * inv_s, torch.zeros_like(cov))
+    wv = view_weights(cost[:, :, 0], counts[:, :, 0], best)[:, :, None]  # (B, S, 1, Q, W)
+    energy = (wv * cost)[..., r0 - q0:r1 - q0, :].reshape(B, -1).sum(1)
+    gamma = -wv * inv_n  # ∂E/∂corr / n
+    ga = gamma * inv_s
+    gb = gamma * cov * va * inv_s**3
+    Y = torch.empty(B, S, 2 * C + 2, Q, W, dtype=dt, device=depth.device)
+    Y[:, :, :1] = ga
+    torch.mul(ga, ma, out=Y[:, :, 1:C + 1])
+    Y[:, :, C + 1:C + 2] = gb
+    torch.mul(gb, mb, out=Y[:, :, C + 2:])
+    back = _box_sum(Y, window)[..., r0 - q0:r1 - q0, :]
+    Sa, Sma, Sb, Smb = back.split([1, C, 1, C], dim=2)
+    w0 = slice(r0, r1)
+    dE_db = (a[..., w0, :] * Sa).sub_(Sma).sub_(bw[..., w0, :] * Sb).add_(Smb).mul_(m[..., w0, :])  # (B, S, C, R, W)
+    izw, uw, vw = iz[..., w0, :], u[..., w0, :], v[..., w0, :]
+    du = (A[:, :, 0, w0] - uw * A[:, :, 2, w0]).mul_(izw)  # (B, S, R, W)
+    dv = (A[:, :, 1, w0] - vw * A[:, :, 2, w0]).mul_(izw)
+    if src_grads is None:  # Σ_c ∂E/∂b_c·∂I_c/∂(u, v): the adjoint of the sampling w.r.t. the grid
+        _, gg = torch.ops.aten.grid_sampler_2d_backward(dE_db.reshape(N, C, R, W), src, grid[:, w0].contiguous(),
+                                                         0, 0, True, [False, True])
+        gg = gg.reshape(B, S, R, W, 2)
+        grad = (gg[..., 0] * du).mul_(2 / max(Ws - 1, 1)).add_((gg[..., 1] * dv).mul_(2 / max(Hs - 1, 1))).sum(1)
+    else:
+        ge = lambda g: (dE_db * g.reshape(B, S, C, H, W)[..., w0, :]).sum(2)  # noqa: E731
+        grad = (ge(gu) * du + ge(gv) * dv).sum(1)
+    grad = torch.where(ok[:, w0], grad, torch.zeros_like(grad))
+    return energy, grad
 
 
 def smoothness_weights(

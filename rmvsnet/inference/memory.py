@@ -300,7 +300,7 @@ def estimate_model_memory_bytes(
     raise InputError(f"no memory model for {type(model).__name__}")
 
 
-def refinement_memory_bytes(H: int, W: int, N: int, upsample: int, photo_scale: float | None = 0.5,
+def refinement_memory_bytes(H: int, W: int, N: int, upsample: int, photo_scale: float | None = 1.0,
                             element_size: int = 4) -> int:
     """Peak bytes of the variational refinement (:func:`rmvsnet.pipeline.refine.refine`) of one view of H×W
     with N − 1 sources: its depth grid is (H/4·upsample)×(W/4·upsample), its photo grid ``photo_scale``·H×W

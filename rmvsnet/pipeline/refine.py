@@ -22,10 +22,12 @@ Convention:
       integer pixel centres), with the refined depth upsampled bilinearly to it; it is never coarser than the
       depth grid, and ``photo_scale = None`` uses the depth grid itself. With ``upsample > 1`` and
       ``coarse_iterations``, the first ``coarse_iterations`` of the ``iterations`` steps run on the input grid
-      (fewer unknowns per photo pixel: a less noisy start), then that result is upsampled and the other steps
-      run on the finer grid, the clamp and the step schedule restarting there.
-    * **Intensities.** Images in [0, 1]; the smoothness weights scale them by ``intensity_scale``
-      (8 with σ = 10: w = 1/e at ΔI ≈ 0.4 of the range).
+      (fewer unknowns per photo pixel: a less noisy start; its photo grid ``coarse_photo_scale``, by default
+      the same), then that result is upsampled and the other steps run on the finer grid, the clamp and the
+      step schedule restarting there. By default both stages see the full-resolution photos.
+    * **Intensities.** Images in [0, 1]; the photo term sees their grey mean (``photo_channels="grey"``) or
+      all channels; the smoothness weights scale the grey reference by ``intensity_scale`` (8 with σ = 10:
+      w = 1/e at ΔI ≈ 0.4 of the range).
     * The analytic gradient runs in float32 a band of ``band_rows`` rows at a time (every temporary
       stays small; no full-map allocation per term); ``gradient="autograd"`` takes the same step through
       the differentiable reference energy instead (``create_graph`` keeps the result differentiable
@@ -80,11 +82,13 @@ class RefinementConfig:
             and the network's own speckle), so no pixel starts between the two sides of a jump.
         edge_jump: the relative depth range of a 3×3 neighbourhood above which "edge" upsamples nearest.
         photo_scale: the photo term is evaluated at this fraction of the image resolution, or on the
-            refinement grid where that is finer (None: always on the refinement grid). For the network's
-            1/4-resolution maps, 0.5 is a finer photo grid at ×1 and the grid itself at ×2.
+            refinement grid where that is finer (None: always on the refinement grid). 1.0: the full-resolution
+            photos at every step (the network's maps are at 1/4 resolution; 0.5, the previous default, was
+            less accurate, docs/RESULTS.md, issue #16).
         unit_pixels: epipolar motion (px on the photo grid, RMS over the sources) of one unit of x.
         zncc_eps: variance regulariser of the ZNCC (small: a large one damps the correlation of ordinary
-            low-contrast windows until the photo term hardly pulls; docs/RESULTS.md, issue #16).
+            low-contrast windows until the photo term hardly pulls; docs/RESULTS.md, issue #16). On the scale
+            of the pooled variances: 5e-4 for one grey channel, about 3× that for three RGB channels.
         max_depth_ratio: the refined depth never exceeds this multiple of the initial one.
         min_window_fraction: a view counts at a pixel only where it sees at least this fraction of
             the ZNCC window's in-image pixels.
@@ -100,6 +104,11 @@ class RefinementConfig:
         smoothness_delta: None (the paper's quadratic smoothness) or δ of a Charbonnier smoothness in units
             of the smoothness unit (:func:`rmvsnet.geometry.refinement.smoothness_energy`): pairs more than
             δ apart pull with a bounded force (measured, not the default: docs/RESULTS.md, issue #16).
+        coarse_photo_scale: with ``coarse_iterations``, the photo scale of the steps on the input grid (None:
+            ``photo_scale``; measured, not the default: docs/RESULTS.md, issue #16).
+        photo_channels: "grey" (the photo term on the mean of the channels: a third of the RGB term's work, as
+            accurate with the smaller ``zncc_eps`` that one channel's smaller variances need) or "rgb" (the
+            channels' statistics pooled).
     """
 
     iterations: int = 20
@@ -112,9 +121,9 @@ class RefinementConfig:
     window: int = 5
     upsample: int = 1
     upsample_mode: str = "bilinear"
-    photo_scale: float | None = 0.5
+    photo_scale: float | None = 1.0
     unit_pixels: float = 0.25
-    zncc_eps: float = 3e-3
+    zncc_eps: float = 5e-4
     max_depth_ratio: float = 2.0
     min_window_fraction: float = 0.5
     smoothness_unit_quantile: float = 0.5
@@ -124,6 +133,8 @@ class RefinementConfig:
     coarse_iterations: int = 10
     smoothness_delta: float | None = None
     edge_jump: float = 0.05
+    coarse_photo_scale: float | None = None
+    photo_channels: str = "grey"
 
     def __post_init__(self) -> None:
         if self.iterations < 0:
@@ -152,6 +163,10 @@ class RefinementConfig:
             raise InputError(f"best_views must be >= 1 or None, got {self.best_views}")
         if self.coarse_iterations < 0:
             raise InputError(f"coarse_iterations must be >= 0, got {self.coarse_iterations}")
+        if self.coarse_photo_scale is not None and not self.coarse_photo_scale > 0:
+            raise InputError(f"coarse_photo_scale must be > 0 or None, got {self.coarse_photo_scale}")
+        if self.photo_channels not in ("rgb", "grey"):
+            raise InputError(f"photo_channels must be 'rgb' or 'grey', got {self.photo_channels!r}")
         if self.band_rows < 1:
             raise InputError(f"band_rows must be >= 1, got {self.band_rows}")
 
@@ -353,7 +368,10 @@ def _prepare(inputs: RefinementInputs, cfg: RefinementConfig, dtype: torch.dtype
     photo = grid if ps is None else (max(1, round(H * ps)), max(1, round(W * ps)))
     if photo[0] * photo[1] < grid[0] * grid[1]:  # never coarser than the refinement grid
         photo = grid
+    grey = cfg.photo_channels == "grey"
     ref = _resize_images(inputs.ref_image.to(dtype), photo)
+    if grey:
+        ref = ref.mean(1, keepdim=True)
     Kr = intrinsics_scale(inputs.K_ref.double(), photo[1] / W, photo[0] / H)
     src_sizes = None
     if inputs.src_sizes is None:
@@ -374,12 +392,14 @@ def _prepare(inputs: RefinementInputs, cfg: RefinementConfig, dtype: torch.dtype
                 src[i, j, :, :h1, :w1] = _resize_images(own_image, (h1, w1))[0]
                 Ks[i, j] = intrinsics_scale(Ks[i, j], w1 / w0, h1 / h0)
         src_sizes = torch.tensor(new, dtype=torch.long, device=src.device)
-    A, b = projection_coefficients(Kr, inputs.E_ref.double(), Ks, inputs.E_src.double(), photo)
+    if grey:
+        src = src.mean(2, keepdim=True)
+    A, b = projection_coefficients(Kr, inputs.E_ref.double(), Ks, inputs.E_src.double(), photo, dtype=dtype)
 
     # px of motion on the photo grid per unit depth, RMS over the sources that see the pixel
     with torch.no_grad():
         Dp = _upsample_valid(D0, ok_r, photo, "bilinear")
-        u, v, _, du, dv = project_depth(Dp.double(), A, b)
+        u, v, _, du, dv = project_depth(Dp, A, b.to(dtype))
         if src_sizes is None:
             seen = (u >= 0) & (u <= src_size[1] - 1) & (v >= 0) & (v <= src_size[0] - 1)
         else:
@@ -400,7 +420,7 @@ def _prepare(inputs: RefinementInputs, cfg: RefinementConfig, dtype: torch.dtype
                                  torch.where(ok_r, D0, torch.zeros_like(D0)), 2 * cfg.max_offset * iv)
     grads = source_gradients(src) if cfg.image_gradient == "kornia" else None
     return _Problem(ok_r, D0, rho0, unit_rho, step_rho, lo, hi, smooth_unit, step_scale, weights, ref, src,
-                    A.to(dtype), b.to(dtype), grads, src_sizes)
+                    A, b.to(dtype), grads, src_sizes)
 
 
 def _photo_grad_banded(P: _Problem, Dp: torch.Tensor, okp: torch.Tensor, cfg: RefinementConfig) -> torch.Tensor:
@@ -461,8 +481,8 @@ def refine(
         >>> img = torch.rand(1, 3, 16, 16)
         >>> inp = RefinementInputs(img, img[:, None], K, E, K[:, None], Es[:, None], torch.full((1, 4, 4), 2.0), 0.05)
         >>> out = refine(inp, RefinementConfig(upsample=2))
-        >>> inv_step = 0.05 / 2.0**2  # ±max_offset = 2 plane steps per stage, in inverse depth; two stages at ×2
-        >>> out.shape, bool(((1 / out - 1 / 2.0).abs() <= 2 * 2 * inv_step + 1e-6).all())
+        >>> # each of the two stages at ×2 stays within ±max_offset = 2 plane steps (0.05 here) of its own start
+        >>> out.shape, bool(((out - 2.0).abs() <= 2 * 2 * 0.05 * 1.2).all())  # 1.2: the clamp is in inverse depth
         (torch.Size([1, 8, 8]), True)
     """
     cfg = config or RefinementConfig()
@@ -472,7 +492,9 @@ def refine(
         raise InputError("create_graph needs gradient='autograd'")
     if cfg.coarse_iterations and cfg.upsample > 1:  # the first steps on the input grid (module Convention)
         n = min(int(cfg.coarse_iterations), int(cfg.iterations))
-        coarse = refine(inputs, replace(cfg, upsample=1, iterations=n, coarse_iterations=0), gradient, create_graph)
+        ps = cfg.photo_scale if cfg.coarse_photo_scale is None else cfg.coarse_photo_scale
+        coarse = refine(inputs, replace(cfg, upsample=1, iterations=n, coarse_iterations=0, photo_scale=ps,
+                                        coarse_photo_scale=None), gradient, create_graph)
         inputs = replace(inputs, depth=coarse)
         cfg = replace(cfg, iterations=int(cfg.iterations) - n, coarse_iterations=0)
     out_dtype = inputs.depth.dtype

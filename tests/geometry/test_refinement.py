@@ -11,6 +11,8 @@ import torch.nn.functional as F
 
 from rmvsnet.errors import InputError
 from rmvsnet.geometry.refinement import (
+    _box_sum,
+    _window_sum,
     photometric_cost,
     photometric_energy,
     photometric_energy_and_gradient,
@@ -110,9 +112,11 @@ def test_photo_cost_matches_a_brute_force_window_loop():
     assert checked > H * W // 2
 
 
-@pytest.mark.parametrize("seed", [0, 1])
-def test_analytic_photo_gradient_equals_autograd(seed):
+@pytest.mark.parametrize("seed,channels", [(0, 3), (1, 3), (2, 1)])  # RGB, and grey (photo_channels="grey")
+def test_analytic_photo_gradient_equals_autograd(seed, channels):
     v = _views(seed=seed)
+    if channels == 1:
+        v["ref"], v["src"] = v["ref"].mean(1, keepdim=True), v["src"].mean(2, keepdim=True)
     A, b = _ab(v)
     d = v["depth"].clone().requires_grad_(True)
     e = photometric_energy(d, v["ref"], v["src"], A, b)
@@ -179,6 +183,21 @@ def test_best_view_gradient_equals_autograd(best):
     assert e.item() == pytest.approx(want.item(), rel=1e-12)
     assert e.item() < photometric_energy(v["depth"], v["ref"], v["src"], A, b).item()  # the worst views left out
     torch.testing.assert_close(view_weights(cost, counts, None), counts.double() / 3, rtol=1e-12, atol=1e-15)
+
+
+def test_box_sums_against_kornia_and_a_loop():
+    """The analytic gradient's box sums (shifted adds) against the reference energy's (Kornia's box filter)
+    and a brute-force loop, zero outside the map, float64; windows wider than the map too."""
+    g = torch.Generator().manual_seed(6)
+    x = torch.rand(2, 3, 7, 9, generator=g, dtype=torch.float64)
+    for window in (1, 3, 5, 9, 17):
+        r = window // 2
+        loop = torch.zeros_like(x)
+        for y in range(7):
+            for xx in range(9):
+                loop[..., y, xx] = x[..., max(0, y - r):y + r + 1, max(0, xx - r):xx + r + 1].sum((-2, -1))
+        torch.testing.assert_close(_box_sum(x, window), loop, rtol=1e-12, atol=1e-12)
+        torch.testing.assert_close(_window_sum(x, window), loop, rtol=1e-12, atol=1e-12)
 
 
 def test_bands_give_the_whole_map():

@@ -216,6 +216,23 @@ def test_result_scales_with_the_scene():
     assert (out - d).abs().max() > 1e-4 * d.mean()
 
 
+def test_grey_photo_term_is_the_rgb_one_on_grey_images():
+    """``photo_channels="grey"`` is the RGB photo term on the channels' mean: with three equal channels the
+    pooled statistics are 3× one channel's, so RGB with ``zncc_eps`` 3ε equals grey with ε (float32 loops)."""
+    v = _plane_views(W=32, H=24, S=2, seed=9)
+    d = v["depth"] * 1.015
+    eps = 5e-4
+    grey = {**v, "ref": v["ref"].mean(1, keepdim=True).expand(-1, 3, -1, -1).contiguous(),
+            "src": v["src"].mean(2, keepdim=True).expand(-1, -1, 3, -1, -1).contiguous()}
+    a = refine(_inputs(v, d, 0.04 * d), RefinementConfig(iterations=6, photo_channels="grey", zncc_eps=eps))
+    b = refine(_inputs(grey, d, 0.04 * d), RefinementConfig(iterations=6, photo_channels="rgb", zncc_eps=3 * eps))
+    c = refine(_inputs(v, d, 0.04 * d), RefinementConfig(iterations=6, photo_channels="rgb", zncc_eps=3 * eps))
+    moved = (a - d).abs().max().item()
+    assert moved > 1e-3 * d.mean().item()
+    assert (a - b).abs().max().item() <= 1e-3 * moved  # float32 rounding, not a different energy ...
+    assert (a - c).abs().max().item() > 1e-2 * moved  # ... which the colours are
+
+
 def test_bad_inputs_raise_input_error():
     v = _plane_views(W=16, H=12)
     with pytest.raises(InputError):
@@ -268,4 +285,40 @@ def test_error_falls_from_a_plane_snapped_gt(ring_scene):
     ratio = (e1[near].median() / e0[near].median()).item()
     print(f"near-pixel median error {e0[near].median().item():.5f} -> {e1[near].median().item():.5f} "
           f"of the range ({ratio:.3f}x)")
-    assert ratio < 0.5  # measured 0.396 (ring seed 3, 160×128, D = 64, defaults)
+    assert ratio < 0.5  # measured 0.447 (ring seed 3, 160×128, D = 64, defaults; 0.396 with the previous ones)
+
+
+def test_error_falls_from_a_plane_snapped_half_resolution_start_at_x2(ring_scene):
+    """The ×2 refinement with the defaults: a start snapped to D = 32 planes on a grid of half the image size,
+    refined on the image grid against the full-resolution photos, gets closer to the GT than its bilinear
+    upsampling (the ``rmvsnet reconstruct`` setting: ×2 of a coarser map)."""
+    scene = ring_scene
+    ids = [0] + scene.source_ids(0, 5)
+    views = [scene.load_view(i) for i in ids]
+    T = lambda a: torch.from_numpy(np.ascontiguousarray(a)).float()  # noqa: E731
+    img = torch.stack([T(v.image).permute(2, 0, 1) for v in views])[None]
+    K = torch.stack([T(v.K) for v in views])[None].double()
+    E = torch.stack([T(v.E) for v in views])[None].double()
+    gt = torch.from_numpy(views[0].depth).double()[None]
+    dmin, dmax, D = views[0].depth_min, views[0].depth_max, 32
+    ok_full = gt > 0
+    low = F.avg_pool2d(gt[:, None], 2)[:, 0]
+    low_ok = F.avg_pool2d(ok_full[:, None].double(), 2)[:, 0] > 0.999  # all four GT samples valid
+    idx, ok = nearest_hypothesis_index(torch.where(low_ok, low, torch.zeros_like(low)), dmin, dmax, D)
+    ok = ok & low_ok
+    init = depth_hypotheses(dmin, dmax, D).to(gt)[0][idx] * ok
+    interval = torch.where(ok, init**2 * (1 / dmin - 1 / dmax) / (D - 1), torch.ones_like(init))
+    cfg = RefinementConfig(upsample=2)
+    out = refine(RefinementInputs(img[:, 0], img[:, 1:], K[:, 0], E[:, 0], K[:, 1:], E[:, 1:], init.float(),
+                                  interval.float(), ok), cfg).double()
+    assert out.shape == gt.shape
+    start = _upsample_valid(init, ok, tuple(gt.shape[-2:]), "bilinear")
+    both = ok_full & (out > 0) & (start > 0)
+    rng = dmax - dmin
+    e0, e1 = (start - gt).abs()[both] / rng, (out - gt).abs()[both] / rng
+    near = e0 <= 0.02
+    ratio = (e1[near].median() / e0[near].median()).item()
+    print(f"x2: near-pixel median error {e0[near].median().item():.5f} -> {e1[near].median().item():.5f} "
+          f"of the range ({ratio:.3f}x, {int(near.sum())} pixels)")
+    assert near.sum() > 0.5 * both.sum()
+    assert ratio < 0.7  # measured 0.643 (ring seed 3, 160×128, D = 32, defaults; 0.716 with the previous ones)
