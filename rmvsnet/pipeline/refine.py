@@ -16,8 +16,8 @@ Convention:
       their neighbours. The step at each pixel is divided by the stiffness that adds, ``(v_p/u(p))²``
       with ``v_p = min(u(p), u_ref)`` (a Jacobi-style preconditioner); pairs whose initial depths differ
       by more than ``2·max_offset`` plane steps are left out (two clamped pixels can never meet).
-    * **Resolutions.** The depth is refined on the grid ``(h·upsample, w·upsample)`` (the start upsampled
-      bilinearly over valid pixels, or as ``upsample_mode`` says). The photo term is evaluated on its own grid,
+    * **Resolutions.** The depth is refined on the grid ``(h·upsample, w·upsample)`` (the start upsampled as
+      ``upsample_mode`` says: by default bilinearly over valid pixels, nearest at the input's depth jumps). The photo term is evaluated on its own grid,
       ``photo_scale`` × the image size (the images are resized to it, antialiased when shrinking, K follows with
       integer pixel centres), with the refined depth upsampled bilinearly to it; it is never coarser than the
       depth grid, and ``photo_scale = None`` uses the depth grid itself. With ``upsample > 1`` and
@@ -79,7 +79,8 @@ class RefinementConfig:
             and Temples, 1 elsewhere).
         upsample_mode: "bilinear" (over valid pixels), "nearest", or "edge": bilinear, but nearest from the
             input pixels whose 3×3 neighbourhood spans more than ``edge_jump`` of their depth (depth edges,
-            and the network's own speckle), so no pixel starts between the two sides of a jump.
+            and the network's own speckle), so no pixel starts between the two sides of a jump (the default:
+            docs/RESULTS.md, issue #16).
         edge_jump: the relative depth range of a 3×3 neighbourhood above which "edge" upsamples nearest.
         photo_scale: the photo term is evaluated at this fraction of the image resolution, or on the
             refinement grid where that is finer (None: always on the refinement grid). 1.0: the full-resolution
@@ -120,7 +121,7 @@ class RefinementConfig:
     intensity_scale: float = 8.0
     window: int = 5
     upsample: int = 1
-    upsample_mode: str = "bilinear"
+    upsample_mode: str = "edge"
     photo_scale: float | None = 1.0
     unit_pixels: float = 0.25
     zncc_eps: float = 5e-4
