@@ -329,19 +329,26 @@ def _bilinear_with_gradient(
     return torch.where(m, val, zero), torch.where(m, gu, zero), torch.where(m, gv, zero)
 
 
-def _box_sum(x: torch.Tensor, window: int) -> torch.Tensor:
-    """Sums over a ``window²`` box of (..., H, W), zero outside the map: separable shifted adds in place (the
-    same sums as :func:`_window_sum`, in another order; in place, so no temporaries: on a CPU this is faster
-    than Kornia's filter or a grouped convolution for the photo term's small windows, docs/RESULTS.md)."""
+def _box_sum(x: torch.Tensor, window: int, rows: tuple[int, int] | None = None) -> torch.Tensor:
+    """Sums over a ``window²`` box of (..., H, W), zero outside the map, at the output rows ``rows`` = (q0, q1)
+    (all without): separable shifted adds in place (the same sums as :func:`_window_sum`, in another order;
+    on a CPU faster than Kornia's filter or a grouped convolution for the photo term's small windows and,
+    in place, without the page faults of new temporaries, docs/RESULTS.md)."""
     r = window // 2
+    H = x.shape[-2]
+    q0, q1 = (0, H) if rows is None else rows
     y = x.clone()
     for k in range(1, min(r, x.shape[-1] - 1) + 1):
         y[..., k:] += x[..., :-k]
         y[..., :-k] += x[..., k:]
-    z = y.clone()
-    for k in range(1, min(r, x.shape[-2] - 1) + 1):
-        z[..., k:, :] += y[..., :-k, :]
-        z[..., :-k, :] += y[..., k:, :]
+    z = y[..., q0:q1, :].clone()
+    for k in range(1, r + 1):
+        lo, hi = max(q0, k), q1  # output rows with a row k above them in the map
+        if hi > lo:
+            z[..., lo - q0:hi - q0, :] += y[..., lo - k:hi - k, :]
+        lo, hi = q0, min(q1, H - k)  # ... and with one k below
+        if hi > lo:
+            z[..., lo - q0:hi - q0, :] += y[..., lo + k:hi + k, :]
     return z
 
 
@@ -428,7 +435,7 @@ def photometric_energy_and_gradient(
     _channel_dot(bw, bw, out=X[:, :, 2 * C + 1:2 * C + 2])
     _channel_dot(a, bw, out=X[:, :, 2 * C + 2:2 * C + 3])
     X[:, :, 2 * C + 3:] = m
-    stats = _box_sum(X, window)[..., q0:q1, :]
+    stats = _box_sum(X, window, (q0, q1))
     del X
     sa, sb, saa, sbb, sab, n = stats.split([C, C, 1, 1, 1, 1], dim=2)
     inv_n = n.clamp_min(1e-12).reciprocal()
@@ -451,7 +458,7 @@ def photometric_energy_and_gradient(
     torch.mul(ga, ma, out=Y[:, :, 1:C + 1])
     Y[:, :, C + 1:C + 2] = gb
     torch.mul(gb, mb, out=Y[:, :, C + 2:])
-    back = _box_sum(Y, window)[..., r0 - q0:r1 - q0, :]
+    back = _box_sum(Y, window, (r0 - q0, r1 - q0))
     Sa, Sma, Sb, Smb = back.split([1, C, 1, C], dim=2)
     w0 = slice(r0, r1)
     dE_db = (a[..., w0, :] * Sa).sub_(Sma).sub_(bw[..., w0, :] * Sb).add_(Smb).mul_(m[..., w0, :])  # (B, S, C, R, W)

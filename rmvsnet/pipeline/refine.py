@@ -17,7 +17,8 @@ Convention:
       with ``v_p = min(u(p), u_ref)`` (a Jacobi-style preconditioner); pairs whose initial depths differ
       by more than ``2·max_offset`` plane steps are left out (two clamped pixels can never meet).
     * **Resolutions.** The depth is refined on the grid ``(h·upsample, w·upsample)`` (the start upsampled as
-      ``upsample_mode`` says: by default bilinearly over valid pixels, nearest at the input's depth jumps). The photo term is evaluated on its own grid,
+      ``upsample_mode`` says: by default bilinearly over valid pixels, nearest at the input's depth jumps).
+      The photo term is evaluated on its own grid,
       ``photo_scale`` × the image size (the images are resized to it, antialiased when shrinking, K follows with
       integer pixel centres), with the refined depth upsampled bilinearly to it; it is never coarser than the
       depth grid, and ``photo_scale = None`` uses the depth grid itself. With ``upsample > 1`` and
@@ -65,7 +66,8 @@ class RefinementConfig:
     """Parameters of the refinement, with the paper's defaults where the paper gives them.
 
     Attributes:
-        iterations: gradient-descent steps (paper: 20).
+        iterations: gradient-descent steps (paper: 20; 16 with the larger step below measured as accurate at
+            4/5 of the cost, docs/RESULTS.md, issue #16).
         step: initial step λ(0) on the normalised offset x (paper: 10).
         decay: step decay, λ(t) = decay·λ(t−1) (paper: 0.9).
         max_offset: each stage's depth stays within ±max_offset plane steps of the map it started from.
@@ -112,8 +114,8 @@ class RefinementConfig:
             channels' statistics pooled).
     """
 
-    iterations: int = 20
-    step: float = 10.0
+    iterations: int = 16
+    step: float = 12.0
     decay: float = 0.9
     max_offset: float = 2.0
     smoothness: float = 0.02
@@ -131,7 +133,7 @@ class RefinementConfig:
     band_rows: int = 32
     image_gradient: str = "exact"
     best_views: int | None = None
-    coarse_iterations: int = 10
+    coarse_iterations: int = 8
     smoothness_delta: float | None = None
     edge_jump: float = 0.05
     coarse_photo_scale: float | None = None

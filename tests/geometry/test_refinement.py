@@ -197,6 +197,8 @@ def test_box_sums_against_kornia_and_a_loop():
             for xx in range(9):
                 loop[..., y, xx] = x[..., max(0, y - r):y + r + 1, max(0, xx - r):xx + r + 1].sum((-2, -1))
         torch.testing.assert_close(_box_sum(x, window), loop, rtol=1e-12, atol=1e-12)
+        for rows in ((0, 7), (2, 5), (0, 1), (6, 7)):  # only some output rows
+            torch.testing.assert_close(_box_sum(x, window, rows), loop[..., rows[0]:rows[1], :], rtol=1e-12, atol=1e-12)
         torch.testing.assert_close(_window_sum(x, window), loop, rtol=1e-12, atol=1e-12)
 
 

@@ -285,7 +285,7 @@ def test_error_falls_from_a_plane_snapped_gt(ring_scene):
     ratio = (e1[near].median() / e0[near].median()).item()
     print(f"near-pixel median error {e0[near].median().item():.5f} -> {e1[near].median().item():.5f} "
           f"of the range ({ratio:.3f}x)")
-    assert ratio < 0.5  # measured 0.447 (ring seed 3, 160×128, D = 64, defaults; 0.396 with the previous ones)
+    assert ratio < 0.5  # measured 0.468 (ring seed 3, 160×128, D = 64, defaults; 0.396 with the previous ones)
 
 
 def test_error_falls_from_a_plane_snapped_half_resolution_start_at_x2(ring_scene):
@@ -321,4 +321,4 @@ def test_error_falls_from_a_plane_snapped_half_resolution_start_at_x2(ring_scene
     print(f"x2: near-pixel median error {e0[near].median().item():.5f} -> {e1[near].median().item():.5f} "
           f"of the range ({ratio:.3f}x, {int(near.sum())} pixels)")
     assert near.sum() > 0.5 * both.sum()
-    assert ratio < 0.7  # measured 0.632 (ring seed 3, 160×128, D = 32, defaults; 0.716 with the previous ones)
+    assert ratio < 0.7  # measured 0.646 (ring seed 3, 160×128, D = 32, defaults; 0.716 with the previous ones)
