@@ -46,6 +46,24 @@ def camera_errors(gt_dir: Path, sfm_dir: Path) -> tuple[int, float, float]:
     E_sfm = torch.from_numpy(np.stack([read_cam(sfm_dir / "cams" / f"{int(k):08d}_cam.txt").extrinsic
                                        for k in keys])).double()
     E_gt = torch.from_numpy(np.stack([read_cam(gt_dir / "cams" / f"{s}_cam.txt").extrinsic for s in stems])).double()
+    return extrinsic_errors(E_sfm, E_gt)
+
+
+def model_errors(gt_dir: Path, model_dir: Path) -> tuple[int, float, float]:
+    """:func:`camera_errors` of a COLMAP model folder's registered photos (by name) against the GT cameras."""
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(str(model_dir))
+    ims = sorted((im for im in rec.images.values() if im.has_pose), key=lambda im: im.name)
+    E_sfm = torch.from_numpy(np.stack([np.r_[im.cam_from_world().matrix(), [[0, 0, 0, 1]]] for im in ims])).double()
+    E_gt = torch.from_numpy(np.stack([read_cam(gt_dir / "cams" / f"{im.name.rsplit('.', 1)[0]}_cam.txt").extrinsic
+                                      for im in ims])).double()
+    return extrinsic_errors(E_sfm, E_gt)
+
+
+def extrinsic_errors(E_sfm: torch.Tensor, E_gt: torch.Tensor) -> tuple[int, float, float]:
+    """(views, max rotation error in degrees, max centre error / spread) of world→camera extrinsics
+    ``E_sfm`` against ``E_gt`` (both (V, 4, 4), float64), after the centres' similarity."""
     C_sfm, C_gt = camera_centers(E_sfm), camera_centers(E_gt)
     s, R, t = similarity_from_points(C_sfm[None], C_gt[None])
     spread = float((C_gt - C_gt.mean(0)).norm(dim=-1).mean())
@@ -56,7 +74,7 @@ def camera_errors(gt_dir: Path, sfm_dir: Path) -> tuple[int, float, float]:
     G = U @ torch.diag(torch.tensor([1.0, 1.0, float(torch.det(U @ Vt))], dtype=U.dtype)) @ Vt
     dR = E_gt[:, :3, :3] @ (E_sfm[:, :3, :3] @ G).transpose(-1, -2)
     cos = ((dR.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1)
-    return len(keys), float(torch.rad2deg(torch.arccos(cos)).max()), pos
+    return len(E_sfm), float(torch.rad2deg(torch.arccos(cos)).max()), pos
 
 
 def main() -> None:
@@ -70,10 +88,13 @@ def main() -> None:
     p.add_argument("--fixed-principal-point", action="store_true", help="no final principal point refinement")
     p.add_argument("--shared-intrinsics", default="auto", choices=("auto", "yes", "no"))
     p.add_argument("--no-retry", action="store_true", help="no second mapping attempt with relaxed thresholds")
+    p.add_argument("--candidates", action="store_true",
+                   help="also print each candidate model's score and errors (the model choice against GT)")
+    p.add_argument("--threads", type=int, default=-1, help="COLMAP's threads (-1: all cores; 1: repeatable)")
     p.add_argument("--work", default=os.path.join(tempfile.gettempdir(), "rmvsnet_sfm_cameras"))
     a = p.parse_args()
     W, H = map(int, a.size.split("x"))
-    rows = []
+    rows, choice = [], []
     for kind in a.kinds.split(","):
         for V in map(int, a.views.split(",")):
             for seed in map(int, a.seeds.split(",")):
@@ -85,21 +106,34 @@ def main() -> None:
                 rep = run_sfm(gt_dir / "images", root / "colmap", root / "sfm_scene", matcher=a.matcher,
                               mapper=a.mapper, shared_intrinsics=a.shared_intrinsics, retry=not a.no_retry,
                               refine_principal_point=not a.fixed_principal_point,
-                              progress=lambda _: None)
+                              num_threads=a.threads, keep_candidates=a.candidates, progress=lambda _: None)
                 secs, cpu = time.time() - t0, time.process_time() - c0  # CPU: all of pycolmap's threads
                 n, rot, pos = camera_errors(gt_dir, root / "sfm_scene")
                 rows.append((kind, V, seed, rep.num_registered, len(rep.conversion.views), rot, pos,
                              rep.reprojection_error, rep.mapper, secs, cpu,
                              rep.seconds["features"] + rep.seconds["matching"]))
                 print(rows[-1], flush=True)
+                for name, folder in rep.candidates.items():
+                    cn, crot, cpos = model_errors(gt_dir, folder)
+                    choice.append((kind, V, seed, name, rep.scores[name], cn, crot, cpos,
+                                   folder == rep.model_dir))
     print(f"\n{W}x{H}, matcher {a.matcher}, mapper {a.mapper}, shared intrinsics {a.shared_intrinsics}, "
-          f"retry {'off' if a.no_retry else 'on'}, principal point {'fixed' if a.fixed_principal_point else 'refined'}")
+          f"retry {'off' if a.no_retry else 'on'}, threads {a.threads}, "
+          f"principal point {'fixed' if a.fixed_principal_point else 'refined'}")
     print("| kind | views | seed | registered | in scene | max rotation error (°) | max centre error / spread | "
           "reprojection (px) | model from | SfM wall s | SfM CPU s | features + matching wall s |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for kind, V, seed, reg, n, rot, pos, rep_err, used, secs, cpu, fm in rows:
         print(f"| {kind} | {V} | {seed} | {reg}/{V} | {n} | {rot:.3f} | {100 * pos:.2f} % | {rep_err:.3f} | {used} | "
               f"{secs:.0f} | {cpu:.0f} | {fm:.0f} |")
+
+    if choice:
+        print("\n| kind | views | seed | candidate | verified matches explained | registered | "
+              "max rotation error (°) | max centre error / spread | kept |")
+        print("|---|---|---|---|---|---|---|---|---|")
+        for kind, V, seed, name, score, n, rot, pos, kept in choice:
+            print(f"| {kind} | {V} | {seed} | {name} | {100 * score:.1f} % | {n}/{V} | {rot:.3f} | {100 * pos:.2f} % | "
+                  f"{'yes' if kept else ''} |")
 
 
 if __name__ == "__main__":

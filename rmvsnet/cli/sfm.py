@@ -16,8 +16,9 @@ def add_sfm_arguments(p: argparse.ArgumentParser, prefix: str = "") -> None:
                    default="auto", help="feature matching: all pairs, or each photo with the next 10 in name order "
                    "(a video, a walk); auto: all pairs up to 30 photos")
     p.add_argument(f"--{prefix}mapper", dest="sfm_mapper", choices=("auto", "global", "incremental"), default="auto",
-                   help="global (GLOMAP) or incremental mapping; auto: global, then incremental when photos are "
-                   "left out")
+                   help="global (GLOMAP) or incremental mapping; auto: global from calibrated focal lengths and from "
+                   "COLMAP's guess, the model that explains the verified matches kept, then incremental when photos "
+                   "are left out")
     p.add_argument("--shared-intrinsics", choices=("auto", "yes", "no"), default="auto",
                    help="one camera for all photos (one device, fixed zoom); auto: when all have one size and the "
                    "same EXIF make, model and focal length")
@@ -33,7 +34,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser(
         "sfm",
         help="structure from motion on a folder of photos (pycolmap, CPU), then convert to a scene",
-        description="Run COLMAP's SIFT extraction, matching, global mapping (GLOMAP; incremental mapping, then "
+        description="Run COLMAP's SIFT extraction, matching, global mapping (GLOMAP, from two focal length "
+        "estimates, the candidate that explains the verified matches kept; incremental mapping, then "
         "again with relaxed thresholds, when photos are left out) and undistortion "
         "(pycolmap, CPU) on IMAGES_DIR, then write the scene to SCENE (images/, cams/, pair.txt, views.json). "
         "COLMAP's files stay in SCENE/colmap/. Next: rmvsnet reconstruct SCENE -o OUT.",

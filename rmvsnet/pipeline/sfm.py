@@ -1,8 +1,9 @@
 """Structure from motion: a folder of photos → registered, undistorted COLMAP model → rmvsnet scene.
 
 :func:`run_sfm` runs pycolmap's CPU pipeline (SIFT extraction, matching, global mapping with COLMAP's
-GLOMAP, incremental mapping where that leaves photos out, undistortion to pinhole) and converts the
-result with :func:`rmvsnet.data.colmap_import.colmap_to_scene`.
+GLOMAP, incremental mapping where that leaves photos out, a choice between the candidate models by the
+verified matches they explain (:func:`score_model`), undistortion to pinhole) and converts the result
+with :func:`rmvsnet.data.colmap_import.colmap_to_scene`.
 
 Why global mapping first: on walk-throughs (a camera moving forward along a street, focal length
 unknown) COLMAP's incremental mapper settles in wrong models from its initial pair: 8/8 views
@@ -10,8 +11,10 @@ registered but 11–16° and 30–90 % of the camera spread off, even with the t
 and only correct matches kept, and with a mean reprojection error about 3× that of the right model.
 Rotation averaging and global positioning use every pair at once and do not depend on one pair; on the
 same scenes they land within 0.3° and 0.7 % (docs/RESULTS.md, "SfM cameras per scene kind"). Known
-limits there: wide-baseline rows stay at 1–2.5 % of the spread, and on DTU's photos the global mapper
-lands in one of two models from run to run (COLMAP's threads are not repeatable).
+limits there: a principal point off the image centre, which COLMAP keeps at the centre for lenses under
+50°, leaves up to about its offset over the focal length in rotation error; repeated texture can lead
+every global model astray (a tuning scene of objects); runs on several threads are not repeatable
+(``num_threads=1`` is).
 """
 
 from __future__ import annotations
@@ -39,6 +42,11 @@ SFM_MARKER = ".rmvsnet-sfm"  # marks a work folder that run_sfm may overwrite
 EXHAUSTIVE_MAX_VIEWS = 30  # matcher "auto": all pairs up to this many photos, else sequential
 SEQUENTIAL_OVERLAP = 10  # sequential matching: each photo with the next this many
 MIN_FEATURES = 50  # fewer SIFT features: a photo is reported as textureless
+#: Fewer SIFT features in the median photo: extract again with the lower peak threshold (COLMAP's: 0.02 / 3).
+#: On tuning scenes with 300–900 features per photo it took the centre error from 1.4–7.5 % of the camera
+#: spread to 0.4–1.2 %; on a walk with 1300 it made it worse (0.7 % to 2.4 %; docs/RESULTS.md).
+LOW_TEXTURE_FEATURES = 1000
+LOW_TEXTURE_PEAK_THRESHOLD = 0.002
 #: Second mapping attempt (COLMAP's defaults in brackets): registration with fewer matches and inliers.
 RELAXED = {"min_num_matches": 8,  # [15] verified matches for a pair to count
            "init_min_num_inliers": 50,  # [100] inliers of the initial pair
@@ -50,6 +58,12 @@ MAPPERS = ("auto", "global", "incremental")
 SCRATCH = ("sparse_global", "sparse_global_guess", "sparse_incremental", "sparse_retry")  # attempts' folders
 MIN_PP_FOV = 50.0  # degrees, horizontal: narrower lenses keep the principal point at the centre
 MAX_PP_OFFSET = 0.1  # principal point refinement: furthest from the image centre, as a fraction of the size
+GUIDED_MATCHING = True  # after verification, match again along the pair's epipolar geometry
+SCORE_THRESHOLD_PX = 2.0  # model choice: a verified match is explained within this Sampson distance
+#: Model choice: a model listed earlier (calibrated global, global from the guess, incremental) is passed over
+#: when the best-scoring model explains this fraction more of one photo's verified matches than of the others'
+#: (the median photo's), or of all matches.
+MAX_PHOTO_DROP = 0.25
 EXIF_IFD, EXIF_MAKE, EXIF_MODEL, EXIF_FOCAL_LENGTH = 0x8769, 0x010F, 0x0110, 0x920A  # EXIF tags
 
 
@@ -69,11 +83,16 @@ class SfmReport:
     reasons: dict[str, str] = field(default_factory=dict)  # why each unregistered photo was left out
     attempts: int = 1  # mapping runs (global, incremental, relaxed incremental)
     mapper: str = "global"  # which mapper made the kept model ("incremental + relaxed": the retry added photos)
+    scores: dict[str, float] = field(default_factory=dict)  # per candidate model: ModelScore.consistent
+    candidates: dict[str, Path] = field(default_factory=dict)  # with keep_candidates: each candidate's folder
 
     def summary(self) -> str:
         t = ", ".join(f"{k} {v:.1f} s" for k, v in self.seconds.items())
         lines = [f"SfM registered {self.num_registered}/{self.num_images} images in {self.num_models} model(s) "
                  f"({self.mapper} mapping; mean reprojection error {self.reprojection_error:.3f} px; {t})"]
+        if len(self.scores) > 1:
+            lines.append("candidate models, verified matches explained: "
+                         + ", ".join(f"{k} {100 * v:.1f} %" for k, v in self.scores.items()))
         lines += [f"not registered: {n} ({self.reasons.get(n, 'no pose found')})" for n in self.unregistered]
         return "\n".join(lines + [self.conversion.summary()])
 
@@ -148,11 +167,14 @@ def _same_camera(images_dir: Path, names: list[str]) -> bool:
     return True
 
 
-def _global_options(seed: int):
-    """GLOMAP's options on the CPU with ``seed``."""
+def _global_options(seed: int, num_threads: int = -1):
+    """GLOMAP's options on the CPU with ``seed`` and ``num_threads`` (-1: all cores)."""
     import pycolmap
 
     opts = pycolmap.GlobalPipelineOptions()
+    opts.num_threads = num_threads
+    opts.mapper.num_threads = num_threads
+    opts.mapper.bundle_adjustment.ceres.solver_options.num_threads = num_threads
     opts.random_seed = seed
     opts.mapper.random_seed = seed
     opts.mapper.global_positioning.use_gpu = False
@@ -198,6 +220,110 @@ def _refine_principal_point(rec, model_dir: Path):
     return pycolmap.Reconstruction(str(model_dir))
 
 
+@dataclass
+class ModelScore:
+    """How well a model's cameras explain the verified matches (no ground truth): ``consistent`` is the
+    fraction of all geometrically verified inlier matches in the database whose Sampson distance under the
+    model's relative pose and intrinsics is within ``threshold_px`` (a match in a pair with an unregistered
+    photo counts as unexplained); ``per_image`` the same per photo name, over the pairs it is in (photos
+    without a verified match are not listed)."""
+
+    consistent: float
+    per_image: dict[str, float]
+    threshold_px: float
+
+    @property
+    def worst(self) -> tuple[str, float]:
+        """The photo whose matches the model explains least, and that fraction."""
+        name = min(self.per_image, key=self.per_image.get)
+        return name, self.per_image[name]
+
+
+def _sampson_px(E, x1, x2, f: float):
+    """Sampson distances (pixels) of normalized correspondences ``x1``, ``x2`` (M, 2) under the essential
+    matrix ``E`` (3, 3; x2ᵀ E x1 = 0), scaled by the focal length ``f``."""
+    import numpy as np
+
+    h1 = np.c_[x1, np.ones(len(x1))]  # (M, 3)
+    h2 = np.c_[x2, np.ones(len(x2))]
+    Ex1 = h1 @ E.T  # (M, 3): epipolar lines in image 2
+    Etx2 = h2 @ E  # (M, 3): epipolar lines in image 1
+    num = np.einsum("ij,ij->i", h2, Ex1)
+    den = Ex1[:, 0] ** 2 + Ex1[:, 1] ** 2 + Etx2[:, 0] ** 2 + Etx2[:, 1] ** 2
+    return f * np.abs(num) / np.sqrt(np.maximum(den, 1e-300))
+
+
+def score_model(rec, db_path: str | os.PathLike, threshold_px: float = 2.0) -> ModelScore:
+    """Score the model ``rec`` by the verified two-view matches of the database at ``db_path`` it explains
+    (:class:`ModelScore`). Unlike the mean reprojection error, which only sees the observations the mapper
+    kept (a camera placed wrong keeps few, and low-error, ones), this checks every verified match, so one
+    camera far from where its matches put it, or two consistent-looking but different models, are told apart.
+    Keypoints are unprojected through each photo's camera (distortion included); the distance is Sampson's
+    first-order epipolar distance, in pixels at the mean focal length of the pair."""
+    import numpy as np
+    import pycolmap
+
+    by_name = {im.name: im for im in rec.images.values() if im.has_pose}
+    db = pycolmap.Database.open(str(db_path))
+    try:
+        names = {im.image_id: im.name for im in db.read_all_images()}
+        keypoints: dict[int, np.ndarray] = {}
+
+        def normalized(image_id: int, model_image) -> np.ndarray:
+            if image_id not in keypoints:
+                xy = db.read_keypoints(image_id)[:, :2].astype(np.float64)
+                keypoints[image_id] = model_image.camera.cam_from_img(xy)
+            return keypoints[image_id]
+
+        total = {n: 0 for n in names.values()}
+        good = {n: 0 for n in names.values()}
+        for pair_id, tvg in zip(*db.read_two_view_geometries(), strict=False):
+            m = np.asarray(tvg.inlier_matches)
+            if len(m) == 0:
+                continue
+            a, b = pycolmap.pair_id_to_image_pair(pair_id)
+            na, nb = names.get(a), names.get(b)
+            if na is None or nb is None:
+                continue
+            total[na] += len(m)
+            total[nb] += len(m)
+            ia, ib = by_name.get(na), by_name.get(nb)
+            if ia is None or ib is None:
+                continue
+            b_from_a = ib.cam_from_world() * ia.cam_from_world().inverse()
+            E = pycolmap.essential_matrix_from_pose(b_from_a)
+            f = math.sqrt(ia.camera.mean_focal_length() * ib.camera.mean_focal_length())
+            d = _sampson_px(E, normalized(a, ia)[m[:, 0]], normalized(b, ib)[m[:, 1]], f)
+            k = int((d <= threshold_px).sum())
+            good[na] += k
+            good[nb] += k
+    finally:
+        db.close()
+    all_matches = sum(total.values())
+    per_image = {n: good[n] / total[n] for n in total if total[n]}  # photos with no verified match: nothing to explain
+    return ModelScore(sum(good.values()) / all_matches if all_matches else 0.0, per_image, threshold_px)
+
+
+def _choose(scores: list[ModelScore], max_drop: float = MAX_PHOTO_DROP) -> int:
+    """Index of the model to keep, candidates listed in order of preference: the first one that the
+    best-scoring model does not beat by more than ``max_drop`` on all verified matches, nor on one photo's
+    matches beyond what it gains on the median photo. It is a guard against gross failures only: a camera
+    placed far off loses most of its own matches (a ring whose calibrated model had two cameras 5–7 %
+    explained against 59–76 %), but between two sound-looking models the one explaining more matches is
+    often the worse one (tuning walk 40000: 96.5 % explained, 13 % of the camera spread off, against 94.8 %
+    and 0.7 %): the principal point is held at the image centre, and poses that absorb its offset fit the
+    photos better (docs/RESULTS.md). A photo a model leaves out counts as explained by 0 %, so a model with
+    fewer photos is passed over for one that places them."""
+    top = scores[max(range(len(scores)), key=lambda i: scores[i].consistent)]
+
+    def keeps(s: ModelScore) -> bool:
+        drops = sorted(v - s.per_image[n] for n, v in top.per_image.items())
+        typical = max(drops[len(drops) // 2], 0.0)
+        return top.consistent - s.consistent <= max_drop and drops[-1] - typical <= max_drop
+
+    return next(i for i, s in enumerate(scores) if keeps(s))
+
+
 def _relaxed(mapping):
     """A copy of the mapper options with lower registration thresholds (second attempt)."""
     import copy
@@ -230,6 +356,18 @@ def _match_stats(db_path: Path) -> tuple[dict[str, int], dict[str, tuple[int, st
     finally:
         db.close()
     return keypoints, best
+
+
+def _median_keypoints(db_path: Path) -> int:
+    """The median photo's SIFT keypoint count in the database."""
+    import pycolmap
+
+    db = pycolmap.Database.open(str(db_path))
+    try:
+        counts = sorted(int(db.num_keypoints_for_image(im.image_id)) for im in db.read_all_images())
+    finally:
+        db.close()
+    return counts[len(counts) // 2] if counts else 0
 
 
 def _registrable(stats: tuple[dict[str, int], dict[str, tuple[int, str]]], names: list[str]) -> int:
@@ -275,16 +413,20 @@ def run_sfm(
     retry: bool = True,
     mapper: str = "auto",
     refine_principal_point: bool = True,
+    num_threads: int = -1,
+    keep_candidates: bool = False,
 ) -> SfmReport:
     """Photos → rmvsnet scene with pycolmap on the CPU.
 
-    Stages: SIFT feature extraction (the EXIF focal length, when a photo has one, is COLMAP's prior),
+    Stages: SIFT feature extraction (the EXIF focal length, when a photo has one, is COLMAP's prior;
+    again with a lower peak threshold when the median photo has fewer than ``LOW_TEXTURE_FEATURES``),
     matching with guided matching (exhaustive up to ``EXHAUSTIVE_MAX_VIEWS`` photos, else sequential
     in name order), mapping: with ``mapper="auto"`` focal lengths from the pairs' fundamental matrices
     (``calibrate_view_graph``), global mapping (GLOMAP: rotation averaging, global positioning, bundle
-    adjustment), then, only when that leaves photos out
-    or fails, incremental mapping, keeping the model with the most registered photos (a tie goes to the
-    global one); when photos are still left out, a relaxed incremental attempt (:data:`RELAXED`) that
+    adjustment), global mapping from COLMAP's focal guess, then, only when both leave photos out or
+    fail, incremental mapping; the candidates are scored by the verified matches they explain
+    (:func:`score_model`) and the first one not far worse for any photo is kept (:func:`_choose`); when
+    photos are still left out, a relaxed incremental attempt (:data:`RELAXED`) that
     continues from the kept model (registering into it; its poses are refined, not replaced); with one
     shared camera a final bundle adjustment that frees the principal point too; undistortion
     to pinhole (``pycolmap.undistort_images``), then :func:`colmap_to_scene`. COLMAP's files stay in
@@ -310,6 +452,9 @@ def run_sfm(
             (COLMAP's incremental mapper alone, the earlier default).
         refine_principal_point: with one shared camera, a final bundle adjustment that also refines
             the principal point (:func:`_refine_principal_point`).
+        num_threads: COLMAP's threads (-1: all cores; 1 makes a run repeatable, see docs/RESULTS.md).
+        keep_candidates: keep every candidate model's folder in ``work_dir`` (the kept one is moved to
+            ``sparse/0``), listed in the report's ``candidates``.
     """
     import pycolmap
 
@@ -369,15 +514,24 @@ def run_sfm(
         extraction = pycolmap.FeatureExtractionOptions()
         extraction.max_image_size = max_image_size
         extraction.use_gpu = False
+        extraction.num_threads = num_threads
         shared = shared_intrinsics == "yes" or (shared_intrinsics == "auto" and _same_camera(colmap_images, names))
         mode = pycolmap.CameraMode.SINGLE if shared else pycolmap.CameraMode.PER_IMAGE
+        extract = lambda: pycolmap.extract_features(  # noqa: E731
+            db, colmap_images, image_names=names, camera_mode=mode, reader_options=reader,
+            extraction_options=extraction, device=cpu)
         stage("features", f"[1/5] extracting SIFT features from {len(names)} images "
-              f"({'one shared camera' if shared else 'one camera per photo'})",
-              lambda: pycolmap.extract_features(db, colmap_images, image_names=names, camera_mode=mode,
-                                                reader_options=reader, extraction_options=extraction, device=cpu))
+              f"({'one shared camera' if shared else 'one camera per photo'})", extract)
+        typical = _median_keypoints(db)
+        if typical < LOW_TEXTURE_FEATURES:  # a low-texture scene: more, weaker features place the cameras better
+            db.unlink()
+            extraction.sift.peak_threshold = LOW_TEXTURE_PEAK_THRESHOLD
+            stage("features", f"[1/5] {typical} SIFT features in the median photo: extracting again with peak "
+                  f"threshold {LOW_TEXTURE_PEAK_THRESHOLD}", extract)
         matching = pycolmap.FeatureMatchingOptions()
         matching.use_gpu = False
-        matching.guided_matching = True
+        matching.num_threads = num_threads
+        matching.guided_matching = GUIDED_MATCHING
         exhaustive = matcher == "exhaustive" or (matcher == "auto" and len(names) <= EXHAUSTIVE_MAX_VIEWS)
         if exhaustive:
             stage("matching", f"[2/5] matching all {len(names) * (len(names) - 1) // 2} image pairs",
@@ -391,6 +545,7 @@ def run_sfm(
                                                     device=cpu))
         mapping = pycolmap.IncrementalPipelineOptions()
         mapping.random_seed = seed
+        mapping.num_threads = num_threads
         tried: list[tuple[str, pycolmap.Reconstruction, Path, int]] = []  # (mapper, model, folder, models made)
         runs = []
 
@@ -413,22 +568,23 @@ def run_sfm(
             # (EXIF priors are cross-checked; COLMAP's default guess, 1.2 x the longer side, is a 45 degree
             # lens, and on walk 50002 the global mapper failed from it). The calibration also marks pairs
             # whose calibrated pose fails its checks as degenerate, which can cut photos off (objects
-            # 50001, 50002): it runs on a copy of the database, and global mapping from COLMAP's guess
-            # follows when photos are left out.
+            # 50001, 50002): it runs on a copy of the database.
             calibrated = work_dir / "sparse_global" / "database.db"
             calibrated.parent.mkdir(parents=True)
             shutil.copyfile(db, calibrated)
             calibration = pycolmap.ViewGraphCalibrationOptions()
+            glomap = _global_options(seed, num_threads)
             calibration.random_seed = seed
             if stage("calibration", "[3/5] calibrating focal lengths from the image pairs",
                      lambda: pycolmap.calibrate_view_graph(calibrated, calibration)):
                 stage("mapping", "[3/5] global mapping (rotation averaging, global positioning)",
                       lambda: attempt("global", lambda root: pycolmap.global_mapping(
-                          calibrated, colmap_images, root, options=_global_options(seed)), calibrated.parent))
-            if short():
-                stage("mapping", "[3/5] global mapping from the default focal length guess",
-                      lambda: attempt("global (uncalibrated)", lambda root: pycolmap.global_mapping(
-                          db, colmap_images, root, options=_global_options(seed)), work_dir / "sparse_global_guess"))
+                          calibrated, colmap_images, root, options=glomap), calibrated.parent))
+            # the calibration can also mislead the global mapper (ring 50002: one camera 76 % of the spread
+            # off, rotations 0.6 deg): the model from COLMAP's guess is always made, and the two are scored
+            stage("mapping", "[3/5] global mapping from the default focal length guess",
+                  lambda: attempt("global (uncalibrated)", lambda root: pycolmap.global_mapping(
+                      db, colmap_images, root, options=glomap), work_dir / "sparse_global_guess"))
         if mapper == "incremental" or (mapper == "auto" and short()):
             stage("mapping_incremental", "[3/5] incremental mapping"
                   + (" (the global models left photos out)" if mapper == "auto" else ""),
@@ -438,8 +594,11 @@ def run_sfm(
             raise InputError("structure from motion registered no images: the photos may not overlap, may be "
                              "too few or too textureless (run with --verbose for COLMAP's log)", images_dir)
         attempts = len(runs)
-        # the model with the most photos; a tie goes to the global one (listed first)
-        used, rec, kept, num_models = max(tried, key=lambda x: x[1].num_reg_images())
+        scores = stage("scoring", "[3/5] scoring the candidate models against the verified matches",
+                       lambda: [score_model(t[1], db, SCORE_THRESHOLD_PX) for t in tried])
+        chosen = _choose(scores)
+        used, rec, kept, num_models = tried[chosen]
+        candidates = {t[0]: sparse_root / "0" if i == chosen else t[2] for i, t in enumerate(tried)}
         if retry and rec.num_reg_images() < reachable:
             # continue from the kept model with lower thresholds: the left-out photos (and those of the
             # smaller models) are registered into it, a merge that keeps one frame
@@ -454,12 +613,14 @@ def run_sfm(
                 k = max(more, key=lambda k: more[k].num_reg_images())
                 if more[k].num_reg_images() > rec.num_reg_images():
                     rec, kept, used = more[k], retry_root / str(k), f"{used} + relaxed incremental"
+                    kept.mkdir(exist_ok=True)  # continuing from a model, COLMAP does not always write it
+                    rec.write(str(kept))
         best = "0"
         shutil.move(kept, sparse_root / best)
         if shared and refine_principal_point and _min_fov_deg(rec) >= MIN_PP_FOV:
             rec = stage("refinement", "[3/5] bundle adjustment with the principal point",
                         lambda: _refine_principal_point(rec, sparse_root / best))
-        for d in SCRATCH:
+        for d in SCRATCH if not keep_candidates else ():
             shutil.rmtree(work_dir / d, ignore_errors=True)
         if num_models > 1:
             logger.warning("SfM split the photos into %d models; keeping one with %d of %d images",
@@ -477,4 +638,5 @@ def run_sfm(
                                                num_sources=num_sources, depth_margin=depth_margin))
     return SfmReport(work_dir, model_dir, len(names), rec.num_reg_images(), num_models,
                      float(rec.compute_mean_reprojection_error()), seconds, conversion, unregistered, reasons,
-                     attempts, used)
+                     attempts, used, {t[0]: v.consistent for t, v in zip(tried, scores, strict=True)},
+                     candidates if keep_candidates else {})

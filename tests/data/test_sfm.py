@@ -163,3 +163,73 @@ def test_photos_without_features_or_matches_do_not_count_as_left_out():
     assert why["c.png"].startswith(f"only {MIN_FEATURES - 1} SIFT features")
     assert "no geometrically verified match" in why["d.png"]
     assert "best 40 verified matches (with a.png)" in why["e.png"]
+
+
+def test_sampson_distance_on_a_rectified_pair():
+    """Cameras side by side (R = I, t along x): epipolar lines are rows, and the closest consistent pair of
+    points moves each point half the row difference, so the distance is |y1 − y2| / √2 (times f in pixels)."""
+    from rmvsnet.pipeline.sfm import _sampson_px
+
+    rng = np.random.default_rng(1)
+    E = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])  # [t]x with t = (1, 0, 0), R = I
+    x1 = rng.uniform(-0.5, 0.5, size=(50, 2))
+    x2 = x1 + np.c_[rng.uniform(-0.3, 0.3, 50), rng.normal(0, 0.01, 50)]  # any disparity, some row offset
+    d = _sampson_px(E, x1, x2, f=800.0)
+    np.testing.assert_allclose(d, 800.0 * np.abs(x1[:, 1] - x2[:, 1]) / np.sqrt(2), rtol=1e-10)
+    np.testing.assert_allclose(_sampson_px(E.T, x2, x1, f=800.0), d, rtol=1e-10)  # symmetric in the two views
+
+
+def test_model_score_ranks_a_moved_camera_below_the_model(sfm_run):
+    """The GT-free score of the kept model against the database's verified matches drops when one camera is
+    moved (a tenth of the camera spread, sideways) or turned (2°), most of all for that photo, and the
+    model choice keeps the intact model whichever order the two are listed in."""
+    import pycolmap
+
+    from rmvsnet.pipeline.sfm import _choose, score_model
+
+    work = sfm_run["root"] / "scene" / "colmap"
+    db = work / "database.db"
+    rec = pycolmap.Reconstruction(str(work / "sparse" / "0"))
+    good = score_model(rec, db)
+    assert 0.5 < good.consistent <= 1.0
+    ims = sorted((im for im in rec.images.values() if im.has_pose), key=lambda im: im.name)
+    C = np.stack([im.projection_center() for im in ims])
+    spread = np.linalg.norm(C - C.mean(0), axis=1).mean()
+    victim = ims[3]
+    pose = victim.cam_from_world()
+    R, t = pose.rotation.matrix(), pose.translation
+    side = R.T @ np.array([1.0, 0.0, 0.0])  # the camera's x axis in the world
+    moved = pycolmap.Reconstruction(rec)
+    # centre C → C + δ: t = −R C becomes t − R δ
+    moved.images[victim.image_id].frame.set_cam_from_world(
+        victim.camera_id, pycolmap.Rigid3d(pose.rotation, t - R @ (0.1 * spread * side)))
+    a = np.radians(2.0)
+    Rz = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+    turned = pycolmap.Reconstruction(rec)
+    turned.images[victim.image_id].frame.set_cam_from_world(
+        victim.camera_id, pycolmap.Rigid3d(pycolmap.Rotation3d(Rz @ R), Rz @ t))  # turned about its centre
+    for bad in (score_model(moved, db), score_model(turned, db)):
+        assert bad.consistent < good.consistent - 0.02, (bad.consistent, good.consistent)
+        assert bad.per_image[victim.name] < good.per_image[victim.name] - 0.1
+        assert bad.worst[0] == victim.name
+        assert _choose([bad, good]) == 1
+        assert _choose([good, bad]) == 0
+
+
+def test_model_choice_passes_over_a_model_only_for_a_photo_it_explains_far_worse():
+    from rmvsnet.pipeline.sfm import MAX_PHOTO_DROP, ModelScore, _choose
+
+    def score(*per):
+        return ModelScore(float(np.mean(per)), {f"{i}.png": v for i, v in enumerate(per)}, 2.0)
+
+    preferred = score(0.93, 0.95, 0.92, 0.95)
+    slightly_better = score(0.93, 0.97, 0.97, 0.99)  # more overall, no photo far better explained
+    assert _choose([preferred, slightly_better]) == 0
+    assert _choose([preferred, score(1.0, 1.0, 1.0, 1.0)]) == 0  # evenly better: not a misplaced camera
+    assert _choose([score(0.5, 0.5, 0.5, 0.5), score(1.0, 1.0, 1.0, 1.0)]) == 1  # far better overall
+    misplaced = score(0.07, 0.05, 0.77, 0.72)  # two cameras lose most of their matches
+    right = score(0.59, 0.76, 0.77, 0.73)
+    assert _choose([misplaced, right]) == 1 and _choose([right, misplaced]) == 0
+    fewer = score(0.0, 0.9, 0.9, 0.9)  # a photo left out counts as 0 % explained
+    assert _choose([fewer, score(0.8, 0.9, 0.9, 0.9)]) == 1
+    assert _choose([fewer, score(MAX_PHOTO_DROP / 2, 0.9, 0.9, 0.9)]) == 0  # the photo barely placed elsewhere
