@@ -74,6 +74,7 @@ def main() -> None:
     p.add_argument("--scale", type=float, default=1.0, help="image scale for reconstruct")
     p.add_argument("--given-cameras", action="store_true", help="also reconstruct from the given cameras")
     p.add_argument("--threads", type=int, default=-1, help="COLMAP's threads (-1: all cores; 1: repeatable)")
+    p.add_argument("--seed", type=int, default=0, help="COLMAP's random seed")
     p.add_argument("--sfm-only", action="store_true", help="cameras only: no reconstruct")
     p.add_argument("--work", default=os.path.join(tempfile.gettempdir(), "rmvsnet_sfm_real"))
     a = p.parse_args()
@@ -83,11 +84,14 @@ def main() -> None:
     if not photos.is_dir():  # the photos alone: no cams/, no pair.txt
         shutil.copytree(given / "images", photos)
     t0, c0 = time.time(), time.process_time()
-    rep = run_sfm(photos, work / "colmap", work / "sfm_scene", progress=lambda _: None, num_threads=a.threads)
+    rep = run_sfm(photos, work / "colmap", work / "sfm_scene", progress=lambda _: None, num_threads=a.threads,
+                  seed=a.seed)
     t_sfm, c_sfm = time.time() - t0, time.process_time() - c0
     print(rep.summary())
     n, rot, pos = camera_errors(given, work / "sfm_scene")
     if a.sfm_only:
+        print("| registered | max rotation error (°) | max centre error / spread | reprojection (px) | model from | "
+              "SfM wall s | SfM CPU s |")
         print(f"| {rep.num_registered}/{rep.num_images} | {rot:.3f} | {100 * pos:.2f} % | "
               f"{rep.reprojection_error:.3f} | {rep.mapper} | {t_sfm:.0f} | {c_sfm:.0f} |")
         return

@@ -64,6 +64,10 @@ SCORE_THRESHOLD_PX = 2.0  # model choice: a verified match is explained within t
 #: when the best-scoring model explains this fraction more of one photo's verified matches than of the others'
 #: (the median photo's), or of all matches.
 MAX_PHOTO_DROP = 0.25
+#: The two global models disagree when a camera centre differs by more than this fraction of the camera
+#: spread after aligning them; the incremental model then votes, agreeing with one within ``AGREE``.
+DISAGREE = 0.1
+AGREE = 0.05
 EXIF_IFD, EXIF_MAKE, EXIF_MODEL, EXIF_FOCAL_LENGTH = 0x8769, 0x010F, 0x0110, 0x920A  # EXIF tags
 
 
@@ -85,6 +89,7 @@ class SfmReport:
     mapper: str = "global"  # which mapper made the kept model ("incremental + relaxed": the retry added photos)
     scores: dict[str, float] = field(default_factory=dict)  # per candidate model: ModelScore.consistent
     candidates: dict[str, Path] = field(default_factory=dict)  # with keep_candidates: each candidate's folder
+    consensus: str = ""  # when the global models disagreed: what the incremental model's vote decided
 
     def summary(self) -> str:
         t = ", ".join(f"{k} {v:.1f} s" for k, v in self.seconds.items())
@@ -93,6 +98,8 @@ class SfmReport:
         if len(self.scores) > 1:
             lines.append("candidate models, verified matches explained: "
                          + ", ".join(f"{k} {100 * v:.1f} %" for k, v in self.scores.items()))
+        if self.consensus:
+            lines.append(self.consensus)
         lines += [f"not registered: {n} ({self.reasons.get(n, 'no pose found')})" for n in self.unregistered]
         return "\n".join(lines + [self.conversion.summary()])
 
@@ -302,6 +309,27 @@ def score_model(rec, db_path: str | os.PathLike, threshold_px: float = 2.0) -> M
     all_matches = sum(total.values())
     per_image = {n: good[n] / total[n] for n in total if total[n]}  # photos with no verified match: nothing to explain
     return ModelScore(sum(good.values()) / all_matches if all_matches else 0.0, per_image, threshold_px)
+
+
+def _disagreement(a, b) -> float:
+    """How far two models' cameras are apart: the largest distance between the centres of the photos both
+    registered, after the similarity that maps ``a``'s centres onto ``b``'s, over ``b``'s spread (mean
+    distance to the centroid); infinite with fewer than 3 photos in common."""
+    import numpy as np
+    import torch
+
+    from rmvsnet.geometry import similarity_from_points
+
+    ca = {im.name: im.projection_center() for im in a.images.values() if im.has_pose}
+    cb = {im.name: im.projection_center() for im in b.images.values() if im.has_pose}
+    common = sorted(set(ca) & set(cb))
+    if len(common) < 3:
+        return math.inf
+    A = torch.from_numpy(np.stack([ca[n] for n in common])).double()  # (N, 3)
+    B = torch.from_numpy(np.stack([cb[n] for n in common])).double()
+    sc, R, t = similarity_from_points(A[None], B[None])
+    spread = float((B - B.mean(0)).norm(dim=-1).mean())
+    return float((sc[0] * A @ R[0].T + t[0] - B).norm(dim=-1).max()) / max(spread, 1e-12)
 
 
 def _choose(scores: list[ModelScore], max_drop: float = MAX_PHOTO_DROP) -> int:
@@ -590,6 +618,27 @@ def run_sfm(
                   + (" (the global models left photos out)" if mapper == "auto" else ""),
                   lambda: attempt("incremental", lambda root: pycolmap.incremental_mapping(
                       db, colmap_images, root, options=mapping), work_dir / "sparse_incremental"))
+        consensus = ""
+        glob = [t for t in tried if t[0].startswith("global")]
+        if mapper == "auto" and len(glob) == 2 and (gap := _disagreement(glob[0][1], glob[1][1])) > DISAGREE:
+            # the two global models disagree: one of them is wrong (ring 50002: one camera 91 % of the spread
+            # off in the calibrated model), and their scores do not say which; the incremental model votes
+            if not any(t[0] == "incremental" for t in tried):
+                stage("mapping_incremental", f"[3/5] the global models disagree ({100 * gap:.0f} % of the camera "
+                      "spread): incremental mapping to decide",
+                      lambda: attempt("incremental", lambda root: pycolmap.incremental_mapping(
+                          db, colmap_images, root, options=mapping), work_dir / "sparse_incremental"))
+            inc = [t for t in tried if t[0] == "incremental"]
+            agree = [g for g in glob if inc and _disagreement(g[1], inc[0][1]) <= AGREE]
+            if len(agree) == 1:
+                tried.remove(agree[0])
+                tried.insert(0, agree[0])
+                consensus = (f"the global models disagree by {100 * gap:.0f} % of the camera spread; kept the one the "
+                             "incremental model agrees with")
+            else:
+                consensus = (f"the global models disagree by {100 * gap:.0f} % of the camera spread and the "
+                             "incremental model agrees with neither: the cameras may be unreliable")
+                logger.warning("SfM: %s", consensus)
         if not tried:
             raise InputError("structure from motion registered no images: the photos may not overlap, may be "
                              "too few or too textureless (run with --verbose for COLMAP's log)", images_dir)
@@ -639,4 +688,4 @@ def run_sfm(
     return SfmReport(work_dir, model_dir, len(names), rec.num_reg_images(), num_models,
                      float(rec.compute_mean_reprojection_error()), seconds, conversion, unregistered, reasons,
                      attempts, used, {t[0]: v.consistent for t, v in zip(tried, scores, strict=True)},
-                     candidates if keep_candidates else {})
+                     candidates if keep_candidates else {}, consensus)

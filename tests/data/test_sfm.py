@@ -233,3 +233,28 @@ def test_model_choice_passes_over_a_model_only_for_a_photo_it_explains_far_worse
     fewer = score(0.0, 0.9, 0.9, 0.9)  # a photo left out counts as 0 % explained
     assert _choose([fewer, score(0.8, 0.9, 0.9, 0.9)]) == 1
     assert _choose([fewer, score(MAX_PHOTO_DROP / 2, 0.9, 0.9, 0.9)]) == 0  # the photo barely placed elsewhere
+
+
+def test_disagreement_is_gauge_free_and_finds_one_camera_moved(sfm_run):
+    """Two models the same up to a similarity (scale 3, a rotation, a shift) agree (0); moving one camera by
+    a tenth of the spread gives a disagreement near a tenth (the alignment spreads a little of it over the
+    others), the quantity the consensus vote between global and incremental models thresholds."""
+    import pycolmap
+
+    from rmvsnet.pipeline.sfm import _disagreement
+
+    rec = pycolmap.Reconstruction(str(sfm_run["root"] / "scene" / "colmap" / "sparse" / "0"))
+    q, _ = np.linalg.qr(np.random.default_rng(2).normal(size=(3, 3)))
+    q *= np.sign(np.linalg.det(q))
+    other = pycolmap.Reconstruction(rec)
+    other.transform(pycolmap.Sim3d(3.0, pycolmap.Rotation3d(q), np.array([1.0, -2.0, 0.5])))
+    assert _disagreement(rec, other) < 1e-9
+    ims = sorted((im for im in other.images.values() if im.has_pose), key=lambda im: im.name)
+    C = np.stack([im.projection_center() for im in ims])
+    spread = np.linalg.norm(C - C.mean(0), axis=1).mean()
+    victim = ims[2]
+    pose = victim.cam_from_world()
+    R = pose.rotation.matrix()
+    other.images[victim.image_id].frame.set_cam_from_world(
+        victim.camera_id, pycolmap.Rigid3d(pose.rotation, pose.translation - R @ np.array([0.1 * spread, 0.0, 0.0])))
+    assert 0.07 < _disagreement(rec, other) < 0.1
