@@ -367,7 +367,9 @@ def photometric_energy_and_gradient(
     src_grads: torch.Tensor | None = None,
     best: int | None = None,
     src_sizes: torch.Tensor | None = None,
-) -> tuple[torch.Tensor, torch.Tensor]:
+    per_pixel: bool = False,
+    with_gradient: bool = True,
+) -> tuple[torch.Tensor, torch.Tensor | None]:
     """:func:`photometric_energy` and its gradient w.r.t. ``depth``, analytically (no autograd graph).
 
     For one view, with window sums Σ over the box around p, ``n = Σ m``, means ``ma = Σ m a / n`` etc.,
@@ -391,9 +393,12 @@ def photometric_energy_and_gradient(
             the bilinear interpolation (piecewise constant, the gradient of this energy to rounding). The
             two agree to second order in the image's smoothness; docs/RESULTS.md (issue #16) says which
             the refinement uses and why.
+        per_pixel: return the energy per pixel, ``Σ_i w_i(p) C_i(p)`` (B, r1 − r0, W), instead of its sum.
+        with_gradient: False: the energy only (about half the work), and None for the gradient.
 
     Returns:
-        energy (B,) over the wanted rows, gradient (B, r1 − r0, W) (the whole map without ``rows``).
+        energy (B,) over the wanted rows (or per pixel, above), gradient (B, r1 − r0, W) (the whole map without
+        ``rows``).
     """
     _check_photo(depth, ref_image, src_images, A, b)
     B, S, C, Hs, Ws = src_images.shape
@@ -449,7 +454,10 @@ def photometric_energy_and_gradient(
     counts = (m[..., q0:q1, :] > 0) & (n >= min_fraction * count - 1e-6)  # (B, S, 1, Q, W)
     cost = torch.where(counts, 1 - cov * inv_s, torch.zeros_like(cov))
     wv = view_weights(cost[:, :, 0], counts[:, :, 0], best)[:, :, None]  # (B, S, 1, Q, W)
-    energy = (wv * cost)[..., r0 - q0:r1 - q0, :].reshape(B, -1).sum(1)
+    energy = (wv * cost)[..., r0 - q0:r1 - q0, :]
+    energy = energy.sum(dim=(1, 2)) if per_pixel else energy.reshape(B, -1).sum(1)
+    if not with_gradient:
+        return energy, None
     gamma = -wv * inv_n  # ∂E/∂corr / n
     ga = gamma * inv_s
     gb = gamma * cov * va * inv_s**3

@@ -10,6 +10,8 @@ Convention:
       step λ applies to x, so nothing depends on the units of depth. After every step x is clamped so
       the depth stays within ``±max_offset`` plane steps and at most ``max_depth_ratio·D₀`` of the map that
       stage started from (with ``coarse_iterations``, up to ``±2·max_offset`` of the input in all).
+      With ``jump_planes``, x does not start at 0: first each pixel takes the best of a few whole-plane
+      shifts of the map by its photo cost (a discrete search, energy only), then the descent goes on from there.
     * **Smoothness unit.** The smoothness is taken in units ``v = min(max(u(p), u(p')), u_ref)``, u_ref
       the ``smoothness_unit_quantile`` of u over the valid pixels: in units of x where units are small,
       in depth units (the paper's (D(p) − D(p'))²) above u_ref, so far, coarsely measured pixels lean on
@@ -46,6 +48,7 @@ from rmvsnet.errors import InputError
 from rmvsnet.geometry._checks import check_shape
 from rmvsnet.geometry.cameras import intrinsics_scale
 from rmvsnet.geometry.refinement import (
+    _box_sum,
     photometric_energy,
     photometric_energy_and_gradient,
     project_depth,
@@ -112,6 +115,13 @@ class RefinementConfig:
         photo_channels: "grey" (the photo term on the mean of the channels: a third of the RGB term's work, as
             accurate with the smaller ``zncc_eps`` that one channel's smaller variances need) or "rgb" (the
             channels' statistics pooled).
+        jump_planes: before the descent (in the first stage only), each pixel starts from the best of its start
+            shifted by −jump_planes … jump_planes plane steps, ``jump_step`` apart, by the photo cost around it
+            (0: from the start itself). 1 is the default: on the network's ¼-resolution maps it reaches pixels
+            the descent leaves; on starts already within ½ plane it loses (docs/RESULTS.md, issue #16).
+        jump_step: plane steps between the shifts tried.
+        jump_window: the shifts' costs are summed over this box of the refinement grid before the choice.
+        jump_margin: a shift is taken only where it lowers the pixel's photo cost by this fraction (0 measured best).
     """
 
     iterations: int = 16
@@ -138,6 +148,10 @@ class RefinementConfig:
     edge_jump: float = 0.05
     coarse_photo_scale: float | None = None
     photo_channels: str = "grey"
+    jump_planes: float = 1.0
+    jump_step: float = 1.0
+    jump_window: int = 3
+    jump_margin: float = 0.0
 
     def __post_init__(self) -> None:
         if self.iterations < 0:
@@ -172,6 +186,10 @@ class RefinementConfig:
             raise InputError(f"photo_channels must be 'rgb' or 'grey', got {self.photo_channels!r}")
         if self.band_rows < 1:
             raise InputError(f"band_rows must be >= 1, got {self.band_rows}")
+        if not (self.jump_planes >= 0 and self.jump_step > 0 and 0 <= self.jump_margin < 1):
+            raise InputError("jump_planes must be >= 0, jump_step > 0 and jump_margin in [0, 1)")
+        if self.jump_window < 1 or self.jump_window % 2 == 0:
+            raise InputError(f"jump_window must be a positive odd size, got {self.jump_window}")
 
 
 @dataclass
@@ -426,20 +444,61 @@ def _prepare(inputs: RefinementInputs, cfg: RefinementConfig, dtype: torch.dtype
                     A, b.to(dtype), grads, src_sizes)
 
 
-def _photo_grad_banded(P: _Problem, Dp: torch.Tensor, okp: torch.Tensor, cfg: RefinementConfig) -> torch.Tensor:
-    """∂E_photo/∂D on the photo grid, ``band_rows`` rows at a time (each band with 2·r rows of context)."""
+def _photo_grad_banded(P: _Problem, Dp: torch.Tensor, okp: torch.Tensor, cfg: RefinementConfig,
+                       per_pixel: bool = False, with_gradient: bool = True
+                       ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
+    """∂E_photo/∂D on the photo grid, ``band_rows`` rows at a time (each band with 2·r rows of context);
+    with ``per_pixel``, also the photo energy of each pixel (both (B, Hp, Wp))."""
     Hp = Dp.shape[-2]
     ctx = 2 * (cfg.window // 2)
     grad = torch.empty_like(Dp)
+    energy = torch.empty_like(Dp) if per_pixel else None
     for r0 in range(0, Hp, cfg.band_rows):
         r1 = min(Hp, r0 + cfg.band_rows)
         a0, a1 = max(0, r0 - ctx), min(Hp, r1 + ctx)
-        _, g = photometric_energy_and_gradient(
+        e, g = photometric_energy_and_gradient(
             Dp[:, a0:a1], P.ref[..., a0:a1, :], P.src, P.A[..., a0:a1, :], P.b, okp[:, a0:a1], cfg.window,
             cfg.zncc_eps, cfg.min_window_fraction, rows=(r0 - a0, r1 - a0), edges=(a0 == 0, a1 == Hp),
-            src_grads=P.src_grads, best=cfg.best_views, src_sizes=P.src_sizes)
-        grad[:, r0:r1] = g
-    return grad
+            src_grads=P.src_grads, best=cfg.best_views, src_sizes=P.src_sizes, per_pixel=per_pixel,
+            with_gradient=with_gradient)
+        if with_gradient:
+            grad[:, r0:r1] = g
+        if per_pixel:
+            energy[:, r0:r1] = e
+    if per_pixel:  # each pixel's depth moves the costs of the windows that hold it
+        energy = _box_sum(energy, cfg.window)
+    return (grad, energy) if per_pixel else grad
+
+
+def _jump_start(P: _Problem, cfg: RefinementConfig, photo: tuple[int, int], okp: torch.Tensor) -> torch.Tensor:
+    """The start x (B, H, W) of a discrete search: at each pixel the best of the whole map shifted by
+    k = −jump_planes … jump_planes plane steps, ``jump_step`` apart (in inverse depth, within the clamp), by the
+    photo costs of the windows that hold the pixel, pooled onto the refinement grid (the adjoint of its
+    upsampling) and summed over a ``jump_window`` box there; the energy only, no gradient."""
+    per_plane = P.step_rho / P.unit_rho  # x of one plane step
+    zero = torch.zeros((), dtype=P.D0.dtype, device=P.D0.device)
+    best_e, best_x = None, torch.zeros_like(P.D0)
+    n = int(round(cfg.jump_planes / cfg.jump_step))
+    ks = [0.0] + [s * k * cfg.jump_step for k in range(1, n + 1) for s in (-1, 1)]
+    for k in ks:
+        xk = torch.minimum(torch.maximum(k * per_plane, P.lo), P.hi)
+        D = torch.where(P.ok, 1 / (P.rho0 + xk * P.unit_rho), P.D0)
+        if photo == tuple(P.ok.shape[-2:]):
+            _, e = _photo_grad_banded(P, torch.where(P.ok, D, zero), P.ok, cfg, True, False)
+        else:
+            with torch.enable_grad():
+                Dr = D.detach().requires_grad_(True)
+                Dp = _upsample_valid(Dr, P.ok, photo, "bilinear")
+                _, ep = _photo_grad_banded(P, torch.where(okp, Dp.detach(), zero), okp, cfg, True, False)
+                (e,) = torch.autograd.grad(Dp, Dr, ep)
+        if cfg.jump_window > 1:
+            e = _box_sum(e, cfg.jump_window)
+        if best_e is None:
+            best_e = e * (1 - cfg.jump_margin)
+            continue
+        better = P.ok & (e < best_e)
+        best_e, best_x = torch.where(better, e, best_e), torch.where(better, xk, best_x)
+    return best_x
 
 
 def refinement_energy(depth: torch.Tensor, P: _Problem, cfg: RefinementConfig) -> torch.Tensor:
@@ -499,7 +558,7 @@ def refine(
         coarse = refine(inputs, replace(cfg, upsample=1, iterations=n, coarse_iterations=0, photo_scale=ps,
                                         coarse_photo_scale=None), gradient, create_graph)
         inputs = replace(inputs, depth=coarse)
-        cfg = replace(cfg, iterations=int(cfg.iterations) - n, coarse_iterations=0)
+        cfg = replace(cfg, iterations=int(cfg.iterations) - n, coarse_iterations=0, jump_planes=0)
     out_dtype = inputs.depth.dtype
     dtype = torch.float32 if gradient == "analytic" else out_dtype
     if create_graph:
@@ -511,7 +570,11 @@ def refine(
     same_grid = photo == tuple(P.ok.shape[-2:])
     okp = _valid_up(P.ok, photo)
     lam = float(cfg.step)
-    x = torch.zeros_like(P.D0, requires_grad=create_graph)
+    x = torch.zeros_like(P.D0)
+    if cfg.jump_planes:  # a constant start (discrete), from the analytic energies in either mode
+        with torch.no_grad():
+            x = _jump_start(P, cfg, photo, okp)
+    x.requires_grad_(create_graph)
     zero = torch.zeros((), dtype=dtype, device=x.device)
     with torch.enable_grad() if gradient == "autograd" else torch.no_grad():
         for _ in range(cfg.iterations):

@@ -218,6 +218,19 @@ def test_bands_give_the_whole_map():
     assert total == pytest.approx(e.item(), rel=1e-12)
 
 
+def test_per_pixel_energy_is_the_reference_cost_and_sums_to_the_energy():
+    v = _views(H=23, W=16, seed=5)
+    A, b = _ab(v)
+    e, _ = photometric_energy_and_gradient(v["depth"], v["ref"], v["src"], A, b)
+    ep, none = photometric_energy_and_gradient(v["depth"], v["ref"], v["src"], A, b, per_pixel=True,
+                                               with_gradient=False)
+    cost, counts = photometric_cost(v["depth"], v["ref"], v["src"], A, b)  # the autograd reference, float64
+    want = (view_weights(cost, counts) * cost).sum(1)
+    assert none is None and ep.shape == v["depth"].shape
+    assert torch.allclose(ep, want, atol=1e-12, rtol=0)
+    assert ep.sum().item() == pytest.approx(e.item(), rel=1e-12) and ep.abs().max() > 0.01
+
+
 @pytest.mark.parametrize("delta", [None, 0.5])  # quadratic, Charbonnier
 def test_smoothness_against_a_loop_and_autograd(delta):
     rng = np.random.default_rng(2)
