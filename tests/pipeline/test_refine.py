@@ -286,15 +286,19 @@ def ring_scene(tmp_path_factory):
     return Scene.from_folder(p)
 
 
-def test_error_falls_from_a_plane_snapped_gt(ring_scene):
-    scene = ring_scene
-    ids = [0] + scene.source_ids(0, 5)
-    views = [scene.load_view(i) for i in ids]
+def _reference_and_sources(scene):
+    """View 0 and its sources ``scene.source_ids(0, 5)``: images (1, N, 3, H, W) in float32, K (1, N, 3, 3) and
+    E (1, N, 4, 4) in float64, the reference's GT depth (1, H, W) in float64, and the loaded views."""
+    views = [scene.load_view(i) for i in [0] + scene.source_ids(0, 5)]
     T = lambda a: torch.from_numpy(np.ascontiguousarray(a)).float()  # noqa: E731
     img = torch.stack([T(v.image).permute(2, 0, 1) for v in views])[None]
     K = torch.stack([T(v.K) for v in views])[None].double()
     E = torch.stack([T(v.E) for v in views])[None].double()
-    gt = torch.from_numpy(views[0].depth).double()[None]
+    return img, K, E, torch.from_numpy(views[0].depth).double()[None], views
+
+
+def test_error_falls_from_a_plane_snapped_gt(ring_scene):
+    img, K, E, gt, views = _reference_and_sources(ring_scene)
     dmin, dmax, D = views[0].depth_min, views[0].depth_max, 64
     idx, ok = nearest_hypothesis_index(gt, dmin, dmax, D)
     init = depth_hypotheses(dmin, dmax, D).to(gt)[0][idx] * ok
@@ -317,14 +321,7 @@ def test_error_falls_from_a_plane_snapped_half_resolution_start_at_x2(ring_scene
     """The ×2 refinement with the defaults: a start snapped to D = 32 planes on a grid of half the image size,
     refined on the image grid against the full-resolution photos, gets closer to the GT than its bilinear
     upsampling (the ``rmvsnet reconstruct`` setting: ×2 of a coarser map)."""
-    scene = ring_scene
-    ids = [0] + scene.source_ids(0, 5)
-    views = [scene.load_view(i) for i in ids]
-    T = lambda a: torch.from_numpy(np.ascontiguousarray(a)).float()  # noqa: E731
-    img = torch.stack([T(v.image).permute(2, 0, 1) for v in views])[None]
-    K = torch.stack([T(v.K) for v in views])[None].double()
-    E = torch.stack([T(v.E) for v in views])[None].double()
-    gt = torch.from_numpy(views[0].depth).double()[None]
+    img, K, E, gt, views = _reference_and_sources(ring_scene)
     dmin, dmax, D = views[0].depth_min, views[0].depth_max, 32
     ok_full = gt > 0
     low = F.avg_pool2d(gt[:, None], 2)[:, 0]
