@@ -297,12 +297,29 @@ def _reference_and_sources(scene):
     return img, K, E, torch.from_numpy(views[0].depth).double()[None], views
 
 
+def _snapped_start(depth, dmin, dmax, D):
+    """``depth`` (1, H, W) snapped to the nearest of D inverse-depth planes on [dmin, dmax]: the start, its
+    per-pixel plane interval and the mask of pixels with a plane (0 and 1 elsewhere)."""
+    idx, ok = nearest_hypothesis_index(depth, dmin, dmax, D)
+    init = depth_hypotheses(dmin, dmax, D).to(depth)[0][idx] * ok
+    interval = torch.where(ok, init**2 * (1 / dmin - 1 / dmax) / (D - 1), torch.ones_like(init))
+    return init, interval, ok
+
+
+def _near_median_ratio(e0, e1, label=""):
+    """Median of the after-errors ``e1`` over the median of the before-errors ``e0`` on the near pixels (initial
+    error within 2 % of the range), printed; and the near mask."""
+    near = e0 <= 0.02
+    ratio = (e1[near].median() / e0[near].median()).item()
+    print(f"{label}near-pixel median error {e0[near].median().item():.5f} -> {e1[near].median().item():.5f} "
+          f"of the range ({ratio:.3f}x, {int(near.sum())} pixels)")
+    return ratio, near
+
+
 def test_error_falls_from_a_plane_snapped_gt(ring_scene):
     img, K, E, gt, views = _reference_and_sources(ring_scene)
-    dmin, dmax, D = views[0].depth_min, views[0].depth_max, 64
-    idx, ok = nearest_hypothesis_index(gt, dmin, dmax, D)
-    init = depth_hypotheses(dmin, dmax, D).to(gt)[0][idx] * ok
-    interval = torch.where(ok, init**2 * (1 / dmin - 1 / dmax) / (D - 1), torch.ones_like(init))
+    dmin, dmax = views[0].depth_min, views[0].depth_max
+    init, interval, ok = _snapped_start(gt, dmin, dmax, 64)
     # jump_planes=0: a start on the image's own grid snapped to within ½ plane everywhere, where the discrete
     # jump has nothing to gain and its 5×5-window costs are noisy (0.893 with it, docs/RESULTS.md, issue #16)
     out = refine(RefinementInputs(img[:, 0], img[:, 1:], K[:, 0], E[:, 0], K[:, 1:], E[:, 1:], init.float(),
@@ -310,11 +327,8 @@ def test_error_falls_from_a_plane_snapped_gt(ring_scene):
     assert out.shape == gt.shape and (out[~ok] == 0).all() and (out[ok] > 0).all()
     rng = dmax - dmin
     e0, e1 = (init - gt).abs()[ok] / rng, (out - gt).abs()[ok] / rng
-    near = e0 <= 0.02
-    ratio = (e1[near].median() / e0[near].median()).item()
-    print(f"near-pixel median error {e0[near].median().item():.5f} -> {e1[near].median().item():.5f} "
-          f"of the range ({ratio:.3f}x)")
-    assert ratio < 0.5  # measured 0.468 (ring seed 3, 160×128, D = 64, defaults; 0.396 with the previous ones)
+    ratio, _ = _near_median_ratio(e0, e1)
+    assert ratio < 0.5  # measured 0.468 (ring seed 3, 160×128, D = 64, defaults but jump_planes=0)
 
 
 def test_error_falls_from_a_plane_snapped_half_resolution_start_at_x2(ring_scene):
@@ -322,14 +336,12 @@ def test_error_falls_from_a_plane_snapped_half_resolution_start_at_x2(ring_scene
     refined on the image grid against the full-resolution photos, gets closer to the GT than its bilinear
     upsampling (the ``rmvsnet reconstruct`` setting: ×2 of a coarser map)."""
     img, K, E, gt, views = _reference_and_sources(ring_scene)
-    dmin, dmax, D = views[0].depth_min, views[0].depth_max, 32
+    dmin, dmax = views[0].depth_min, views[0].depth_max
     ok_full = gt > 0
     low = F.avg_pool2d(gt[:, None], 2)[:, 0]
     low_ok = F.avg_pool2d(ok_full[:, None].double(), 2)[:, 0] > 0.999  # all four GT samples valid
-    idx, ok = nearest_hypothesis_index(torch.where(low_ok, low, torch.zeros_like(low)), dmin, dmax, D)
-    ok = ok & low_ok
-    init = depth_hypotheses(dmin, dmax, D).to(gt)[0][idx] * ok
-    interval = torch.where(ok, init**2 * (1 / dmin - 1 / dmax) / (D - 1), torch.ones_like(init))
+    init, interval, ok = _snapped_start(torch.where(low_ok, low, torch.zeros_like(low)), dmin, dmax, 32)
+    init, ok = init * low_ok, ok & low_ok
     cfg = RefinementConfig(upsample=2, jump_planes=0)  # as above: a snapped start (0.751 with the jump)
     out = refine(RefinementInputs(img[:, 0], img[:, 1:], K[:, 0], E[:, 0], K[:, 1:], E[:, 1:], init.float(),
                                   interval.float(), ok), cfg).double()
@@ -338,9 +350,6 @@ def test_error_falls_from_a_plane_snapped_half_resolution_start_at_x2(ring_scene
     both = ok_full & (out > 0) & (start > 0)
     rng = dmax - dmin
     e0, e1 = (start - gt).abs()[both] / rng, (out - gt).abs()[both] / rng
-    near = e0 <= 0.02
-    ratio = (e1[near].median() / e0[near].median()).item()
-    print(f"x2: near-pixel median error {e0[near].median().item():.5f} -> {e1[near].median().item():.5f} "
-          f"of the range ({ratio:.3f}x, {int(near.sum())} pixels)")
+    ratio, near = _near_median_ratio(e0, e1, "x2: ")
     assert near.sum() > 0.5 * both.sum()
-    assert ratio < 0.7  # measured 0.646 (ring seed 3, 160×128, D = 32, defaults; 0.716 with the previous ones)
+    assert ratio < 0.7  # measured 0.646 (ring seed 3, 160×128, D = 32, defaults but jump_planes=0)
