@@ -543,8 +543,11 @@ def refine(
         >>> img = torch.rand(1, 3, 16, 16)
         >>> inp = RefinementInputs(img, img[:, None], K, E, K[:, None], Es[:, None], torch.full((1, 4, 4), 2.0), 0.05)
         >>> out = refine(inp, RefinementConfig(upsample=2))
-        >>> # each of the two stages at ×2 stays within ±max_offset = 2 plane steps (0.05 here) of its own start
-        >>> out.shape, bool(((out - 2.0).abs() <= 2 * 2 * 0.05 * 1.2).all())  # 1.2: the clamp is in inverse depth
+        >>> # each of the two stages at ×2 stays within ±max_offset = 2 plane steps of its own start, a step being
+        >>> # the interval 0.05 in inverse depth at that start: 0.05 / 2² for the first, at most 0.05 · 0.525² for
+        >>> # the second (its start is no nearer than 1 / (1/2 + 2 · 0.05 / 2²) = 1 / 0.525)
+        >>> bound = 2 * 0.05 / 2.0**2 + 2 * 0.05 * 0.525**2
+        >>> out.shape, bool(((1 / out - 1 / 2.0).abs() <= bound + 1e-5).all())  # 1e-5: float32 rounding
         (torch.Size([1, 8, 8]), True)
     """
     cfg = config or RefinementConfig()
