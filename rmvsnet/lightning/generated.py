@@ -12,6 +12,7 @@ generator offers it (families, textures, exposure, rigs), else a random kind amo
 
 from __future__ import annotations
 
+import math
 import shutil
 import tempfile
 import time
@@ -56,6 +57,9 @@ class GeneratedSceneStream(IterableDataset):
         seed: seeds the draw (together with the start time and the worker id).
         gt_points: GT cloud size written with each scene (the cloud is not used in training).
         scratch_dir: where scenes are rendered (default: a temporary folder).
+        family_weights: optional relative frequency of each scene ``kind`` (e.g. ``{"repeat": 2.0}``);
+            kinds not named keep weight 1, weight 0 leaves a kind out. Seeds are drawn uniformly and
+            accepted with probability ``weight / max(weight)``, so the scenes of a kind stay the same.
     """
 
     def __init__(
@@ -71,6 +75,7 @@ class GeneratedSceneStream(IterableDataset):
         seed: int = 0,
         gt_points: int = 2000,
         scratch_dir: str | None = None,
+        family_weights: dict[str, float] | None = None,
     ):
         super().__init__()
         if not 0 <= seed_low < seed_high:
@@ -79,6 +84,20 @@ class GeneratedSceneStream(IterableDataset):
         self.inverse_depth, self.samples_per_scene = inverse_depth, samples_per_scene
         self.seed_low, self.seed_high, self.seed, self.gt_points = seed_low, seed_high, seed, gt_points
         self.scratch_dir = scratch_dir
+        weights = {str(k): w for k, w in dict(family_weights or {}).items()}
+        bad = {k: w for k, w in weights.items()
+               if isinstance(w, bool) or not isinstance(w, (int, float)) or not math.isfinite(w) or w < 0}
+        if bad:
+            raise ValueError(f"family_weights must be finite non-negative numbers, got {bad}")
+        self.family_weights = weights
+
+    def _accept(self, kind: str, u: float) -> bool:
+        """Rejection step of the family weighting: accept a ``kind`` with probability weight / max weight
+        (kinds not named weigh 1), for a uniform ``u`` in [0, 1)."""
+        if not self.family_weights:
+            return True
+        top = max(1.0, *self.family_weights.values())
+        return u * top < self.family_weights.get(kind, 1.0)
 
     def __iter__(self) -> Iterator[dict]:
         from rmvsnet.data.synthetic import generate_scene
@@ -89,9 +108,16 @@ class GeneratedSceneStream(IterableDataset):
         rng = np.random.default_rng([self.seed, wid, time.time_ns() % (2**32)])
         scratch = Path(tempfile.mkdtemp(prefix="rmvsnet-train-", dir=self.scratch_dir))
         try:
+            rejected = 0
             while True:
                 seed = int(rng.integers(self.seed_low, self.seed_high))
                 opts = scene_options(seed)
+                if not self._accept(str(opts.get("kind")), float(rng.random())):
+                    rejected += 1
+                    if rejected > 100_000:
+                        raise ValueError(f"family_weights {self.family_weights} leave no scene kind to draw")
+                    continue
+                rejected = 0
                 root = scratch / f"scene_{seed}"
                 generate_scene(root, seed=seed, size=self.size, num_depth=self.num_depth,
                                gt_points=self.gt_points, gt_samples=20 * self.gt_points, **opts)

@@ -3,6 +3,7 @@
 import itertools
 
 import numpy as np
+import pytest
 import torch
 from torch.utils.data import DataLoader
 
@@ -70,3 +71,29 @@ def test_datamodule_trains_from_the_stream(tmp_path):
     batch = next(iter(dm.train_dataloader()))
     assert batch["images"].shape == (1, 3, 3, 48, 64)
     assert np.isfinite(batch["depth_gt"].numpy()).all()
+
+
+def test_family_weights_set_the_mix_of_scene_kinds(tmp_path):
+    """The rejection step keeps each kind at weight / max weight; a kind at weight 0 never appears."""
+    stream = _stream(family_weights={"repeat": 3.0, "lowtex": 0.0})
+    rng = np.random.default_rng(0)
+    counts: dict[str, int] = {}
+    for seed in rng.integers(0, 40000, size=30000):
+        kind = str(scene_options(int(seed)).get("kind"))
+        if stream._accept(kind, float(rng.random())):
+            counts[kind] = counts.get(kind, 0) + 1
+    assert "lowtex" not in counts
+    ratio = counts["repeat"] / counts["objects"]
+    assert 2.6 < ratio < 3.4, counts  # 3 expected; ~1700 objects draws give a few % of noise
+    # through the stream itself: only repeat scenes when every other kind weighs 0
+    kinds = {str(scene_options(s).get("kind")) for s in range(100, 130)}
+    only = _stream(scratch_dir=str(tmp_path), family_weights={k: 0.0 for k in kinds - {"repeat"}})
+    seeds = [int(s["scene_seed"]) for s in itertools.islice(iter(only), 4)]
+    assert {scene_options(s)["kind"] for s in seeds} == {"repeat"}
+
+
+def test_family_weights_reject_bad_values():
+    with pytest.raises(ValueError, match="family_weights"):
+        _stream(family_weights={"repeat": -1.0})
+    with pytest.raises(ValueError, match="family_weights"):
+        _stream(family_weights={"repeat": float("nan")})
