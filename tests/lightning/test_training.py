@@ -62,3 +62,29 @@ def test_a_few_training_steps_lower_the_loss(tiny_scene):
         last, _ = module._loss(batch)
     # log(16) = 2.77 at start; measured 2.6-2.66 after 30 steps on this scene
     assert last < first - 0.05, (float(first), float(last))
+
+
+def test_fine_tuning_the_authors_weights_lowers_the_loss_and_validates(tiny_scene):
+    """``regularizer: authors-dtu`` with ``init_weights: shipped`` starts from the authors' DTU weights
+    (better than chance at once), trains, and validates through the engine like the GRU."""
+    torch.manual_seed(0)
+    ds = MVSDataset([str(tiny_scene)], num_views=3, num_depth=16, inverse_depth=True)
+    batch = {k: torch.stack([ds[i][k] for i in range(2)]) for k in ds[0]}
+    module = RMVSNetModule(regularizer="authors-dtu", init_weights="shipped", inverse_depth=True, lr=1e-4)
+    opt = module.configure_optimizers()["optimizer"]
+    with torch.no_grad():
+        first, _ = module._loss(batch)
+    assert first < torch.log(torch.tensor(16.0)) - 0.2, float(first)  # trained weights, not chance
+    for _ in range(8):
+        loss, _ = module._loss(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        last, _ = module._loss(batch)
+    # measured 2.25 -> 1.44 (log 16 = 2.77 is chance)
+    assert last < first - 0.3, (float(first), float(last))
+    module.eval()
+    out = module(batch)
+    assert out["depth"].shape == batch["depth_gt"].shape
+    assert ((out["prob"] > 0) & (out["prob"] <= 1)).all()
