@@ -57,7 +57,8 @@ class RMVSNetModule(pl.LightningModule):
     """Trains an R-MVSNet (or an ablation regularizer) on N-view samples.
 
     Args:
-        regularizer: gru | spatial | wta | cnn3d.
+        regularizer: gru | spatial | wta | cnn3d | authors-dtu (the authors' released architecture, e.g. to
+            fine-tune their DTU weights with ``init_weights: shipped``).
         inverse_depth: whether the hypotheses of the data are inverse-depth sampled (labels follow).
         bidirectional: train forward and backward sweeps in every step (default) or forward only.
         lr, lr_decay, lr_decay_steps: RMSProp with lr × lr_decay every lr_decay_steps steps (paper: 1e-3,

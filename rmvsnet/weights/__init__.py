@@ -258,12 +258,15 @@ def load_pretrained(regularizer: str = "gru", path: str | os.PathLike | None = N
 
 
 def _declared_model(path: Path) -> str | None:
-    """The model an rmvsnet weights file says it holds (None for anything else)."""
+    """The model an rmvsnet weights file or Lightning checkpoint says it holds (None for anything else)."""
     try:
         obj = read_weights_file(path)
     except InputError:
         return None  # load_state reports it
-    return obj.get("regularizer") if isinstance(obj, dict) and obj.get("format") == FORMAT else None
+    if isinstance(obj, dict) and obj.get("format") == FORMAT:
+        return obj.get("regularizer")
+    hp = obj.get("hyper_parameters") if isinstance(obj, dict) and "state_dict" in obj else None
+    return hp.get("regularizer") if isinstance(hp, Mapping) else None  # a Lightning checkpoint's model
 
 
 def load_weights_option(regularizer: str = "gru", weights: str | None = None) -> torch.nn.Module:
@@ -271,7 +274,8 @@ def load_weights_option(regularizer: str = "gru", weights: str | None = None) ->
 
     ``weights`` is None (the shipped weights of ``regularizer``), a name of :data:`NAMED_WEIGHTS` (that
     model's shipped weights; ``regularizer`` must be left at "gru") or a path; a weights file of a named
-    model (the converted authors' weights) loads as that model whatever ``regularizer`` says.
+    model (the converted authors' weights, or a checkpoint of their fine-tuned model) loads as that model
+    whatever ``regularizer`` says.
 
     Example:
         >>> load_weights_option("gru", "authors-dtu").regularizer_name

@@ -207,6 +207,16 @@ def test_weights_option_names_and_wrong_files(tmp_path):
     save_weights(wta, build_model("wta"), "wta")
     with pytest.raises(InputError, match="'wta' regularizer, not 'authors-dtu'"):
         load_pretrained("authors-dtu", wta)
+    # a Lightning checkpoint of the fine-tuned authors' model loads as that model, its own weights
+    net = load_pretrained("authors-dtu")
+    with torch.no_grad():
+        next(net.parameters()).add_(0.25)
+    ckpt = tmp_path / "ft.ckpt"
+    torch.save({"state_dict": {f"model.{k}": v for k, v in net.state_dict().items()},
+                "hyper_parameters": {"regularizer": "authors-dtu"}}, ckpt)
+    loaded = load_weights_option("gru", str(ckpt))
+    assert loaded.regularizer_name == "authors-dtu"
+    torch.testing.assert_close(next(loaded.parameters()), next(net.parameters()), rtol=0, atol=0)
     port = tmp_path / "port.pth"  # a plain state dict with the port's names points at the converter
     torch.save({"feature_extractor.conv0_1.0.weight": torch.zeros(1), "gru1.gate_conv.weight": torch.zeros(1)}, port)
     with pytest.raises(InputError, match="convert_authors_weights"):
