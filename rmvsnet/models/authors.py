@@ -282,6 +282,10 @@ class AuthorsGRURegularizer(DepthRegularizer):
         self.cells = nn.ModuleList(cells)
         self.score = nn.Conv2d(c_in, 1, kernel_size, padding=kernel_size // 2)
 
+    @property
+    def score_conv(self) -> nn.Module:
+        return self.score
+
     def initial_state(self, cost: torch.Tensor) -> list[torch.Tensor]:
         return [cell.initial_state(cost) for cell in self.cells]
 

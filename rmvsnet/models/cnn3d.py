@@ -73,6 +73,10 @@ class CostVolumeUNet3D(DepthRegularizer):
         self.up9 = _UpBR3d(2 * c, c)
         self.score = nn.Conv3d(c, 1, 3, padding=1)
 
+    @property
+    def score_conv(self) -> nn.Module:
+        return self.score
+
     def step(self, cost: torch.Tensor, state: object) -> tuple[torch.Tensor, object]:
         raise NotImplementedError("the 3D U-Net needs the whole cost volume; it cannot stream over depth")
 

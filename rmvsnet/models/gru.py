@@ -135,6 +135,10 @@ class GRURegularizer(DepthRegularizer):
         self.cells = nn.ModuleList(cells)
         self.score = nn.Conv2d(c_in, 1, kernel_size, padding=pad)
 
+    @property
+    def score_conv(self) -> nn.Module:
+        return self.score
+
     def initial_state(self, cost: torch.Tensor) -> list[torch.Tensor]:
         return [cell.initial_state(cost) for cell in self.cells]
 

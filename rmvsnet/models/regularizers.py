@@ -29,6 +29,12 @@ class DepthRegularizer(nn.Module):
     #: the output depends on the sweep order (forward/backward differ)
     recurrent: bool = False
 
+    @property
+    def score_conv(self) -> nn.Module:
+        """The last layer: the convolution whose one output channel is the score, with nothing after it, so
+        scaling its weight and bias by k scales every score by exactly k (:func:`rmvsnet.weights.scale_scores`)."""
+        raise NotImplementedError
+
     def initial_state(self, cost: torch.Tensor) -> Any:
         """State before the first plane; ``cost`` (B, C, h, w) gives batch, size, dtype and device."""
         return None
@@ -84,6 +90,10 @@ class SpatialRegularizer(_PerDepth2D):
         layers.append(nn.Conv2d(c_in, 1, kernel_size, padding=kernel_size // 2))
         self.net = nn.Sequential(*layers)
 
+    @property
+    def score_conv(self) -> nn.Module:
+        return self.net[-1]
+
 
 class WTARegularizer(_PerDepth2D):
     """Paper ablation "WTA": a single 3×3 convolution to one channel per depth (no regularization
@@ -97,3 +107,7 @@ class WTARegularizer(_PerDepth2D):
     def __init__(self, in_channels: int = 32, kernel_size: int = 3):
         super().__init__()
         self.net = nn.Conv2d(in_channels, 1, kernel_size, padding=kernel_size // 2)
+
+    @property
+    def score_conv(self) -> nn.Module:
+        return self.net

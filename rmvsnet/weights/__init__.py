@@ -18,7 +18,9 @@ converted by ``scripts/convert_authors_weights.py``; MIT licence and attribution
 
 from __future__ import annotations
 
+import copy
 import io
+import math
 import os
 import pathlib
 import pickle
@@ -33,7 +35,7 @@ from rmvsnet.errors import InputError
 
 __all__ = ["CHECKPOINT_SAFE_TYPES", "NAMED_WEIGHTS", "SHIPPED", "check_state", "export_checkpoint", "load_pretrained",
            "load_state", "load_state_into", "load_weights_option", "read_weights_file", "save_weights",
-           "shipped_path"]
+           "scale_scores", "shipped_path"]
 
 FORMAT = "rmvsnet-weights-v1"
 SHIPPED = {"gru": "rmvsnet_gru.pt", "spatial": "rmvsnet_spatial.pt", "wta": "rmvsnet_wta.pt",
@@ -65,6 +67,48 @@ def save_weights(path: str | os.PathLike, model: torch.nn.Module, regularizer: s
     torch.save({"format": FORMAT, "regularizer": regularizer, "state_dict": state, "meta": meta or {}}, buf)
     with atomic_path(path) as tmp, open(tmp, "wb") as f:
         f.write(buf.getvalue())
+
+
+def scale_scores(model: torch.nn.Module, factor: float) -> torch.nn.Module:
+    """A copy of ``model`` whose scores are ``factor`` times the original's: temperature 1 / ``factor``.
+
+    Every regularizer ends in one convolution to the score with nothing after it
+    (:attr:`rmvsnet.models.DepthRegularizer.score_conv`), so multiplying that convolution's weight and bias
+    by ``factor`` multiplies the logits (B, D, h, w) of every plane by exactly ``factor`` (to rounding): the
+    winner of every pixel (depth, index) is unchanged and its probability becomes the winner's share of
+    ``softmax(factor * scores)``. Temperature scaling (Guo et al. 2017, "On calibration of modern neural
+    networks") baked into the weights: every backend reads the same weights, so none needs a change. The
+    input model is not modified.
+
+    Args:
+        model: an :class:`~rmvsnet.models.RMVSNet` (any regularizer) or
+            :class:`~rmvsnet.models.authors.AuthorsRMVSNet`. factor: > 0 (finite).
+
+    Raises:
+        InputError: ``factor`` is not a positive finite number, or the model has no learned scores (zncc).
+
+    Example:
+        >>> from rmvsnet.models import build_model
+        >>> m = build_model("wta")
+        >>> bool(torch.equal(scale_scores(m, 2.0).regularizer.net.bias, 2 * m.regularizer.net.bias))
+        True
+    """
+    if not (isinstance(factor, (int, float)) and math.isfinite(factor) and factor > 0):
+        raise InputError(f"the score factor must be a positive finite number, got {factor!r}")
+    from rmvsnet.models.authors import AuthorsRMVSNet
+
+    scaled = copy.deepcopy(model)
+    net = scaled.net if isinstance(scaled, AuthorsRMVSNet) else scaled  # the release's RMVSNet core
+    reg = getattr(net, "regularizer", None)
+    if reg is None:
+        raise InputError(f"the '{getattr(model, 'regularizer_name', type(model).__name__)}' model has no learned "
+                         "scores to scale")
+    conv = reg.score_conv
+    with torch.no_grad():
+        conv.weight.mul_(factor)
+        if conv.bias is not None:
+            conv.bias.mul_(factor)
+    return scaled
 
 
 def read_weights_file(path: str | os.PathLike, trust_pickle: bool = False):
