@@ -15,7 +15,8 @@ scan 65 photos (refs 0 and 5, 5 views, 640x480, D = 192 inverse depth on each vi
 
     python benchmarks/confidence.py --weights training/finetune_gru_lr5e5/best.ckpt --threads 1
 
-Volumes are cached in --out (float16 log-probabilities), so a re-run only re-scores.
+Volumes are cached in --out (float16 log-probabilities, named by a digest of the weights), so a re-run only
+re-scores. ``scripts/calibrate_weights.py`` reads the tuning views through :func:`tuning_views` too.
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ import os
 import sys
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -90,6 +92,61 @@ def confidences(logp: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     return index, {name: window_mass(logp, index, k) for name, k in WINDOWS.items()}
 
 
+def weights_digest(model) -> str:
+    """12 hex digits of the SHA-256 of a model's state (names, shapes and float32 values): the key of its cached
+    volumes, so that other weights never read them (the same weights from a checkpoint or a weights file share
+    it)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for k, v in sorted(model.state_dict().items()):
+        h.update(f"{k}:{tuple(v.shape)}".encode())
+        h.update((v.detach().float() if v.is_floating_point() else v.detach()).cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()[:12]
+
+
+def tuning_scenes(out: Path) -> dict:
+    """The tuning scenes by seed (:data:`TUNING`; 640x512, 5 views, D = 192), generated into ``out``/scenes once."""
+    from rmvsnet.data.scene import Scene
+    from rmvsnet.data.synthetic import generate_scene
+
+    scenes = {}
+    for seed, kind in TUNING.items():
+        root = out / "scenes" / f"{kind}_{seed}_{Q.SIZE[0]}x{Q.SIZE[1]}_v{Q.SCENE_VIEWS}"
+        if not (root / "pair.txt").exists():
+            generate_scene(root, seed=seed, num_views=Q.SCENE_VIEWS, size=Q.SIZE, kind=kind, num_depth=Q.NUM_DEPTH)
+        scenes[seed] = Scene.from_folder(root)
+    return scenes
+
+
+@dataclass
+class TuningView:
+    """One tuning view's full volume and GT: ``logp`` (D, h, w) float16 log-probabilities, ``depth`` (h, w) the
+    winner's depth, ``valid`` (h, w) GT-valid pixels, ``good`` (h, w) the winner within 1 % of the range."""
+
+    seed: int
+    ref: int
+    logp: np.ndarray
+    depth: np.ndarray
+    valid: np.ndarray
+    good: np.ndarray
+
+
+def tuning_views(model, tag: str, scenes: dict, refs, out: Path):
+    """Yield a :class:`TuningView` per tuning scene and reference view, the volumes cached in
+    ``out``/volumes as ``{tag}_{seed}_{ref}.npz`` (``tag`` names the weights: see :func:`weights_digest`)."""
+    from rmvsnet.pipeline.depth_eval import gt_at_resolution
+
+    for seed, scene in scenes.items():
+        for r in refs:
+            logp, vd = cached(out / "volumes" / f"{tag}_{seed}_{r}.npz", lambda m=model, s=scene, r=r:
+                              capture_volumes(m, s, r, Q.SCENE_VIEWS))
+            gt = gt_at_resolution(scene.load_view(r, num_depth=Q.NUM_DEPTH).depth, vd["depth"].shape)
+            valid = np.isfinite(gt) & (gt > 0)
+            good = np.abs(vd["depth"] - gt) < 0.01 * (vd["dmax"] - vd["dmin"])
+            yield TuningView(seed, r, logp, vd["depth"], valid, good)
+
+
 def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--weights", required=True, help="candidate checkpoint (.pt or Lightning .ckpt) of the GRU")
@@ -106,7 +163,6 @@ def main(argv: list[str] | None = None) -> dict:
 
     from rmvsnet.data.io import read_image
     from rmvsnet.data.scene import Scene
-    from rmvsnet.data.synthetic import generate_scene
     from rmvsnet.pipeline.depth_eval import gt_at_resolution
 
     torch.set_num_threads(a.threads)
@@ -115,40 +171,30 @@ def main(argv: list[str] | None = None) -> dict:
     if not (Path(a.dtu) / "pair.txt").exists():
         raise SystemExit(f"{a.dtu}: DTU scan 65 not found (pass --dtu)")
     dtu = Scene.from_folder(a.dtu)
-    scenes = {}
-    for seed, kind in TUNING.items():
-        root = out / "scenes" / f"{kind}_{seed}_{Q.SIZE[0]}x{Q.SIZE[1]}_v{Q.SCENE_VIEWS}"
-        if not (root / "pair.txt").exists():
-            generate_scene(root, seed=seed, num_views=Q.SCENE_VIEWS, size=Q.SIZE, kind=kind, num_depth=Q.NUM_DEPTH)
-        scenes[seed] = Scene.from_folder(root)
+    scenes = tuning_scenes(out)
     models = {"gru": None, "candidate": a.weights}
     t0 = time.time()
     report: dict = {"thresholds": list(THRESHOLDS), "models": {}}
     hulls: dict = {}
     for name, weights in models.items():
         model = Q.load_model(name, weights)
+        tag = f"{name}-{weights_digest(model)}"
         # per confidence: counts over all tuning views (pixels pooled), per threshold
         tune = {c: {"n": 0, "cov": np.zeros(len(THRESHOLDS)), "good": np.zeros(len(THRESHOLDS))} for c in WINDOWS}
         dtu_rows = []
         spread = {"tuning": [], "dtu": []}  # per view: mean over its pixels of w1 / p0 and w2 / p0
-        for seed, scene in scenes.items():
-            for r in refs:
-                logp, vd = cached(out / "volumes" / f"{name}_{seed}_{r}.npz", lambda m=model, s=scene, r=r:
-                                  capture_volumes(m, s, r, Q.SCENE_VIEWS))
-                gt = gt_at_resolution(scene.load_view(r, num_depth=Q.NUM_DEPTH).depth, vd["depth"].shape)
-                valid = np.isfinite(gt) & (gt > 0)
-                good = np.abs(vd["depth"] - gt) < 0.01 * (vd["dmax"] - vd["dmin"])
-                _, conf = confidences(logp)
-                spread["tuning"].append([float((conf[c] / conf["p0"]).mean()) for c in ("w1", "w2")])
-                for c, v in conf.items():
-                    tune[c]["n"] += int(valid.sum())
-                    for i, t in enumerate(THRESHOLDS):
-                        cov = valid & (v >= t)
-                        tune[c]["cov"][i] += cov.sum()
-                        tune[c]["good"][i] += (cov & good).sum()
-                print(f"{name} seed {seed} ref {r} done ({(time.time() - t0) / 60:.1f} min)", flush=True)
+        for v in tuning_views(model, tag, scenes, refs, out):
+            _, conf = confidences(v.logp)
+            spread["tuning"].append([float((conf[c] / conf["p0"]).mean()) for c in ("w1", "w2")])
+            for c, x in conf.items():
+                tune[c]["n"] += int(v.valid.sum())
+                for i, t in enumerate(THRESHOLDS):
+                    cov = v.valid & (x >= t)
+                    tune[c]["cov"][i] += cov.sum()
+                    tune[c]["good"][i] += (cov & v.good).sum()
+            print(f"{name} seed {v.seed} ref {v.ref} done ({(time.time() - t0) / 60:.1f} min)", flush=True)
         for r in (0, 5):
-            logp, vd = cached(out / "volumes" / f"{name}_dtu_{r}.npz", lambda m=model, r=r:
+            logp, vd = cached(out / "volumes" / f"{tag}_dtu_{r}.npz", lambda m=model, r=r:
                               capture_volumes(m, dtu, r, 5))
             if r not in hulls:
                 ids = dtu.ids
