@@ -143,7 +143,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--cache", default=os.path.join(tempfile.gettempdir(), "rmvsnet_confidence"),
                    help="tuning scenes and volumes, shared with benchmarks/confidence.py (default: the temporary "
                         "folder)")
-    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
     a = p.parse_args(argv)
     os.environ.setdefault("RMVSNET_NATIVE", "0")  # the volumes are captured on the torch backend, as the lab's
 
