@@ -88,6 +88,8 @@ def main() -> None:
     p.add_argument("--fixed-principal-point", action="store_true", help="no final principal point refinement")
     p.add_argument("--shared-intrinsics", default="auto", choices=("auto", "yes", "no"))
     p.add_argument("--no-retry", action="store_true", help="no second mapping attempt with relaxed thresholds")
+    p.add_argument("--no-polish", action="store_true",
+                   help="no final triangulation of every verified match and robust bundle adjustment")
     p.add_argument("--candidates", action="store_true",
                    help="also print each candidate model's score and errors (the model choice against GT)")
     p.add_argument("--threads", type=int, default=-1, help="COLMAP's threads (-1: all cores; 1: repeatable)")
@@ -106,7 +108,8 @@ def main() -> None:
                 rep = run_sfm(gt_dir / "images", root / "colmap", root / "sfm_scene", matcher=a.matcher,
                               mapper=a.mapper, shared_intrinsics=a.shared_intrinsics, retry=not a.no_retry,
                               refine_principal_point=not a.fixed_principal_point,
-                              num_threads=a.threads, keep_candidates=a.candidates, progress=lambda _: None)
+                              num_threads=a.threads, keep_candidates=a.candidates, polish=not a.no_polish,
+                              progress=lambda _: None)
                 secs, cpu = time.time() - t0, time.process_time() - c0  # CPU: all of pycolmap's threads
                 n, rot, pos = camera_errors(gt_dir, root / "sfm_scene")
                 rows.append((kind, V, seed, rep.num_registered, len(rep.conversion.views), rot, pos,
@@ -118,7 +121,7 @@ def main() -> None:
                     choice.append((kind, V, seed, name, rep.scores[name], cn, crot, cpos,
                                    folder == rep.model_dir))
     print(f"\n{W}x{H}, matcher {a.matcher}, mapper {a.mapper}, shared intrinsics {a.shared_intrinsics}, "
-          f"retry {'off' if a.no_retry else 'on'}, threads {a.threads}, "
+          f"retry {'off' if a.no_retry else 'on'}, polish {'off' if a.no_polish else 'on'}, threads {a.threads}, "
           f"principal point {'fixed' if a.fixed_principal_point else 'refined'}")
     print("| kind | views | seed | registered | in scene | max rotation error (°) | max centre error / spread | "
           "reprojection (px) | model from | SfM wall s | SfM CPU s | features + matching wall s |")

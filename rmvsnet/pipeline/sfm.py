@@ -2,8 +2,9 @@
 
 :func:`run_sfm` runs pycolmap's CPU pipeline (SIFT extraction, matching, global mapping with COLMAP's
 GLOMAP, incremental mapping where that leaves photos out, a choice between the candidate models by the
-verified matches they explain (:func:`score_model`), undistortion to pinhole) and converts the result
-with :func:`rmvsnet.data.colmap_import.colmap_to_scene`.
+verified matches they explain (:func:`score_model`), a polish of the kept model (every verified match
+triangulated from its poses, a robust bundle adjustment: :func:`_polish`), undistortion to pinhole) and
+converts the result with :func:`rmvsnet.data.colmap_import.colmap_to_scene`.
 
 Why global mapping first: on walk-throughs (a camera moving forward along a street, focal length
 unknown) COLMAP's incremental mapper settles in wrong models from its initial pair: 8/8 views
@@ -24,6 +25,7 @@ import logging
 import math
 import os
 import shutil
+import tempfile
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -68,6 +70,12 @@ MAX_PHOTO_DROP = 0.25
 #: spread after aligning them; the incremental model then votes, agreeing with one within ``AGREE``.
 DISAGREE = 0.1
 AGREE = 0.05
+#: Final polish of the kept model: every verified match triangulated from its poses, tracks seen in two photos
+#: included (the mappers keep tracks of three or more: 98 points on a low-texture scene of objects), then a
+#: bundle adjustment with a Cauchy loss of this scale in pixels, so the wrong matches a repeated or weak texture
+#: lets through weigh little. Chosen on the tuning scenes (0.25 / 0.5 / 1 / 2 px; docs/RESULTS.md).
+POLISH_LOSS_SCALE_PX = 0.25
+POLISH_MAX_ERROR_PX = 4.0  # after the polish, points reprojecting further than this in a photo are dropped
 EXIF_IFD, EXIF_MAKE, EXIF_MODEL, EXIF_FOCAL_LENGTH = 0x8769, 0x010F, 0x0110, 0x920A  # EXIF tags
 
 
@@ -225,6 +233,66 @@ def _refine_principal_point(rec, model_dir: Path):
         return rec
     logger.info("principal point refinement rejected: %.1f %% of the image size off centre", 100 * off)
     return pycolmap.Reconstruction(str(model_dir))
+
+
+def _polish(rec, db_path: Path, image_dir: Path, num_threads: int = -1):
+    """``rec`` with its points triangulated again from every verified match in the database at ``db_path``
+    (poses held; two-view tracks kept, at COLMAP's triangulation thresholds), then a bundle adjustment of poses,
+    points, focal length and distortion with a Cauchy loss of :data:`POLISH_LOSS_SCALE_PX` (the principal point
+    stays where it is), and the points then further than :data:`POLISH_MAX_ERROR_PX` from one of their
+    observations dropped. ``rec`` itself is not changed; it is returned as it is when the polish loses a photo
+    or finds no point.
+
+    Why: GLOMAP's model keeps only tracks of three or more photos that pass its own filters, and its bundle
+    adjustment uses a Huber loss of 1 px; on low-texture scenes that leaves few points per photo (98 in all on
+    one scene of objects) and the poses follow a handful of wrong matches. On the tuning scenes the polish took the
+    mean centre error from 0.76 % to 0.58 % of the camera spread (13 of 15 within 1 deg / 1 %, was 11), and on
+    DTU photos every candidate model (0.44-2.96 deg, 0.67-10.98 %) to 0.39-0.40 deg / 0.64-0.67 %
+    (docs/RESULTS.md)."""
+    import pycolmap
+
+    opts = pycolmap.IncrementalPipelineOptions()
+    opts.num_threads = num_threads
+    opts.extract_colors = False
+    opts.triangulation.ignore_two_view_tracks = False
+    with tempfile.TemporaryDirectory() as tmp:
+        out = pycolmap.triangulate_points(pycolmap.Reconstruction(rec), str(db_path), str(image_dir), tmp,
+                                          clear_points=True, options=opts)
+    if out.num_reg_images() < rec.num_reg_images() or out.num_points3D() == 0:
+        return rec
+    ba = pycolmap.BundleAdjustmentOptions()
+    ba.print_summary = False
+    ba.refine_principal_point = False
+    ba.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
+    ba.ceres.loss_function_scale = POLISH_LOSS_SCALE_PX
+    ba.ceres.solver_options.num_threads = num_threads
+    config = pycolmap.BundleAdjustmentConfig()
+    for image_id in out.reg_image_ids():
+        config.add_image(image_id)
+    config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+    pycolmap.create_default_bundle_adjuster(ba, config, out).solve()  # not pycolmap.bundle_adjustment: its log
+    out.update_point_3d_errors()
+    for point_id in list(out.point3D_ids()):
+        if _max_reprojection_px(out, point_id) > POLISH_MAX_ERROR_PX:
+            out.delete_point3D(point_id)
+    if out.num_points3D() == 0:
+        return rec
+    return out
+
+
+def _max_reprojection_px(rec, point_id: int) -> float:
+    """The largest reprojection error (pixels) of point ``point_id`` over the photos that observe it."""
+    import numpy as np
+
+    point = rec.points3D[point_id]
+    worst = 0.0
+    for el in point.track.elements:
+        im = rec.images[el.image_id]
+        uv = im.project_point(point.xyz)
+        if uv is None:
+            return math.inf
+        worst = max(worst, float(np.linalg.norm(uv - im.points2D[el.point2D_idx].xy)))
+    return worst
 
 
 @dataclass
@@ -443,6 +511,7 @@ def run_sfm(
     refine_principal_point: bool = True,
     num_threads: int = -1,
     keep_candidates: bool = False,
+    polish: bool = True,
 ) -> SfmReport:
     """Photos → rmvsnet scene with pycolmap on the CPU.
 
@@ -456,7 +525,9 @@ def run_sfm(
     (:func:`score_model`) and the first one not far worse for any photo is kept (:func:`_choose`); when
     photos are still left out, a relaxed incremental attempt (:data:`RELAXED`) that
     continues from the kept model (registering into it; its poses are refined, not replaced); with one
-    shared camera a final bundle adjustment that frees the principal point too; undistortion
+    shared camera a final bundle adjustment that frees the principal point too; the polish
+    (:func:`_polish`: every verified match triangulated from the kept poses, a bundle adjustment with a
+    Cauchy loss); undistortion
     to pinhole (``pycolmap.undistort_images``), then :func:`colmap_to_scene`. COLMAP's files stay in
     ``work_dir`` (``database.db``, ``sparse/``, ``undistorted/``; ``upright/``, photos turned by their
     EXIF orientation, which COLMAP ignores, when any has one) for users who continue in COLMAP;
@@ -483,6 +554,8 @@ def run_sfm(
         num_threads: COLMAP's threads (-1: all cores; 1 makes a run repeatable, see docs/RESULTS.md).
         keep_candidates: keep every candidate model's folder in ``work_dir`` (the kept one is moved to
             ``sparse/0``), listed in the report's ``candidates``.
+        polish: the kept model's points triangulated again from every verified match and a robust bundle
+            adjustment (:func:`_polish`).
     """
     import pycolmap
 
@@ -669,6 +742,10 @@ def run_sfm(
         if shared and refine_principal_point and _min_fov_deg(rec) >= MIN_PP_FOV:
             rec = stage("refinement", "[3/5] bundle adjustment with the principal point",
                         lambda: _refine_principal_point(rec, sparse_root / best))
+        if polish:
+            rec = stage("polish", "[3/5] triangulating every verified match from the kept poses, robust bundle "
+                        "adjustment", lambda: _polish(rec, db, colmap_images, num_threads))
+            rec.write(str(sparse_root / best))
         for d in SCRATCH if not keep_candidates else ():
             shutil.rmtree(work_dir / d, ignore_errors=True)
         if num_models > 1:

@@ -258,3 +258,45 @@ def test_disagreement_is_gauge_free_and_finds_one_camera_moved(sfm_run):
     other.images[victim.image_id].frame.set_cam_from_world(
         victim.camera_id, pycolmap.Rigid3d(pose.rotation, pose.translation - R @ np.array([0.1 * spread, 0.0, 0.0])))
     assert 0.07 < _disagreement(rec, other) < 0.1
+
+
+def test_polish_pulls_a_moved_camera_back_and_keeps_two_view_tracks(sfm_run):
+    """The polish (every verified match triangulated from the poses, a Cauchy-loss bundle adjustment) of the kept
+    model with one camera moved sideways by 2 % of the camera spread: the polished model's centres lie within
+    0.6 % of the spread of the GT ones after the similarity (that camera included), it holds points seen in two
+    photos only, none reprojects further than the drop threshold, and the model passed in is left as it was."""
+    import pycolmap
+
+    from rmvsnet.pipeline.sfm import POLISH_MAX_ERROR_PX, _max_reprojection_px, _polish
+
+    work = sfm_run["root"] / "scene" / "colmap"
+    rec = pycolmap.Reconstruction(str(work / "sparse" / "0"))
+    ims = sorted((im for im in rec.images.values() if im.has_pose), key=lambda im: im.name)
+    C_gt = np.stack([sfm_run["C_gt"][list(sfm_run["to_gt"].values()).index(int(im.name.split(".")[0]))]
+                     for im in ims])
+
+    def centre_error(model) -> float:  # max over the photos, over the GT spread, after the similarity
+        C = np.stack([model.images[im.image_id].projection_center() for im in ims])
+        s, R, t = umeyama(C, C_gt)
+        return float(np.linalg.norm(s * C @ R.T + t - C_gt, axis=1).max()
+                     / np.linalg.norm(C_gt - C_gt.mean(0), axis=1).mean())
+
+    C = np.stack([im.projection_center() for im in ims])
+    spread = np.linalg.norm(C - C.mean(0), axis=1).mean()
+    victim = ims[3]
+    pose = victim.cam_from_world()
+    R = pose.rotation.matrix()
+    moved = pycolmap.Reconstruction(rec)
+    moved.images[victim.image_id].frame.set_cam_from_world(
+        victim.camera_id, pycolmap.Rigid3d(pose.rotation, pose.translation - R @ np.array([0.02 * spread, 0.0, 0.0])))
+    before = centre_error(moved)
+    points_before = moved.num_points3D()
+    polished = _polish(moved, work / "database.db", sfm_run["root"] / "photos", num_threads=1)
+    assert before > 0.012, before  # the move shows against the GT
+    assert centre_error(polished) < 0.006, (centre_error(polished), before)  # measured 0.42 % (1.72 % moved)
+    assert polished.num_reg_images() == moved.num_reg_images()
+    lengths = [p.track.length() for p in polished.points3D.values()]
+    assert min(lengths) == 2 and polished.num_points3D() > 0.5 * points_before
+    assert max(_max_reprojection_px(polished, i) for i in polished.point3D_ids()) <= POLISH_MAX_ERROR_PX
+    assert moved.num_points3D() == points_before  # the input model is not changed
+    assert centre_error(moved) == pytest.approx(before, rel=1e-12)
