@@ -3,9 +3,10 @@ beside the repository, not distributed), photos only. The SfM cameras,
 after the similarity that maps their centres onto DTU's, agree with DTU's calibrated cameras. Skips when the
 folder (test data, never committed) or pycolmap is absent; slow (SfM on 12 photos of 640×480).
 
-The incremental mapper is tested: on these photos the default (global) mapper gave 0.45° / 1.5 % in two of
-four runs and 3.8° / 15 % in the other two (COLMAP is not repeatable across threads; docs/RESULTS.md), which
-would make a flaky test; the incremental mapper gave 0.53–0.93° / 1.9–3.7 % in three of three."""
+The default pipeline is tested on one thread (repeatable), with seed 2: before the polish of the kept model
+(every verified match triangulated again, a Cauchy-loss bundle adjustment) the global mapper landed 0.4-3.9°
+and 0.7-15 % off between runs and seeds (seed 2: 1.44° / 5.15 %); with it, seeds 0, 1 and 2 all gave
+0.40° / 0.66-0.67 % (docs/RESULTS.md)."""
 
 from __future__ import annotations
 
@@ -25,9 +26,9 @@ pytest.importorskip("pycolmap")
 REPO = Path(__file__).resolve().parents[2]
 DTU = REPO.parent / "shared" / "realdata" / "dtu_scan65_12v"
 
-# incremental mapper, measured up to 0.93° and 3.7 % of the spread in three runs; room for the run-to-run spread
-ROTATION_TOL_DEG = 1.5
-CENTRE_TOL = 0.06
+# the target of issue #18; measured 0.40° and 0.66-0.67 % of the spread (seeds 0-2, one thread)
+ROTATION_TOL_DEG = 1.0
+CENTRE_TOL = 0.01
 
 pytestmark = [pytest.mark.slow,
               pytest.mark.skipif(not (DTU / "images").is_dir(), reason=f"real photos not found at {DTU}")]
@@ -38,7 +39,7 @@ def test_sfm_on_dtu_photos_matches_the_given_cameras(tmp_path):
 
     photos = tmp_path / "photos"
     shutil.copytree(DTU / "images", photos)  # no cams/, no pair.txt: photos only
-    rep = run_sfm(photos, tmp_path / "colmap", tmp_path / "scene", progress=lambda _: None, mapper="incremental")
+    rep = run_sfm(photos, tmp_path / "colmap", tmp_path / "scene", progress=lambda _: None, num_threads=1, seed=2)
     n = len(list(photos.iterdir()))
     assert rep.num_registered == n, rep.summary()
     names = json.loads((tmp_path / "scene" / "views.json").read_text())
