@@ -454,6 +454,24 @@ def _match_stats(db_path: Path) -> tuple[dict[str, int], dict[str, tuple[int, st
     return keypoints, best
 
 
+def _match_partners(db_path: Path) -> dict[str, set[str]]:
+    """Per photo name: the photos it has at least one geometrically verified match with."""
+    import pycolmap
+
+    db = pycolmap.Database.open(str(db_path))
+    try:
+        images = {im.image_id: im.name for im in db.read_all_images()}
+        partners: dict[str, set[str]] = {}
+        for pair_id, tvg in zip(*db.read_two_view_geometries(), strict=False):
+            a, b = pycolmap.pair_id_to_image_pair(pair_id)
+            if len(tvg.inlier_matches) and a in images and b in images:
+                partners.setdefault(images[a], set()).add(images[b])
+                partners.setdefault(images[b], set()).add(images[a])
+    finally:
+        db.close()
+    return partners
+
+
 def _median_keypoints(db_path: Path) -> int:
     """The median photo's SIFT keypoint count in the database."""
     import pycolmap
@@ -473,8 +491,9 @@ def _registrable(stats: tuple[dict[str, int], dict[str, tuple[int, str]]], names
 
 
 def _why_unregistered(stats: tuple[dict[str, int], dict[str, tuple[int, str]]], names: list[str],
-                      registered: set[str]) -> dict[str, str]:
-    """One line per photo SfM left out: no features, no verified match, or matched but not posed."""
+                      registered: set[str], partners: dict[str, set[str]] | None = None) -> dict[str, str]:
+    """One line per photo SfM left out: no features, no verified match, verified matches only with photos
+    that are left out too (with ``partners``, from :func:`_match_partners`), or matched but not posed."""
     keypoints, best = stats
     out = {}
     for n in names:
@@ -486,6 +505,11 @@ def _why_unregistered(stats: tuple[dict[str, int], dict[str, tuple[int, str]]], 
             out[n] = f"only {k} SIFT features (textureless, blurred or too small)"
         elif m == 0:
             out[n] = f"{k} features, but no geometrically verified match with any other photo (no overlap?)"
+        elif partners is not None and not partners.get(n, set()) & registered:
+            group = sorted(partners.get(n, set()))
+            listed = ", ".join(group[:5]) + (", ..." if len(group) > 5 else "")
+            out[n] = (f"{k} features, verified matches only with photos that are not registered either "
+                      f"({listed}; best {m}): no overlap with the model")
         else:
             out[n] = (f"{k} features, best {m} verified matches (with {other}), but no pose could be estimated "
                       "against the model (too little overlap with the registered photos, or a wide baseline)")
@@ -753,7 +777,8 @@ def run_sfm(
                            num_models, rec.num_reg_images(), len(names))
         model_dir = sparse_root / str(best)
         registered = {im.name for im in rec.images.values() if im.has_pose}
-        reasons = _why_unregistered(stats, names, registered)
+        reasons = _why_unregistered(stats, names, registered, _match_partners(db) if len(registered) < len(names)
+                                    else None)
         unregistered = sorted(reasons)
         for n in unregistered:
             logger.warning("SfM could not register %s: %s", n, reasons[n])

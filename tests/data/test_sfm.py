@@ -163,6 +163,13 @@ def test_photos_without_features_or_matches_do_not_count_as_left_out():
     assert why["c.png"].startswith(f"only {MIN_FEATURES - 1} SIFT features")
     assert "no geometrically verified match" in why["d.png"]
     assert "best 40 verified matches (with a.png)" in why["e.png"]
+    # e's only verified pair is with a: with a left out too, the pair is a group the model has no overlap with
+    partners = {"a.png": {"b.png", "c.png", "e.png"}, "b.png": {"a.png"}, "c.png": {"a.png"}, "e.png": {"a.png"}}
+    why = _why_unregistered((keypoints, best), names, {"b.png"}, partners)
+    assert sorted(why) == ["a.png", "c.png", "d.png", "e.png"]
+    assert "best 300 verified matches (with b.png), but no pose" in why["a.png"]  # matched with the model
+    assert why["e.png"] == ("650 features, verified matches only with photos that are not registered either "
+                            "(a.png; best 40): no overlap with the model")
 
 
 def test_sampson_distance_on_a_rectified_pair():
