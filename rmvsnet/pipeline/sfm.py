@@ -46,9 +46,10 @@ SEQUENTIAL_OVERLAP = 10  # sequential matching: each photo with the next this ma
 MIN_FEATURES = 50  # fewer SIFT features: a photo is reported as textureless
 #: Fewer SIFT features in the median photo: extract again with the lower peak threshold (COLMAP's: 0.02 / 3).
 #: On tuning scenes with 300–900 features per photo it took the centre error from 1.4–7.5 % of the camera
-#: spread to 0.4–1.2 %; on a walk with 1300 it made it worse (0.7 % to 2.4 %; docs/RESULTS.md).
+#: spread to 0.4–1.2 %; on a walk with 1300 it made it worse (0.7 % to 2.4 %; docs/RESULTS.md). With the polish,
+#: 0.001 rather than 0.002 took the seven such tuning scenes from 0.58 % mean / 1.35 % worst to 0.52 % / 0.85 %.
 LOW_TEXTURE_FEATURES = 1000
-LOW_TEXTURE_PEAK_THRESHOLD = 0.002
+LOW_TEXTURE_PEAK_THRESHOLD = 0.001
 #: Second mapping attempt (COLMAP's defaults in brackets): registration with fewer matches and inliers.
 RELAXED = {"min_num_matches": 8,  # [15] verified matches for a pair to count
            "init_min_num_inliers": 50,  # [100] inliers of the initial pair

@@ -300,7 +300,7 @@ def test_polish_pulls_a_moved_camera_back_and_keeps_two_view_tracks(sfm_run):
     points_before = moved.num_points3D()
     polished = _polish(moved, work / "database.db", sfm_run["root"] / "photos", num_threads=1)
     assert before > 0.012, before  # the move shows against the GT
-    assert centre_error(polished) < 0.006, (centre_error(polished), before)  # measured 0.42 % (1.72 % moved)
+    assert centre_error(polished) < 0.006, (centre_error(polished), before)  # measured 0.38 % (1.73 % moved)
     assert polished.num_reg_images() == moved.num_reg_images()
     lengths = [p.track.length() for p in polished.points3D.values()]
     assert min(lengths) == 2 and polished.num_points3D() > 0.5 * points_before

@@ -6,7 +6,7 @@ folder (test data, never committed) or pycolmap is absent; slow (SfM on 12 photo
 The default pipeline is tested on one thread (repeatable), with seed 2: before the polish of the kept model
 (every verified match triangulated again, a Cauchy-loss bundle adjustment) the global mapper landed 0.4-3.9°
 and 0.7-15 % off between runs and seeds (seed 2: 1.44° / 5.15 %); with it, seeds 0, 1 and 2 all gave
-0.40° / 0.66-0.67 % (docs/RESULTS.md)."""
+0.40° / 0.64-0.67 % (docs/RESULTS.md)."""
 
 from __future__ import annotations
 
@@ -26,7 +26,7 @@ pytest.importorskip("pycolmap")
 REPO = Path(__file__).resolve().parents[2]
 DTU = REPO.parent / "shared" / "realdata" / "dtu_scan65_12v"
 
-# the target of issue #18; measured 0.40° and 0.66-0.67 % of the spread (seeds 0-2, one thread)
+# the target of issue #18; measured 0.40° and 0.64-0.67 % of the spread (seeds 0-2, one thread)
 ROTATION_TOL_DEG = 1.0
 CENTRE_TOL = 0.01
 
