@@ -8,8 +8,8 @@ offset). Per view and per pixel class (from the GT: ``edge`` = within ~4 image p
 / ``flat`` by the grey reference's 5×5 standard deviation > 0.03): the median error of the *near*
 pixels (initial depth within 2 % of the range of the GT), before → after, as a fraction of the depth
 range, and the fractions of pixels within 1 % / 0.25 % of the range; ``--bins``: the near pixels by their
-initial error in plane steps, before → after. Network outputs are cached in
-``--scenes-dir`` (``net_{reg}_{ref}.npz``), so the refinement can be re-measured without the network.
+initial error in plane steps, before → after. Network outputs are cached in ``--scenes-dir``
+(``net_{reg}_{digest of the weights}_{ref}.npz``), so the refinement can be re-measured without the network.
 
     RMVSNET_NATIVE=0 python benchmarks/refinement.py --kinds ring,walk --seeds 61001,61002 --refs 0,2,4
 
@@ -47,6 +47,21 @@ def _scene_root(scenes_dir: str, kind: str, seed: int, size: tuple[int, int], vi
     return root
 
 
+def _weights_digest(regularizer: str, weights: str | None) -> str:
+    """First 12 hex digits of the SHA-256 of the weights file a row runs (the cache must not outlive the
+    weights it was made with: a promoted file has the same name); "none" for a model without weights."""
+    import hashlib
+
+    from rmvsnet.weights import SHIPPED, shipped_path
+
+    name = weights or regularizer
+    path = shipped_path(name) if name in SHIPPED else (name if os.path.isfile(name) else None)
+    if path is None:
+        return "none"
+    with open(path, "rb") as f:
+        return hashlib.sha256(f.read()).hexdigest()[:12]
+
+
 def network_case(root: str, ref: int, regularizer: str, num_depth: int, num_views: int = 5,
                  weights: str | None = None) -> dict:
     """The network's depth of view ``ref`` (cached) and the inputs the refinement needs."""
@@ -54,7 +69,7 @@ def network_case(root: str, ref: int, regularizer: str, num_depth: int, num_view
     from rmvsnet.pipeline.depth import DepthOptions, estimate_view_depth
 
     scene = Scene.from_folder(root)
-    cache = os.path.join(root, f"net_{weights or regularizer}_{ref}.npz")
+    cache = os.path.join(root, f"net_{weights or regularizer}_{_weights_digest(regularizer, weights)}_{ref}.npz")
     if not os.path.exists(cache):
         from rmvsnet.cli._common import load_model
 
