@@ -45,21 +45,27 @@ def test_depth_metrics_by_hand():
     assert m["within_1pct_range"].item() == pytest.approx(1 / 3)  # only the exact pixel is within 0.02
 
 
-def test_a_few_training_steps_lower_the_loss(tiny_scene):
-    torch.manual_seed(0)
-    ds = MVSDataset([str(tiny_scene)], num_views=3, num_depth=16, inverse_depth=True)
-    batch = {k: torch.stack([ds[i][k] for i in range(len(ds))]) for k in ds[0]}
-    module = RMVSNetModule(inverse_depth=True, lr=1e-3)
+def _train(module: RMVSNetModule, batch: dict, steps: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The loss before and after ``steps`` optimizer steps on one batch."""
     opt = module.configure_optimizers()["optimizer"]
     with torch.no_grad():
         first, _ = module._loss(batch)
-    for _ in range(30):
+    for _ in range(steps):
         loss, _ = module._loss(batch)
         opt.zero_grad()
         loss.backward()
         opt.step()
     with torch.no_grad():
         last, _ = module._loss(batch)
+    return first, last
+
+
+def test_a_few_training_steps_lower_the_loss(tiny_scene):
+    torch.manual_seed(0)
+    ds = MVSDataset([str(tiny_scene)], num_views=3, num_depth=16, inverse_depth=True)
+    batch = {k: torch.stack([ds[i][k] for i in range(len(ds))]) for k in ds[0]}
+    module = RMVSNetModule(inverse_depth=True, lr=1e-3)
+    first, last = _train(module, batch, 30)
     # log(16) = 2.77 at start; measured 2.6-2.66 after 30 steps on this scene
     assert last < first - 0.05, (float(first), float(last))
 
@@ -71,17 +77,8 @@ def test_fine_tuning_the_authors_weights_lowers_the_loss_and_validates(tiny_scen
     ds = MVSDataset([str(tiny_scene)], num_views=3, num_depth=16, inverse_depth=True)
     batch = {k: torch.stack([ds[i][k] for i in range(2)]) for k in ds[0]}
     module = RMVSNetModule(regularizer="authors-dtu", init_weights="shipped", inverse_depth=True, lr=1e-4)
-    opt = module.configure_optimizers()["optimizer"]
-    with torch.no_grad():
-        first, _ = module._loss(batch)
+    first, last = _train(module, batch, 8)
     assert first < torch.log(torch.tensor(16.0)) - 0.2, float(first)  # trained weights, not chance
-    for _ in range(8):
-        loss, _ = module._loss(batch)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    with torch.no_grad():
-        last, _ = module._loss(batch)
     # measured 2.25 -> 1.44 (log 16 = 2.77 is chance)
     assert last < first - 0.3, (float(first), float(last))
     module.eval()
