@@ -3,8 +3,9 @@
 # (this run's, else the committed one in training/NAME/last.ckpt, else the config's init_weights),
 # and copies the newest checkpoint back to training/NAME/ every few minutes (commit it to carry the
 # run into the next session). Usage: scripts/train_background.sh [CONFIG] [NAME] [THREADS]
-# Stop it with: pkill -TERM -f "rmvsnet fit --config CONFIG" (a job started in the background ignores
-# SIGINT; on SIGTERM the newest checkpoint is copied to training/NAME/ as on any exit).
+# Stop it with: pkill -TERM -f "python .venv/bin/rmvsnet fit --config CONFIG" (the pattern spares the timer, which
+# then logs the CPU time; a background job ignores SIGINT). On any exit the newest checkpoint is copied to
+# training/NAME/.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 CONFIG=${1:-rmvsnet/configs/finetune_gru.yaml}
