@@ -93,16 +93,12 @@ def confidences(logp: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
 
 
 def weights_digest(model) -> str:
-    """12 hex digits of the SHA-256 of a model's state (names, shapes and float32 values): the key of its cached
-    volumes, so that other weights never read them (the same weights from a checkpoint or a weights file share
-    it)."""
-    import hashlib
+    """12 hex digits of the SHA-256 of a model's state (:func:`rmvsnet.pipeline.provenance.model_identity`): the
+    key of its cached volumes, so that other weights never read them (the same weights from a checkpoint or a
+    weights file share it)."""
+    from rmvsnet.pipeline.provenance import model_identity
 
-    h = hashlib.sha256()
-    for k, v in sorted(model.state_dict().items()):
-        h.update(f"{k}:{tuple(v.shape)}".encode())
-        h.update((v.detach().float() if v.is_floating_point() else v.detach()).cpu().contiguous().numpy().tobytes())
-    return h.hexdigest()[:12]
+    return model_identity(model)["weights"][:12]
 
 
 def tuning_scenes(out: Path) -> dict:

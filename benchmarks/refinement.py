@@ -50,16 +50,12 @@ def _scene_root(scenes_dir: str, kind: str, seed: int, size: tuple[int, int], vi
 def _weights_digest(regularizer: str, weights: str | None) -> str:
     """First 12 hex digits of the SHA-256 of the weights file a row runs (the cache must not outlive the
     weights it was made with: a promoted file has the same name); "none" for a model without weights."""
-    import hashlib
-
+    from rmvsnet.pipeline.provenance import file_digest
     from rmvsnet.weights import SHIPPED, shipped_path
 
     name = weights or regularizer
     path = shipped_path(name) if name in SHIPPED else (name if os.path.isfile(name) else None)
-    if path is None:
-        return "none"
-    with open(path, "rb") as f:
-        return hashlib.sha256(f.read()).hexdigest()[:12]
+    return "none" if path is None else file_digest(path)[:12]
 
 
 def network_case(root: str, ref: int, regularizer: str, num_depth: int, num_views: int = 5,
