@@ -67,8 +67,13 @@ def test_engine_winners_kept_and_probability_is_softmax_of_scaled_scores(regular
     base = infer(model, images, K, E, depths, backend=backend)
     got = infer(scale_scores(model, k), images, K, E, depths, backend=backend, tile=64, timings=t)
     assert t["native"] == (1.0 if backend == "native" else 0.0)
-    assert torch.equal(got["index"], base["index"])
-    assert torch.equal(got["depth"], base["depth"])
+    # the same winner wherever the full volume's best two planes are not a near-tie (the scaled and tiled run
+    # rounds differently, so an exact tie may resolve either way on another CPU)
+    top2 = logits.topk(2, dim=1).values
+    clear = (top2[:, 0] - top2[:, 1]) > 1e-9 * logits.abs().amax()
+    assert clear.float().mean() > 0.99
+    assert bool((got["index"] == base["index"])[clear].all())
+    torch.testing.assert_close(got["depth"][clear], base["depth"][clear], rtol=1e-12, atol=0)
     err = float((got["prob"] - want_prob).abs().max())
     rise = float((got["prob"] - base["prob"]).mean())
     print(f"{regularizer} {backend}: |prob - softmax({k:g} scores)| <= {err:.1e}; mean rise of the winner's "
