@@ -2,6 +2,8 @@
 # `--weights authors-dtu`) with the GRU's fine-tuning recipe: scenes generated on the fly at the test regime,
 # both sweep directions, lr 1e-4, validated on one tuning scene per benchmark family.
 #   NICE=10 scripts/train_background.sh training/finetune_authors/config.yaml finetune_authors 1
+# It continues from training/finetune_authors/best.pt (step 400 of the first run, weights only: a checkpoint
+# with the optimizer state would be 6.5 MB, too big to commit), with a fresh RMSProp state.
 # Test regime: whole 320x256 images (80x64 feature maps), D = 128 inverse planes, N = 3, both sweep directions;
 # a fresh scene every 4 samples (seeds 0-39999), so no scene repeats. Validation: tuning seeds 40000+ at
 # 320x256, D = 128, 5 views (never the benchmark's held-out seeds >= 50000).
@@ -46,7 +48,7 @@ model:
   lr: 0.0001
   lr_decay: 0.9
   lr_decay_steps: 10000
-  init_weights: shipped
+  init_weights: training/finetune_authors/best.pt  # the first run started from: shipped
 data:
   synthetic_dir: data/synthetic
   synthetic_stream:
