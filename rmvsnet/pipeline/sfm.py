@@ -3,7 +3,8 @@
 :func:`run_sfm` runs pycolmap's CPU pipeline (SIFT extraction, matching, global mapping with COLMAP's
 GLOMAP, incremental mapping where that leaves photos out, a choice between the candidate models by the
 verified matches they explain (:func:`score_model`), a polish of the kept model (every verified match
-triangulated from its poses, a robust bundle adjustment: :func:`_polish`), undistortion to pinhole) and
+triangulated from its poses, a robust bundle adjustment, the principal point included through wide lenses:
+:func:`_polish`), undistortion to pinhole) and
 converts the result with :func:`rmvsnet.data.colmap_import.colmap_to_scene`.
 
 Why global mapping first: on walk-throughs (a camera moving forward along a street, focal length
@@ -227,8 +228,7 @@ def _refine_principal_point(rec, model_dir: Path):
     # the adjuster, not pycolmap.bundle_adjustment, which turns COLMAP's log on
     pycolmap.create_default_bundle_adjuster(opts, config, rec).solve()
     rec.update_point_3d_errors()
-    off = max(max(abs(c.principal_point_x - c.width / 2) / c.width, abs(c.principal_point_y - c.height / 2) / c.height)
-              for c in rec.cameras.values())
+    off = _principal_point_offset(rec)
     if off <= MAX_PP_OFFSET:
         rec.write(str(model_dir))
         return rec
@@ -236,13 +236,22 @@ def _refine_principal_point(rec, model_dir: Path):
     return pycolmap.Reconstruction(str(model_dir))
 
 
-def _polish(rec, db_path: Path, image_dir: Path, num_threads: int = -1):
+def _principal_point_offset(rec) -> float:
+    """How far the model's principal points are from the image centres: the largest offset along either axis,
+    as a fraction of the image's size along it."""
+    return max(max(abs(c.principal_point_x - c.width / 2) / c.width, abs(c.principal_point_y - c.height / 2) / c.height)
+               for c in rec.cameras.values())
+
+
+def _polish(rec, db_path: Path, image_dir: Path, num_threads: int = -1, refine_principal_point: bool = False,
+            max_pp_offset: float = MAX_PP_OFFSET):
     """``rec`` with its points triangulated again from every verified match in the database at ``db_path``
     (poses held; two-view tracks kept, at COLMAP's triangulation thresholds), then a bundle adjustment of poses,
     points, focal length and distortion with a Cauchy loss of :data:`POLISH_LOSS_SCALE_PX` (the principal point
-    stays where it is), and the points then further than :data:`POLISH_MAX_ERROR_PX` from one of their
-    observations dropped. ``rec`` itself is not changed; it is returned as it is when the polish loses a photo
-    or finds no point.
+    too with ``refine_principal_point``, kept only while every principal point stays within ``max_pp_offset`` of
+    the image size from the centre; else the adjustment is run again with it held), and the points then further
+    than :data:`POLISH_MAX_ERROR_PX` from one of their observations dropped. ``rec`` itself is not changed; it
+    is returned as it is when the polish loses a photo or finds no point.
 
     Why: GLOMAP's model keeps only tracks of three or more photos that pass its own filters, and its bundle
     adjustment uses a Huber loss of 1 px; on low-texture scenes that leaves few points per photo (98 in all on
@@ -261,9 +270,28 @@ def _polish(rec, db_path: Path, image_dir: Path, num_threads: int = -1):
                                           clear_points=True, options=opts)
     if out.num_reg_images() < rec.num_reg_images() or out.num_points3D() == 0:
         return rec
+    triangulated = out
+    out = _robust_adjustment(triangulated, num_threads, refine_principal_point)
+    if refine_principal_point and (off := _principal_point_offset(out)) > max_pp_offset:
+        logger.info("principal point refinement rejected: %.1f %% of the image size off centre", 100 * off)
+        out = _robust_adjustment(triangulated, num_threads, False)
+    for point_id in list(out.point3D_ids()):
+        if _max_reprojection_px(out, point_id) > POLISH_MAX_ERROR_PX:
+            out.delete_point3D(point_id)
+    if out.num_points3D() == 0:
+        return rec
+    return out
+
+
+def _robust_adjustment(rec, num_threads: int, refine_principal_point: bool):
+    """A copy of ``rec`` after a bundle adjustment of poses, points, focal length, distortion (and the principal
+    point with ``refine_principal_point``) with a Cauchy loss of :data:`POLISH_LOSS_SCALE_PX`."""
+    import pycolmap
+
+    out = pycolmap.Reconstruction(rec)
     ba = pycolmap.BundleAdjustmentOptions()
     ba.print_summary = False
-    ba.refine_principal_point = False
+    ba.refine_principal_point = refine_principal_point
     ba.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
     ba.ceres.loss_function_scale = POLISH_LOSS_SCALE_PX
     ba.ceres.solver_options.num_threads = num_threads
@@ -273,11 +301,6 @@ def _polish(rec, db_path: Path, image_dir: Path, num_threads: int = -1):
     config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
     pycolmap.create_default_bundle_adjuster(ba, config, out).solve()  # not pycolmap.bundle_adjustment: its log
     out.update_point_3d_errors()
-    for point_id in list(out.point3D_ids()):
-        if _max_reprojection_px(out, point_id) > POLISH_MAX_ERROR_PX:
-            out.delete_point3D(point_id)
-    if out.num_points3D() == 0:
-        return rec
     return out
 
 
@@ -550,7 +573,7 @@ def run_sfm(
     (:func:`score_model`) and the first one not far worse for any photo is kept (:func:`_choose`); when
     photos are still left out, a relaxed incremental attempt (:data:`RELAXED`) that
     continues from the kept model (registering into it; its poses are refined, not replaced); with one
-    shared camera a final bundle adjustment that frees the principal point too; the polish
+    shared camera the principal point is freed in the polish
     (:func:`_polish`: every verified match triangulated from the kept poses, a bundle adjustment with a
     Cauchy loss); undistortion
     to pinhole (``pycolmap.undistort_images``), then :func:`colmap_to_scene`. COLMAP's files stay in
@@ -574,8 +597,9 @@ def run_sfm(
         retry: run the relaxed incremental attempt when photos are left out.
         mapper: ``auto`` (global, then incremental if photos are left out), ``global`` or ``incremental``
             (COLMAP's incremental mapper alone, the earlier default).
-        refine_principal_point: with one shared camera, a final bundle adjustment that also refines
-            the principal point (:func:`_refine_principal_point`).
+        refine_principal_point: with one shared camera seen through a lens of at least ``MIN_PP_FOV``, the
+            principal point is refined too: in the polish (:func:`_polish`), or without it in a final bundle
+            adjustment (:func:`_refine_principal_point`).
         num_threads: COLMAP's threads (-1: all cores; 1 makes a run repeatable, see docs/RESULTS.md).
         keep_candidates: keep every candidate model's folder in ``work_dir`` (the kept one is moved to
             ``sparse/0``), listed in the report's ``candidates``.
@@ -764,12 +788,16 @@ def run_sfm(
                     rec.write(str(kept))
         best = "0"
         shutil.move(kept, sparse_root / best)
-        if shared and refine_principal_point and _min_fov_deg(rec) >= MIN_PP_FOV:
+        free_pp = shared and refine_principal_point and _min_fov_deg(rec) >= MIN_PP_FOV
+        if free_pp and not polish:
             rec = stage("refinement", "[3/5] bundle adjustment with the principal point",
                         lambda: _refine_principal_point(rec, sparse_root / best))
+        # with free_pp the polish frees the principal point itself: on the tuning walks and rows that took the
+        # worst centre error from 1.56 % (a squared-loss adjustment with it, then the polish holding it) to 0.89 %
         if polish:
             rec = stage("polish", "[3/5] triangulating every verified match from the kept poses, robust bundle "
-                        "adjustment", lambda: _polish(rec, db, colmap_images, num_threads))
+                        f"adjustment{' with the principal point' if free_pp else ''}",
+                        lambda: _polish(rec, db, colmap_images, num_threads, refine_principal_point=free_pp))
             rec.write(str(sparse_root / best))
         for d in SCRATCH if not keep_candidates else ():
             shutil.rmtree(work_dir / d, ignore_errors=True)
