@@ -62,17 +62,19 @@ def window_mass(logp: np.ndarray, index: np.ndarray, k: int) -> np.ndarray:
     return np.take_along_axis(c, hi[None], 0)[0] - np.take_along_axis(c, lo[None], 0)[0]
 
 
-def capture_volumes(model, scene, ref: int, num_views: int):
+def capture_volumes(model, scene, ref: int, num_views: int, direction: str = "forward"):
     """(log-probability volume (D, h, w) float16, ViewDepth) of one reference view: ``estimate_view_depth`` with
-    the engine replaced by the full-volume forward (its depth/prob/index from the volume)."""
+    the engine replaced by the full-volume forward (its depth/prob/index from the volume); ``direction``
+    ``"both"``: the mean of the forward and backward volumes' scores, as the engine's ``"both"`` sweep."""
     import torch
 
     import rmvsnet.pipeline.depth as PD
 
     got = {}
+    dirs = ("forward", "backward") if direction == "both" else (direction,)
 
     def full_volume(model_, imgs, K, E, hyp, opts, where):
-        logits = model_.forward(imgs, K, E, hyp, ("forward",))[0]  # (1, D, h, w)
+        logits = model_.forward(imgs, K, E, hyp, dirs).mean(0)  # (1, D, h, w)
         logp = torch.log_softmax(logits.double(), 1)
         best, index = logp.max(1)
         got["logp"] = logp[0].float().numpy().astype(np.float16)
@@ -128,15 +130,17 @@ class TuningView:
     good: np.ndarray
 
 
-def tuning_views(model, tag: str, scenes: dict, refs, out: Path):
+def tuning_views(model, tag: str, scenes: dict, refs, out: Path, direction: str = "forward"):
     """Yield a :class:`TuningView` per tuning scene and reference view, the volumes cached in
-    ``out``/volumes as ``{tag}_{seed}_{ref}.npz`` (``tag`` names the weights: see :func:`weights_digest`)."""
+    ``out``/volumes as ``{tag}_{seed}_{ref}.npz`` (``tag`` names the weights: see :func:`weights_digest`;
+    ``-both`` is added to it for the ``"both"`` sweep's volumes)."""
     from rmvsnet.pipeline.depth_eval import gt_at_resolution
 
+    tag = tag if direction == "forward" else f"{tag}-{direction}"
     for seed, scene in scenes.items():
         for r in refs:
             logp, vd = cached(out / "volumes" / f"{tag}_{seed}_{r}.npz", lambda m=model, s=scene, r=r:
-                              capture_volumes(m, s, r, Q.SCENE_VIEWS))
+                              capture_volumes(m, s, r, Q.SCENE_VIEWS, direction))
             gt = gt_at_resolution(scene.load_view(r, num_depth=Q.NUM_DEPTH).depth, vd["depth"].shape)
             valid = np.isfinite(gt) & (gt > 0)
             good = np.abs(vd["depth"] - gt) < 0.01 * (vd["dmax"] - vd["dmin"])

@@ -247,12 +247,15 @@ def load_model(name: str, weights: str | None):
     return W.load_pretrained("gru" if name == "gru-2d" else name)
 
 
-def depth_options(name: str, num_views: int, refine: bool, backend: str):
+def depth_options(name: str, num_views: int, refine: bool, backend: str, direction: str | None = None):
     from rmvsnet.pipeline.depth import DepthOptions
 
     kw = {"num_views": num_views, "num_depth": 2 * NUM_DEPTH if name == "gru-2d" else NUM_DEPTH, "refine": refine}
-    if "backend" in {f.name for f in dataclasses.fields(DepthOptions)}:
+    fields = {f.name for f in dataclasses.fields(DepthOptions)}
+    if "backend" in fields:
         kw["backend"] = backend
+    if direction is not None and "direction" in fields:
+        kw["direction"] = direction
     return DepthOptions(**kw)
 
 
@@ -301,6 +304,8 @@ def main(argv: list[str] | None = None) -> dict:
                    "copy beside the repository, test data that is not distributed)")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--backend", choices=("torch", "native"), default="torch")
+    p.add_argument("--direction", choices=("both", "forward", "backward"),
+                   help="the sweep (default: rmvsnet depth's, DepthOptions.direction)")
     p.add_argument("--merge", help="comma list of --json files of runs with the same settings (e.g. split by "
                    "--models to use several processes): print and write their union, run nothing")
     a = p.parse_args(argv)
@@ -360,6 +365,7 @@ def main(argv: list[str] | None = None) -> dict:
     config = {"size": list(SIZE), "views": SCENE_VIEWS, "num_depth": NUM_DEPTH, "refs": list(refs),
               "scenes_per_family": n_scenes, "seeds": {f: family_seeds(f, n_scenes) for f in fams},
               "refine": a.refine, "backend": a.backend, "threads": a.threads, "quick": a.quick,
+              "direction": a.direction or getattr(depth_options("gru", 2, False, a.backend), "direction", "forward"),
               "dtu_refs": list(dtu_refs) if dtu else []}
     results: dict = {}
     tasks = sum(len(refs) for _ in scenes) + (1 if moto else 0) + (len(dtu_refs) if dtu else 0)
@@ -375,7 +381,7 @@ def main(argv: list[str] | None = None) -> dict:
         row = {"families": {}, "real": {}, "seconds_per_view": math.nan}
         secs, nviews = 0.0, 0
         try:
-            opts = depth_options(name, SCENE_VIEWS, a.refine, a.backend)
+            opts = depth_options(name, SCENE_VIEWS, a.refine, a.backend, a.direction)
             for fam in fams:
                 per_view = []
                 for (f, _seed), scene in scenes.items():
@@ -391,7 +397,7 @@ def main(argv: list[str] | None = None) -> dict:
                         bar.update()
                 row["families"][fam] = mean_scores(per_view)
             if moto is not None:
-                vd, pred = run_view(moto, 0, model, depth_options(name, 2, a.refine, a.backend))
+                vd, pred = run_view(moto, 0, model, depth_options(name, 2, a.refine, a.backend, a.direction))
                 gt = gt_at_resolution(moto.load_view(0, num_depth=NUM_DEPTH).depth, pred.shape)
                 row["real"]["motorcycle"] = score_depth(pred, gt, vd.depth_min, vd.depth_max)
                 bar.update()
@@ -400,7 +406,7 @@ def main(argv: list[str] | None = None) -> dict:
                 from rmvsnet.pipeline.pictures import colorize_depth, colorize_probability, save_png
 
                 per = []
-                dopts = depth_options(name, 5, a.refine, a.backend)
+                dopts = depth_options(name, 5, a.refine, a.backend, a.direction)
                 for r in dtu_refs:
                     vd, pred = run_view(dtu, r, model, dopts)
                     if r not in hulls:

@@ -17,6 +17,10 @@ the temperature, the reference, the scenes and the curves), then re-runs one tun
 predicted ones.
 
     python scripts/calibrate_weights.py training/finetune_gru_lr5e5/best.ckpt /tmp/calib_700.pt --threads 1
+
+``--direction`` is the candidate's sweep (default ``both``, ``rmvsnet depth``'s), ``--reference-direction`` the
+reference's (default the same): e.g. the shipped weights swept both ways calibrated to their own forward sweep,
+whose probabilities the thresholds were tuned on.
 """
 
 from __future__ import annotations
@@ -144,6 +148,10 @@ def main(argv: list[str] | None = None) -> int:
                    help="tuning scenes and volumes, shared with benchmarks/confidence.py (default: the temporary "
                         "folder)")
     p.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
+    p.add_argument("--direction", choices=("both", "forward"), default="both",
+                   help="the candidate's sweep (default both, rmvsnet depth's)")
+    p.add_argument("--reference-direction", choices=("both", "forward"),
+                   help="the reference's sweep (default: --direction)")
     a = p.parse_args(argv)
     os.environ.setdefault("RMVSNET_NATIVE", "0")  # the volumes are captured on the torch backend, as the lab's
 
@@ -171,8 +179,9 @@ def main(argv: list[str] | None = None) -> int:
     scenes = C.tuning_scenes(out)
     ref_tag = ("gru" if a.reference == "shipped" else "reference") + f"-{C.weights_digest(reference)}"
     cand_tag = f"candidate-{C.weights_digest(candidate)}"
-    ref_views = PooledViews(C.tuning_views(reference, ref_tag, scenes, refs, out))
-    cand_list = list(C.tuning_views(candidate, cand_tag, scenes, refs, out))
+    ref_dir = a.reference_direction or a.direction
+    ref_views = PooledViews(C.tuning_views(reference, ref_tag, scenes, refs, out, ref_dir))
+    cand_list = list(C.tuning_views(candidate, cand_tag, scenes, refs, out, a.direction))
     cand_views = PooledViews(cand_list)
     print(f"volumes read or computed ({(time.time() - t0) / 60:.1f} min)", flush=True)
 
@@ -189,6 +198,7 @@ def main(argv: list[str] | None = None) -> int:
     calibrated = W.scale_scores(candidate, 1 / T)
     meta = {"temperature": T, "score_factor": 1 / T, "calibrated_from": os.fspath(a.candidate), "source": meta_in,
             "reference": a.reference if a.reference != "shipped" else "shipped gru (rmvsnet_gru.pt)",
+            "direction": a.direction, "reference_direction": ref_dir,
             "chosen_on": {"seeds": list(C.TUNING), "families": list(C.TUNING.values()), "refs": refs,
                           "size": list(Q.SIZE), "views": Q.SCENE_VIEWS, "num_depth": Q.NUM_DEPTH},
             "criterion": "least squares between the precision curves (within 1 % of the range) at winner "
@@ -202,7 +212,8 @@ def main(argv: list[str] | None = None) -> int:
     # the written file through the product path: one tuning view, depths unchanged, probabilities as predicted
     v = cand_list[0]
     model = W.load_weights_option("gru", a.out)
-    vd = estimate_view_depth(scenes[v.seed], v.ref, model, DepthOptions(num_views=Q.SCENE_VIEWS, num_depth=Q.NUM_DEPTH))
+    vd = estimate_view_depth(scenes[v.seed], v.ref, model, DepthOptions(num_views=Q.SCENE_VIEWS, num_depth=Q.NUM_DEPTH,
+                                                                         direction=a.direction))
     logp = v.logp.astype(np.float32)
     want = winner_probability((logp - logp.max(0)).reshape(logp.shape[0], -1), T).reshape(logp.shape[1:])
     same = float(np.mean(vd.depth == v.depth))

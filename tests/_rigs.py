@@ -51,9 +51,11 @@ def random_model(seed: int = 0, dtype=torch.float64, **kw) -> RMVSNet:
 
 def full_volume_winner(model, images, K, E, depths, direction: str) -> dict:
     """The independent reference: all D logits from the training pass (the whole cost volume, every plane),
-    then argmax and the softmax probability of the winner, in float64."""
+    then argmax and the softmax probability of the winner, in float64. ``direction`` ``"both"``: the mean of
+    the forward and backward passes' logits."""
     with torch.no_grad():
-        logits = model(images, K, E, depths, (direction,))[0].double()  # (B, D, h, w), ascending depth
+        dirs = ("forward", "backward") if direction == "both" else (direction,)
+        logits = model(images, K, E, depths, dirs).double().mean(0)  # (B, D, h, w), ascending depth
     prob, index = torch.softmax(logits, 1).max(1)
     return {"index": index, "prob": prob, "depth": depths.double().gather(1, index.flatten(1)).view(index.shape),
             "logits": logits}

@@ -1,5 +1,5 @@
-"""``--backend`` and ``--device``: the depth engine's options on ``depth``, ``reconstruct``, ``demo``
-(both) and ``evaluate`` (``--device``)."""
+"""``--backend``, ``--direction`` and ``--device``: the depth engine's options on ``depth``, ``reconstruct``,
+``demo`` (all three) and ``evaluate`` (``--device``)."""
 
 from __future__ import annotations
 
@@ -16,6 +16,11 @@ def add_engine_arguments(p: argparse.ArgumentParser, backend: bool = True) -> No
         p.add_argument("--backend", choices=("auto", "torch", "native"), default="auto",
                        help="depth engine backend: torch (the reference, any device), native (CPU kernels) or "
                             "auto (the faster on this CPU, measured once and cached)")
+        # the engine's DEFAULT_DIRECTION (a literal here: --help must not import torch; a test ties the two)
+        p.add_argument("--direction", choices=("both", "forward", "backward"), default="both",
+                       help="depth sweep of the GRU: both (each plane scored by the mean of the forward and "
+                            "backward sweeps; twice the sweep time, D score maps per tile kept) or one sweep "
+                            "(memory independent of D)")
 
 
 def engine_device(args: argparse.Namespace):
@@ -26,6 +31,7 @@ def engine_device(args: argparse.Namespace):
 
 
 def apply_engine_options(args: argparse.Namespace, opts) -> None:
-    """Copy ``--backend`` / ``--device`` into a :class:`~rmvsnet.pipeline.depth.DepthOptions`."""
+    """Copy ``--backend`` / ``--direction`` / ``--device`` into a :class:`~rmvsnet.pipeline.depth.DepthOptions`."""
     opts.device = args.device
     opts.backend = args.backend
+    opts.direction = args.direction

@@ -9,7 +9,7 @@ Imports point down: this package imports ``models``, ``geometry`` and ``native``
 from __future__ import annotations
 
 from rmvsnet.inference.backends import Backend, CropSweep, CropViews, NativeBackend, TorchBackend, make_backend
-from rmvsnet.inference.engine import EngineOptions, crop_views, infer, sweep_features, sweepable
+from rmvsnet.inference.engine import DEFAULT_DIRECTION, EngineOptions, crop_views, infer, sweep_features, sweepable
 from rmvsnet.inference.features import tiled_features
 from rmvsnet.inference.memory import (
     MAX_FEATURE_TILE,
@@ -35,6 +35,7 @@ from rmvsnet.inference.tiles import (
 
 __all__ = [
     "BACKENDS",
+    "DEFAULT_DIRECTION",
     "DEFAULT_OVERLAP",
     "DEVICES",
     "MAX_FEATURE_TILE",

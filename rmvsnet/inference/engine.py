@@ -42,10 +42,15 @@ from rmvsnet.inference.backends import Backend, CropViews, make_backend
 from rmvsnet.inference.memory import MAX_FEATURE_TILE, choose_tile, memory_kw
 from rmvsnet.inference.tiles import DEFAULT_OVERLAP, exact_overlap, round_up, source_window, tile_grid
 from rmvsnet.models.features import FEATURE_STRIDE
-from rmvsnet.models.rmvsnet import DIRECTIONS, check_mvs_inputs
+from rmvsnet.models.rmvsnet import SWEEP_DIRECTIONS, check_mvs_inputs, is_recurrent
 from rmvsnet.models.streaming import StreamingWinnerTakeAll
 
-__all__ = ["EngineOptions", "crop_views", "infer", "sweepable", "sweep_features"]
+__all__ = ["DEFAULT_DIRECTION", "EngineOptions", "crop_views", "infer", "sweepable", "sweep_features"]
+
+#: the sweep ``rmvsnet depth`` runs: both directions of a recurrent regularizer, each plane scored by the mean
+#: of its forward and backward scores. On the tuning scenes (seeds 40010-40014) it scored 0.00-0.05 more pixels
+#: within 1 % of the range than the forward sweep alone, for twice the sweep's time (docs/RESULTS.md).
+DEFAULT_DIRECTION = "both"
 
 
 @dataclass
@@ -54,7 +59,10 @@ class EngineOptions:
 
     backend: ``"auto"`` (:func:`~rmvsnet.inference.select.choose_backend` decides: device, model, a
         measurement on this CPU), ``"torch"`` or ``"native"``.
-    chunk: planes per streaming step. direction: ``"forward"`` (d_min → d_max) or ``"backward"``.
+    chunk: planes per streaming step. direction: ``"both"`` (default, :data:`DEFAULT_DIRECTION`: a recurrent
+        regularizer is swept forward, keeping each plane's score (D·h·w floats per tile: memory grows with D),
+        then backward, each plane scored by the mean of its two scores; one sweep for other regularizers),
+        ``"forward"`` (d_min → d_max, memory independent of D) or ``"backward"``.
     tile: side of the kept tile centres, full-resolution pixels (None: from ``max_memory_gb`` if given,
         else one tile). overlap: border swept around each centre and discarded (None:
         :data:`~rmvsnet.inference.tiles.DEFAULT_OVERLAP`, or the exact receptive radius when smaller).
@@ -68,7 +76,7 @@ class EngineOptions:
 
     backend: str = "auto"
     chunk: int = 4
-    direction: str = "forward"
+    direction: str = DEFAULT_DIRECTION
     tile: int | None = None
     overlap: int | None = None
     max_memory_gb: float | None = None
@@ -113,28 +121,48 @@ def sweep_features(
             or N maps (C, h_v, w_v) of the views' own sizes.
         K_feat: (N, 3, 3) feature-resolution intrinsics. E: (N, 4, 4). depths: (D,) ascending.
         backend: :class:`~rmvsnet.inference.backends.TorchBackend` or ``NativeBackend``.
-        direction, chunk: sweep order and planes per step. crop: (y0, y1, x0, x1) feature pixels (all).
-        max_planes: stop after this many planes of the sweep order.
+        direction, chunk: sweep order (:class:`EngineOptions`) and planes per step. crop: (y0, y1, x0, x1)
+            feature pixels (all).
+        max_planes: stop after this many planes of the sweep order (``"both"``: the first P planes, swept both ways).
 
     Returns:
         (best score, best index (long), log-sum-exp), each (h_crop, w_crop).
     """
-    if direction not in DIRECTIONS:
-        raise InputError(f"direction must be one of {DIRECTIONS}, got {direction!r}")
+    if direction not in SWEEP_DIRECTIONS:
+        raise InputError(f"direction must be one of {SWEEP_DIRECTIONS}, got {direction!r}")
     if chunk < 1:
         raise InputError(f"chunk must be at least 1, got {chunk}")
+    both = direction == "both" and is_recurrent(model)
     order = torch.arange(depths.shape[0], device=depths.device)
     if direction == "backward":
         order = order.flip(0)
     if max_planes is not None:
         order = order[:max_planes]
-    sweep = backend.open(model, crop_views(feats, K_feat, E, depths, crop), min(chunk, max(1, order.shape[0])))
+    views = crop_views(feats, K_feat, E, depths, crop)
     acc = StreamingWinnerTakeAll()
-    for s in range(0, order.shape[0], chunk):
-        idx = order[s : s + chunk]
-        acc.update(sweep.step(sweep.cost(depths[idx])), idx)
+    if not both:
+        for idx, scores in _plane_scores(model, views, depths, backend, order, chunk):
+            acc.update(scores, idx)
+    else:  # forward, keeping every plane's score (1, P, h, w); then backward, each plane the mean of the two
+        kept = None
+        for idx, scores in _plane_scores(model, views, depths, backend, order, chunk):
+            if kept is None:
+                kept = scores.new_empty(scores.shape[0], order.shape[0], *scores.shape[2:])
+            kept[:, idx] = scores  # order is 0..P-1: plane index = position
+        for idx, scores in _plane_scores(model, views, depths, backend, order.flip(0), chunk):
+            acc.update(0.5 * (scores + kept[:, idx]), idx)
+        del kept
     best, index, lse = acc.result()
     return best[0], index[0], lse[0]
+
+
+def _plane_scores(model: nn.Module, views: CropViews, depths: torch.Tensor, backend: Backend, order: torch.Tensor,
+                  chunk: int):
+    """One sweep over ``order``: yields (plane indices (c,), their scores (1, c, h, w)) chunk by chunk."""
+    sweep = backend.open(model, views, min(chunk, max(1, order.shape[0])))
+    for s in range(0, order.shape[0], chunk):
+        idx = order[s : s + chunk]
+        yield idx, sweep.step(sweep.cost(depths[idx]))
 
 
 def _check_view_list(model: nn.Module, views: list[torch.Tensor]) -> None:
@@ -177,12 +205,12 @@ def infer(
 
     Example:
         >>> from rmvsnet.models import RMVSNet
-        >>> net = RMVSNet().eval()
-        >>> images = torch.rand(1, 2, 3, 32, 32)
-        >>> K = torch.tensor([[32.0, 0, 15.5], [0, 32.0, 15.5], [0, 0, 1]]).expand(1, 2, 3, 3)
-        >>> E = torch.eye(4).repeat(1, 2, 1, 1); E[0, 1, 0, 3] = 0.1
-        >>> depths = torch.linspace(1, 2, 3)[None]
-        >>> ref = net.infer(images, K, E, depths)
+        >>> net = RMVSNet().double().eval()  # float64: an untrained net's near-uniform scores tie in float32
+        >>> images = torch.rand(1, 2, 3, 32, 32, dtype=torch.float64)
+        >>> K = torch.tensor([[32.0, 0, 15.5], [0, 32.0, 15.5], [0, 0, 1]]).double().expand(1, 2, 3, 3)
+        >>> E = torch.eye(4).double().repeat(1, 2, 1, 1); E[0, 1, 0, 3] = 0.1
+        >>> depths = torch.linspace(1, 2, 3).double()[None]
+        >>> ref = net.infer(images, K, E, depths, direction="both", streaming=False)  # both full volumes
         >>> out = infer(net, images, K, E, depths, backend="torch", tile=16, overlap=exact_overlap(net, 3))
         >>> same = (out["index"] == ref["index"]).float().mean()
         >>> bool(same > 0.99), float((out["prob"] - ref["prob"]).abs().max()) < 1e-4
@@ -230,7 +258,7 @@ def infer(
         tile = opts.tile
         if tile is None and opts.max_memory_gb is not None:
             tile = choose_tile(H, W, N, D, opts.chunk, opts.max_memory_gb, overlap,
-                               **memory_kw(model, images.element_size(), opts.feature_tile, native))
+                               **memory_kw(model, images.element_size(), opts.feature_tile, native, opts.direction))
         if tile is not None and tile < 1:
             raise InputError(f"tile must be >= 1, got {tile}")
         t = max(h, w) if tile is None else round_up(tile, FEATURE_STRIDE) // FEATURE_STRIDE

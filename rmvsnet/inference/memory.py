@@ -122,6 +122,7 @@ def estimate_memory_bytes(
     element_size: int = 4,
     include_inputs: bool = True,
     native: bool = False,
+    both: bool = False,
 ) -> int:
     """Peak bytes of :func:`rmvsnet.inference.infer` beyond the interpreter, torch and the model themselves.
 
@@ -135,6 +136,8 @@ def estimate_memory_bytes(
         input_channels, hidden_channels: the ConvGRU regularizer's widths.
         element_size: bytes per element (4 for float32). include_inputs: count the (B=1) image tensor.
         native: the native backend's memory (:mod:`rmvsnet.inference.native_step`), else the torch backend's.
+        both: the ``"both"`` sweep of a recurrent regularizer: the forward sweep's D scores per pixel of the
+            crop are kept through the backward sweep (the one term that grows with D).
 
     Returns:
         estimated peak bytes: inputs + features + outputs + max(margin · feature tile,
@@ -167,6 +170,8 @@ def estimate_memory_bytes(
         cost_stage = chunk * (3 * channels + mm.grid_per_plane)
         regularizer_stage = chunk * (2 * channels + input_channels) + mm.cell_maps * hidden_channels[0]
         per_pixel = max(cost_stage, regularizer_stage) + sum(hidden_channels) + mm.fixed_per_pixel
+    if both:
+        per_pixel += D  # the kept forward scores
     sweep = ch * cw * per_pixel * element_size + D * 9 * 8
     working = max(mm.margin * feature_stage, mm.allocator_slack_bytes + mm.margin * sweep)
     return int(inputs + features + outputs + working)
@@ -207,15 +212,18 @@ def choose_tile(
     return lo
 
 
-def memory_kw(model, element_size: int = 4, feature_tile: int | None = None, native: bool = False) -> dict:
-    """The :func:`estimate_memory_bytes` widths of a sweepable model (features, GRU or per-plane 2D network)."""
+def memory_kw(model, element_size: int = 4, feature_tile: int | None = None, native: bool = False,
+              direction: str = "forward") -> dict:
+    """The :func:`estimate_memory_bytes` widths of a sweepable model (features, GRU or per-plane 2D network),
+    and whether its ``direction`` keeps D scores per pixel (``"both"`` on a recurrent regularizer)."""
     from torch import nn
 
     from rmvsnet.models.gru import GRURegularizer
+    from rmvsnet.models.rmvsnet import is_recurrent
 
     reg = model.regularizer
     kw = dict(channels=model.feature_net.out_channels, element_size=element_size, feature_tile=feature_tile,
-              native=native and isinstance(reg, GRURegularizer))
+              native=native and isinstance(reg, GRURegularizer), both=direction == "both" and is_recurrent(model))
     if isinstance(reg, GRURegularizer):
         w = reg.conv_weights()
         kw.update(input_channels=w.reduce.weight.shape[0], hidden_channels=tuple(c.hidden_channels for c in w.cells))
@@ -227,7 +235,7 @@ def memory_kw(model, element_size: int = 4, feature_tile: int | None = None, nat
 
 def estimate_model_memory_bytes(
     model, H: int, W: int, N: int, D: int, chunk: int = 4, tile: int | None = None,
-    overlap: int = DEFAULT_OVERLAP, element_size: int = 4, native: bool = False,
+    overlap: int = DEFAULT_OVERLAP, element_size: int = 4, native: bool = False, direction: str = "forward",
 ) -> int:
     """Peak bytes of :func:`rmvsnet.inference.infer` of ``model`` (any model the engine runs), beyond the
     interpreter, torch and the model's parameters; the (B=1) inputs, N views of H×W, included.
@@ -240,7 +248,8 @@ def estimate_model_memory_bytes(
     * the ZNCC sweep: the images, their gray copies and, per plane of a chunk, the warps and window sums at
       its working scale.
 
-    ``chunk`` counts at most D planes. The counts are conservative: ``tests/robustness/test_memory_model.py``
+    ``chunk`` counts at most D planes; ``direction`` ``"both"`` adds the kept scores of a recurrent
+    regularizer (D per pixel of the swept crop). The counts are conservative: ``tests/robustness/test_memory_model.py``
     checks each against the peak RSS measured at one size.
 
     Raises:
@@ -272,7 +281,7 @@ def estimate_model_memory_bytes(
     if sweepable(model):
         if not getattr(model, "tileable", True):
             tile = None
-        return estimate_memory_bytes(H, W, N, D, chunk, tile, overlap, **memory_kw(model, es, None, native))
+        return estimate_memory_bytes(H, W, N, D, chunk, tile, overlap, **memory_kw(model, es, None, native, direction))
     if isinstance(model, AuthorsRMVSNet):
         C = model.net.feature_net.out_channels
         hidden = tuple(c.hidden_channels for c in model.net.regularizer.cells)
@@ -280,6 +289,8 @@ def estimate_model_memory_bytes(
         feature_stage = H * W * mm.feature_stage_unet * es  # one view at a time, the whole image
         per_pixel = (chunk * (3 * C + mm.grid_per_plane) + mm.cell_maps_gn * hidden[0] + C + sum(hidden)
                      + mm.fixed_per_pixel)
+        if direction == "both":
+            per_pixel += D  # the kept forward scores
         sweep = h * w * per_pixel * es + D * 9 * 8
         return int(inputs + features + max(mm.margin * feature_stage, mm.allocator_slack_bytes + mm.margin * sweep))
     if isinstance(model, ZNCCSweep):

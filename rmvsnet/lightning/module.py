@@ -17,6 +17,7 @@ import torch
 import torch.nn.functional as F
 
 from rmvsnet.geometry import nearest_hypothesis_index
+from rmvsnet.inference import DEFAULT_DIRECTION
 from rmvsnet.lightning.predict import predict_views
 from rmvsnet.models import build_model
 from rmvsnet.pipeline.depth import ViewDepth
@@ -98,9 +99,10 @@ class RMVSNetModule(pl.LightningModule):
             path = shipped_path(regularizer) if init_weights == "shipped" else init_weights
             load_state_into(self.model, path, regularizer)
 
-    def forward(self, batch: dict, direction: str = "forward") -> dict:
-        """The engine's winner-take-all (``depth``, ``prob``, ``index``), as ``rmvsnet depth`` runs it; in
-        training mode (no engine: BatchNorm batch statistics) the model's own streaming ``infer``."""
+    def forward(self, batch: dict, direction: str = DEFAULT_DIRECTION) -> dict:
+        """The engine's winner-take-all (``depth``, ``prob``, ``index``), as ``rmvsnet depth`` runs it (both sweep
+        directions by default, so validation measures the shipped sweep); in training mode (no engine:
+        BatchNorm batch statistics) the model's own streaming ``infer``."""
         if self.model.training:
             return self.model.infer(batch["images"], batch["K"], batch["E"], batch["depths"], direction=direction)
         from rmvsnet.inference import infer

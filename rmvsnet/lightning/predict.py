@@ -41,6 +41,7 @@ from rmvsnet.data.io import write_text
 from rmvsnet.data.scene import Scene
 from rmvsnet.errors import InputError
 from rmvsnet.geometry import depth_hypotheses, intrinsics_scale
+from rmvsnet.inference import DEFAULT_DIRECTION
 from rmvsnet.pipeline.depth import (
     DepthOptions,
     ViewDepth,
@@ -234,7 +235,7 @@ def predict_views(
     model: torch.nn.Module,
     batch: dict[str, torch.Tensor],
     chunk: int = 4,
-    direction: str = "forward",
+    direction: str = DEFAULT_DIRECTION,
     tile: int | None = None,
     overlap: int | None = None,
     max_memory_gb: float | None = None,

@@ -34,10 +34,13 @@ from rmvsnet.models.gru import GRURegularizer
 from rmvsnet.models.regularizers import DepthRegularizer, SpatialRegularizer, WTARegularizer
 from rmvsnet.models.streaming import StreamingWinnerTakeAll
 
-__all__ = ["RMVSNet", "REGULARIZERS", "DIRECTIONS", "check_mvs_inputs"]
+__all__ = ["RMVSNet", "REGULARIZERS", "DIRECTIONS", "SWEEP_DIRECTIONS", "check_mvs_inputs", "is_recurrent"]
 
 REGULARIZERS = ("gru", "spatial", "wta", "cnn3d")
 DIRECTIONS = ("forward", "backward")
+#: what inference accepts: one sweep, or ``"both"``: the forward and backward sweeps of a recurrent
+#: regularizer, each plane scored by the mean of its two scores (a non-recurrent one scores alike both ways)
+SWEEP_DIRECTIONS = DIRECTIONS + ("both",)
 
 
 def check_mvs_inputs(
@@ -66,7 +69,15 @@ def check_mvs_inputs(
     return K.to(**like), E.to(**like), depths.to(**like)
 
 
+def is_recurrent(model: nn.Module) -> bool:
+    """Whether a model's scores depend on the sweep direction (a recurrent regularizer, the ConvGRU)."""
+    reg = getattr(model, "regularizer", None)
+    return isinstance(reg, nn.Module) and bool(getattr(reg, "recurrent", False))
+
+
 def _plane_order(num_depth: int, direction: str, device: torch.device) -> torch.Tensor:
+    if direction == "both":  # a regularizer that does not recur: one sweep gives both directions' scores
+        direction = "forward"
     if direction not in DIRECTIONS:
         raise InputError(f"direction must be one of {DIRECTIONS}, got {direction!r}")
     order = torch.arange(num_depth, device=device)
@@ -240,7 +251,9 @@ class RMVSNet(nn.Module):
 
         Args:
             images, K, E, depths: as :meth:`forward`.
-            direction: sweep direction of a recurrent regularizer.
+            direction: sweep direction of a recurrent regularizer, or ``"both"`` (:data:`SWEEP_DIRECTIONS`):
+                each plane scored by the mean of the forward and backward sweeps' scores, here from the two
+                sweeps (with ``streaming=False`` from the two full volumes of :meth:`forward`).
             chunk: planes warped per step while streaming (the GRU still runs plane by plane).
             streaming: None = stream whenever the regularizer can (not ``cnn3d``); False = build the
                 full volume with :meth:`forward` (the memory baseline).
@@ -257,10 +270,14 @@ class RMVSNet(nn.Module):
         stream = self.regularizer.streaming if streaming is None else streaming
         if stream and not self.regularizer.streaming:
             raise InputError(f"the {self.regularizer_name!r} regularizer needs the whole volume; use streaming=False")
+        if direction not in SWEEP_DIRECTIONS:
+            raise InputError(f"direction must be one of {SWEEP_DIRECTIONS}, got {direction!r}")
+        both = direction == "both" and is_recurrent(self)
+        one = "forward" if direction == "both" else direction  # a non-recurrent regularizer: alike both ways
         with torch.set_grad_enabled(enable_grad):
             acc = StreamingWinnerTakeAll()
             if not stream:
-                logits = self.forward(images, K, E, depths, (direction,))[0]  # (B, D, h, w)
+                logits = self.forward(images, K, E, depths, DIRECTIONS if both else (one,)).mean(0)  # (B, D, h, w)
                 acc.update(logits, torch.arange(D, device=logits.device))
             else:
                 if self.training:
@@ -268,17 +285,30 @@ class RMVSNet(nn.Module):
                 else:  # one view at a time: eval-mode BatchNorm gives the same result with a lower peak
                     feats = torch.stack([self.feature_net(images[:, v]) for v in range(images.shape[1])], 1)
                 K_feat = self.feature_intrinsics(K)
-                order = _plane_order(D, direction, images.device)
-                reg = self.regularizer
-                state, started = None, False
-                for s in range(0, D, chunk):
-                    idx = order[s : s + chunk]
-                    cost = variance_cost(feats, K_feat, E, depths[:, idx])  # (B, C, c, h, w)
-                    if not started:
-                        state, started = reg.initial_state(cost[:, :, 0]), True
-                    scores, state = reg.step_chunk(cost, state)
-                    del cost
-                    acc.update(scores, idx)
+                sweep = lambda order: self._sweep(feats, K_feat, E, depths, order, chunk)  # noqa: E731
+                if not both:
+                    for idx, scores in sweep(_plane_order(D, one, images.device)):
+                        acc.update(scores, idx)
+                else:  # forward keeping each plane's score, then backward: each plane the mean of its two
+                    kept = [scores for _, scores in sweep(_plane_order(D, "forward", images.device))]
+                    kept = torch.cat(kept, 1)  # (B, D, h, w)
+                    for idx, scores in sweep(_plane_order(D, "backward", images.device)):
+                        acc.update(0.5 * (scores + kept[:, idx]), idx)
             best, index, lse = acc.result()
             depth = depths.gather(1, index.reshape(B, -1)).reshape(index.shape)
             return {"depth": depth, "prob": torch.exp(best - lse), "index": index}
+
+    def _sweep(self, feats: torch.Tensor, K_feat: torch.Tensor, E: torch.Tensor, depths: torch.Tensor,
+               order: torch.Tensor, chunk: int):
+        """One streaming sweep over ``order``: yields (plane indices (c,), scores (B, c, h, w)) chunk by chunk;
+        feats (B, N, C, h, w), K_feat (B, N, 3, 3) at feature resolution."""
+        reg = self.regularizer
+        state, started = None, False
+        for s in range(0, order.shape[0], chunk):
+            idx = order[s : s + chunk]
+            cost = variance_cost(feats, K_feat, E, depths[:, idx])  # (B, C, c, h, w)
+            if not started:
+                state, started = reg.initial_state(cost[:, :, 0]), True
+            scores, state = reg.step_chunk(cost, state)
+            del cost
+            yield idx, scores

@@ -10,6 +10,7 @@ import numpy as np
 import torch
 
 from rmvsnet.data.scene import Scene
+from rmvsnet.inference import DEFAULT_DIRECTION
 from rmvsnet.pipeline.depth import DepthOptions
 from rmvsnet.pipeline.reconstruct import ReconstructOptions, reconstruct
 from rmvsnet.pipeline.refine import RefinementConfig
@@ -27,6 +28,7 @@ class DemoConfig:
     regularizer: str = "gru"
     refine: bool = True
     backend: str = "auto"  # the depth engine's backend (DepthOptions.backend)
+    direction: str = DEFAULT_DIRECTION  # the sweep (DepthOptions.direction)
     device: str = "auto"  # auto | cpu | cuda (DepthOptions.device)
 
 
@@ -48,7 +50,7 @@ def run_demo(out: str | Path, cfg: DemoConfig | None = None, weights: str | None
     scene = Scene.from_folder(scene_dir)
     opts = ReconstructOptions(depth=DepthOptions(num_views=5, num_depth=cfg.num_depth, refine=cfg.refine,
                                                  refinement=RefinementConfig(upsample=2), backend=cfg.backend,
-                                                 device=cfg.device))
+                                                 device=cfg.device, direction=cfg.direction))
     rec_dir = out / "reconstruction"
     res = reconstruct(scene, rec_dir, model, opts, progress=progress)
     pred, _ = read_ply(res.ply)

@@ -13,13 +13,13 @@ from _rigs import full_volume_winner, one_thread, random_model, ring_rig  # noqa
 from rmvsnet import native
 from rmvsnet.errors import InputError
 from rmvsnet.geometry import depth_hypotheses
-from rmvsnet.inference import exact_overlap, infer
+from rmvsnet.inference import DEFAULT_DIRECTION, exact_overlap, infer
 from rmvsnet.models import build_model
 
 needs_native = pytest.mark.skipif(not native.available(), reason=f"native kernels: {native.disabled_reason()}")
 
 
-@pytest.mark.parametrize("direction", ["forward", "backward"])
+@pytest.mark.parametrize("direction", ["forward", "backward", "both"])
 @pytest.mark.parametrize("regularizer", ["gru", "spatial", "wta"])
 def test_torch_backend_equals_full_volume_softmax(regularizer, direction):
     """float64: the streaming winner and its exact probability equal argmax/softmax of the whole volume
@@ -45,7 +45,7 @@ def test_native_backend_equals_torch_backend(regularizer):
     model = random_model(3, regularizer=regularizer)
     images, K, E = ring_rig(4, 128, 96, seed=4)
     depths = depth_hypotheses(0.8, 3.0, 10)
-    want = full_volume_winner(model, images, K, E, depths, "forward")
+    want = full_volume_winner(model, images, K, E, depths, DEFAULT_DIRECTION)
     t = {}
     got = infer(model, images, K, E, depths, backend="native", timings=t, tile=64)
     assert t["native"] == 1.0 and t["tiles"] == 4
@@ -57,8 +57,9 @@ def test_native_backend_equals_torch_backend(regularizer):
     i32, K32, E32, d32 = images.float(), K.float(), E.float(), depths.float()
     got32 = infer(model32, i32, K32, E32, d32, backend="native")
     ref32 = infer(model32, i32, K32, E32, d32, backend="torch")
-    with torch.no_grad():  # float32's own rounding level of the logits: the training pass in float32 vs float64
-        err32 = float((model32(i32, K32, E32, d32)[0].double() - want["logits"]).abs().max())
+    # float32's own rounding level of the logits: the training pass in float32 vs float64
+    err32 = float((full_volume_winner(model32, i32, K32, E32, d32, DEFAULT_DIRECTION)["logits"]
+                   - want["logits"]).abs().max())
     tie = 2 * err32
     assert_near_ties(got32["index"], want["logits"], tie, f"{regularizer} float32 native")
     assert_near_ties(ref32["index"], want["logits"], tie, f"{regularizer} float32 torch")
@@ -78,7 +79,7 @@ def test_untileable_model_runs_untiled_on_torch():
     t = {}
     got = infer(model, images, K, E, depths, timings=t)
     assert t["native"] == 0.0 and t["tiles"] == 1
-    assert_winners_agree(got, full_volume_winner(model, images, K, E, depths, "forward"), prob_atol=1e-10,
+    assert_winners_agree(got, full_volume_winner(model, images, K, E, depths, DEFAULT_DIRECTION), prob_atol=1e-10,
                          min_same=1.0, label="untileable vs full volume")
     with pytest.raises(InputError, match="cannot be tiled"):
         infer(model, images, K, E, depths, tile=16)
@@ -97,7 +98,7 @@ def test_authors_model_goes_through_the_engine():
     t = {}
     got = infer(model, images, K, E, depths, timings=t)
     assert t["native"] == 0.0
-    assert_winners_agree(got, full_volume_winner(model, images, K, E, depths, "forward"), prob_atol=1e-10,
+    assert_winners_agree(got, full_volume_winner(model, images, K, E, depths, DEFAULT_DIRECTION), prob_atol=1e-10,
                          min_same=1.0, label="authors vs full volume")
 
 

@@ -11,7 +11,7 @@ from _rigs import full_volume_winner, one_thread, random_model, ring_rig  # noqa
 from rmvsnet import native
 from rmvsnet.errors import InputError
 from rmvsnet.geometry import depth_hypotheses
-from rmvsnet.inference import infer
+from rmvsnet.inference import DEFAULT_DIRECTION, infer
 from rmvsnet.models import build_model
 from rmvsnet.weights import scale_scores
 
@@ -61,7 +61,7 @@ def test_engine_winners_kept_and_probability_is_softmax_of_scaled_scores(regular
     images, K, E = ring_rig(3, 96, 64, seed=4)
     depths = depth_hypotheses(0.8, 3.0, 10)
     model = scale_scores(model, 1 / float(_logits(model, images, K, E, depths).std(1).mean()))
-    logits = full_volume_winner(model, images, K, E, depths, "forward")["logits"]
+    logits = full_volume_winner(model, images, K, E, depths, DEFAULT_DIRECTION)["logits"]
     want_prob = torch.softmax(k * logits, 1).max(1).values
     t: dict = {}
     base = infer(model, images, K, E, depths, backend=backend)

@@ -55,6 +55,27 @@ def test_streaming_matches_full_volume(model_and_inputs, direction, chunk):
     assert float(prob_full.max() - prob_full.min()) > 1e-3
 
 
+@pytest.mark.parametrize("chunk", [1, 5])
+def test_both_directions_streamed_equal_the_mean_of_the_two_full_volumes(model_and_inputs, chunk):
+    """``direction="both"``: each plane scored by the mean of its forward and backward logits, streamed (the
+    forward scores kept, then the backward sweep) equal to argmax/softmax of the two full volumes' mean;
+    a non-recurrent regularizer gives its one sweep's result."""
+    model, (images, K, E, depths), logits = model_and_inputs
+    full = logits.mean(0)  # (B, D, h, w)
+    prob_full, index_full = torch.softmax(full, dim=1).max(dim=1)
+    out = model.infer(images, K, E, depths, direction="both", chunk=chunk)
+    assert_same_winner(out["index"], index_full, full, 1e-9, f"both/{chunk}")
+    assert torch.allclose(out["prob"], prob_full, atol=1e-9, rtol=0)
+    ref = model.infer(images, K, E, depths, direction="both", streaming=False)
+    assert torch.allclose(out["prob"], ref["prob"], atol=1e-9, rtol=0)
+    if model.regularizer.recurrent:  # the mean is not either sweep alone (the test is not vacuous)
+        fwd = model.infer(images, K, E, depths, direction="forward")
+        assert float((out["prob"] - fwd["prob"]).abs().max()) > 1e-3
+    else:
+        fwd = model.infer(images, K, E, depths, direction="forward", chunk=chunk)
+        assert torch.allclose(out["prob"], fwd["prob"], atol=1e-12, rtol=0)
+
+
 def test_directions_stacked_equal_separate_runs(model_and_inputs):
     model, (images, K, E, depths), logits = model_and_inputs
     with torch.no_grad():

@@ -12,6 +12,7 @@ from _rigs import one_thread, ring_rig  # noqa: F401 - one_thread is autouse
 from rmvsnet.errors import InputError
 from rmvsnet.geometry import depth_hypotheses, homography_source_coords, intrinsics_scale, plane_sweep_homographies
 from rmvsnet.inference import (
+    DEFAULT_DIRECTION,
     choose_tile,
     estimate_memory_bytes,
     exact_overlap,
@@ -183,7 +184,7 @@ def test_small_overlap_is_not_exact_and_default_is_close():
     model = random_model()
     images, K, E = ring_rig(3, 192, 160)
     depths = depth_hypotheses(0.8, 3.0, D)
-    ref = model.infer(images, K, E, depths)
+    ref = model.infer(images, K, E, depths, direction=DEFAULT_DIRECTION)
     # the influence at the edge of the receptive field is tiny (products of many weights): 3 feature px
     # inside it the difference is ~1e-12 here, far above float64 rounding (~1e-16)
     short = tiled_infer(model, images, K, E, depths, tile=32, overlap=exact_overlap(model, D) - 12)
@@ -259,6 +260,8 @@ def test_compiled_step_matches_eager():
     images, K, E = ring_rig(2, 64, 48)
     images, K, E = images.float(), K.float(), E.float()
     depths = depth_hypotheses(0.8, 3.0, 6).float()
-    eager = tiled_infer(model, images, K, E, depths)
-    compiled = tiled_infer(model, images, K, E, depths, compile_step=True)
+    # one sweep: the mean of an untrained GRU's two sweeps is flat across planes (top-two gaps ~1e-10, below
+    # float32's rounding), so "both" would compare ties; the compiled step is the same in either sweep
+    eager = tiled_infer(model, images, K, E, depths, direction="forward")
+    compiled = tiled_infer(model, images, K, E, depths, compile_step=True, direction="forward")
     assert_winners_agree(compiled, eager, prob_atol=1e-5, min_same=0.99, label="compiled vs eager")
