@@ -68,11 +68,11 @@ def main(argv: list[str] | None = None) -> int:
     rates = [floor_rate()]
     runs: dict[str, list[dict]] = {n: [] for n in names}
     for n in names:  # warm-up (oneDNN primitives, the kernels' build)
-        infer(model, images, K, E, depths, backend=n, max_planes=4)
+        infer(model, images, K, E, depths, backend=n, max_planes=4, direction="forward")
     for _ in range(args.repeats):
         for n in names:
             tm: dict[str, float] = {}
-            infer(model, images, K, E, depths, backend=n, max_planes=planes, timings=tm)
+            infer(model, images, K, E, depths, backend=n, max_planes=planes, timings=tm, direction="forward")
             runs[n].append(tm)
     rates.append(floor_rate())
     gflop = regularizer_flops(model, H // 4, W // 4)[0] / 1e9

@@ -73,6 +73,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rows", default="peer,cli,cli-torch", help="subset of peer,cli,cli-torch")
     ap.add_argument("--timeout", type=float, default=1800.0, help="seconds per row")
     ap.add_argument("--json", help="also write the rows to this JSON file")
+    ap.add_argument("--direction", default="both", choices=["both", "forward"],
+                    help="rmvsnet depth's --direction in the cli rows (default both, its default)")
     args = ap.parse_args(argv)
     W, H = (int(x) for x in args.size.lower().split("x"))
     rows = [r for r in args.rows.split(",") if r]
@@ -102,7 +104,8 @@ def main(argv: list[str] | None = None) -> int:
                 label = "rmvsnet depth --no-refine" + (" --backend torch" if extra else " (defaults)")
                 out = os.path.join(tmp, f"out_{row}")
                 res = run_cli(["depth", scene, "-o", out, "--no-refine", "--threads", str(args.threads),
-                               "--num-depth", str(args.depth), "--views", str(args.views), "--ref", "0", *extra],
+                               "--num-depth", str(args.depth), "--views", str(args.views), "--ref", "0",
+                               "--direction", args.direction, *extra],
                               args.threads, args.timeout)
             else:
                 ap.error(f"unknown row {row!r}")

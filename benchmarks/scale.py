@@ -70,15 +70,17 @@ def child(cfg: dict) -> dict:
     chosen = choose_backend(model, images.device, images.dtype, backend)  # as rmvsnet depth chooses
     native = chosen == "native"
     if tile is None and cfg.get("budget_gb") is not None:
-        tile = choose_tile(H, W, N, D, cfg["chunk"], cfg["budget_gb"], native=native)
+        tile = choose_tile(H, W, N, D, cfg["chunk"], cfg["budget_gb"], native=native,
+                           both=cfg.get("direction", "both") == "both")
     t0, c0 = time.perf_counter(), time.process_time()
     timings: dict[str, float] = {}
     out = infer(model, images, K, E, depths, tile=tile, chunk=cfg["chunk"], max_planes=cfg.get("max_planes"),
-                backend=backend, timings=timings)
+                backend=backend, timings=timings, direction=cfg.get("direction", "both"))
     seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
     return {
         "peak_mb": peak_rss_mb(), "base_mb": base, "seconds": seconds, "cpu_seconds": cpu, "tile": tile,
-        "estimate_mb": estimate_memory_bytes(H, W, N, D, cfg["chunk"], tile, native=native) / 2**20,
+        "estimate_mb": estimate_memory_bytes(H, W, N, D, cfg["chunk"], tile, native=native,
+                                             both=cfg.get("direction", "both") == "both") / 2**20,
         "mean_prob": float(out["prob"].mean()), "load": os.getloadavg()[0], "backend": chosen, **timings,
     }
 
@@ -132,7 +134,8 @@ def measure_rows(args: argparse.Namespace, rows: list[tuple[int, int, int]]) -> 
             measured = []
             for p in planes:
                 cfg = dict(width=W, height=H, depth=D, views=args.views, chunk=args.chunk, threads=args.threads,
-                           budget_gb=args.budget_gb, tile=tile, max_planes=p, backend=args.backend)
+                           budget_gb=args.budget_gb, tile=tile, max_planes=p, backend=args.backend,
+                           direction=args.direction)
                 r = {**cfg, **run_child(cfg, args.timeout)}  # the child's tile (budget's choice) wins
                 results.append(r)
                 if "error" in r:
@@ -266,6 +269,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rows", default="1600x1200:256,6000x4000:256",
                     help="WxH:D,... ('paper': the paper's Table 2 sizes)")
     ap.add_argument("--backend", default="auto", choices=["auto", "torch", "native"])
+    ap.add_argument("--direction", default="both", choices=["both", "forward"],
+                    help="the sweep (default both, rmvsnet depth's; forward: one sweep, as before the tenth session)")
     ap.add_argument("--views", type=int, default=5)
     ap.add_argument("--chunk", type=int, default=4)
     ap.add_argument("--threads", type=int, default=1)

@@ -43,7 +43,6 @@ def test_both_in_tiles_equals_the_mean_volume(tile):
     """float64, tiled with the exact overlap and untiled: the winner of the mean of the two volumes and its
     softmax probability to 1e-10; and it differs from the forward sweep alone (the test is not vacuous)."""
     from rmvsnet.inference import exact_overlap
-
     from rmvsnet.weights import scale_scores
 
     model = random_model(4)

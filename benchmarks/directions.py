@@ -1,0 +1,122 @@
+"""Lab (issue #15): how should the GRU's two sweep directions be combined at inference?
+
+The GRU is trained on both sweeps (d_min → d_max and back), each with its own cross-entropy. At inference one
+sweep sees, at plane d, only the costs on one side of it. This lab takes each tuning view's full score volumes
+of both sweeps (``RMVSNet.forward`` with both directions, on views loaded as ``estimate_view_depth`` loads them)
+and scores, within 1 % of the depth range on the GT-valid pixels at 1/4 resolution:
+
+* ``forward`` / ``backward``: one sweep's winner (``rmvsnet depth --direction forward|backward``);
+* ``mean``: the winner of the mean of the two sweeps' log-probabilities per plane (the same winner as the
+  mean of their scores: ``rmvsnet depth --direction both``, the default since this lab);
+* ``confident``: per pixel, the winner of the sweep whose winner has the higher probability (two streaming
+  sweeps, no plane kept);
+* ``mean prob``: the winner of the mean of the two sweeps' probabilities.
+
+Scenes: the tuning scenes seeds 40010-40014 (objects, walk, wide, lowtex, repeat; 640x512, 5 views, D = 192,
+refs 1 and 3; never the held-out seeds >= 50000), as ``benchmarks/confidence.py`` generates and caches them.
+
+    python benchmarks/directions.py --weights shipped --threads 1
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import confidence as C  # noqa: E402  (the tuning scenes and their cache)
+import quality as Q  # noqa: E402  (model loading and the benchmark's sizes)
+
+RULES = ("forward", "backward", "mean", "confident", "mean prob")
+
+
+def both_volumes(model, scene, ref: int):
+    """Log-probability volumes (2, D, h, w) float64 of the forward and backward sweeps of one reference view,
+    with the view's (depth_min, depth_max)."""
+    import torch
+
+    import rmvsnet.pipeline.depth as PD
+
+    got = {}
+
+    def full_volumes(model_, imgs, K, E, hyp, opts, where):
+        logp = torch.log_softmax(model_.forward(imgs, K, E, hyp, ("forward", "backward")).double(), 2)
+        got["logp"] = logp[:, 0].numpy()  # (2, D, h, w)
+        best, index = logp[0].max(1)
+        return {"depth": hyp[0][index], "prob": best.exp().to(hyp.dtype), "index": index}
+
+    saved = PD._infer
+    PD._infer = full_volumes
+    try:
+        vd = PD.estimate_view_depth(scene, ref, model, PD.DepthOptions(num_views=Q.SCENE_VIEWS, num_depth=Q.NUM_DEPTH,
+                                                                       direction="forward"))
+    finally:
+        PD._infer = saved
+    return got["logp"], vd.depth_min, vd.depth_max
+
+
+def winners(logp: np.ndarray) -> dict[str, np.ndarray]:
+    """Each rule's winning plane (h, w) from the two sweeps' log-probabilities (2, D, h, w).
+
+    Example:
+        >>> lp = np.log(np.array([[0.5, 0.3, 0.2], [0.1, 0.45, 0.45]]))[:, :, None, None]
+        >>> {k: int(v[0, 0]) for k, v in winners(lp).items()}
+        {'forward': 0, 'backward': 1, 'mean': 1, 'confident': 0, 'mean prob': 1}
+    """
+    f, b = logp
+    fi, bi = f.argmax(0), b.argmax(0)
+    return {"forward": fi, "backward": bi, "mean": (f + b).argmax(0),
+            "confident": np.where(f.max(0) >= b.max(0), fi, bi), "mean prob": (np.exp(f) + np.exp(b)).argmax(0)}
+
+
+def main(argv: list[str] | None = None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--weights", default="shipped", help="GRU weights: 'shipped' or a .pt / Lightning .ckpt file")
+    p.add_argument("--refs", default="1,3", help="reference views of the tuning scenes (default 1,3)")
+    p.add_argument("--out", default=os.path.join(tempfile.gettempdir(), "rmvsnet_confidence"),
+                   help="tuning scenes cache, shared with benchmarks/confidence.py (default: the temporary folder)")
+    p.add_argument("--threads", type=int, default=2)
+    a = p.parse_args(argv)
+    os.environ.setdefault("RMVSNET_NATIVE", "0")
+
+    import torch
+
+    from rmvsnet.geometry import depth_hypotheses
+    from rmvsnet.pipeline.depth_eval import gt_at_resolution
+
+    torch.set_num_threads(a.threads)
+    model = Q.load_model("gru", None if a.weights == "shipped" else a.weights)
+    scenes = C.tuning_scenes(Path(a.out))
+    refs = [int(r) for r in a.refs.split(",")]
+    t0 = time.time()
+    per_family: dict[str, list[dict[str, float]]] = {}
+    for seed, scene in scenes.items():
+        for r in refs:
+            logp, dmin, dmax = both_volumes(model, scene, r)
+            planes = depth_hypotheses(dmin, dmax, logp.shape[1])[0].numpy()
+            gt = gt_at_resolution(scene.load_view(r, num_depth=Q.NUM_DEPTH).depth, logp.shape[2:])
+            valid = np.isfinite(gt) & (gt > 0)
+            row = {k: float((np.abs(planes[ix] - gt)[valid] < 0.01 * (dmax - dmin)).mean())
+                   for k, ix in winners(logp).items()}
+            per_family.setdefault(C.TUNING[seed], []).append(row)
+            print(f"seed {seed} ref {r}: " + ", ".join(f"{k} {v:.3f}" for k, v in row.items())
+                  + f" ({(time.time() - t0) / 60:.1f} min)", flush=True)
+    table = {f: {k: float(np.mean([row[k] for row in rows])) for k in RULES} for f, rows in per_family.items()}
+    table["mean"] = {k: float(np.mean([table[f][k] for f in per_family])) for k in RULES}
+    print(f"\ntuning scenes {list(C.TUNING)}, refs {refs}, 640x512, 5 views, D = {Q.NUM_DEPTH}: "
+          "within 1 % of the range\n")
+    print("| rule | " + " | ".join(table) + " |")
+    print("|---|" + "---|" * len(table))
+    for k in RULES:
+        print(f"| {k} | " + " | ".join(f"{table[f][k]:.3f}" for f in table) + " |")
+    return table
+
+
+if __name__ == "__main__":
+    main()
