@@ -12,6 +12,8 @@ at 160×128, D=64) and each sample's gradient sees both orders (no alternation b
 
 from __future__ import annotations
 
+import math
+
 import pytorch_lightning as pl
 import torch
 import torch.nn.functional as F
@@ -62,6 +64,9 @@ class RMVSNetModule(pl.LightningModule):
             fine-tune their DTU weights with ``init_weights: shipped``).
         inverse_depth: whether the hypotheses of the data are inverse-depth sampled (labels follow).
         bidirectional: train forward and backward sweeps in every step (default) or forward only.
+        both_loss_weight: weight of one more cross-entropy, on the mean of the two sweeps' logits: the scores
+            the default ``both`` sweep of ``rmvsnet depth`` takes its winner from (0: the two sweeps' own
+            losses only; needs ``bidirectional``).
         lr, lr_decay, lr_decay_steps: RMSProp with lr × lr_decay every lr_decay_steps steps (paper: 1e-3,
             0.9, 10k).
         log_images_every: log reference image, predicted/GT depth and probability to TensorBoard every
@@ -80,6 +85,7 @@ class RMVSNetModule(pl.LightningModule):
         regularizer: str = "gru",
         inverse_depth: bool = False,
         bidirectional: bool = True,
+        both_loss_weight: float = 0.0,
         lr: float = 1e-3,
         lr_decay: float = 0.9,
         lr_decay_steps: int = 10000,
@@ -91,6 +97,9 @@ class RMVSNetModule(pl.LightningModule):
         backend: str = "auto",
     ):
         super().__init__()
+        if not (math.isfinite(both_loss_weight) and both_loss_weight >= 0) or (both_loss_weight and not bidirectional):
+            raise ValueError(f"both_loss_weight must be a finite number >= 0 and needs bidirectional: true, got "
+                             f"{both_loss_weight} (bidirectional {bidirectional})")
         self.save_hyperparameters()
         self.model = build_model(regularizer)
         if init_weights:
@@ -120,6 +129,9 @@ class RMVSNetModule(pl.LightningModule):
             batch["depth_gt"], batch["depth_min"], batch["depth_max"], D, inverse=self.hparams.inverse_depth
         )
         loss = torch.stack([masked_cross_entropy(lg, target, valid) for lg in logits]).mean()
+        weight = float(self.hparams.get("both_loss_weight", 0.0))
+        if weight:
+            loss = loss + weight * masked_cross_entropy(logits.mean(0), target, valid)
         return loss, logits
 
     def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:

@@ -85,3 +85,31 @@ def test_fine_tuning_the_authors_weights_lowers_the_loss_and_validates(tiny_scen
     out = module(batch)
     assert out["depth"].shape == batch["depth_gt"].shape
     assert ((out["prob"] > 0) & (out["prob"] <= 1)).all()
+
+
+def test_both_loss_adds_the_cross_entropy_of_the_mean_of_the_two_sweeps(tiny_scene):
+    """``both_loss_weight`` w: loss = mean of the two sweeps' cross-entropies + w · the cross-entropy of their
+    mean logits (the scores the default ``both`` sweep picks its winner from), checked by recomputing each
+    term from the logits the module returns; a bad weight is refused."""
+    from rmvsnet.geometry import nearest_hypothesis_index
+
+    ds = MVSDataset([str(tiny_scene)], num_views=3, num_depth=16, inverse_depth=True)
+    batch = {k: torch.stack([ds[i][k] for i in range(2)]) for k in ds[0]}
+    torch.manual_seed(0)
+    plain = RMVSNetModule(inverse_depth=True)
+    torch.manual_seed(0)
+    joint = RMVSNetModule(inverse_depth=True, both_loss_weight=0.5)
+    with torch.no_grad():
+        base, logits = plain._loss(batch)
+        got, logits_j = joint._loss(batch)
+    assert torch.allclose(logits, logits_j)
+    target, valid = nearest_hypothesis_index(batch["depth_gt"], batch["depth_min"], batch["depth_max"], 16,
+                                             inverse=True)
+    ce = lambda lg: torch.nn.functional.cross_entropy(lg, target, reduction="none")[valid].mean()  # noqa: E731
+    assert torch.allclose(base, (ce(logits[0]) + ce(logits[1])) / 2, atol=1e-6)
+    assert torch.allclose(got, base + 0.5 * ce(logits.mean(0)), atol=1e-6)
+    assert float(got - base) > 0.1  # the added term is not negligible
+    for bad in ({"both_loss_weight": -1.0}, {"both_loss_weight": float("nan")},
+                {"both_loss_weight": 1.0, "bidirectional": False}):
+        with pytest.raises(ValueError, match="both_loss_weight"):
+            RMVSNetModule(**bad)
