@@ -9,7 +9,9 @@ machine). Paths compared:
 * ``stream``: the ConvGRU regularizer swept plane by plane by the depth engine (:func:`rmvsnet.inference.infer`),
   O(h·w) state;
 * ``full``:   the same network, full cost volume then the GRU (``infer(streaming=False)``), memory ∝ D;
-* ``cnn3d``:  MVSNet's 3D U-Net on the full volume, memory ∝ D.
+* ``cnn3d``:  MVSNet's 3D U-Net on the full volume, memory ∝ D;
+* ``window``: the same U-Net on sliding windows of 64 planes (stride ``--window-stride``), streamed by the
+  depth engine (``cnn3d-window``), memory ∝ the window.
 
 Mem-Util = (H/4 · W/4 · D) / peak MB, as the R-MVSNet paper defines it (cost-volume voxels per MB).
 A path whose estimated peak (from the last measured D of that path and size, or the volume size
@@ -34,7 +36,7 @@ import subprocess
 import sys
 import time
 
-PATHS = ("stream", "full", "cnn3d")
+PATHS = ("stream", "full", "cnn3d", "window")
 DEFAULT_CONFIGS = {(640, 512): (64, 128, 256, 512, 1024), (1600, 1200): (256, 512)}
 QUICK_CONFIGS = {(160, 128): (16, 32, 64, 128)}
 FEATURE_CHANNELS = 32
@@ -93,14 +95,15 @@ def child(cfg: dict) -> dict:
 
     device = torch.device(cfg["device"])
     torch.manual_seed(0)
-    model = RMVSNet(regularizer="cnn3d" if cfg["path"] == "cnn3d" else "gru").eval().to(device)
+    regularizer = {"cnn3d": "cnn3d", "window": "cnn3d-window"}.get(cfg["path"], "gru")
+    model = RMVSNet(regularizer=regularizer, cnn3d_stride=cfg.get("window_stride", 32)).eval().to(device)
     images, K, E = (x.to(device) for x in synthetic_rig(cfg["views"], cfg["width"], cfg["height"]))
     depths = depth_hypotheses(425.0, 935.0, cfg["depth"]).float().to(device)
     base = rss_mb()
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)
     t0, c0 = time.perf_counter(), time.process_time()
-    if cfg["path"] == "stream":  # the depth engine, as rmvsnet depth runs it (backend: auto, or --backend)
+    if cfg["path"] in ("stream", "window"):  # the depth engine, as rmvsnet depth runs it (backend: auto, or --backend)
         from rmvsnet.inference import infer
 
         out = infer(model, images, K, E, depths, chunk=cfg["chunk"], backend=cfg.get("backend", "auto"))
@@ -155,6 +158,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="a small run (160x128, D=16..128)")
     ap.add_argument("--views", type=int, default=5)
     ap.add_argument("--chunk", type=int, default=1, help="planes warped per streaming step")
+    ap.add_argument("--window-stride", type=int, default=32, help="planes between the window path's sub-volumes")
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads in each child")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--budget-gb", type=float, default=12.0, help="skip full-volume runs estimated above this")
@@ -194,7 +198,7 @@ def main(argv: list[str] | None = None) -> int:
         for D in sorted(depths):
             for path in paths:
                 estimate = None
-                if path != "stream":
+                if path not in ("stream", "window"):
                     if path in last:
                         d0, p0, b0 = last[path]
                         estimate = (b0 + (p0 - b0) * D / d0) / 1e3
@@ -205,7 +209,7 @@ def main(argv: list[str] | None = None) -> int:
                     row["error"] = f"OOM/skipped (est. {estimate:.1f} GB)"
                 else:
                     cfg = dict(path=path, width=W, height=H, depth=D, views=args.views, chunk=args.chunk,
-                               threads=args.threads, device=args.device)
+                               threads=args.threads, device=args.device, window_stride=args.window_stride)
                     row.update(run_config(cfg, args.timeout))
                     if "error" not in row:
                         last[path] = (D, row["peak_mb"], row["base_mb"])
@@ -235,6 +239,11 @@ def summarize(rows: list[dict]) -> None:
             lo, hi = at[("stream", stream_d[0])], at[("stream", stream_d[-1])]
             print(f"{W}x{H}: streaming peak at D={stream_d[-1]} / D={stream_d[0]}: "
                   f"{hi['peak_mb'] / lo['peak_mb']:.3f}x (target <= 1.1)")
+        window_d = sorted(d for p, d in at if p == "window")
+        if len(window_d) >= 2:
+            lo, hi = at[("window", window_d[0])], at[("window", window_d[-1])]
+            print(f"{W}x{H}: windowed 3D U-Net peak at D={window_d[-1]} / D={window_d[0]}: "
+                  f"{hi['peak_mb'] / lo['peak_mb']:.3f}x")
         cnn_d = sorted(d for p, d in at if p == "cnn3d")
         if cnn_d and ("stream", cnn_d[-1]) in at:
             d = cnn_d[-1]

@@ -52,7 +52,9 @@ DTU_DIR = REPO.parent / "shared" / "realdata" / "dtu_scan65_12v"
 DEFAULT_MODELS = "gru,gru-2d,spatial,wta,cnn3d,zncc,authors-dtu"
 LABELS = {
     "gru": "gru (shipped)", "gru-2d": "gru, 2D = 384 planes", "spatial": "spatial", "wta": "wta",
-    "cnn3d": "cnn3d (MVSNet 3D U-Net)", "zncc": "zncc (7x7 sweep)", "authors-dtu": "authors-dtu (DTU-trained)",
+    "cnn3d": "cnn3d (MVSNet 3D U-Net)", "cnn3d-window": "cnn3d-window (its U-Net on 64-plane windows, stride 32)",
+    "cnn3d-window16": "cnn3d-window, stride 16",
+    "zncc": "zncc (7x7 sweep)", "authors-dtu": "authors-dtu (DTU-trained)",
     "candidate": "candidate (--weights)", "opencv-sgbm": "OpenCV StereoSGBM (holes filled)",
 }
 
@@ -234,7 +236,8 @@ def visual_hull_intervals(masks: list[np.ndarray], Ks: list[np.ndarray], Es: lis
 
 
 def load_model(name: str, weights: str | None):
-    """The model of a benchmark row (``gru-2d`` is the shipped GRU, swept with twice the planes)."""
+    """The model of a benchmark row (``gru-2d`` is the shipped GRU, swept with twice the planes;
+    ``cnn3d-window16`` the shipped cnn3d weights in 64-plane windows at stride 16)."""
     from rmvsnet import weights as W
 
     loader = getattr(W, "load_weights_option", None)
@@ -244,6 +247,10 @@ def load_model(name: str, weights: str | None):
         if "authors-dtu" not in getattr(W, "SHIPPED", {}) or loader is None:
             raise LookupError("rmvsnet.weights does not know 'authors-dtu' yet")
         return loader("gru", "authors-dtu")
+    if name == "cnn3d-window16":  # the sliding window at stride 16 (the middle 16 planes of each window kept)
+        from rmvsnet.models import build_model
+
+        return W.load_state_into(build_model("cnn3d-window", cnn3d_stride=16), W.shipped_path("cnn3d"), "cnn3d").eval()
     return W.load_pretrained("gru" if name == "gru-2d" else name)
 
 

@@ -33,6 +33,15 @@ def ring_rig(num_views: int, width: int, height: int, seed: int = 0, dtype=torch
     return images[None].to(dtype), K.expand(1, num_views, 3, 3).clone().to(dtype), E[None].to(dtype)
 
 
+def randomize_batchnorm(model: torch.nn.Module, seed: int = 0) -> None:
+    """Non-trivial running statistics of every BatchNorm (2D and 3D), so eval-mode BatchNorm is not the identity."""
+    g = torch.Generator().manual_seed(seed)
+    for m in model.modules():
+        if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
+            m.running_mean.copy_(torch.randn(m.running_mean.shape, generator=g) * 0.1)
+            m.running_var.copy_(torch.rand(m.running_var.shape, generator=g) + 0.5)
+
+
 def random_model(seed: int = 0, dtype=torch.float64, **kw) -> RMVSNet:
     """Random weights, non-trivial BatchNorm statistics (eval mode is not the identity), a stronger recurrence
     than PyTorch's default init (so the GRU state matters)."""

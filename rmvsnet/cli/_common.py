@@ -8,7 +8,7 @@ import math
 
 from rmvsnet.errors import InputError
 
-REGULARIZERS = ("gru", "cnn3d", "spatial", "wta", "zncc")
+REGULARIZERS = ("gru", "cnn3d", "cnn3d-window", "spatial", "wta", "zncc")
 
 
 _NO_HELP = "\x00"  # stands for a missing help text (argparse skips blank ones) that still shows a default

@@ -33,7 +33,7 @@ def add_parser(sub) -> None:
     add_engine_arguments(p)
     p.add_argument("--prob-thresh", type=float_range(0, 1, hi_open=True),
                    help="photometric filter: min probability (default: by model, gru 0.1 (tuned; the paper's "
-                   "0.3), spatial/wta 0.3, cnn3d 0.8 as MVSNet, zncc 0.1)")
+                   "0.3), spatial/wta 0.3, cnn3d and cnn3d-window 0.8 as MVSNet, zncc 0.1)")
     p.add_argument("--min-consistent", type=int_range(1, MAX_SOURCES), default=1,
                    help="geometric filter: min consistent views among a view's (at most 10) sources (tuned; "
                    "the paper's 3 is for DTU's 49 views with 10 sources)")

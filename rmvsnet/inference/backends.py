@@ -63,7 +63,12 @@ class CropSweep(Protocol):
         """depths (c,) in sweep order → the cost in this backend's layout (only :meth:`step` reads it)."""
 
     def step(self, cost: Any) -> torch.Tensor:
-        """The regularizer on the chunk, in sweep order → scores (1, c, h, w); the state advances."""
+        """The regularizer on the chunk, in sweep order → scores (1, k, h, w) of the next k planes not yet scored
+        (k = c, or fewer for a regularizer that lags: :meth:`~rmvsnet.models.DepthRegularizer.finish`); the
+        state advances."""
+
+    def finish(self) -> torch.Tensor | None:
+        """After the last chunk: the scores (1, r, h, w) of the planes the regularizer held back, or None."""
 
 
 class Backend(Protocol):
@@ -175,6 +180,9 @@ class _TorchSweep:
         self.state = state
         return torch.stack(scores, 1)
 
+    def finish(self) -> torch.Tensor | None:
+        return self.reg.finish(self.state) if self.started else None
+
 
 class TorchBackend:
     """The reference backend: torch ops on any device, Kornia's cameras and warp; the regularizer's own
@@ -228,6 +236,9 @@ class _NativeSweep:
             self.state = self.reg.initial_state(planes[:, :, 0])
         scores, self.state = self.reg.step_chunk(planes, self.state)
         return scores
+
+    def finish(self) -> torch.Tensor | None:
+        return None if self.gru is not None else self.reg.finish(self.state)
 
 
 class NativeBackend:

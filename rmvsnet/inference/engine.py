@@ -15,9 +15,11 @@ benchmarks) runs :func:`infer`, so the figures that choose weights are measured 
 
 The backend (``torch``, the reference, or ``native``, the CPU speed path) is chosen in one place,
 :func:`rmvsnet.inference.select.choose_backend`. Models that cannot stream (``cnn3d``, the ZNCC sweep) run
-their own ``infer``; models whose ``tileable`` is False (whole-plane normalisations) run untiled on the
-torch backend. :meth:`rmvsnet.models.RMVSNet.infer` stays the plain, differentiable reference that the
-tests compare the engine with.
+their own ``infer``; models whose ``tileable`` is False (whole-plane normalisations, the sliding-window
+3D U-Net) run untiled on the torch backend. A regularizer may score planes later than it is fed them (the
+sliding window's U-Net needs a window of planes first): the loop adds the scores of the planes each step
+returns, and the rest after the last one (``finish``). :meth:`rmvsnet.models.RMVSNet.infer` stays the
+plain, differentiable reference that the tests compare the engine with.
 
 Convention: images (B, N, 3, H, W) in [0, 1], view 0 the reference, H and W multiples of 4; K (B, N, 3, 3)
 at full resolution, E (B, N, 4, 4) world→camera, depths (B, D) ascending; ``tile`` and ``overlap`` in
@@ -42,7 +44,7 @@ from rmvsnet.inference.backends import Backend, CropViews, make_backend
 from rmvsnet.inference.memory import MAX_FEATURE_TILE, choose_tile, memory_kw
 from rmvsnet.inference.tiles import DEFAULT_OVERLAP, exact_overlap, round_up, source_window, tile_grid
 from rmvsnet.models.features import FEATURE_STRIDE
-from rmvsnet.models.rmvsnet import SWEEP_DIRECTIONS, check_mvs_inputs, is_recurrent
+from rmvsnet.models.rmvsnet import SWEEP_DIRECTIONS, check_mvs_inputs, is_recurrent, sweep_order
 from rmvsnet.models.streaming import StreamingWinnerTakeAll
 
 __all__ = ["DEFAULT_DIRECTION", "EngineOptions", "crop_views", "infer", "sweepable", "sweep_features"]
@@ -121,8 +123,8 @@ def sweep_features(
             or N maps (C, h_v, w_v) of the views' own sizes.
         K_feat: (N, 3, 3) feature-resolution intrinsics. E: (N, 4, 4). depths: (D,) ascending.
         backend: :class:`~rmvsnet.inference.backends.TorchBackend` or ``NativeBackend``.
-        direction, chunk: sweep order (:class:`EngineOptions`) and planes per step. crop: (y0, y1, x0, x1)
-            feature pixels (all).
+        direction, chunk: sweep order (:class:`EngineOptions`; a regularizer that does not recur is swept
+            d_min → d_max) and planes per step. crop: (y0, y1, x0, x1) feature pixels (all).
         max_planes: stop after this many planes of the sweep order (``"both"``: the first P planes, swept both ways).
 
     Returns:
@@ -133,9 +135,7 @@ def sweep_features(
     if chunk < 1:
         raise InputError(f"chunk must be at least 1, got {chunk}")
     both = direction == "both" and is_recurrent(model)
-    order = torch.arange(depths.shape[0], device=depths.device)
-    if direction == "backward":
-        order = order.flip(0)
+    order = sweep_order(depths.shape[0], direction, depths.device, is_recurrent(model))
     if max_planes is not None:
         order = order[:max_planes]
     views = crop_views(feats, K_feat, E, depths, crop)
@@ -158,11 +158,18 @@ def sweep_features(
 
 def _plane_scores(model: nn.Module, views: CropViews, depths: torch.Tensor, backend: Backend, order: torch.Tensor,
                   chunk: int):
-    """One sweep over ``order``: yields (plane indices (c,), their scores (1, c, h, w)) chunk by chunk."""
+    """One sweep over ``order``: yields (plane indices (k,), their scores (1, k, h, w)) chunk by chunk; a
+    regularizer that lags (the sliding-window U-Net) scores the earliest k <= c planes not yet scored, and the
+    rest after the last chunk (``finish``)."""
     sweep = backend.open(model, views, min(chunk, max(1, order.shape[0])))
+    scored = 0
     for s in range(0, order.shape[0], chunk):
-        idx = order[s : s + chunk]
-        yield idx, sweep.step(sweep.cost(depths[idx]))
+        scores = sweep.step(sweep.cost(depths[order[s : s + chunk]]))
+        yield order[scored : scored + scores.shape[1]], scores
+        scored += scores.shape[1]
+    rest = sweep.finish()
+    if rest is not None:
+        yield order[scored : scored + rest.shape[1]], rest
 
 
 def _check_view_list(model: nn.Module, views: list[torch.Tensor]) -> None:
@@ -246,7 +253,7 @@ def infer(
     tileable = bool(getattr(model, "tileable", True))
     if tiled and not tileable:
         name = getattr(model, "regularizer_name", type(model).__name__)
-        raise InputError(f"the {name} model normalises over whole planes and cannot be tiled (--max-memory/--tile)")
+        raise InputError(f"the {name} model cannot be tiled (--max-memory/--tile): its scores depend on whole planes")
     requested = "torch" if opts.compile_step and opts.backend == "auto" else opts.backend
     backend = make_backend(choose_backend(model, images.device, images.dtype, requested), opts.compile_step)
     native = backend.name == "native"

@@ -18,6 +18,7 @@ import torch
 from rmvsnet.errors import InputError
 from rmvsnet.inference.native_step import NativeGRUStep
 from rmvsnet.inference.tiles import DEFAULT_OVERLAP, round_up
+from rmvsnet.models.cnn3d import SlidingWindowUNet3D
 from rmvsnet.models.features import FEATURE_STRIDE
 
 __all__ = ["MAX_FEATURE_TILE", "MEMORY_MODEL", "MemoryModel", "choose_tile", "device_memory_bytes",
@@ -245,6 +246,9 @@ def estimate_model_memory_bytes(
       ConvGRU): the same count with its feature stage and cells;
     * a full-volume model (cnn3d, memory ∝ D): the features of all views at once, then the C·D·h·w volume,
       the 3D U-Net's padded copy and its first level (:class:`MemoryModel`);
+    * the sliding-window U-Net (cnn3d-window, untiled, memory ∝ the window): one view's feature stage at a
+      time, then its buffer of ``window + chunk`` cost planes, held twice while a chunk is appended, or once
+      beside one window's U-Net (the cnn3d count on ``window`` planes) and the window's scores;
     * the ZNCC sweep: the images, their gray copies and, per plane of a chunk, the warps and window sums at
       its working scale.
 
@@ -278,6 +282,16 @@ def estimate_model_memory_bytes(
     s = FEATURE_STRIDE
     h, w = H // s, W // s
     inputs = N * 3 * H * W * es
+    reg = getattr(model, "regularizer", None)
+    if isinstance(reg, SlidingWindowUNet3D):
+        C = model.feature_net.out_channels
+        features = N * C * h * w * es
+        feature_stage = H * W * mm.feature_stage * es  # untiled: one view at a time, the whole image
+        planes = min(D, reg.window + chunk) * C * h * w * es
+        cost_stage = chunk * (3 * C + mm.grid_per_plane) * h * w * es
+        scores = (reg.window + mm.fixed_per_pixel) * h * w * es
+        sweep = planes + max(planes + cost_stage, _unet_bytes(reg, min(D, reg.window), h, w, C, es)) + scores
+        return int(inputs + features + mm.allocator_slack_bytes + mm.margin * max(feature_stage, sweep))
     if sweepable(model):
         if not getattr(model, "tileable", True):
             tile = None
@@ -298,17 +312,23 @@ def estimate_model_memory_bytes(
         gray = N * H * W * mm.zncc_per_input * es + N * hz * wz * es
         planes = hz * wz * (chunk * mm.zncc_per_plane + mm.fixed_per_pixel) * es
         return int(inputs + mm.allocator_slack_bytes + mm.margin * (gray + planes))
-    reg = getattr(model, "regularizer", None)
     if hasattr(model, "feature_net") and isinstance(reg, nn.Module):  # a full cost volume (cnn3d)
         C = model.feature_net.out_channels
-        base = next((m.out_channels for m in reg.modules() if isinstance(m, nn.Conv3d)), 1)
-        pad = lambda n: n + (-n) % 8  # noqa: E731 - the U-Net pads D, h and w to multiples of 8
         features = N * C * h * w * es
         feature_stage = N * H * W * mm.feature_stage * es  # all views in one batch
         volume = D * h * w * C * es
-        unet = pad(D) * pad(h) * pad(w) * (2 * C + 3 * base + mm.volume_per_voxel_extra) * es
+        unet = _unet_bytes(reg, D, h, w, C, es)
         return int(inputs + features + mm.allocator_slack_bytes + mm.margin * max(feature_stage, volume + unet))
     raise InputError(f"no memory model for {type(model).__name__}")
+
+
+def _unet_bytes(reg, D: int, h: int, w: int, C: int, es: int) -> int:
+    """The 3D U-Net's working set on a (C, D, h, w) volume beyond the volume itself (:class:`MemoryModel`)."""
+    from torch import nn
+
+    base = next((m.out_channels for m in reg.modules() if isinstance(m, nn.Conv3d)), 1)
+    pad = lambda n: n + (-n) % 8  # noqa: E731 - the U-Net pads D, h and w to multiples of 8
+    return pad(D) * pad(h) * pad(w) * (2 * C + 3 * base + MEMORY_MODEL.volume_per_voxel_extra) * es
 
 
 def refinement_memory_bytes(H: int, W: int, N: int, upsample: int, photo_scale: float | None = 1.0,

@@ -127,7 +127,7 @@ def regularizer_receptive_radius(regularizer: DepthRegularizer, num_depth: int) 
         cells = [(c.gates.radius, c.candidate.radius) for c in w.cells]
         args = (w.reduce.radius, cells, w.score.radius, num_depth)
         return max(_gru_radius(*args, first) for first in range(min(2, num_depth)))
-    if regularizer.recurrent or not regularizer.streaming:
+    if regularizer.recurrent or not regularizer.streaming or not regularizer.tileable:
         raise InputError(f"no receptive-field rule for {type(regularizer).__name__}")
     return sum(_conv_radius(m) for m in regularizer.modules() if isinstance(m, nn.Conv2d))
 

@@ -60,7 +60,8 @@ class RMVSNetModule(pl.LightningModule):
     """Trains an R-MVSNet (or an ablation regularizer) on N-view samples.
 
     Args:
-        regularizer: gru | spatial | wta | cnn3d | authors-dtu (the authors' released architecture, e.g. to
+        regularizer: gru | spatial | wta | cnn3d | cnn3d-window (cnn3d's U-Net on sliding windows of planes; it
+            loads cnn3d's weights) | authors-dtu (the authors' released architecture, e.g. to
             fine-tune their DTU weights with ``init_weights: shipped``).
         inverse_depth: whether the hypotheses of the data are inverse-depth sampled (labels follow).
         bidirectional: train forward and backward sweeps in every step (default) or forward only.

@@ -1,7 +1,7 @@
 """Networks (nn.Modules only; no file access): R-MVSNet with its ConvGRU regularizer, the paper's
-ablation regularizers (per-depth 2D CNN, WTA, MVSNet's 3D U-Net), the classical ZNCC plane sweep and
-the authors' released architecture (``"authors-dtu"``, :mod:`rmvsnet.models.authors`).
-Device and dtype follow the inputs (the module must be moved/cast to match)."""
+ablation regularizers (per-depth 2D CNN, WTA, MVSNet's 3D U-Net, whole or on sliding windows), the
+classical ZNCC plane sweep and the authors' released architecture (``"authors-dtu"``,
+:mod:`rmvsnet.models.authors`). Device and dtype follow the inputs (the module must be moved/cast to match)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from torch import nn
 
 from rmvsnet.errors import InputError
 from rmvsnet.models.authors import AuthorsRMVSNet
-from rmvsnet.models.cnn3d import CostVolumeUNet3D
+from rmvsnet.models.cnn3d import CostVolumeUNet3D, SlidingWindowUNet3D
 from rmvsnet.models.cost import variance_cost
 from rmvsnet.models.features import FeatureNet, standardize_images
 from rmvsnet.models.gru import ConvGRUCell, GRURegularizer
@@ -29,6 +29,7 @@ __all__ = [
     "GRURegularizer",
     "REGULARIZERS",
     "RMVSNet",
+    "SlidingWindowUNet3D",
     "SpatialRegularizer",
     "StreamingWinnerTakeAll",
     "WTARegularizer",

@@ -6,9 +6,12 @@ Interface (:class:`DepthRegularizer`): a regularizer maps a cost volume (B, C, D
 score ("logit", higher = more likely) per depth (B, D, h, w). Streaming regularizers can also be
 fed one plane or a chunk of planes at a time through :meth:`DepthRegularizer.step_chunk`, carrying
 a state of size O(h·w) (None when they are not recurrent), so inference memory does not grow with D.
+A step returns the scores of the earliest planes not yet scored, in sweep order: as many as it was fed,
+or fewer for a regularizer that needs later planes first (the sliding-window 3D U-Net); such a
+regularizer's :meth:`DepthRegularizer.finish` scores the planes it still holds after the last step.
 
 Convention: the sweep order is the order in which planes are fed; only recurrent regularizers
-(the ConvGRU) depend on it.
+(the ConvGRU) depend on it, so the engine feeds the others in ascending depth order.
 """
 
 from __future__ import annotations
@@ -28,6 +31,8 @@ class DepthRegularizer(nn.Module):
     streaming: bool = True
     #: the output depends on the sweep order (forward/backward differ)
     recurrent: bool = False
+    #: a pixel's scores depend only on costs within a fixed radius, wherever a crop starts (the engine may tile)
+    tileable: bool = True
 
     @property
     def score_conv(self) -> nn.Module:
@@ -44,17 +49,23 @@ class DepthRegularizer(nn.Module):
         raise NotImplementedError
 
     def step_chunk(self, cost: torch.Tensor, state: Any) -> tuple[torch.Tensor, Any]:
-        """Consecutive planes in sweep order: cost (B, C, c, h, w) → scores (B, c, h, w), next state."""
+        """Consecutive planes in sweep order: cost (B, C, c, h, w) → scores (B, c, h, w), next state.
+        (A regularizer that lags returns the scores (B, k, h, w) of the next k planes not yet scored.)"""
         scores = []
         for j in range(cost.shape[2]):
             score, state = self.step(cost[:, :, j], state)
             scores.append(score)
         return torch.stack(scores, 1), state
 
+    def finish(self, state: Any) -> torch.Tensor | None:
+        """After the last step: the scores (B, r, h, w) of the r planes the steps held back (None: none)."""
+        return None
+
     def forward(self, volume: torch.Tensor) -> torch.Tensor:
         """(B, C, D, h, w) → (B, D, h, w), sweeping index 0 → D−1."""
-        scores, _ = self.step_chunk(volume, self.initial_state(volume[:, :, 0]))
-        return scores
+        scores, state = self.step_chunk(volume, self.initial_state(volume[:, :, 0]))
+        rest = self.finish(state)
+        return scores if rest is None else torch.cat([scores, rest], 1)
 
 
 class _PerDepth2D(DepthRegularizer):

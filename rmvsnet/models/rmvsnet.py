@@ -27,16 +27,17 @@ from torch import nn
 
 from rmvsnet.errors import InputError
 from rmvsnet.geometry import intrinsics_scale
-from rmvsnet.models.cnn3d import CostVolumeUNet3D
+from rmvsnet.models.cnn3d import DEFAULT_WINDOW, DEFAULT_WINDOW_STRIDE, CostVolumeUNet3D, SlidingWindowUNet3D
 from rmvsnet.models.cost import variance_cost
 from rmvsnet.models.features import FEATURE_STRIDE, FeatureNet
 from rmvsnet.models.gru import GRURegularizer
 from rmvsnet.models.regularizers import DepthRegularizer, SpatialRegularizer, WTARegularizer
 from rmvsnet.models.streaming import StreamingWinnerTakeAll
 
-__all__ = ["RMVSNet", "REGULARIZERS", "DIRECTIONS", "SWEEP_DIRECTIONS", "check_mvs_inputs", "is_recurrent"]
+__all__ = ["RMVSNet", "REGULARIZERS", "DIRECTIONS", "SWEEP_DIRECTIONS", "check_mvs_inputs", "is_recurrent",
+           "sweep_order"]
 
-REGULARIZERS = ("gru", "spatial", "wta", "cnn3d")
+REGULARIZERS = ("gru", "spatial", "wta", "cnn3d", "cnn3d-window")
 DIRECTIONS = ("forward", "backward")
 #: what inference accepts: one sweep, or ``"both"``: the forward and backward sweeps of a recurrent
 #: regularizer, each plane scored by the mean of its two scores (a non-recurrent one scores alike both ways)
@@ -75,13 +76,16 @@ def is_recurrent(model: nn.Module) -> bool:
     return isinstance(reg, nn.Module) and bool(getattr(reg, "recurrent", False))
 
 
-def _plane_order(num_depth: int, direction: str, device: torch.device) -> torch.Tensor:
-    if direction == "both":  # a regularizer that does not recur: one sweep gives both directions' scores
-        direction = "forward"
-    if direction not in DIRECTIONS:
-        raise InputError(f"direction must be one of {DIRECTIONS}, got {direction!r}")
+def sweep_order(num_depth: int, direction: str, device: torch.device | None = None, recurrent: bool = True,
+                ) -> torch.Tensor:
+    """Plane indices (D,) in the order one streaming sweep feeds them: ``direction``'s for a ``recurrent``
+    regularizer; ascending for the others (their scores do not depend on the order; a windowed U-Net's
+    windows do, and it was trained on ascending volumes) and for ``"both"`` (whose caller runs the second,
+    backward sweep itself)."""
+    if direction not in SWEEP_DIRECTIONS:
+        raise InputError(f"direction must be one of {SWEEP_DIRECTIONS}, got {direction!r}")
     order = torch.arange(num_depth, device=device)
-    return order if direction == "forward" else order.flip(0)
+    return order.flip(0) if direction == "backward" and recurrent else order
 
 
 class RMVSNet(nn.Module):
@@ -89,13 +93,16 @@ class RMVSNet(nn.Module):
 
     Args:
         regularizer: ``"gru"`` (the paper's ConvGRU, default), ``"spatial"`` (2D CNN per depth),
-            ``"wta"`` (one conv per depth) or ``"cnn3d"`` (MVSNet's 3D U-Net, memory ∝ D).
+            ``"wta"`` (one conv per depth), ``"cnn3d"`` (MVSNet's 3D U-Net, memory ∝ D) or ``"cnn3d-window"``
+            (the same U-Net on sliding windows of depth planes, streaming; memory ∝ the window).
         feature_channels: output channels of the feature net (32).
         feature_base_channels: width of the feature net's first stage (8).
         gru_input_channels: output of the regularizer's first 2D conv (16).
         gru_hidden_channels: hidden channels of the stacked ConvGRUs ((16, 4, 1)).
         spatial_channels, spatial_layers: width and depth of the ``spatial`` variant (32, 3).
         cnn3d_base_channels: width of the 3D U-Net's first level (MVSNet: 8).
+        cnn3d_window, cnn3d_stride: planes per sub-volume and step of ``cnn3d-window``
+            (:class:`~rmvsnet.models.cnn3d.SlidingWindowUNet3D`; 64 and 32).
         volume_chunk: planes warped at once when building a full cost volume (bounds temporaries).
 
     Example:
@@ -111,9 +118,6 @@ class RMVSNet(nn.Module):
         (torch.Size([1, 4, 4]), torch.int64)
     """
 
-    #: the engine may sweep this model in tiles (its features and scores are local: BatchNorm in eval mode)
-    tileable: bool = True
-
     def __init__(
         self,
         regularizer: str = "gru",
@@ -125,6 +129,8 @@ class RMVSNet(nn.Module):
         spatial_layers: int = 3,
         cnn3d_base_channels: int = 8,
         volume_chunk: int = 16,
+        cnn3d_window: int = DEFAULT_WINDOW,
+        cnn3d_stride: int = DEFAULT_WINDOW_STRIDE,
     ):
         super().__init__()
         if regularizer not in REGULARIZERS:
@@ -141,8 +147,22 @@ class RMVSNet(nn.Module):
             self.regularizer = SpatialRegularizer(feature_channels, spatial_channels, spatial_layers)
         elif regularizer == "wta":
             self.regularizer = WTARegularizer(feature_channels)
-        else:
+        elif regularizer == "cnn3d":
             self.regularizer = CostVolumeUNet3D(feature_channels, cnn3d_base_channels)
+        else:
+            self.regularizer = SlidingWindowUNet3D(feature_channels, cnn3d_base_channels, cnn3d_window, cnn3d_stride)
+
+    @property
+    def tileable(self) -> bool:
+        """Whether the engine may sweep this model in tiles: its features and scores are local (BatchNorm in
+        eval mode) and the regularizer's do not depend on where a crop starts (not the 3D U-Net's); may be
+        set to False (e.g. for a replaced feature net that normalises whole images)."""
+        fixed = self.__dict__.get("_tileable")
+        return self.regularizer.tileable if fixed is None else fixed
+
+    @tileable.setter
+    def tileable(self, value: bool) -> None:
+        self.__dict__["_tileable"] = bool(value)
 
     @property
     def native_ok(self) -> bool:
@@ -255,6 +275,7 @@ class RMVSNet(nn.Module):
                 each plane scored by the mean of the forward and backward sweeps' scores, here from the two
                 sweeps (with ``streaming=False`` from the two full volumes of :meth:`forward`).
             chunk: planes warped per step while streaming (the GRU still runs plane by plane).
+                Non-recurrent regularizers are swept d_min → d_max whatever ``direction``.
             streaming: None = stream whenever the regularizer can (not ``cnn3d``); False = build the
                 full volume with :meth:`forward` (the memory baseline).
             enable_grad: keep autograd on (off by default).
@@ -287,12 +308,12 @@ class RMVSNet(nn.Module):
                 K_feat = self.feature_intrinsics(K)
                 sweep = lambda order: self._sweep(feats, K_feat, E, depths, order, chunk)  # noqa: E731
                 if not both:
-                    for idx, scores in sweep(_plane_order(D, one, images.device)):
+                    for idx, scores in sweep(sweep_order(D, one, images.device, self.regularizer.recurrent)):
                         acc.update(scores, idx)
                 else:  # forward keeping each plane's score, then backward: each plane the mean of its two
-                    kept = [scores for _, scores in sweep(_plane_order(D, "forward", images.device))]
+                    kept = [scores for _, scores in sweep(sweep_order(D, "forward", images.device))]
                     kept = torch.cat(kept, 1)  # (B, D, h, w)
-                    for idx, scores in sweep(_plane_order(D, "backward", images.device)):
+                    for idx, scores in sweep(sweep_order(D, "backward", images.device)):
                         acc.update(0.5 * (scores + kept[:, idx]), idx)
             best, index, lse = acc.result()
             depth = depths.gather(1, index.reshape(B, -1)).reshape(index.shape)
@@ -300,15 +321,19 @@ class RMVSNet(nn.Module):
 
     def _sweep(self, feats: torch.Tensor, K_feat: torch.Tensor, E: torch.Tensor, depths: torch.Tensor,
                order: torch.Tensor, chunk: int):
-        """One streaming sweep over ``order``: yields (plane indices (c,), scores (B, c, h, w)) chunk by chunk;
-        feats (B, N, C, h, w), K_feat (B, N, 3, 3) at feature resolution."""
+        """One streaming sweep over ``order``: yields (plane indices (k,), scores (B, k, h, w)) chunk by chunk (a
+        regularizer that lags scores fewer planes than a chunk, the rest after the last one); feats (B, N, C, h, w),
+        K_feat (B, N, 3, 3) at feature resolution."""
         reg = self.regularizer
-        state, started = None, False
+        state, started, scored = None, False, 0
         for s in range(0, order.shape[0], chunk):
-            idx = order[s : s + chunk]
-            cost = variance_cost(feats, K_feat, E, depths[:, idx])  # (B, C, c, h, w)
+            cost = variance_cost(feats, K_feat, E, depths[:, order[s : s + chunk]])  # (B, C, c, h, w)
             if not started:
                 state, started = reg.initial_state(cost[:, :, 0]), True
             scores, state = reg.step_chunk(cost, state)
             del cost
-            yield idx, scores
+            yield order[scored : scored + scores.shape[1]], scores
+            scored += scores.shape[1]
+        rest = reg.finish(state) if started else None
+        if rest is not None:
+            yield order[scored : scored + rest.shape[1]], rest

@@ -62,7 +62,11 @@ class StreamingWinnerTakeAll:
         self.s: torch.Tensor | None = None
 
     def update(self, scores: torch.Tensor, indices: torch.Tensor) -> None:
-        """Add scores (B, c, h, w) of the planes ``indices`` (c,) (any order, each plane once)."""
+        """Add scores (B, c, h, w) of the planes ``indices`` (c,) (any order, each plane once; c may be 0)."""
+        if scores.shape[1] != indices.shape[0]:
+            raise ValueError(f"{scores.shape[1]} planes of scores for {indices.shape[0]} plane indices")
+        if indices.shape[0] == 0:  # a step of a regularizer that lags may score no plane
+            return
         indices = indices.to(scores.device)
         order = torch.argsort(indices)  # ascending, so ``max`` returns the lowest index among ties
         scores, indices = scores[:, order], indices[order]

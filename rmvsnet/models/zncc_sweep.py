@@ -25,7 +25,7 @@ from torch import nn
 
 from rmvsnet.errors import InputError
 from rmvsnet.geometry import intrinsics_scale, warp_to_planes, zncc
-from rmvsnet.models.rmvsnet import _plane_order, check_mvs_inputs
+from rmvsnet.models.rmvsnet import check_mvs_inputs, sweep_order
 from rmvsnet.models.streaming import StreamingWinnerTakeAll
 
 __all__ = ["ZNCCSweep", "to_grayscale"]
@@ -143,7 +143,7 @@ class ZNCCSweep(nn.Module):
         gray, K = self._prepare(images, K)
         B, D = depths.shape
         step = self.chunk if chunk is None else chunk
-        order = _plane_order(D, direction, images.device)
+        order = sweep_order(D, direction, images.device)
         acc = StreamingWinnerTakeAll()
         for s in range(0, D, step):
             idx = order[s : s + step]

@@ -369,7 +369,7 @@ def check_memory(H: int, W: int, N: int, D: int, opts: DepthOptions, where=None,
         raise InputError(f"tiled inference (--max-memory/--tile) needs a streaming regularizer (gru, spatial, wta), "
                          f"not {name}")
     if tiled and not tileable:
-        raise InputError(f"the {name} model normalises over whole planes and cannot be tiled (--max-memory/--tile)")
+        raise InputError(f"the {name} model cannot be tiled (--max-memory/--tile): its scores depend on whole planes")
     native = streaming and choose_backend(model, device, _dtype(model), opts.backend) == "native"
 
     def smaller_scale(estimate, need: float, room: float) -> str:

@@ -35,9 +35,9 @@ from rmvsnet.pipeline.refine import RefinementConfig
 
 #: Default photometric thresholds per model: 0.1 for the GRU (tuned on seeds 40001-40002, docs/RESULTS.md; the
 #: paper's 0.3 keeps fewer points than the F-score wants here), 0.3 for spatial / wta (the paper's, not tuned),
-#: 0.8 for MVSNet's 3D CNN; the ZNCC sweep's softmax confidences are flatter (median ≈ 0.1 on synthetic ring
-#: scenes), so 0.1.
-PROB_THRESHOLDS = {"gru": 0.1, "spatial": 0.3, "wta": 0.3, "cnn3d": 0.8, "zncc": 0.1}
+#: 0.8 for MVSNet's 3D CNN (whole or windowed); the ZNCC sweep's softmax confidences are flatter (median ≈ 0.1
+#: on synthetic ring scenes), so 0.1.
+PROB_THRESHOLDS = {"gru": 0.1, "spatial": 0.3, "wta": 0.3, "cnn3d": 0.8, "cnn3d-window": 0.8, "zncc": 0.1}
 
 __all__ = ["PROB_THRESHOLDS", "RECONSTRUCT_WRITES", "ReconstructOptions", "ReconstructResult", "reconstruct",
            "fuse_scene"]

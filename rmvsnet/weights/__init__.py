@@ -35,11 +35,14 @@ from rmvsnet.errors import InputError
 
 __all__ = ["CHECKPOINT_SAFE_TYPES", "NAMED_WEIGHTS", "SHIPPED", "check_state", "export_checkpoint", "load_pretrained",
            "load_state", "load_state_into", "load_weights_option", "read_weights_file", "save_weights",
-           "scale_scores", "shipped_path"]
+           "scale_scores", "shipped_path", "weights_name"]
 
 FORMAT = "rmvsnet-weights-v1"
 SHIPPED = {"gru": "rmvsnet_gru.pt", "spatial": "rmvsnet_spatial.pt", "wta": "rmvsnet_wta.pt",
            "cnn3d": "rmvsnet_cnn3d.pt", "authors-dtu": "rmvsnet_authors_dtu.pt"}
+#: models that run another's network and load its weights: the sliding-window U-Net is cnn3d's, windowed at
+#: test time (as the paper did); weights of either name load into both
+SAME_WEIGHTS = {"cnn3d-window": "cnn3d"}
 #: names ``--weights`` takes instead of a path: shipped weights of a model that ``--regularizer`` does not name
 NAMED_WEIGHTS = ("authors-dtu",)
 # keys of the authors' PyTorch port (a plain state dict), to point at the converter
@@ -54,8 +57,19 @@ CHECKPOINT_SAFE_TYPES = (pathlib.PosixPath, pathlib.PurePosixPath, pathlib.Windo
 EXPORT_HINT = "rmvsnet export-weights --trust-pickle CKPT OUT.pt"
 
 
+def weights_name(regularizer: str) -> str:
+    """The model whose weights ``regularizer`` loads (itself, or :data:`SAME_WEIGHTS`'s).
+
+    Example:
+        >>> weights_name("cnn3d-window"), weights_name("gru")
+        ('cnn3d', 'gru')
+    """
+    return SAME_WEIGHTS.get(regularizer, regularizer)
+
+
 def shipped_path(regularizer: str = "gru") -> Path:
-    return Path(__file__).with_name(SHIPPED.get(regularizer, f"rmvsnet_{regularizer}.pt"))
+    name = weights_name(regularizer)
+    return Path(__file__).with_name(SHIPPED.get(name, f"rmvsnet_{name}.pt"))
 
 
 def save_weights(path: str | os.PathLike, model: torch.nn.Module, regularizer: str, meta: dict | None = None) -> None:
@@ -146,7 +160,7 @@ def read_weights_file(path: str | os.PathLike, trust_pickle: bool = False):
 
 def _state_of(obj, path: Path, regularizer: str):
     if isinstance(obj, dict) and obj.get("format") == FORMAT:
-        if obj.get("regularizer") != regularizer:
+        if weights_name(str(obj.get("regularizer"))) != weights_name(regularizer):
             raise InputError(f"weights are for the '{obj.get('regularizer')}' regularizer, not '{regularizer}'", path)
         if "state_dict" not in obj:
             raise InputError("rmvsnet weights file without a 'state_dict'; expected a mapping of parameter names to "
@@ -154,7 +168,7 @@ def _state_of(obj, path: Path, regularizer: str):
         return obj["state_dict"]
     if isinstance(obj, dict) and "state_dict" in obj:  # Lightning checkpoint
         hp = obj.get("hyper_parameters") if isinstance(obj.get("hyper_parameters"), Mapping) else {}
-        if hp.get("regularizer", regularizer) != regularizer:
+        if weights_name(str(hp.get("regularizer", regularizer))) != weights_name(regularizer):
             raise InputError(f"checkpoint is for the '{hp.get('regularizer')}' regularizer, not '{regularizer}'", path)
         sd = obj["state_dict"]
         if not isinstance(sd, Mapping):

@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 from _compare import assert_same_winner
+from _rigs import randomize_batchnorm
 
 from rmvsnet.geometry import depth_hypotheses
 from rmvsnet.models import RMVSNet
@@ -13,20 +14,11 @@ NUM_DEPTH = 12
 LOGIT_SPREAD = 2.0  # target std of the random logits over depth
 
 
-def _randomize_batchnorm(model: torch.nn.Module, seed: int = 0) -> None:
-    """Non-trivial running statistics so eval-mode BatchNorm is not the identity."""
-    g = torch.Generator().manual_seed(seed)
-    for m in model.modules():
-        if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
-            m.running_mean.copy_(torch.randn(m.running_mean.shape, generator=g) * 0.1)
-            m.running_var.copy_(torch.rand(m.running_var.shape, generator=g) + 0.5)
-
-
 @pytest.fixture(scope="module", params=["gru", "spatial", "wta"])
 def model_and_inputs(request, plane_scene):
     torch.manual_seed(1)
     model = RMVSNet(regularizer=request.param)
-    _randomize_batchnorm(model)
+    randomize_batchnorm(model)
     model = model.double().eval()
     s = plane_scene
     images, K, E = s.images[:, :3], s.K[:, :3], s.E[:, :3]

@@ -1,7 +1,7 @@
 """The memory pre-check of ``rmvsnet depth`` / ``reconstruct`` for every regularizer (#19 items 5, 11).
 
 * :func:`rmvsnet.inference.estimate_model_memory_bytes` has an estimate for each model the CLI builds
-  (gru, spatial, wta, cnn3d, zncc, authors-dtu), checked against the peak RSS measured at one small size
+  (gru, spatial, wta, cnn3d, cnn3d-window, zncc, authors-dtu), checked against the peak RSS measured at one small size
   (``benchmarks/memory_model.py``): 0.8 × measured ≤ estimate ≤ 3 × measured (repeated measurements differ
   by up to ~30 %); likewise ``rmvsnet synth``'s.
 * A size-changing option that does not fit (``--scale``, ``--views``, ``--upsample``, ``--num-depth`` for
@@ -29,6 +29,7 @@ REGULARIZERS = {  # CLI options selecting each model
     "spatial": ["--regularizer", "spatial"],
     "wta": ["--regularizer", "wta"],
     "cnn3d": ["--regularizer", "cnn3d"],
+    "cnn3d-window": ["--regularizer", "cnn3d-window"],
     "zncc": ["--regularizer", "zncc"],
     "authors-dtu": ["--weights", "authors-dtu"],
 }
@@ -66,6 +67,11 @@ def test_every_cli_model_has_an_estimate():
     cnn3d, gru = build_model("cnn3d"), build_model("gru")
     big, small = (estimate_model_memory_bytes(cnn3d, 512, 640, 3, d) for d in (256, 64))
     assert big > 3 * small
+    # the sliding window holds a window of planes whatever D
+    window = build_model("cnn3d-window")
+    at = lambda m, d: estimate_model_memory_bytes(m, 512, 640, 3, d)  # noqa: E731
+    assert at(window, 512) == at(window, 96)
+    assert at(window, 256) < at(cnn3d, 256) / 2
     extra = estimate_model_memory_bytes(gru, 512, 640, 3, 256) - estimate_model_memory_bytes(gru, 512, 640, 3, 64)
     assert 192 * 9 * 8 <= extra <= 1.2 * 192 * 9 * 8  # the 192 more homographies (float64 3x3), with the margin
 
