@@ -227,8 +227,9 @@ class SlidingWindowUNet3D(CostVolumeUNet3D):
 
     def step_chunk(self, cost: torch.Tensor, state: _WindowState) -> tuple[torch.Tensor, _WindowState]:
         """Feed planes (B, C, c, h, w); returns the scores (B, k, h, w) of the next k ≤ c + window planes not yet
-        scored (k may be 0) and the state."""
-        st = _WindowState(**vars(state))
+        scored (k may be 0) and the state, updated in place: the previous buffer is freed before a window's
+        U-Net runs (a copy of the state would keep it alive through the caller's reference)."""
+        st = state
         st.planes = cost if st.planes is None else torch.cat([st.planes, cost], 2)
         st.fed += cost.shape[2]
         out = []
@@ -244,7 +245,7 @@ class SlidingWindowUNet3D(CostVolumeUNet3D):
         return (torch.cat(out, 1) if out else cost.new_empty(cost.shape[0], 0, *cost.shape[3:])), st
 
     def finish(self, state: _WindowState) -> torch.Tensor | None:
-        st = _WindowState(**vars(state))
+        st = state  # consumed: the state is left past its last plane
         if st.fed == 0:
             return None
         if st.pending is None:  # fewer planes than a window: one window of them all
