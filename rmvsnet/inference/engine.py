@@ -45,7 +45,7 @@ from rmvsnet.inference.memory import MAX_FEATURE_TILE, choose_tile, memory_kw
 from rmvsnet.inference.tiles import DEFAULT_OVERLAP, exact_overlap, round_up, source_window, tile_grid
 from rmvsnet.models.features import FEATURE_STRIDE
 from rmvsnet.models.rmvsnet import SWEEP_DIRECTIONS, check_mvs_inputs, is_recurrent, sweep_order
-from rmvsnet.models.streaming import StreamingWinnerTakeAll
+from rmvsnet.models.streaming import StreamingWinnerTakeAll, accumulate_both_directions
 
 __all__ = ["DEFAULT_DIRECTION", "EngineOptions", "crop_views", "infer", "sweepable", "sweep_features"]
 
@@ -139,19 +139,13 @@ def sweep_features(
     if max_planes is not None:
         order = order[:max_planes]
     views = crop_views(feats, K_feat, E, depths, crop)
+    sweep = lambda o: _plane_scores(model, views, depths, backend, o, chunk)  # noqa: E731
     acc = StreamingWinnerTakeAll()
-    if not both:
-        for idx, scores in _plane_scores(model, views, depths, backend, order, chunk):
+    if both:  # the first P planes forward (their scores kept), then backward
+        accumulate_both_directions(sweep, order.shape[0], acc, depths.device)
+    else:
+        for idx, scores in sweep(order):
             acc.update(scores, idx)
-    else:  # forward, keeping every plane's score (1, P, h, w); then backward, each plane the mean of the two
-        kept = None
-        for idx, scores in _plane_scores(model, views, depths, backend, order, chunk):
-            if kept is None:
-                kept = scores.new_empty(scores.shape[0], order.shape[0], *scores.shape[2:])
-            kept[:, idx] = scores  # order is 0..P-1: plane index = position
-        for idx, scores in _plane_scores(model, views, depths, backend, order.flip(0), chunk):
-            acc.update(0.5 * (scores + kept[:, idx]), idx)
-        del kept
     best, index, lse = acc.result()
     return best[0], index[0], lse[0]
 

@@ -32,7 +32,7 @@ from rmvsnet.models.cost import variance_cost
 from rmvsnet.models.features import FEATURE_STRIDE, FeatureNet
 from rmvsnet.models.gru import GRURegularizer
 from rmvsnet.models.regularizers import DepthRegularizer, SpatialRegularizer, WTARegularizer
-from rmvsnet.models.streaming import StreamingWinnerTakeAll
+from rmvsnet.models.streaming import StreamingWinnerTakeAll, accumulate_both_directions
 
 __all__ = ["RMVSNet", "REGULARIZERS", "DIRECTIONS", "SWEEP_DIRECTIONS", "check_mvs_inputs", "is_recurrent",
            "sweep_order"]
@@ -311,10 +311,7 @@ class RMVSNet(nn.Module):
                     for idx, scores in sweep(sweep_order(D, one, images.device, self.regularizer.recurrent)):
                         acc.update(scores, idx)
                 else:  # forward keeping each plane's score, then backward: each plane the mean of its two
-                    kept = [scores for _, scores in sweep(sweep_order(D, "forward", images.device))]
-                    kept = torch.cat(kept, 1)  # (B, D, h, w)
-                    for idx, scores in sweep(sweep_order(D, "backward", images.device)):
-                        acc.update(0.5 * (scores + kept[:, idx]), idx)
+                    accumulate_both_directions(sweep, D, acc, images.device)
             best, index, lse = acc.result()
             depth = depths.gather(1, index.reshape(B, -1)).reshape(index.shape)
             return {"depth": depth, "prob": torch.exp(best - lse), "index": index}

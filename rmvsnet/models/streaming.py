@@ -12,9 +12,11 @@ Convention: ties resolve to the lowest plane index whatever the sweep order, whi
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterable
+
 import torch
 
-__all__ = ["logsumexp_update", "StreamingWinnerTakeAll"]
+__all__ = ["accumulate_both_directions", "logsumexp_update", "StreamingWinnerTakeAll"]
 
 
 def logsumexp_update(
@@ -85,3 +87,43 @@ class StreamingWinnerTakeAll:
         if self.best is None:
             raise RuntimeError("no scores were accumulated")
         return self.best, self.index, self.m + torch.log(self.s)
+
+
+def accumulate_both_directions(
+    sweep: Callable[[torch.Tensor], Iterable[tuple[torch.Tensor, torch.Tensor]]],
+    num_planes: int,
+    acc: StreamingWinnerTakeAll,
+    device: torch.device | str = "cpu",
+) -> None:
+    """Feed ``acc`` each plane's mean score over a forward and a backward sweep (the ``"both"`` direction).
+
+    The forward sweep's scores are kept (B, P, h, w), so memory grows with the number of planes P;
+    the backward sweep then adds each plane's mean of its two scores.
+
+    Args:
+        sweep: ``sweep(order)`` runs one sweep over the plane indices ``order`` (P,) and yields
+            (indices (c,), scores (B, c, h, w)) chunk by chunk, in that order.
+        num_planes: P; the planes are 0 … P − 1 (forward) and P − 1 … 0 (backward).
+        acc: the winner-take-all to feed. device: where the plane indices live.
+
+    Example:
+        >>> fwd, bwd = torch.tensor([0.0, 2.0, 1.0]), torch.tensor([0.0, 0.0, 3.0])
+        >>> table = {True: fwd, False: bwd}
+        >>> def sweep(order):
+        ...     scores = table[bool(order[0] == 0)]  # a fake recurrent net: other scores each way
+        ...     for i in order:
+        ...         yield i[None], scores[i].reshape(1, 1, 1, 1)
+        >>> acc = StreamingWinnerTakeAll()
+        >>> accumulate_both_directions(sweep, 3, acc)
+        >>> best, index, _ = acc.result()
+        >>> float(best), int(index)  # means 0, 1, 2
+        (2.0, 2)
+    """
+    order = torch.arange(num_planes, device=device)
+    kept = None
+    for idx, scores in sweep(order):
+        if kept is None:
+            kept = scores.new_empty(scores.shape[0], num_planes, *scores.shape[2:])
+        kept[:, idx] = scores
+    for idx, scores in sweep(order.flip(0)):
+        acc.update(0.5 * (scores + kept[:, idx]), idx)
