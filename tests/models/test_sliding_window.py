@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from _compare import assert_same_winner
 from _rigs import randomize_batchnorm
 
 from rmvsnet.models import CostVolumeUNet3D, RMVSNet, SlidingWindowUNet3D
@@ -121,7 +122,7 @@ def test_engine_matches_full_volume_reference(plane_scene):
         out = infer(model, images, K, E, depths, backend="torch", chunk=3, direction=direction)
         ref = model.infer(images, K, E, depths, chunk=5, direction=direction)
         for o in (out, ref):
-            assert torch.equal(o["index"], index)  # float64, far from ties: one winner
+            assert_same_winner(o["index"], index, logits, 1e-9, f"window {direction}")  # float64: near-ties only
             assert torch.allclose(o["prob"], torch.exp(best - lse), atol=1e-9, rtol=0)
 
 
