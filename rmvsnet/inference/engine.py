@@ -45,7 +45,7 @@ from rmvsnet.inference.memory import MAX_FEATURE_TILE, choose_tile, memory_kw
 from rmvsnet.inference.tiles import DEFAULT_OVERLAP, exact_overlap, round_up, source_window, tile_grid
 from rmvsnet.models.features import FEATURE_STRIDE
 from rmvsnet.models.rmvsnet import SWEEP_DIRECTIONS, check_mvs_inputs, is_recurrent, sweep_order
-from rmvsnet.models.streaming import StreamingWinnerTakeAll, accumulate_both_directions
+from rmvsnet.models.streaming import StreamingWinnerTakeAll, accumulate_both_directions, lagged_plane_scores
 
 __all__ = ["DEFAULT_DIRECTION", "EngineOptions", "crop_views", "infer", "sweepable", "sweep_features"]
 
@@ -156,14 +156,7 @@ def _plane_scores(model: nn.Module, views: CropViews, depths: torch.Tensor, back
     regularizer that lags (the sliding-window U-Net) scores the earliest k <= c planes not yet scored, and the
     rest after the last chunk (``finish``)."""
     sweep = backend.open(model, views, min(chunk, max(1, order.shape[0])))
-    scored = 0
-    for s in range(0, order.shape[0], chunk):
-        scores = sweep.step(sweep.cost(depths[order[s : s + chunk]]))
-        yield order[scored : scored + scores.shape[1]], scores
-        scored += scores.shape[1]
-    rest = sweep.finish()
-    if rest is not None:
-        yield order[scored : scored + rest.shape[1]], rest
+    return lagged_plane_scores(order, chunk, lambda planes: sweep.step(sweep.cost(depths[planes])), sweep.finish)
 
 
 def _check_view_list(model: nn.Module, views: list[torch.Tensor]) -> None:

@@ -32,7 +32,7 @@ from rmvsnet.models.cost import variance_cost
 from rmvsnet.models.features import FEATURE_STRIDE, FeatureNet
 from rmvsnet.models.gru import GRURegularizer
 from rmvsnet.models.regularizers import DepthRegularizer, SpatialRegularizer, WTARegularizer
-from rmvsnet.models.streaming import StreamingWinnerTakeAll, accumulate_both_directions
+from rmvsnet.models.streaming import StreamingWinnerTakeAll, accumulate_both_directions, lagged_plane_scores
 
 __all__ = ["RMVSNet", "REGULARIZERS", "DIRECTIONS", "SWEEP_DIRECTIONS", "check_mvs_inputs", "is_recurrent",
            "sweep_order"]
@@ -322,15 +322,14 @@ class RMVSNet(nn.Module):
         regularizer that lags scores fewer planes than a chunk, the rest after the last one); feats (B, N, C, h, w),
         K_feat (B, N, 3, 3) at feature resolution."""
         reg = self.regularizer
-        state, started, scored = None, False, 0
-        for s in range(0, order.shape[0], chunk):
-            cost = variance_cost(feats, K_feat, E, depths[:, order[s : s + chunk]])  # (B, C, c, h, w)
-            if not started:
-                state, started = reg.initial_state(cost[:, :, 0]), True
-            scores, state = reg.step_chunk(cost, state)
-            del cost
-            yield order[scored : scored + scores.shape[1]], scores
-            scored += scores.shape[1]
-        rest = reg.finish(state) if started else None
-        if rest is not None:
-            yield order[scored : scored + rest.shape[1]], rest
+        held: dict = {}  # the regularizer's state, from the first chunk on
+
+        def score_chunk(planes: torch.Tensor) -> torch.Tensor:
+            cost = variance_cost(feats, K_feat, E, depths[:, planes])  # (B, C, c, h, w)
+            if "state" not in held:
+                held["state"] = reg.initial_state(cost[:, :, 0])
+            scores, held["state"] = reg.step_chunk(cost, held["state"])
+            return scores
+
+        return lagged_plane_scores(order, chunk, score_chunk,
+                                   lambda: reg.finish(held["state"]) if "state" in held else None)

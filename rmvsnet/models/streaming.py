@@ -12,11 +12,11 @@ Convention: ties resolve to the lowest plane index whatever the sweep order, whi
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 
 import torch
 
-__all__ = ["accumulate_both_directions", "logsumexp_update", "StreamingWinnerTakeAll"]
+__all__ = ["accumulate_both_directions", "lagged_plane_scores", "logsumexp_update", "StreamingWinnerTakeAll"]
 
 
 def logsumexp_update(
@@ -87,6 +87,38 @@ class StreamingWinnerTakeAll:
         if self.best is None:
             raise RuntimeError("no scores were accumulated")
         return self.best, self.index, self.m + torch.log(self.s)
+
+
+def lagged_plane_scores(
+    order: torch.Tensor,
+    chunk: int,
+    score_chunk: Callable[[torch.Tensor], torch.Tensor],
+    finish: Callable[[], torch.Tensor | None],
+) -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
+    """One sweep over ``order`` (P,), ``chunk`` planes at a time: yields (plane indices (k,), scores (B, k, h, w)).
+
+    ``score_chunk(planes)`` feeds the planes (c,) to a regularizer and returns the scores of the next k planes
+    not yet scored, in sweep order: k = c, or fewer for a regularizer that lags (the sliding-window U-Net);
+    ``finish()`` returns the scores of the planes still held after the last chunk, or None.
+
+    Example:
+        >>> held = []
+        >>> def score(planes):  # scores each plane one chunk late: a lagging regularizer
+        ...     out = torch.cat(held, 1) if held else torch.zeros(1, 0, 1, 1)
+        ...     held[:] = [planes.double().reshape(1, -1, 1, 1)]
+        ...     return out
+        >>> got = list(lagged_plane_scores(torch.arange(5), 2, score, lambda: held[0]))
+        >>> [(i.tolist(), s.flatten().tolist()) for i, s in got]
+        [([], []), ([0, 1], [0.0, 1.0]), ([2, 3], [2.0, 3.0]), ([4], [4.0])]
+    """
+    scored = 0
+    for s in range(0, order.shape[0], chunk):
+        scores = score_chunk(order[s : s + chunk])
+        yield order[scored : scored + scores.shape[1]], scores
+        scored += scores.shape[1]
+    rest = finish()
+    if rest is not None:
+        yield order[scored : scored + rest.shape[1]], rest
 
 
 def accumulate_both_directions(
