@@ -62,31 +62,44 @@ def window_mass(logp: np.ndarray, index: np.ndarray, k: int) -> np.ndarray:
     return np.take_along_axis(c, hi[None], 0)[0] - np.take_along_axis(c, lo[None], 0)[0]
 
 
-def capture_volumes(model, scene, ref: int, num_views: int, direction: str = "forward"):
-    """(log-probability volume (D, h, w) float16, ViewDepth) of one reference view: ``estimate_view_depth`` with
-    the engine replaced by the full-volume forward (its depth/prob/index from the volume); ``direction``
-    ``"both"``: the mean of the forward and backward volumes' scores, as the engine's ``"both"`` sweep."""
+def sweep_scores(model, scene, ref: int, num_views: int, directions=("forward",)):
+    """(scores (len(directions), D, h, w) float64 of each sweep direction's full volume, ViewDepth) of one
+    reference view: ``estimate_view_depth`` with the engine replaced by the full-volume forward; the view's
+    depth/prob/index are the winner of the directions' mean scores (the engine's ``"both"`` for both)."""
     import torch
 
     import rmvsnet.pipeline.depth as PD
 
     got = {}
-    dirs = ("forward", "backward") if direction == "both" else (direction,)
 
-    def full_volume(model_, imgs, K, E, hyp, opts, where):
-        logits = model_.forward(imgs, K, E, hyp, dirs).mean(0)  # (1, D, h, w)
-        logp = torch.log_softmax(logits.double(), 1)
-        best, index = logp.max(1)
-        got["logp"] = logp[0].float().numpy().astype(np.float16)
+    def full_volumes(model_, imgs, K, E, hyp, opts, where):
+        vols = model_.forward(imgs, K, E, hyp, tuple(directions)).double()  # (n, 1, D, h, w)
+        got["scores"] = vols[:, 0].numpy()
+        best, index = torch.log_softmax(vols.mean(0), 1).max(1)
         return {"depth": hyp[0][index], "prob": best.exp().to(hyp.dtype), "index": index}
 
     saved = PD._infer
-    PD._infer = full_volume
+    PD._infer = full_volumes
     try:
         vd = PD.estimate_view_depth(scene, ref, model, PD.DepthOptions(num_views=num_views, num_depth=Q.NUM_DEPTH))
     finally:
         PD._infer = saved
-    return got["logp"], vd
+    return got["scores"], vd
+
+
+def log_softmax(scores: np.ndarray, axis: int) -> np.ndarray:
+    """float64 log-softmax of numpy scores along ``axis``."""
+    m = scores.max(axis, keepdims=True)
+    return scores - m - np.log(np.exp(scores - m).sum(axis, keepdims=True))
+
+
+def capture_volumes(model, scene, ref: int, num_views: int, direction: str = "forward"):
+    """(log-probability volume (D, h, w) float16, ViewDepth) of one reference view (:func:`sweep_scores`);
+    ``direction`` ``"both"``: of the mean of the forward and backward volumes' scores, as the engine's
+    ``"both"`` sweep."""
+    scores, vd = sweep_scores(model, scene, ref, num_views, ("forward", "backward") if direction == "both"
+                              else (direction,))
+    return log_softmax(scores.mean(0), 0).astype(np.float16), vd
 
 
 def confidences(logp: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:

@@ -37,28 +37,10 @@ RULES = ("forward", "backward", "mean", "confident", "mean prob")
 
 
 def both_volumes(model, scene, ref: int):
-    """Log-probability volumes (2, D, h, w) float64 of the forward and backward sweeps of one reference view,
-    with the view's (depth_min, depth_max)."""
-    import torch
-
-    import rmvsnet.pipeline.depth as PD
-
-    got = {}
-
-    def full_volumes(model_, imgs, K, E, hyp, opts, where):
-        logp = torch.log_softmax(model_.forward(imgs, K, E, hyp, ("forward", "backward")).double(), 2)
-        got["logp"] = logp[:, 0].numpy()  # (2, D, h, w)
-        best, index = logp[0].max(1)
-        return {"depth": hyp[0][index], "prob": best.exp().to(hyp.dtype), "index": index}
-
-    saved = PD._infer
-    PD._infer = full_volumes
-    try:
-        vd = PD.estimate_view_depth(scene, ref, model, PD.DepthOptions(num_views=Q.SCENE_VIEWS, num_depth=Q.NUM_DEPTH,
-                                                                       direction="forward"))
-    finally:
-        PD._infer = saved
-    return got["logp"], vd.depth_min, vd.depth_max
+    """Log-probability volumes (2, D, h, w) float64 of the forward and backward sweeps of one reference view
+    (:func:`confidence.sweep_scores`), with the view's (depth_min, depth_max)."""
+    scores, vd = C.sweep_scores(model, scene, ref, Q.SCENE_VIEWS, ("forward", "backward"))
+    return C.log_softmax(scores, 1), vd.depth_min, vd.depth_max
 
 
 def winners(logp: np.ndarray) -> dict[str, np.ndarray]:
