@@ -1,0 +1,67 @@
+# Issue #15, the ablations with one shared budget: the second stage of the GRU's fine-tuning recipe for `cnn3d`
+# (300 steps at lr 5e-5), from the first stage's step-400 checkpoint (training/finetune_cnn3d/last.ckpt).
+#   NICE=5 scripts/train_background.sh training/finetune_cnn3d_lr5e5/config.yaml finetune_cnn3d_lr5e5 1
+# Test regime: whole 320x256 images (80x64 feature maps), D = 128 inverse planes, N = 3; a fresh scene every 4
+# samples (seeds 0-39999). Validation: tuning seeds 40010-40014 at 320x256, D = 128, 5 views.
+seed_everything: 0
+trainer:
+  accelerator: cpu
+  devices: 1
+  max_steps: 300
+  val_check_interval: 100
+  check_val_every_n_epoch: null
+  limit_val_batches: 1.0
+  log_every_n_steps: 5
+  gradient_clip_val: 5.0
+  num_sanity_val_steps: 0
+  logger:
+    class_path: pytorch_lightning.loggers.TensorBoardLogger
+    init_args:
+      save_dir: runs
+      name: finetune_cnn3d_lr5e5
+  callbacks:
+  - class_path: pytorch_lightning.callbacks.ModelCheckpoint  # last.ckpt every 20 steps, for resuming
+    init_args:
+      dirpath: runs/finetune_cnn3d_lr5e5/checkpoints
+      filename: latest-{step}
+      save_last: true
+      every_n_train_steps: 20
+      save_top_k: 1
+  - class_path: pytorch_lightning.callbacks.ModelCheckpoint  # the best validation so far
+    init_args:
+      dirpath: runs/finetune_cnn3d_lr5e5/checkpoints
+      filename: best-{step}
+      monitor: val/within_1pct_range
+      mode: max
+      save_top_k: 1
+  - class_path: pytorch_lightning.callbacks.LearningRateMonitor
+    init_args:
+      logging_interval: step
+model:
+  regularizer: cnn3d
+  inverse_depth: true
+  bidirectional: false  # MVSNet regularizes the whole volume at once, in one order
+  lr: 0.00005
+  lr_decay: 0.9
+  lr_decay_steps: 10000
+  init_weights: training/finetune_cnn3d/last.ckpt
+data:
+  synthetic_dir: data/synthetic
+  synthetic_stream:
+    size: [320, 256]
+    samples_per_scene: 4
+    seed_low: 0
+    seed_high: 40000
+  synthetic_val:  # one tuning scene per benchmark family, every view a batch (25 batches)
+  - {seed: 40010, kind: objects, views: 5, size: [320, 256], gt_points: 5000}
+  - {seed: 40011, kind: walk, views: 5, size: [320, 256], gt_points: 5000}
+  - {seed: 40012, kind: wide, views: 5, size: [320, 256], gt_points: 5000}
+  - {seed: 40013, kind: lowtex, views: 5, size: [320, 256], gt_points: 5000}
+  - {seed: 40014, kind: repeat, views: 5, size: [320, 256], gt_points: 5000}
+  num_views: 3
+  test_num_views: 5
+  num_depth: 128
+  test_num_depth: 128
+  inverse_depth: true
+  batch_size: 1
+  num_workers: 1
