@@ -218,13 +218,13 @@ def decay(args: argparse.Namespace) -> None:
             K_feat = intrinsics_scale(K[0], 0.25)
             h, w = feats.shape[-2:]
             t0 = time.process_time()
-            best, idx, lse = sweep_features(model, feats, K_feat, E[0], depths, backend)
+            best, idx, lse, _ = sweep_features(model, feats, K_feat, E[0], depths, backend)
             prob = torch.exp(best - lse)
             t_full = time.process_time() - t0
             cy, cx = h // 2, w // 2
             f2 = feats.clone()
             f2[0, :, cy, cx] += 3 * feats[0].std()
-            b2, i2, l2 = sweep_features(model, f2, K_feat, E[0], depths, backend)
+            b2, i2, l2, _ = sweep_features(model, f2, K_feat, E[0], depths, backend)
             p2 = torch.exp(b2 - l2)
             yy, xx = torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij")
             r = torch.maximum((yy - cy).abs(), (xx - cx).abs())
@@ -244,7 +244,7 @@ def decay(args: argparse.Namespace) -> None:
             y0, x0 = cy - T // 2, cx - T // 2
             for o in DECAY_OVERLAPS:
                 crop = (max(0, y0 - o), min(h, y0 + T + o), max(0, x0 - o), min(w, x0 + T + o))
-                bc, ic, lc = sweep_features(model, feats, K_feat, E[0], depths, backend, crop=crop)
+                bc, ic, lc, _ = sweep_features(model, feats, K_feat, E[0], depths, backend, crop=crop)
                 ky, kx = y0 - crop[0], x0 - crop[2]
                 pc = torch.exp(bc - lc)[ky : ky + T, kx : kx + T]
                 ic = ic[ky : ky + T, kx : kx + T]

@@ -19,7 +19,7 @@ def assert_winners_agree(got: dict, want: dict, prob_atol: float, min_same: floa
     assert frac >= min_same, (label, frac)
     assert planes <= 1, (label, planes)
     assert dprob <= prob_atol, (label, dprob)
-    # the depth is the winning plane's: where the winners agree, the depths do to rounding
+    # where the winners agree, so do the depths (the winning plane's, or the same window's mean) to rounding
     ddepth = (got["depth"] - want["depth"])[same].abs().max().item() if same.any() else 0.0
     scale = want["depth"].abs().max().item()
     assert ddepth <= 1e-6 * scale, (label, ddepth)

@@ -7,7 +7,9 @@ import math
 import pytest
 import torch
 
+from rmvsnet.geometry import depth_at_index
 from rmvsnet.models import RMVSNet
+from rmvsnet.models.streaming import DEFAULT_SUBPLANE
 
 
 @pytest.fixture(autouse=True)
@@ -58,13 +60,33 @@ def random_model(seed: int = 0, dtype=torch.float64, **kw) -> RMVSNet:
     return model.eval()
 
 
-def full_volume_winner(model, images, K, E, depths, direction: str) -> dict:
+def full_volume_winner(model, images, K, E, depths, direction: str, subplane: int = DEFAULT_SUBPLANE) -> dict:
     """The independent reference: all D logits from the training pass (the whole cost volume, every plane),
-    then argmax and the softmax probability of the winner, in float64. ``direction`` ``"both"``: the mean of
-    the forward and backward passes' logits."""
+    then argmax and the softmax probability of the winner, in float64, and the depth at the brute-force mean
+    plane index over the winner ± ``subplane`` (:func:`window_mean_index`). ``direction`` ``"both"``: the mean
+    of the forward and backward passes' logits."""
     with torch.no_grad():
         dirs = ("forward", "backward") if direction == "both" else (direction,)
         logits = model(images, K, E, depths, dirs).double().mean(0)  # (B, D, h, w), ascending depth
     prob, index = torch.softmax(logits, 1).max(1)
-    return {"index": index, "prob": prob, "depth": depths.double().gather(1, index.flatten(1)).view(index.shape),
-            "logits": logits}
+    return {"index": index, "prob": prob, "depth": subplane_depth(logits, depths, subplane), "logits": logits}
+
+
+def window_mean_index(logits: torch.Tensor, k: int) -> torch.Tensor:
+    """Per pixel, with an explicit loop over the planes: the softmax-weighted mean of the plane indices within
+    ``k`` of the argmax (lowest index among ties) of logits (B, D, h, w), float64."""
+    x = logits.double()
+    index = x.argmax(1)
+    best = x.max(1).values
+    num, den = torch.zeros_like(best), torch.zeros_like(best)
+    for d in range(x.shape[1]):
+        w = torch.where((d - index).abs() <= k, torch.exp(x[:, d] - best), torch.zeros_like(best))
+        num += w * d
+        den += w
+    return num / den
+
+
+def subplane_depth(logits: torch.Tensor, depths: torch.Tensor, k: int = DEFAULT_SUBPLANE) -> torch.Tensor:
+    """The depth (B, h, w) at :func:`window_mean_index` of logits (B, D, h, w) over ``depths`` (B, D) (k = 0:
+    the winning plane's depth)."""
+    return depth_at_index(depths.double(), window_mean_index(logits, k))

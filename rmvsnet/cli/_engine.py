@@ -1,9 +1,11 @@
-"""``--backend``, ``--direction`` and ``--device``: the depth engine's options on ``depth``, ``reconstruct``,
-``demo`` (all three) and ``evaluate`` (``--device``)."""
+"""``--backend``, ``--direction``, ``--subplane`` and ``--device``: the depth engine's options on ``depth``,
+``reconstruct``, ``demo`` (all four) and ``evaluate`` (``--device``)."""
 
 from __future__ import annotations
 
 import argparse
+
+from rmvsnet.cli._common import int_range
 
 
 def add_engine_arguments(p: argparse.ArgumentParser, backend: bool = True) -> None:
@@ -21,6 +23,10 @@ def add_engine_arguments(p: argparse.ArgumentParser, backend: bool = True) -> No
                        help="depth sweep of the GRU: both (each plane scored by the mean of the forward and "
                             "backward sweeps; twice the sweep time, D score maps per tile kept) or one sweep "
                             "(memory independent of D)")
+        # the engine's DEFAULT_SUBPLANE (a literal, as above; a test ties the two)
+        p.add_argument("--subplane", type=int_range(0, 64), default=3, metavar="K",
+                       help="depth between planes: the softmax-weighted mean plane index over the winner +- K "
+                            "planes; 0 = the winning plane's depth")
 
 
 def engine_device(args: argparse.Namespace):
@@ -31,7 +37,9 @@ def engine_device(args: argparse.Namespace):
 
 
 def apply_engine_options(args: argparse.Namespace, opts) -> None:
-    """Copy ``--backend`` / ``--direction`` / ``--device`` into a :class:`~rmvsnet.pipeline.depth.DepthOptions`."""
+    """Copy ``--backend`` / ``--direction`` / ``--subplane`` / ``--device`` into a
+    :class:`~rmvsnet.pipeline.depth.DepthOptions`."""
     opts.device = args.device
     opts.backend = args.backend
     opts.direction = args.direction
+    opts.subplane = args.subplane

@@ -25,7 +25,7 @@ def run(args: argparse.Namespace) -> int:
     from rmvsnet.pipeline.demo import DemoConfig, run_demo
 
     cfg = DemoConfig(seed=args.seed, kind=args.kind, refine=not args.no_refine, backend=args.backend,
-                     device=args.device, direction=args.direction)
+                     device=args.device, direction=args.direction, subplane=args.subplane)
     r = run_demo(args.out, cfg, args.weights)
     c, d = r["cloud"], r["depth"]
     if args.json:

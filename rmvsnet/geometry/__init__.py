@@ -28,6 +28,7 @@ from rmvsnet.geometry.homography import (
     warp_to_planes,
 )
 from rmvsnet.geometry.hypotheses import (
+    depth_at_index,
     depth_hypotheses,
     nearest_hypothesis_index,
     num_depth_from_resolution,
@@ -45,6 +46,7 @@ __all__ = [
     "BEHIND_CAMERA_EPS",
     "backproject",
     "camera_centers",
+    "depth_at_index",
     "depth_hypotheses",
     "depth_to_points",
     "from_pinhole_camera",

@@ -14,7 +14,7 @@ from rmvsnet.errors import InputError
 from rmvsnet.geometry._checks import check_shape
 from rmvsnet.geometry.cameras import backproject, take_cameras
 
-__all__ = ["depth_hypotheses", "nearest_hypothesis_index", "num_depth_from_resolution"]
+__all__ = ["depth_at_index", "depth_hypotheses", "nearest_hypothesis_index", "num_depth_from_resolution"]
 
 
 def _as_batch(x: torch.Tensor | float, ref: torch.Tensor | None = None) -> torch.Tensor:
@@ -60,6 +60,43 @@ def depth_hypotheses(
         inv = (1 / dmin[:, None] - 1 / dmax[:, None]) * (1 - s) + 1 / dmax[:, None]
         return 1 / inv
     return dmin[:, None] + (dmax - dmin)[:, None] * s
+
+
+def depth_at_index(depths: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """Depth at fractional plane indices, in the planes' own spacing.
+
+    Between planes i and i + 1 the depth is interpolated linearly in 1/d when the planes are uniform in
+    1/d (inverse sampling, to 1e-4 of a spacing), else linearly in d; integer indices give the planes exactly.
+
+    Args:
+        depths: (B, D) ascending planes, D ≥ 2. index: (B, h, w) float indices, clamped to [0, D − 1]
+            (NaN stays NaN).
+
+    Returns:
+        (B, h, w) depths, differentiable in ``index``.
+
+    Example:
+        >>> planes = depth_hypotheses(1.0, 4.0, 4)  # 1, 4/3, 2, 4
+        >>> at = depth_at_index(planes, torch.tensor([[[1.0, 1.5, 3.0]]], dtype=torch.float64))
+        >>> [round(d, 4) for d in at.flatten().tolist()]  # 1.5: 1 / mean(3/4, 1/2)
+        [1.3333, 1.6, 4.0]
+    """
+    check_shape(depths, ["B", "D"], "depths")
+    B, D = depths.shape
+    if D < 2:
+        raise InputError(f"depth_at_index needs at least 2 planes, got {D}")
+    inv = 1 / depths
+    steps = inv[:, 1:] - inv[:, :-1]
+    inverse = bool(((steps - steps.mean(1, keepdim=True)).abs() <= 1e-4 * steps.abs().mean(1, keepdim=True)).all())
+    values = inv if inverse else depths
+    f = index.to(depths.dtype).clamp(0, D - 1)
+    lo = f.detach().nan_to_num(0.0).floor().long().clamp(0, D - 2)  # a NaN index gives a NaN depth
+    t = f - lo
+    flat = lo.reshape(B, -1)
+    v0 = values.gather(1, flat).reshape(lo.shape)
+    v1 = values.gather(1, flat + 1).reshape(lo.shape)
+    v = v0 + t * (v1 - v0)
+    return 1 / v if inverse else v
 
 
 def nearest_hypothesis_index(

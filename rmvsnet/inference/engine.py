@@ -39,13 +39,18 @@ import torch
 from torch import nn
 
 from rmvsnet.errors import InputError
-from rmvsnet.geometry import intrinsics_crop, intrinsics_scale
+from rmvsnet.geometry import depth_at_index, intrinsics_crop, intrinsics_scale
 from rmvsnet.inference.backends import Backend, CropViews, make_backend
 from rmvsnet.inference.memory import MAX_FEATURE_TILE, choose_tile, memory_kw
 from rmvsnet.inference.tiles import DEFAULT_OVERLAP, exact_overlap, round_up, source_window, tile_grid
 from rmvsnet.models.features import FEATURE_STRIDE
 from rmvsnet.models.rmvsnet import SWEEP_DIRECTIONS, check_mvs_inputs, is_recurrent, sweep_order
-from rmvsnet.models.streaming import StreamingWinnerTakeAll, accumulate_both_directions, lagged_plane_scores
+from rmvsnet.models.streaming import (
+    DEFAULT_SUBPLANE,
+    StreamingWinnerTakeAll,
+    accumulate_both_directions,
+    lagged_plane_scores,
+)
 
 __all__ = ["DEFAULT_DIRECTION", "EngineOptions", "crop_views", "infer", "sweepable", "sweep_features"]
 
@@ -74,6 +79,9 @@ class EngineOptions:
         :data:`~rmvsnet.inference.memory.MAX_FEATURE_TILE`).
     max_planes: sweep only the first P planes of the sweep order (benchmarks: time per plane).
     compile_step: torch backend: compile the ConvGRU cells with ``torch.compile``.
+    subplane: K: the depth is the softmax-weighted mean plane index over the winner ± K planes
+        (:class:`~rmvsnet.models.streaming.StreamingWinnerTakeAll`, :func:`~rmvsnet.geometry.depth_at_index`;
+        default :data:`~rmvsnet.models.streaming.DEFAULT_SUBPLANE`); 0: the winning plane's depth.
     """
 
     backend: str = "auto"
@@ -85,6 +93,7 @@ class EngineOptions:
     feature_tile: int | None = None
     max_planes: int | None = None
     compile_step: bool = False
+    subplane: int = DEFAULT_SUBPLANE
 
 
 def sweepable(model: nn.Module) -> bool:
@@ -114,8 +123,8 @@ def crop_views(feats: torch.Tensor | Sequence[torch.Tensor], K_feat: torch.Tenso
 def sweep_features(
     model: nn.Module, feats: torch.Tensor | Sequence[torch.Tensor], K_feat: torch.Tensor, E: torch.Tensor,
     depths: torch.Tensor, backend: Backend, direction: str = "forward", chunk: int = 4,
-    crop: tuple[int, int, int, int] | None = None, max_planes: int | None = None,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    crop: tuple[int, int, int, int] | None = None, max_planes: int | None = None, subplane: int = 0,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """The sweep loop: one sample's crop over the planes, on precomputed features.
 
     Args:
@@ -126,9 +135,11 @@ def sweep_features(
         direction, chunk: sweep order (:class:`EngineOptions`; a regularizer that does not recur is swept
             d_min → d_max) and planes per step. crop: (y0, y1, x0, x1) feature pixels (all).
         max_planes: stop after this many planes of the sweep order (``"both"``: the first P planes, swept both ways).
+        subplane: K of the mean plane index (:class:`EngineOptions`).
 
     Returns:
-        (best score, best index (long), log-sum-exp), each (h_crop, w_crop).
+        (best score, best index (long), log-sum-exp, mean plane index over the winner ± K (float)), each
+        (h_crop, w_crop).
     """
     if direction not in SWEEP_DIRECTIONS:
         raise InputError(f"direction must be one of {SWEEP_DIRECTIONS}, got {direction!r}")
@@ -140,14 +151,16 @@ def sweep_features(
         order = order[:max_planes]
     views = crop_views(feats, K_feat, E, depths, crop)
     sweep = lambda o: _plane_scores(model, views, depths, backend, o, chunk)  # noqa: E731
-    acc = StreamingWinnerTakeAll()
+    if subplane < 0:
+        raise InputError(f"subplane must be >= 0, got {subplane}")
+    acc = StreamingWinnerTakeAll(subplane)
     if both:  # the first P planes forward (their scores kept), then backward
         accumulate_both_directions(sweep, order.shape[0], acc, depths.device)
     else:
         for idx, scores in sweep(order):
             acc.update(scores, idx)
     best, index, lse = acc.result()
-    return best[0], index[0], lse[0]
+    return best[0], index[0], lse[0], acc.mean_index()[0]
 
 
 def _plane_scores(model: nn.Module, views: CropViews, depths: torch.Tensor, backend: Backend, order: torch.Tensor,
@@ -229,7 +242,7 @@ def infer(
                              f"(gru, spatial, wta), not {name}")
         if timings is not None:
             timings.update(native=0.0, tiles=1, tile_px=0)
-        return model.infer(images, K, E, depths, direction=opts.direction, chunk=opts.chunk)
+        return model.infer(images, K, E, depths, direction=opts.direction, chunk=opts.chunk, subplane=opts.subplane)
     if model.training:
         raise InputError("call model.eval() before inference (BatchNorm statistics must not depend on the tile)")
     K, E, depths = check_mvs_inputs(images, K, E, depths)
@@ -252,7 +265,8 @@ def infer(
         tile = opts.tile
         if tile is None and opts.max_memory_gb is not None:
             tile = choose_tile(H, W, N, D, opts.chunk, opts.max_memory_gb, overlap,
-                               **memory_kw(model, images.element_size(), opts.feature_tile, native, opts.direction))
+                               **memory_kw(model, images.element_size(), opts.feature_tile, native, opts.direction,
+                                         opts.subplane))
         if tile is not None and tile < 1:
             raise InputError(f"tile must be >= 1, got {tile}")
         t = max(h, w) if tile is None else round_up(tile, FEATURE_STRIDE) // FEATURE_STRIDE
@@ -277,13 +291,14 @@ def infer(
         index = torch.empty(B, h, w, dtype=torch.long, device=images.device)
         for b in range(B):
             for tl in tile_grid(h, w, t, o):
-                best, idx, lse = sweep_features(model, feats[b], K_feat[b], E[b], depths[b], backend, opts.direction,
-                                                opts.chunk, tl.crop, opts.max_planes)
+                best, idx, lse, frac = sweep_features(model, feats[b], K_feat[b], E[b], depths[b], backend,
+                                                      opts.direction, opts.chunk, tl.crop, opts.max_planes,
+                                                      opts.subplane)
                 keep = tl.keep
                 index[b, tl.y0 : tl.y1, tl.x0 : tl.x1] = idx[keep]
                 prob[b, tl.y0 : tl.y1, tl.x0 : tl.x1] = torch.exp(best[keep] - lse[keep])
-                depth[b, tl.y0 : tl.y1, tl.x0 : tl.x1] = depths[b][idx[keep]]
-                del best, idx, lse
+                depth[b, tl.y0 : tl.y1, tl.x0 : tl.x1] = depth_at_index(depths[b][None], frac[keep][None])[0]
+                del best, idx, lse, frac
                 num_tiles += 1
     if timings is not None:
         end = (time.perf_counter(), time.process_time())

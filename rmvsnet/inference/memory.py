@@ -124,6 +124,7 @@ def estimate_memory_bytes(
     include_inputs: bool = True,
     native: bool = False,
     both: bool = False,
+    subplane: int = 0,
 ) -> int:
     """Peak bytes of :func:`rmvsnet.inference.infer` beyond the interpreter, torch and the model themselves.
 
@@ -139,6 +140,7 @@ def estimate_memory_bytes(
         native: the native backend's memory (:mod:`rmvsnet.inference.native_step`), else the torch backend's.
         both: the ``"both"`` sweep of a recurrent regularizer: the forward sweep's D scores per pixel of the
             crop are kept through the backward sweep (the one term that grows with D).
+        subplane: K of the sub-plane depth: the winner ± K scores and the last K planes fed, per pixel.
 
     Returns:
         estimated peak bytes: inputs + features + outputs + max(margin · feature tile,
@@ -173,6 +175,8 @@ def estimate_memory_bytes(
         per_pixel = max(cost_stage, regularizer_stage) + sum(hidden_channels) + mm.fixed_per_pixel
     if both:
         per_pixel += D  # the kept forward scores
+    if subplane:
+        per_pixel += 3 * subplane + 2  # the window, the last K planes fed, one plane of temporaries
     sweep = ch * cw * per_pixel * element_size + D * 9 * 8
     working = max(mm.margin * feature_stage, mm.allocator_slack_bytes + mm.margin * sweep)
     return int(inputs + features + outputs + working)
@@ -214,9 +218,10 @@ def choose_tile(
 
 
 def memory_kw(model, element_size: int = 4, feature_tile: int | None = None, native: bool = False,
-              direction: str = "forward") -> dict:
+              direction: str = "forward", subplane: int = 0) -> dict:
     """The :func:`estimate_memory_bytes` widths of a sweepable model (features, GRU or per-plane 2D network),
-    and whether its ``direction`` keeps D scores per pixel (``"both"`` on a recurrent regularizer)."""
+    whether its ``direction`` keeps D scores per pixel (``"both"`` on a recurrent regularizer), and the
+    sub-plane window K."""
     from torch import nn
 
     from rmvsnet.models.gru import GRURegularizer
@@ -224,7 +229,8 @@ def memory_kw(model, element_size: int = 4, feature_tile: int | None = None, nat
 
     reg = model.regularizer
     kw = dict(channels=model.feature_net.out_channels, element_size=element_size, feature_tile=feature_tile,
-              native=native and isinstance(reg, GRURegularizer), both=direction == "both" and is_recurrent(model))
+              native=native and isinstance(reg, GRURegularizer), both=direction == "both" and is_recurrent(model),
+              subplane=subplane)
     if isinstance(reg, GRURegularizer):
         w = reg.conv_weights()
         kw.update(input_channels=w.reduce.weight.shape[0], hidden_channels=tuple(c.hidden_channels for c in w.cells))
@@ -237,6 +243,7 @@ def memory_kw(model, element_size: int = 4, feature_tile: int | None = None, nat
 def estimate_model_memory_bytes(
     model, H: int, W: int, N: int, D: int, chunk: int = 4, tile: int | None = None,
     overlap: int = DEFAULT_OVERLAP, element_size: int = 4, native: bool = False, direction: str = "forward",
+    subplane: int = 0,
 ) -> int:
     """Peak bytes of :func:`rmvsnet.inference.infer` of ``model`` (any model the engine runs), beyond the
     interpreter, torch and the model's parameters; the (B=1) inputs, N views of H×W, included.
@@ -253,7 +260,8 @@ def estimate_model_memory_bytes(
       its working scale.
 
     ``chunk`` counts at most D planes; ``direction`` ``"both"`` adds the kept scores of a recurrent
-    regularizer (D per pixel of the swept crop). The counts are conservative: ``tests/robustness/test_memory_model.py``
+    regularizer (D per pixel of the swept crop); ``subplane`` K the sub-plane window (3K + 2 per pixel of a
+    streaming sweep). The counts are conservative: ``tests/robustness/test_memory_model.py``
     checks each against the peak RSS measured at one size.
 
     Raises:
@@ -295,7 +303,8 @@ def estimate_model_memory_bytes(
     if sweepable(model):
         if not getattr(model, "tileable", True):
             tile = None
-        return estimate_memory_bytes(H, W, N, D, chunk, tile, overlap, **memory_kw(model, es, None, native, direction))
+        kw = memory_kw(model, es, None, native, direction, subplane)
+        return estimate_memory_bytes(H, W, N, D, chunk, tile, overlap, **kw)
     if isinstance(model, AuthorsRMVSNet):
         C = model.net.feature_net.out_channels
         hidden = tuple(c.hidden_channels for c in model.net.regularizer.cells)
@@ -305,6 +314,8 @@ def estimate_model_memory_bytes(
                      + mm.fixed_per_pixel)
         if direction == "both":
             per_pixel += D  # the kept forward scores
+        if subplane:
+            per_pixel += 3 * subplane + 2  # the window, the last K planes fed, one plane of temporaries
         sweep = h * w * per_pixel * es + D * 9 * 8
         return int(inputs + features + max(mm.margin * feature_stage, mm.allocator_slack_bytes + mm.margin * sweep))
     if isinstance(model, ZNCCSweep):

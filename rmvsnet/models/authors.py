@@ -36,6 +36,7 @@ from torch import nn
 from rmvsnet.errors import InputError
 from rmvsnet.models.regularizers import DepthRegularizer
 from rmvsnet.models.rmvsnet import RMVSNet
+from rmvsnet.models.streaming import DEFAULT_SUBPLANE
 
 __all__ = [
     "AuthorsGRURegularizer",
@@ -373,7 +374,9 @@ class AuthorsRMVSNet(nn.Module):
         return self.net(images, K, E, depths, directions)
 
     def infer(self, images: torch.Tensor, K: torch.Tensor, E: torch.Tensor, depths: torch.Tensor,
-              direction: str = "forward", chunk: int = 1, enable_grad: bool = False) -> dict[str, torch.Tensor]:
+              direction: str = "forward", chunk: int = 1, enable_grad: bool = False,
+              subplane: int = DEFAULT_SUBPLANE) -> dict[str, torch.Tensor]:
         """Streaming winner-take-all: ``depth``, ``prob`` (exact softmax of the winner), ``index`` (int64),
         each (B, H/4, W/4); memory independent of D (see ``RMVSNet.infer``)."""
-        return self.net.infer(images, K, E, depths, direction=direction, chunk=chunk, enable_grad=enable_grad)
+        return self.net.infer(images, K, E, depths, direction=direction, chunk=chunk, enable_grad=enable_grad,
+                              subplane=subplane)

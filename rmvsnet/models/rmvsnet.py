@@ -26,13 +26,18 @@ import torch
 from torch import nn
 
 from rmvsnet.errors import InputError
-from rmvsnet.geometry import intrinsics_scale
+from rmvsnet.geometry import depth_at_index, intrinsics_scale
 from rmvsnet.models.cnn3d import DEFAULT_WINDOW, DEFAULT_WINDOW_STRIDE, CostVolumeUNet3D, SlidingWindowUNet3D
 from rmvsnet.models.cost import variance_cost
 from rmvsnet.models.features import FEATURE_STRIDE, FeatureNet
 from rmvsnet.models.gru import GRURegularizer
 from rmvsnet.models.regularizers import DepthRegularizer, SpatialRegularizer, WTARegularizer
-from rmvsnet.models.streaming import StreamingWinnerTakeAll, accumulate_both_directions, lagged_plane_scores
+from rmvsnet.models.streaming import (
+    DEFAULT_SUBPLANE,
+    StreamingWinnerTakeAll,
+    accumulate_both_directions,
+    lagged_plane_scores,
+)
 
 __all__ = ["RMVSNet", "REGULARIZERS", "DIRECTIONS", "SWEEP_DIRECTIONS", "check_mvs_inputs", "is_recurrent",
            "sweep_order"]
@@ -263,6 +268,7 @@ class RMVSNet(nn.Module):
         chunk: int = 1,
         streaming: bool | None = None,
         enable_grad: bool = False,
+        subplane: int = DEFAULT_SUBPLANE,
     ) -> dict[str, torch.Tensor]:
         """Winner-take-all depth and its softmax probability at 1/4 resolution: the plain, differentiable
         reference (one tile, this model's own modules). Callers that ship results use the depth engine,
@@ -279,10 +285,13 @@ class RMVSNet(nn.Module):
             streaming: None = stream whenever the regularizer can (not ``cnn3d``); False = build the
                 full volume with :meth:`forward` (the memory baseline).
             enable_grad: keep autograd on (off by default).
+            subplane: K: ``depth`` at the softmax-weighted mean plane index over the winner ± K planes
+                (:class:`~rmvsnet.models.streaming.StreamingWinnerTakeAll`); 0: the winning plane's depth.
 
         Returns:
-            dict with ``depth`` (B, h, w) the winning plane's depth, ``prob`` (B, h, w) its exact
-            softmax probability over all D planes, ``index`` (B, h, w) int64 into ``depths``.
+            dict with ``depth`` (B, h, w) (the winning plane's depth, or between planes: ``subplane``),
+            ``prob`` (B, h, w) the winner's exact softmax probability over all D planes, ``index`` (B, h, w)
+            int64 into ``depths`` (the winner).
         """
         if chunk < 1:
             raise InputError(f"chunk must be at least 1, got {chunk}")
@@ -296,7 +305,7 @@ class RMVSNet(nn.Module):
         both = direction == "both" and is_recurrent(self)
         one = "forward" if direction == "both" else direction  # a non-recurrent regularizer: alike both ways
         with torch.set_grad_enabled(enable_grad):
-            acc = StreamingWinnerTakeAll()
+            acc = StreamingWinnerTakeAll(subplane)
             if not stream:
                 logits = self.forward(images, K, E, depths, DIRECTIONS if both else (one,)).mean(0)  # (B, D, h, w)
                 acc.update(logits, torch.arange(D, device=logits.device))
@@ -313,7 +322,7 @@ class RMVSNet(nn.Module):
                 else:  # forward keeping each plane's score, then backward: each plane the mean of its two
                     accumulate_both_directions(sweep, D, acc, images.device)
             best, index, lse = acc.result()
-            depth = depths.gather(1, index.reshape(B, -1)).reshape(index.shape)
+            depth = depth_at_index(depths, acc.mean_index())
             return {"depth": depth, "prob": torch.exp(best - lse), "index": index}
 
     def _sweep(self, feats: torch.Tensor, K_feat: torch.Tensor, E: torch.Tensor, depths: torch.Tensor,

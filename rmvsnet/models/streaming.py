@@ -8,6 +8,14 @@ probability over all D planes is then ``exp(best − (m + log s))``: exact, and 
 
 Convention: ties resolve to the lowest plane index whatever the sweep order, which matches
 ``torch.argmax`` over a volume stored in ascending depth order.
+
+Sub-plane depth: with ``window`` K > 0 the accumulator also keeps, per pixel, the scores of the winner's
+planes i − K … i + K (and the last K planes fed, the winner's possible earlier neighbours): O(K·h·w) memory,
+still independent of D. :meth:`StreamingWinnerTakeAll.mean_index` is then the softmax-weighted mean plane
+index over that window, exactly as over the full volume when the planes arrive in a monotone order (either
+direction, any chunking: every sweep of the engine); planes of the window that arrived earlier than the last
+K are left out. At D = 192 inverse planes the spacing near d_max is d_max / (d_min·191) of the range (2.6 %
+for d_max / d_min = 5), coarser than a 1 %-of-range error: the mean index places the depth between planes.
 """
 
 from __future__ import annotations
@@ -16,7 +24,13 @@ from collections.abc import Callable, Iterable, Iterator
 
 import torch
 
-__all__ = ["accumulate_both_directions", "lagged_plane_scores", "logsumexp_update", "StreamingWinnerTakeAll"]
+__all__ = ["DEFAULT_SUBPLANE", "accumulate_both_directions", "lagged_plane_scores", "logsumexp_update",
+           "StreamingWinnerTakeAll"]
+
+#: planes each side of the winner that ``rmvsnet depth`` averages for its sub-plane depth (``--subplane``). On the
+#: tuning scenes (seeds 40010-40014, 640x512, D = 192) the winner ± 3 planes scored 0.008 more pixels within 1 % of
+#: the range than the winner's plane for the GRU, 0.004 for the ZNCC sweep (``benchmarks/subplane.py``).
+DEFAULT_SUBPLANE = 3
 
 
 def logsumexp_update(
@@ -48,6 +62,9 @@ def logsumexp_update(
 class StreamingWinnerTakeAll:
     """Accumulates per-pixel scores over depth planes with O(h·w) memory.
 
+    Args:
+        window: K, the planes each side of the winner kept for :meth:`mean_index` (0: none).
+
     Example:
         >>> acc = StreamingWinnerTakeAll()
         >>> x = torch.randn(2, 6, 3, 4)
@@ -55,13 +72,24 @@ class StreamingWinnerTakeAll:
         >>> best, index, lse = acc.result()
         >>> bool((index == x.argmax(1)).all()), bool(torch.allclose(lse, torch.logsumexp(x, 1)))
         (True, True)
+        >>> acc = StreamingWinnerTakeAll(window=1)
+        >>> x = torch.tensor([1e-4, 1.0, 3.0, 3.0, 1e-4], dtype=torch.float64).log().reshape(1, 5, 1, 1)
+        >>> for i in range(0, 5, 2):
+        ...     acc.update(x[:, i : i + 2], torch.arange(i, min(i + 2, 5)))
+        >>> round(float(acc.mean_index()), 6)  # winner 2 (the lower of a tie); planes 1, 2, 3 weigh 1 : 3 : 3
+        2.285714
     """
 
-    def __init__(self) -> None:
+    def __init__(self, window: int = 0) -> None:
+        if window < 0:
+            raise ValueError(f"window must be >= 0, got {window}")
+        self.window = window
         self.best: torch.Tensor | None = None
         self.index: torch.Tensor | None = None
         self.m: torch.Tensor | None = None
         self.s: torch.Tensor | None = None
+        self.near: torch.Tensor | None = None  # (B, 2K + 1, h, w) scores of planes index − K … index + K
+        self.recent: tuple[torch.Tensor, torch.Tensor] | None = None  # the last K planes fed: (indices, scores)
 
     def update(self, scores: torch.Tensor, indices: torch.Tensor) -> None:
         """Add scores (B, c, h, w) of the planes ``indices`` (c,) (any order, each plane once; c may be 0)."""
@@ -70,17 +98,48 @@ class StreamingWinnerTakeAll:
         if indices.shape[0] == 0:  # a step of a regularizer that lags may score no plane
             return
         indices = indices.to(scores.device)
+        fed = (indices, scores)  # in the order fed, for the window
         order = torch.argsort(indices)  # ascending, so ``max`` returns the lowest index among ties
         scores, indices = scores[:, order], indices[order]
         best, arg = scores.max(dim=1)
         index = indices[arg]
         if self.best is None:
             self.best, self.index = best, index
+            better = torch.ones_like(best, dtype=torch.bool)
         else:
             better = (best > self.best) | ((best == self.best) & (index < self.index))
             self.best = torch.where(better, best, self.best)
             self.index = torch.where(better, index, self.index)
         self.m, self.s = logsumexp_update(self.m, self.s, scores, dim=1)
+        if self.window:
+            self._update_window(better, *fed)
+
+    def _update_window(self, moved: torch.Tensor, indices: torch.Tensor, scores: torch.Tensor) -> None:
+        """Refill the window of pixels whose winner ``moved`` (B, h, w) from the last K planes fed and this chunk,
+        and add this chunk's planes that fall in every pixel's window."""
+        k = self.window
+        if self.recent is not None:
+            indices, scores = torch.cat([self.recent[0], indices]), torch.cat([self.recent[1], scores], 1)
+        if self.near is None:
+            self.near = scores.new_full((scores.shape[0], 2 * k + 1, *scores.shape[2:]), -torch.inf)
+        self.near = torch.where(moved[:, None], -torch.inf, self.near)
+        for p in range(indices.shape[0]):  # K + c planes: the same score twice is written twice
+            slot = indices[p] - self.index + k  # (B, h, w)
+            inside = (slot >= 0) & (slot <= 2 * k)
+            slot = slot.clamp(0, 2 * k)[:, None]
+            self.near.scatter_(1, slot, torch.where(inside, scores[:, p], self.near.gather(1, slot)[:, 0])[:, None])
+        self.recent = (indices[-k:], scores[:, -k:])
+
+    def mean_index(self) -> torch.Tensor:
+        """Softmax-weighted mean plane index (B, h, w) over the winner ± ``window`` planes (float; the winner's
+        index when ``window`` is 0)."""
+        if self.best is None:
+            raise RuntimeError("no scores were accumulated")
+        if not self.window:
+            return self.index.to(self.best.dtype)
+        offsets = torch.arange(-self.window, self.window + 1, device=self.best.device, dtype=self.best.dtype)
+        w = torch.exp(self.near - self.best[:, None])  # the winner weighs 1; planes not seen weigh 0
+        return self.index + (w * offsets[:, None, None]).sum(1) / w.sum(1)
 
     def result(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(best score, best index (long), log-sum-exp), each (B, h, w)."""

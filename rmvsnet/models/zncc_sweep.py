@@ -24,9 +24,9 @@ import torch.nn.functional as F
 from torch import nn
 
 from rmvsnet.errors import InputError
-from rmvsnet.geometry import intrinsics_scale, warp_to_planes, zncc
+from rmvsnet.geometry import depth_at_index, intrinsics_scale, warp_to_planes, zncc
 from rmvsnet.models.rmvsnet import check_mvs_inputs, sweep_order
-from rmvsnet.models.streaming import StreamingWinnerTakeAll
+from rmvsnet.models.streaming import DEFAULT_SUBPLANE, StreamingWinnerTakeAll
 
 __all__ = ["ZNCCSweep", "to_grayscale"]
 
@@ -131,6 +131,7 @@ class ZNCCSweep(nn.Module):
         chunk: int | None = None,
         streaming: bool | None = None,
         enable_grad: bool = False,
+        subplane: int = DEFAULT_SUBPLANE,
     ) -> dict[str, torch.Tensor]:
         """Streaming winner-take-all; the same signature and outputs as :meth:`RMVSNet.infer`
         (``streaming`` and ``enable_grad`` are accepted for compatibility and ignored).
@@ -144,10 +145,10 @@ class ZNCCSweep(nn.Module):
         B, D = depths.shape
         step = self.chunk if chunk is None else chunk
         order = sweep_order(D, direction, images.device)
-        acc = StreamingWinnerTakeAll()
+        acc = StreamingWinnerTakeAll(subplane)
         for s in range(0, D, step):
             idx = order[s : s + step]
             acc.update(self._scores(gray, K, E, depths[:, idx]) / self.temperature, idx)
         best, index, lse = acc.result()
-        depth = depths.gather(1, index.reshape(B, -1)).reshape(index.shape)
+        depth = depth_at_index(depths, acc.mean_index())
         return {"depth": depth, "prob": torch.exp(best - lse), "index": index}

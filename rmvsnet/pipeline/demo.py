@@ -11,6 +11,7 @@ import torch
 
 from rmvsnet.data.scene import Scene
 from rmvsnet.inference import DEFAULT_DIRECTION
+from rmvsnet.models.streaming import DEFAULT_SUBPLANE
 from rmvsnet.pipeline.depth import DepthOptions
 from rmvsnet.pipeline.reconstruct import ReconstructOptions, reconstruct
 from rmvsnet.pipeline.refine import RefinementConfig
@@ -29,6 +30,7 @@ class DemoConfig:
     refine: bool = True
     backend: str = "auto"  # the depth engine's backend (DepthOptions.backend)
     direction: str = DEFAULT_DIRECTION  # the sweep (DepthOptions.direction)
+    subplane: int = DEFAULT_SUBPLANE  # planes each side of the winner in its depth (DepthOptions.subplane)
     device: str = "auto"  # auto | cpu | cuda (DepthOptions.device)
 
 
@@ -50,7 +52,8 @@ def run_demo(out: str | Path, cfg: DemoConfig | None = None, weights: str | None
     scene = Scene.from_folder(scene_dir)
     opts = ReconstructOptions(depth=DepthOptions(num_views=5, num_depth=cfg.num_depth, refine=cfg.refine,
                                                  refinement=RefinementConfig(upsample=2), backend=cfg.backend,
-                                                 device=cfg.device, direction=cfg.direction))
+                                                 device=cfg.device, direction=cfg.direction,
+                                                 subplane=cfg.subplane))
     rec_dir = out / "reconstruction"
     res = reconstruct(scene, rec_dir, model, opts, progress=progress)
     pred, _ = read_ply(res.ply)

@@ -30,6 +30,7 @@ from rmvsnet.geometry import (
     quarter_turns_to_match,
 )
 from rmvsnet.inference.engine import DEFAULT_DIRECTION
+from rmvsnet.models.streaming import DEFAULT_SUBPLANE
 from rmvsnet.pipeline.provenance import (
     PINNED_WARN_FRACTION,
     model_identity,
@@ -70,6 +71,8 @@ class DepthOptions:
     direction: the sweep, ``both`` (default: a recurrent regularizer swept both ways, each plane scored by the
         mean of its two scores; twice the sweep's time, and D score planes per tile kept) | ``forward`` |
         ``backward`` (one sweep: memory independent of D).
+    subplane: K: each pixel's depth at the softmax-weighted mean plane index over its winner ± K planes
+        (default :data:`~rmvsnet.models.streaming.DEFAULT_SUBPLANE`); 0: the winning plane's depth.
     device: ``auto`` (CUDA when available) | ``cpu`` | ``cuda``; the model is moved there.
     """
 
@@ -87,6 +90,7 @@ class DepthOptions:
     backend: str = "auto"
     device: str = "auto"
     direction: str = DEFAULT_DIRECTION
+    subplane: int = DEFAULT_SUBPLANE
 
 
 @dataclass
@@ -389,12 +393,12 @@ def check_memory(H: int, W: int, N: int, D: int, opts: DepthOptions, where=None,
     if opts.max_memory_gb is not None and tile is None:
         try:
             tile = choose_tile(H, W, N, D, chunk, opts.max_memory_gb, DEFAULT_OVERLAP,
-                               **memory_kw(model, _dtype(model).itemsize, None, native, opts.direction))
+                               **memory_kw(model, _dtype(model).itemsize, None, native, opts.direction, opts.subplane))
         except InputError as e:
             raise InputError(f"{e.message}; raise --max-memory or reduce --scale / --views", where) from None
     def sweep_need(h: int, w: int) -> int:
         return estimate_model_memory_bytes(model, h, w, N, D, chunk, tile, element_size=_dtype(model).itemsize,
-                                           native=native, direction=opts.direction)
+                                           native=native, direction=opts.direction, subplane=opts.subplane)
 
     def refine_need(h: int, w: int) -> int:
         cfg = opts.refinement
@@ -411,7 +415,8 @@ def check_memory(H: int, W: int, N: int, D: int, opts: DepthOptions, where=None,
                 f"{W}x{H} with {N} views needs about {need / 1e9:.1f} GB with these tiles{have}; pass a smaller "
                 f"--max-memory (e.g. {max(0.1, int(avail * 0.8 / 1e8) / 10):g}) or --tile", where)
         more_planes = estimate_model_memory_bytes(model, H, W, N, 2 * D, chunk, None,
-                                                  element_size=_dtype(model).itemsize, direction=opts.direction)
+                                                  element_size=_dtype(model).itemsize, direction=opts.direction,
+                                                  subplane=opts.subplane)
         grows = ", --num-depth (its memory grows with D)" if more_planes > 1.1 * need else ""
         raise InputError(
             f"{W}x{H} with {N} views and the {name} regularizer needs about {need / 1e9:.1f} GB{have}; it cannot be "
@@ -460,9 +465,11 @@ def _infer(model: torch.nn.Module, imgs: torch.Tensor | list[torch.Tensor], K: t
     ref = imgs[:, 0] if isinstance(imgs, torch.Tensor) else imgs[0]
     H, W = ref.shape[-2:]
     D = hyp.shape[1]
+    if opts.subplane < 0:
+        raise InputError(f"subplane (--subplane) must be >= 0, got {opts.subplane}")
     check_memory(H, W, len(K[0]), D, opts, where, model, ref.device)
     engine = EngineOptions(backend=opts.backend, chunk=max(1, min(opts.chunk, D)), tile=opts.tile,
-                           max_memory_gb=opts.max_memory_gb, direction=opts.direction)
+                           max_memory_gb=opts.max_memory_gb, direction=opts.direction, subplane=opts.subplane)
     try:
         return infer(model, imgs, K, E, hyp, engine)
     except InputError as e:  # name the view it was for (and, for a budget too small even for the smallest

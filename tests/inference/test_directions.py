@@ -8,7 +8,7 @@ from __future__ import annotations
 import pytest
 import torch
 from _engine_agree import assert_winners_agree
-from _rigs import one_thread, random_model, ring_rig  # noqa: F401 - one_thread is autouse
+from _rigs import one_thread, random_model, ring_rig, subplane_depth  # noqa: F401 - one_thread is autouse
 
 from rmvsnet.errors import InputError
 from rmvsnet.geometry import depth_hypotheses
@@ -24,7 +24,8 @@ def _mean_volume_winner(model, images, K, E, depths, planes=None) -> dict:
     prob, index = torch.softmax(logits, 1).max(1)
     if planes is not None:
         index = planes[index]
-    return {"index": index, "prob": prob, "depth": depths.double()[0][index], "logits": logits}
+    planes_depths = depths if planes is None else depths[:, planes]
+    return {"index": index, "prob": prob, "depth": subplane_depth(logits, planes_depths), "logits": logits}
 
 
 def test_default_is_both():

@@ -64,8 +64,9 @@ def test_engine_winners_kept_and_probability_is_softmax_of_scaled_scores(regular
     logits = full_volume_winner(model, images, K, E, depths, DEFAULT_DIRECTION)["logits"]
     want_prob = torch.softmax(k * logits, 1).max(1).values
     t: dict = {}
-    base = infer(model, images, K, E, depths, backend=backend)
-    got = infer(scale_scores(model, k), images, K, E, depths, backend=backend, tile=64, timings=t)
+    # the winning plane's depth (subplane=0): scaling the scores moves a sub-plane depth by design
+    base = infer(model, images, K, E, depths, backend=backend, subplane=0)
+    got = infer(scale_scores(model, k), images, K, E, depths, backend=backend, tile=64, timings=t, subplane=0)
     assert t["native"] == (1.0 if backend == "native" else 0.0)
     # the same winner wherever the full volume's best two planes are not a near-tie (the scaled and tiled run
     # rounds differently, so an exact tie may resolve either way on another CPU)

@@ -5,7 +5,8 @@ from __future__ import annotations
 import pytest
 import torch
 from _compare import assert_same_winner
-from _rigs import randomize_batchnorm
+from _engine_agree import assert_close
+from _rigs import randomize_batchnorm, subplane_depth
 
 from rmvsnet.geometry import depth_hypotheses
 from rmvsnet.models import RMVSNet
@@ -42,7 +43,8 @@ def test_streaming_matches_full_volume(model_and_inputs, direction, chunk):
     assert out["index"].dtype == torch.int64
     assert_same_winner(out["index"], index_full, full, 1e-9, f"{direction}/{chunk}")
     assert torch.allclose(out["prob"], prob_full, atol=1e-5, rtol=0)
-    assert torch.allclose(out["depth"], depths[0][out["index"]], atol=0)  # the depth of the winning plane
+    # the depth at the mean plane index over the winner ± DEFAULT_SUBPLANE planes, as over the full volume
+    assert_close(out["depth"], subplane_depth(full, depths), 1e-9, f"{direction}/{chunk} depth")
     # probabilities actually vary (the comparison is not between constants)
     assert float(prob_full.max() - prob_full.min()) > 1e-3
 
@@ -60,6 +62,8 @@ def test_both_directions_streamed_equal_the_mean_of_the_two_full_volumes(model_a
     assert torch.allclose(out["prob"], prob_full, atol=1e-9, rtol=0)
     ref = model.infer(images, K, E, depths, direction="both", streaming=False)
     assert torch.allclose(out["prob"], ref["prob"], atol=1e-9, rtol=0)
+    assert_close(out["depth"], subplane_depth(full, depths), 1e-9, f"both/{chunk} depth")
+    assert_close(ref["depth"], subplane_depth(full, depths), 1e-9, f"both/{chunk} depth, full volumes")
     if model.regularizer.recurrent:  # the mean is not either sweep alone (the test is not vacuous)
         fwd = model.infer(images, K, E, depths, direction="forward")
         assert float((out["prob"] - fwd["prob"]).abs().max()) > 1e-3
@@ -94,6 +98,7 @@ def test_full_volume_infer_equals_streaming(model_and_inputs):
         scores = model(images, K, E, depths)[0]
     assert_same_winner(a["index"], b["index"], scores, 1e-9, "streaming vs volume")
     assert torch.allclose(a["prob"], b["prob"], atol=1e-10)
+    assert_close(a["depth"], b["depth"], 1e-9, "streaming vs volume depth")
 
 
 def test_cnn3d_full_volume_infer(plane_scene):
@@ -109,6 +114,7 @@ def test_cnn3d_full_volume_infer(plane_scene):
     prob, index = torch.softmax(logits, 1).max(1)
     assert_same_winner(out["index"], index, logits, 1e-9, "cnn3d")
     assert torch.allclose(out["prob"], prob, atol=1e-10)
+    assert_close(out["depth"], subplane_depth(logits, depths), 1e-9, "cnn3d depth")
 
 
 def test_float32_model_accepts_float64_cameras(plane_scene):

@@ -6,6 +6,8 @@ import pytest
 import torch
 import torch.nn.functional as F
 from _compare import assert_same_winner
+from _engine_agree import assert_close
+from _rigs import subplane_depth
 
 from rmvsnet.data import Scene, synthetic
 from rmvsnet.geometry import depth_hypotheses, nearest_hypothesis_index
@@ -58,7 +60,7 @@ def test_zncc_streaming_equals_volume_and_chunks(plane_scene):
         out = sweep.infer(s.images, s.K, s.E, depths, direction=direction, chunk=chunk)
         assert_same_winner(out["index"], index, vol, 1e-9, f"zncc {direction}/{chunk}")
         assert torch.allclose(out["prob"], prob, atol=1e-10)
-        assert torch.allclose(out["depth"], depths[0][out["index"]], atol=0)
+        assert_close(out["depth"], subplane_depth(vol, depths), 1e-9, f"zncc {direction}/{chunk} depth")
 
 
 def test_zncc_sweep_on_generated_scene(tmp_path):

@@ -12,6 +12,7 @@ from rmvsnet.data.synthetic import generate_scene
 from rmvsnet.errors import InputError
 from rmvsnet.inference import estimate_memory_bytes
 from rmvsnet.models import build_model
+from rmvsnet.models.streaming import DEFAULT_SUBPLANE
 from rmvsnet.pipeline.depth import DepthOptions, estimate_view_depth
 from rmvsnet.weights import load_pretrained
 
@@ -44,8 +45,9 @@ def test_tiled_depth_matches_one_piece(scene_dir):
 
 def test_cli_max_memory_tiles_and_writes(scene_dir, tmp_path, capsys):
     # a budget that fits one 96-px tile but not the whole image: choose_tile splits it
-    need = estimate_memory_bytes(128, 192, 4, 24)
-    budget = (estimate_memory_bytes(128, 192, 4, 24, tile=32) + need) / 2 / 1e9
+    cli = {"both": True, "subplane": DEFAULT_SUBPLANE}  # the CLI's defaults: both sweeps, sub-plane depth
+    need = estimate_memory_bytes(128, 192, 4, 24, **cli)
+    budget = (estimate_memory_bytes(128, 192, 4, 24, tile=32, **cli) + need) / 2 / 1e9
     out = tmp_path / "out"
     rc, err = _run(capsys, ["depth", scene_dir, "-o", out, "--ref", "0", "--views", "4", "--num-depth", "24",
                             "--no-refine", "--max-memory", f"{budget:.6f}"])
