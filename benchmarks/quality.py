@@ -235,14 +235,14 @@ def visual_hull_intervals(masks: list[np.ndarray], Ks: list[np.ndarray], Es: lis
 # ----------------------------------------------------------------------------- models and runs
 
 
-def load_model(name: str, weights: str | None):
+def load_model(name: str, weights: str | None, candidate_model: str = "gru"):
     """The model of a benchmark row (``gru-2d`` is the shipped GRU, swept with twice the planes;
     ``cnn3d-window16`` the shipped cnn3d weights in 64-plane windows at stride 16)."""
     from rmvsnet import weights as W
 
     loader = getattr(W, "load_weights_option", None)
     if name == "candidate":
-        return loader("gru", weights) if loader else W.load_pretrained("gru", weights)
+        return loader(candidate_model, weights) if loader else W.load_pretrained(candidate_model, weights)
     if name == "authors-dtu":
         if "authors-dtu" not in getattr(W, "SHIPPED", {}) or loader is None:
             raise LookupError("rmvsnet.weights does not know 'authors-dtu' yet")
@@ -254,7 +254,8 @@ def load_model(name: str, weights: str | None):
     return W.load_pretrained("gru" if name == "gru-2d" else name)
 
 
-def depth_options(name: str, num_views: int, refine: bool, backend: str, direction: str | None = None):
+def depth_options(name: str, num_views: int, refine: bool, backend: str, direction: str | None = None,
+                  subplane: int | None = None):
     from rmvsnet.pipeline.depth import DepthOptions
 
     kw = {"num_views": num_views, "num_depth": 2 * NUM_DEPTH if name == "gru-2d" else NUM_DEPTH, "refine": refine}
@@ -263,6 +264,8 @@ def depth_options(name: str, num_views: int, refine: bool, backend: str, directi
         kw["backend"] = backend
     if direction is not None and "direction" in fields:
         kw["direction"] = direction
+    if subplane is not None and "subplane" in fields:
+        kw["subplane"] = subplane
     return DepthOptions(**kw)
 
 
@@ -299,6 +302,8 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--models", default=DEFAULT_MODELS, help=f"comma list (default {DEFAULT_MODELS}); "
                    "--weights adds 'candidate'")
     p.add_argument("--weights", help="candidate checkpoint (.pt or Lightning .ckpt) of the GRU: the row 'candidate'")
+    p.add_argument("--candidate-model", default="gru",
+                   help="the regularizer of the --weights checkpoint (default gru; e.g. spatial, wta, cnn3d)")
     p.add_argument("--families", default=",".join(FAMILIES) + ",motorcycle,dtu",
                    help="synthetic families and real sets (motorcycle, dtu)")
     p.add_argument("--quick", action="store_true", help="one scene per family, 2 reference views")
@@ -313,6 +318,8 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--backend", choices=("torch", "native"), default="torch")
     p.add_argument("--direction", choices=("both", "forward", "backward"),
                    help="the sweep (default: rmvsnet depth's, DepthOptions.direction)")
+    p.add_argument("--subplane", type=int, help="planes each side of the winner in the depth (default: rmvsnet "
+                   "depth's, DepthOptions.subplane; 0: the winning plane's depth)")
     p.add_argument("--merge", help="comma list of --json files of runs with the same settings (e.g. split by "
                    "--models to use several processes): print and write their union, run nothing")
     a = p.parse_args(argv)
@@ -373,6 +380,7 @@ def main(argv: list[str] | None = None) -> dict:
               "scenes_per_family": n_scenes, "seeds": {f: family_seeds(f, n_scenes) for f in fams},
               "refine": a.refine, "backend": a.backend, "threads": a.threads, "quick": a.quick,
               "direction": a.direction or getattr(depth_options("gru", 2, False, a.backend), "direction", "forward"),
+              "subplane": getattr(depth_options("gru", 2, False, a.backend, None, a.subplane), "subplane", 0),
               "dtu_refs": list(dtu_refs) if dtu else []}
     results: dict = {}
     tasks = sum(len(refs) for _ in scenes) + (1 if moto else 0) + (len(dtu_refs) if dtu else 0)
@@ -380,7 +388,7 @@ def main(argv: list[str] | None = None) -> dict:
     hulls: dict = {}
     for name in models:
         try:
-            model = load_model(name, a.weights)
+            model = load_model(name, a.weights, a.candidate_model)
         except Exception as e:  # no weights for this row
             notes.append(f"{name} skipped: {e}")
             bar.update(tasks)
@@ -388,7 +396,7 @@ def main(argv: list[str] | None = None) -> dict:
         row = {"families": {}, "real": {}, "seconds_per_view": math.nan}
         secs, nviews = 0.0, 0
         try:
-            opts = depth_options(name, SCENE_VIEWS, a.refine, a.backend, a.direction)
+            opts = depth_options(name, SCENE_VIEWS, a.refine, a.backend, a.direction, a.subplane)
             for fam in fams:
                 per_view = []
                 for (f, _seed), scene in scenes.items():
@@ -404,7 +412,8 @@ def main(argv: list[str] | None = None) -> dict:
                         bar.update()
                 row["families"][fam] = mean_scores(per_view)
             if moto is not None:
-                vd, pred = run_view(moto, 0, model, depth_options(name, 2, a.refine, a.backend, a.direction))
+                vd, pred = run_view(moto, 0, model, depth_options(name, 2, a.refine, a.backend, a.direction,
+                                                                  a.subplane))
                 gt = gt_at_resolution(moto.load_view(0, num_depth=NUM_DEPTH).depth, pred.shape)
                 row["real"]["motorcycle"] = score_depth(pred, gt, vd.depth_min, vd.depth_max)
                 bar.update()
@@ -413,7 +422,7 @@ def main(argv: list[str] | None = None) -> dict:
                 from rmvsnet.pipeline.pictures import colorize_depth, colorize_probability, save_png
 
                 per = []
-                dopts = depth_options(name, 5, a.refine, a.backend, a.direction)
+                dopts = depth_options(name, 5, a.refine, a.backend, a.direction, a.subplane)
                 for r in dtu_refs:
                     vd, pred = run_view(dtu, r, model, dopts)
                     if r not in hulls:
@@ -471,7 +480,7 @@ def write_report(path: str | Path, report: dict) -> None:
 def merge_reports(paths: list[Path], out: str | None) -> dict:
     """One report from several runs with the same configuration (models in file order; wall times add up)."""
     reports = [json.loads(p.read_text()) for p in paths]
-    keys = ("size", "views", "num_depth", "refs", "scenes_per_family", "seeds", "refine")
+    keys = ("size", "views", "num_depth", "refs", "scenes_per_family", "seeds", "refine", "subplane")
     for p, r in zip(paths[1:], reports[1:], strict=True):
         if any(r["config"].get(k) != reports[0]["config"].get(k) for k in keys):
             raise SystemExit(f"{p}: different settings from {paths[0]}")
