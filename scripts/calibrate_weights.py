@@ -152,6 +152,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="the candidate's sweep (default both, rmvsnet depth's)")
     p.add_argument("--reference-direction", choices=("both", "forward"),
                    help="the reference's sweep (default: --direction)")
+    p.add_argument("--regularizer", default="gru",
+                   help="the candidate's and the reference's regularizer (default gru; spatial, wta: the ablations)")
     a = p.parse_args(argv)
     os.environ.setdefault("RMVSNET_NATIVE", "0")  # the volumes are captured on the torch backend, as the lab's
 
@@ -168,8 +170,9 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError:
         p.error(f"--thresholds {a.thresholds!r} / --refs {a.refs!r}: expected comma lists of numbers")
     try:
-        candidate = W.load_weights_option("gru", a.candidate)
-        reference = W.load_pretrained("gru") if a.reference == "shipped" else W.load_weights_option("gru", a.reference)
+        candidate = W.load_weights_option(a.regularizer, a.candidate)
+        reference = (W.load_pretrained(a.regularizer) if a.reference == "shipped"
+                     else W.load_weights_option(a.regularizer, a.reference))
         meta_in = source_meta(a.candidate)
     except InputError as e:
         print(f"calibrate_weights: error: {e}", file=sys.stderr)
@@ -177,7 +180,7 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(a.cache)
     t0 = time.time()
     scenes = C.tuning_scenes(out)
-    ref_tag = ("gru" if a.reference == "shipped" else "reference") + f"-{C.weights_digest(reference)}"
+    ref_tag = (a.regularizer if a.reference == "shipped" else "reference") + f"-{C.weights_digest(reference)}"
     cand_tag = f"candidate-{C.weights_digest(candidate)}"
     ref_dir = a.reference_direction or a.direction
     ref_views = PooledViews(C.tuning_views(reference, ref_tag, scenes, refs, out, ref_dir))
@@ -197,7 +200,8 @@ def main(argv: list[str] | None = None) -> int:
 
     calibrated = W.scale_scores(candidate, 1 / T)
     meta = {"temperature": T, "score_factor": 1 / T, "calibrated_from": os.fspath(a.candidate), "source": meta_in,
-            "reference": a.reference if a.reference != "shipped" else "shipped gru (rmvsnet_gru.pt)",
+            "reference": (a.reference if a.reference != "shipped"
+                          else f"shipped {a.regularizer} (rmvsnet_{a.regularizer}.pt)"),
             "direction": a.direction, "reference_direction": ref_dir,
             "chosen_on": {"seeds": list(C.TUNING), "families": list(C.TUNING.values()), "refs": refs,
                           "size": list(Q.SIZE), "views": Q.SCENE_VIEWS, "num_depth": Q.NUM_DEPTH},
@@ -211,7 +215,7 @@ def main(argv: list[str] | None = None) -> int:
 
     # the written file through the product path: one tuning view, depths unchanged, probabilities as predicted
     v = cand_list[0]
-    model = W.load_weights_option("gru", a.out)
+    model = W.load_weights_option(a.regularizer, a.out)
     vd = estimate_view_depth(scenes[v.seed], v.ref, model, DepthOptions(num_views=Q.SCENE_VIEWS, num_depth=Q.NUM_DEPTH,
                                                                          direction=a.direction))
     logp = v.logp.astype(np.float32)
