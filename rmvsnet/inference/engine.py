@@ -11,7 +11,8 @@ benchmarks) runs :func:`infer`, so the figures that choose weights are measured 
 3. Per tile, :func:`sweep_features` feeds ``chunk`` planes at a time through the backend's cost and
    regularizer step into the streaming winner-take-all and online log-sum-exp
    (:class:`~rmvsnet.models.streaming.StreamingWinnerTakeAll`), so the winner's softmax probability is
-   exact and memory does not grow with D.
+   exact and memory does not grow with D; it also keeps the winner's ± K plane scores, whose softmax-weighted
+   mean index places the depth between planes (``subplane``).
 
 The backend (``torch``, the reference, or ``native``, the CPU speed path) is chosen in one place,
 :func:`rmvsnet.inference.select.choose_backend`. Models that cannot stream (``cnn3d``, the ZNCC sweep) run
@@ -208,7 +209,8 @@ def infer(
             0 = one tile), the number of tiles (``tiles``) and whether the native backend ran (``native``).
 
     Returns:
-        dict with ``depth`` (B, h, w), ``prob`` (B, h, w) and ``index`` (B, h, w) int64, h = H/4, w = W/4.
+        dict with ``depth`` (B, h, w) (between planes: :class:`EngineOptions` ``subplane``), ``prob`` (B, h, w)
+        the winner's probability and ``index`` (B, h, w) int64 the winner, h = H/4, w = W/4.
 
     Example:
         >>> from rmvsnet.models import RMVSNet
