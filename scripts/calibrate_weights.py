@@ -13,7 +13,7 @@ volumes: the log-probabilities are the scores less a per-pixel constant, so the 
 
 Writes OUT.pt (``rmvsnet.weights.save_weights``: the final score convolution scaled by 1 / T, its meta naming
 the temperature, the reference, the scenes and the curves), then re-runs one tuning view through
-``estimate_view_depth`` with it and checks that its depth map is unchanged and its probabilities are the
+``estimate_view_depth`` with it and checks that its winning planes are unchanged and its probabilities are the
 predicted ones.
 
     python scripts/calibrate_weights.py training/finetune_gru_lr5e5/best.ckpt /tmp/calib_700.pt --threads 1
@@ -213,11 +213,13 @@ def main(argv: list[str] | None = None) -> int:
             "coverage_after": after[0].tolist()}
     W.save_weights(a.out, calibrated, calibrated.regularizer_name, meta)
 
-    # the written file through the product path: one tuning view, depths unchanged, probabilities as predicted
+    # the written file through the product path: one tuning view, the winning planes unchanged (subplane=0: a
+    # temperature moves the sub-plane depth, which weighs the winner's neighbours by their probabilities),
+    # probabilities as predicted
     v = cand_list[0]
     model = W.load_weights_option(a.regularizer, a.out)
     vd = estimate_view_depth(scenes[v.seed], v.ref, model, DepthOptions(num_views=Q.SCENE_VIEWS, num_depth=Q.NUM_DEPTH,
-                                                                         direction=a.direction))
+                                                                         direction=a.direction, subplane=0))
     logp = v.logp.astype(np.float32)
     want = winner_probability((logp - logp.max(0)).reshape(logp.shape[0], -1), T).reshape(logp.shape[1:])
     same = float(np.mean(vd.depth == v.depth))
