@@ -30,9 +30,11 @@ def test_depth_backends_agree(scene, tmp_path, capsys):
         assert main(args) == 0, capsys.readouterr().err
         outs[backend] = (read_pfm(out / "depths" / "00000000_init.pfm"), read_pfm(out / "depths" / "00000000_prob.pfm"))
     (dt, pt), (dn, pn) = outs["torch"], outs["native"]
-    same = np.isclose(dt, dn, rtol=1e-6, atol=0)
+    # the same depth (sub-plane: the same winner and window, float32 scores that differ by rounding) at 99.5 %
+    # of the pixels; the rest a near-tie that rounding swapped
+    same = np.isclose(dt, dn, rtol=1e-4, atol=0)
     dprob = np.abs(pt - pn)[same].max()
-    print(f"depth --backend torch vs native: the same plane at {same.mean():.4f} of the pixels, |Δprob| {dprob:.1e}")
+    print(f"depth --backend torch vs native: the same depth at {same.mean():.4f} of the pixels, |Δprob| {dprob:.1e}")
     assert same.mean() >= 0.995 and dprob <= 1e-4
 
 
