@@ -116,6 +116,28 @@ def weights_digest(model) -> str:
     return model_identity(model)["weights"][:12]
 
 
+def add_tuning_arguments(p) -> None:
+    """``--refs``, ``--out`` (the tuning scenes and volumes cache) and ``--threads`` of the tuning-scene labs
+    (this one, ``directions.py``, ``subplane.py``)."""
+    p.add_argument("--refs", default="1,3", help="reference views of the tuning scenes (default 1,3)")
+    p.add_argument("--out", default=os.path.join(tempfile.gettempdir(), "rmvsnet_confidence"),
+                   help="tuning scenes and volumes cache, shared by the tuning labs (default: the temporary folder)")
+    p.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
+
+
+def rule_table(per_family: dict, rules, title: str) -> dict:
+    """Per family and over the families, the mean of each rule's figure over that family's views
+    (``per_family``: family -> list of {rule: figure}); printed as a Markdown table under ``title``."""
+    table = {f: {k: float(np.mean([r[k] for r in rows])) for k in rules} for f, rows in per_family.items()}
+    table["mean"] = {k: float(np.mean([table[f][k] for f in per_family])) for k in rules}
+    print(f"\n{title}\n")
+    print("| rule | " + " | ".join(table) + " |")
+    print("|---|" + "---|" * len(table))
+    for k in rules:
+        print(f"| {k} | " + " | ".join(f"{table[f][k]:.3f}" for f in table) + " |")
+    return table
+
+
 def tuning_scenes(out: Path) -> dict:
     """The tuning scenes by seed (:data:`TUNING`; 640x512, 5 views, D = 192), generated into ``out``/scenes once."""
     from rmvsnet.data.scene import Scene
@@ -164,10 +186,7 @@ def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--weights", required=True, help="candidate checkpoint (.pt or Lightning .ckpt) of the GRU")
     p.add_argument("--dtu", default=str(Q.DTU_DIR), help="DTU scan 65 scene folder (default: beside the repository)")
-    p.add_argument("--refs", default="1,3", help="reference views of the tuning scenes (default 1,3)")
-    p.add_argument("--out", default=os.path.join(tempfile.gettempdir(), "rmvsnet_confidence"),
-                   help="scenes and volumes cache (default: the temporary folder)")
-    p.add_argument("--threads", type=int, default=2)
+    add_tuning_arguments(p)
     p.add_argument("--json", help="write the curves here")
     a = p.parse_args(argv)
     os.environ.setdefault("RMVSNET_NATIVE", "0")

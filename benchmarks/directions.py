@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -60,10 +59,7 @@ def winners(logp: np.ndarray) -> dict[str, np.ndarray]:
 def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--weights", default="shipped", help="GRU weights: 'shipped' or a .pt / Lightning .ckpt file")
-    p.add_argument("--refs", default="1,3", help="reference views of the tuning scenes (default 1,3)")
-    p.add_argument("--out", default=os.path.join(tempfile.gettempdir(), "rmvsnet_confidence"),
-                   help="tuning scenes cache, shared with benchmarks/confidence.py (default: the temporary folder)")
-    p.add_argument("--threads", type=int, default=2)
+    C.add_tuning_arguments(p)
     a = p.parse_args(argv)
     os.environ.setdefault("RMVSNET_NATIVE", "0")
 
@@ -89,15 +85,8 @@ def main(argv: list[str] | None = None) -> dict:
             per_family.setdefault(C.TUNING[seed], []).append(row)
             print(f"seed {seed} ref {r}: " + ", ".join(f"{k} {v:.3f}" for k, v in row.items())
                   + f" ({(time.time() - t0) / 60:.1f} min)", flush=True)
-    table = {f: {k: float(np.mean([row[k] for row in rows])) for k in RULES} for f, rows in per_family.items()}
-    table["mean"] = {k: float(np.mean([table[f][k] for f in per_family])) for k in RULES}
-    print(f"\ntuning scenes {list(C.TUNING)}, refs {refs}, 640x512, 5 views, D = {Q.NUM_DEPTH}: "
-          "within 1 % of the range\n")
-    print("| rule | " + " | ".join(table) + " |")
-    print("|---|" + "---|" * len(table))
-    for k in RULES:
-        print(f"| {k} | " + " | ".join(f"{table[f][k]:.3f}" for f in table) + " |")
-    return table
+    return C.rule_table(per_family, RULES, f"tuning scenes {list(C.TUNING)}, refs {refs}, 640x512, 5 views, "
+                        f"D = {Q.NUM_DEPTH}: within 1 % of the range")
 
 
 if __name__ == "__main__":

@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -120,10 +119,7 @@ def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--models", default="gru,zncc", help="comma-separated models (default gru,zncc)")
     p.add_argument("--scales", action="store_true", help="the two-scale rule instead of the sub-plane rules")
-    p.add_argument("--refs", default="1,3", help="reference views of the tuning scenes (default 1,3)")
-    p.add_argument("--out", default=os.path.join(tempfile.gettempdir(), "rmvsnet_confidence"),
-                   help="tuning scenes and volumes cache, shared with benchmarks/confidence.py")
-    p.add_argument("--threads", type=int, default=2)
+    C.add_tuning_arguments(p)
     a = p.parse_args(argv)
     os.environ.setdefault("RMVSNET_NATIVE", "0")
 
@@ -160,15 +156,8 @@ def main(argv: list[str] | None = None) -> dict:
             print(f"{name} seed {v.seed} ref {v.ref}: " + ", ".join(f"{k} {x:.3f}" for k, x in row.items())
                   + f" ({(time.time() - t0) / 60:.1f} min)", flush=True)
         rules = list(next(iter(per_family.values()))[0])
-        table = {f: {k: float(np.mean([r[k] for r in rows])) for k in rules} for f, rows in per_family.items()}
-        table["mean"] = {k: float(np.mean([table[f][k] for f in per_family])) for k in rules}
-        report[name] = table
-        print(f"\n{name}: tuning scenes {list(C.TUNING)}, refs {refs}, 640x512, 5 views, D = {Q.NUM_DEPTH}: "
-              "within 1 % of the range\n")
-        print("| rule | " + " | ".join(table) + " |")
-        print("|---|" + "---|" * len(table))
-        for k in rules:
-            print(f"| {k} | " + " | ".join(f"{table[f][k]:.3f}" for f in table) + " |")
+        report[name] = C.rule_table(per_family, rules, f"{name}: tuning scenes {list(C.TUNING)}, refs {refs}, "
+                                    f"640x512, 5 views, D = {Q.NUM_DEPTH}: within 1 % of the range")
     return report
 
 
