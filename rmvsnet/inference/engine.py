@@ -299,7 +299,8 @@ def infer(
                 keep = tl.keep
                 index[b, tl.y0 : tl.y1, tl.x0 : tl.x1] = idx[keep]
                 prob[b, tl.y0 : tl.y1, tl.x0 : tl.x1] = torch.exp(best[keep] - lse[keep])
-                depth[b, tl.y0 : tl.y1, tl.x0 : tl.x1] = depth_at_index(depths[b][None], frac[keep][None])[0]
+                depth[b, tl.y0 : tl.y1, tl.x0 : tl.x1] = (depths[b][idx[keep]] if not opts.subplane else
+                                                          depth_at_index(depths[b][None], frac[keep][None])[0])
                 del best, idx, lse, frac
                 num_tiles += 1
     if timings is not None:

@@ -26,7 +26,7 @@ import torch
 from torch import nn
 
 from rmvsnet.errors import InputError
-from rmvsnet.geometry import depth_at_index, intrinsics_scale
+from rmvsnet.geometry import intrinsics_scale
 from rmvsnet.models.cnn3d import DEFAULT_WINDOW, DEFAULT_WINDOW_STRIDE, CostVolumeUNet3D, SlidingWindowUNet3D
 from rmvsnet.models.cost import variance_cost
 from rmvsnet.models.features import FEATURE_STRIDE, FeatureNet
@@ -322,7 +322,7 @@ class RMVSNet(nn.Module):
                 else:  # forward keeping each plane's score, then backward: each plane the mean of its two
                     accumulate_both_directions(sweep, D, acc, images.device)
             best, index, lse = acc.result()
-            depth = depth_at_index(depths, acc.mean_index())
+            depth = acc.depth(depths)
             return {"depth": depth, "prob": torch.exp(best - lse), "index": index}
 
     def _sweep(self, feats: torch.Tensor, K_feat: torch.Tensor, E: torch.Tensor, depths: torch.Tensor,

@@ -24,6 +24,8 @@ from collections.abc import Callable, Iterable, Iterator
 
 import torch
 
+from rmvsnet.geometry import depth_at_index
+
 __all__ = ["DEFAULT_SUBPLANE", "accumulate_both_directions", "lagged_plane_scores", "logsumexp_update",
            "StreamingWinnerTakeAll"]
 
@@ -140,6 +142,16 @@ class StreamingWinnerTakeAll:
         offsets = torch.arange(-self.window, self.window + 1, device=self.best.device, dtype=self.best.dtype)
         w = torch.exp(self.near - self.best[:, None])  # the winner weighs 1; planes not seen weigh 0
         return self.index + (w * offsets[:, None, None]).sum(1) / w.sum(1)
+
+    def depth(self, depths: torch.Tensor) -> torch.Tensor:
+        """Each pixel's depth (B, h, w) over ``depths`` (B, D) ascending: the winning plane's (exactly, for
+        ``window`` 0), else at :meth:`mean_index` in the planes' own spacing
+        (:func:`~rmvsnet.geometry.depth_at_index`)."""
+        if self.index is None:
+            raise RuntimeError("no scores were accumulated")
+        if not self.window:
+            return depths.gather(1, self.index.reshape(self.index.shape[0], -1)).reshape(self.index.shape)
+        return depth_at_index(depths, self.mean_index())
 
     def result(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(best score, best index (long), log-sum-exp), each (B, h, w)."""

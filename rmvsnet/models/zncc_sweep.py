@@ -24,7 +24,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from rmvsnet.errors import InputError
-from rmvsnet.geometry import depth_at_index, intrinsics_scale, warp_to_planes, zncc
+from rmvsnet.geometry import intrinsics_scale, warp_to_planes, zncc
 from rmvsnet.models.rmvsnet import check_mvs_inputs, sweep_order
 from rmvsnet.models.streaming import DEFAULT_SUBPLANE, StreamingWinnerTakeAll
 
@@ -150,5 +150,5 @@ class ZNCCSweep(nn.Module):
             idx = order[s : s + step]
             acc.update(self._scores(gray, K, E, depths[:, idx]) / self.temperature, idx)
         best, index, lse = acc.result()
-        depth = depth_at_index(depths, acc.mean_index())
+        depth = acc.depth(depths)
         return {"depth": depth, "prob": torch.exp(best - lse), "index": index}
