@@ -2,8 +2,9 @@
 # `--weights authors-dtu`) with the GRU's fine-tuning recipe: scenes generated on the fly at the test regime,
 # both sweep directions, lr 1e-4, validated on one tuning scene per benchmark family.
 #   NICE=10 scripts/train_background.sh training/finetune_authors/config.yaml finetune_authors 1
-# It continues from training/finetune_authors/best.pt (step 400 of the first run, weights only: a checkpoint
-# with the optimizer state would be 6.5 MB, too big to commit), with a fresh RMSProp state.
+# It continues from training/finetune_authors/best.pt (weights only: a checkpoint with the optimizer state would
+# be 6.5 MB, too big to commit), with a fresh RMSProp state. best.pt holds step 300 of the second run (eleventh
+# session, validation 0.5611 with both sweeps and sub-plane depth), which started from step 400 of the first.
 # Test regime: whole 320x256 images (80x64 feature maps), D = 128 inverse planes, N = 3, both sweep directions;
 # a fresh scene every 4 samples (seeds 0-39999), so no scene repeats. Validation: tuning seeds 40000+ at
 # 320x256, D = 128, 5 views (never the benchmark's held-out seeds >= 50000).
