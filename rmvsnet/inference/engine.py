@@ -40,7 +40,7 @@ import torch
 from torch import nn
 
 from rmvsnet.errors import InputError
-from rmvsnet.geometry import depth_at_index, intrinsics_crop, intrinsics_scale
+from rmvsnet.geometry import intrinsics_crop, intrinsics_scale
 from rmvsnet.inference.backends import Backend, CropViews, make_backend
 from rmvsnet.inference.memory import MAX_FEATURE_TILE, choose_tile, memory_kw
 from rmvsnet.inference.tiles import DEFAULT_OVERLAP, exact_overlap, round_up, source_window, tile_grid
@@ -136,11 +136,11 @@ def sweep_features(
         direction, chunk: sweep order (:class:`EngineOptions`; a regularizer that does not recur is swept
             d_min → d_max) and planes per step. crop: (y0, y1, x0, x1) feature pixels (all).
         max_planes: stop after this many planes of the sweep order (``"both"``: the first P planes, swept both ways).
-        subplane: K of the mean plane index (:class:`EngineOptions`).
+        subplane: K of the sub-plane depth (:class:`EngineOptions`; 0: the winning plane's depth).
 
     Returns:
-        (best score, best index (long), log-sum-exp, mean plane index over the winner ± K (float)), each
-        (h_crop, w_crop).
+        (best score, best index (long), log-sum-exp, depth), each (h_crop, w_crop); the depth as
+        :meth:`~rmvsnet.models.streaming.StreamingWinnerTakeAll.depth` gives it.
     """
     if direction not in SWEEP_DIRECTIONS:
         raise InputError(f"direction must be one of {SWEEP_DIRECTIONS}, got {direction!r}")
@@ -161,7 +161,7 @@ def sweep_features(
         for idx, scores in sweep(order):
             acc.update(scores, idx)
     best, index, lse = acc.result()
-    return best[0], index[0], lse[0], acc.mean_index()[0]
+    return best[0], index[0], lse[0], acc.depth(depths[None])[0]
 
 
 def _plane_scores(model: nn.Module, views: CropViews, depths: torch.Tensor, backend: Backend, order: torch.Tensor,
@@ -293,15 +293,14 @@ def infer(
         index = torch.empty(B, h, w, dtype=torch.long, device=images.device)
         for b in range(B):
             for tl in tile_grid(h, w, t, o):
-                best, idx, lse, frac = sweep_features(model, feats[b], K_feat[b], E[b], depths[b], backend,
+                best, idx, lse, dep = sweep_features(model, feats[b], K_feat[b], E[b], depths[b], backend,
                                                       opts.direction, opts.chunk, tl.crop, opts.max_planes,
                                                       opts.subplane)
                 keep = tl.keep
                 index[b, tl.y0 : tl.y1, tl.x0 : tl.x1] = idx[keep]
                 prob[b, tl.y0 : tl.y1, tl.x0 : tl.x1] = torch.exp(best[keep] - lse[keep])
-                depth[b, tl.y0 : tl.y1, tl.x0 : tl.x1] = (depths[b][idx[keep]] if not opts.subplane else
-                                                          depth_at_index(depths[b][None], frac[keep][None])[0])
-                del best, idx, lse, frac
+                depth[b, tl.y0 : tl.y1, tl.x0 : tl.x1] = dep[keep]
+                del best, idx, lse, dep
                 num_tiles += 1
     if timings is not None:
         end = (time.perf_counter(), time.process_time())
