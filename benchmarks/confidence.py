@@ -62,10 +62,11 @@ def window_mass(logp: np.ndarray, index: np.ndarray, k: int) -> np.ndarray:
     return np.take_along_axis(c, hi[None], 0)[0] - np.take_along_axis(c, lo[None], 0)[0]
 
 
-def sweep_scores(model, scene, ref: int, num_views: int, directions=("forward",)):
+def sweep_scores(model, scene, ref: int, num_views: int, directions=("forward",), scale: float = 1.0):
     """(scores (len(directions), D, h, w) float64 of each sweep direction's full volume, ViewDepth) of one
-    reference view: ``estimate_view_depth`` with the engine replaced by the full-volume forward; the view's
-    depth/prob/index are the winner of the directions' mean scores (the engine's ``"both"`` for both)."""
+    reference view: ``estimate_view_depth`` (images resized by ``scale``) with the engine replaced by the
+    full-volume forward; the view's depth/prob/index are the winner of the directions' mean scores (the
+    engine's ``"both"`` for both)."""
     import torch
 
     import rmvsnet.pipeline.depth as PD
@@ -81,7 +82,8 @@ def sweep_scores(model, scene, ref: int, num_views: int, directions=("forward",)
     saved = PD._infer
     PD._infer = full_volumes
     try:
-        vd = PD.estimate_view_depth(scene, ref, model, PD.DepthOptions(num_views=num_views, num_depth=Q.NUM_DEPTH))
+        vd = PD.estimate_view_depth(scene, ref, model, PD.DepthOptions(num_views=num_views, num_depth=Q.NUM_DEPTH,
+                                                                       scale=scale))
     finally:
         PD._infer = saved
     return got["scores"], vd

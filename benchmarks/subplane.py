@@ -68,17 +68,18 @@ def soft_index(logp: np.ndarray, index: np.ndarray, k: int) -> np.ndarray:
 
 
 def depth_at(planes: np.ndarray, frac: np.ndarray) -> np.ndarray:
-    """Depth at fractional plane indices ``frac`` (h, w) of ascending ``planes`` (D,), linear in 1/d between planes.
+    """Depth at fractional plane indices ``frac`` (h, w) of ascending ``planes`` (D,), in the planes' own spacing
+    (:func:`rmvsnet.geometry.depth_at_index`).
 
     Example:
         >>> round(float(depth_at(np.array([1.0, 2.0]), np.array([0.5]))[0]), 4)  # 1 / mean(1, 1/2)
         1.3333
     """
-    D = planes.shape[0]
-    f = np.clip(frac, 0, D - 1)
-    lo = np.minimum(np.floor(f).astype(int), D - 2)
-    t = f - lo
-    return 1 / ((1 - t) / planes[lo] + t / planes[lo + 1])
+    import torch
+
+    from rmvsnet.geometry import depth_at_index
+
+    return depth_at_index(torch.from_numpy(planes)[None], torch.from_numpy(np.asarray(frac, float))[None])[0].numpy()
 
 
 def subplane_depths(logp: np.ndarray, planes: np.ndarray) -> dict[str, np.ndarray]:
@@ -90,29 +91,10 @@ def subplane_depths(logp: np.ndarray, planes: np.ndarray) -> dict[str, np.ndarra
 
 
 def half_scale_scores(model, scene, ref: int, direction: str) -> np.ndarray:
-    """Mean scores (D, h/2, w/2) float64 of the sweeps of ``direction`` on the view at half size (as
-    :func:`confidence.sweep_scores`, with ``DepthOptions(scale=0.5)``)."""
-    import torch
-
-    import rmvsnet.pipeline.depth as PD
-
+    """Mean scores (D, h/2, w/2) float64 of the sweeps of ``direction`` on the view at half size
+    (:func:`confidence.sweep_scores` with ``scale=0.5``)."""
     dirs = ("forward", "backward") if direction == "both" else (direction,)
-    got = {}
-
-    def full_volumes(model_, imgs, K, E, hyp, opts, where):
-        vols = model_.forward(imgs, K, E, hyp, dirs).double()  # (n, 1, D, h, w)
-        got["scores"] = vols[:, 0].mean(0).numpy()
-        best, index = torch.log_softmax(vols.mean(0), 1).max(1)
-        return {"depth": hyp[0][index], "prob": best.exp().to(hyp.dtype), "index": index}
-
-    saved = PD._infer
-    PD._infer = full_volumes
-    try:
-        PD.estimate_view_depth(scene, ref, model, PD.DepthOptions(num_views=Q.SCENE_VIEWS, num_depth=Q.NUM_DEPTH,
-                                                                  scale=0.5))
-    finally:
-        PD._infer = saved
-    return got["scores"]
+    return C.sweep_scores(model, scene, ref, Q.SCENE_VIEWS, dirs, scale=0.5)[0].mean(0)
 
 
 def main(argv: list[str] | None = None) -> dict:
