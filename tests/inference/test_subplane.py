@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from _compare import assert_same_winner
 from _rigs import one_thread, random_model, ring_rig, window_mean_index  # noqa: F401 - one_thread is autouse
 
 from rmvsnet.errors import InputError
@@ -102,9 +103,11 @@ def test_engine_subplane_equals_the_full_volume():
     want = depth_at_index(depths, window_mean_index(logits, DEFAULT_SUBPLANE))
     got = infer(model, images, K, E, depths, backend="torch", direction="both", chunk=2, tile=32,
                 overlap=exact_overlap(model, 9))
+    # two code paths (tiled streaming vs the full volume): the same winner, or a near-tie rounding swapped
+    assert_same_winner(got["index"], logits.argmax(1), logits, 1e-9, "engine vs full volume")
     same = got["index"] == logits.argmax(1)
-    assert float(same.double().mean()) == 1.0
-    err = float((got["depth"] - want).abs().max())
+    assert float(same.double().mean()) >= 0.995
+    err = float((got["depth"] - want)[same].abs().max())
     print(f"engine sub-plane depth vs the full volume: largest difference {err:.2e}")
     assert err <= 1e-9 * (3.0 - 0.8)
     plane = infer(model, images, K, E, depths, backend="torch", direction="both", chunk=2, subplane=0)

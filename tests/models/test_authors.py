@@ -262,7 +262,7 @@ def test_streaming_infer_equals_softmax_of_forward(direction, plane_scene):
     clear = (top2[:, 0] - top2[:, 1]) > 1e-9  # ties aside (none expected in float64)
     assert clear.float().mean() > 0.99
     assert bool((out["index"] == logits.argmax(1))[clear].all())
-    torch.testing.assert_close(out["depth"], subplane_depth(logits, depths), rtol=0, atol=1e-9)
+    torch.testing.assert_close(out["depth"][clear], subplane_depth(logits, depths)[clear], rtol=0, atol=1e-9)
     # float64, same scores: the online log-sum-exp agrees with the softmax to rounding
     torch.testing.assert_close(out["prob"], prob.max(1).values, rtol=1e-9, atol=1e-12)
 

@@ -44,7 +44,8 @@ def test_streaming_matches_full_volume(model_and_inputs, direction, chunk):
     assert_same_winner(out["index"], index_full, full, 1e-9, f"{direction}/{chunk}")
     assert torch.allclose(out["prob"], prob_full, atol=1e-5, rtol=0)
     # the depth at the mean plane index over the winner ± DEFAULT_SUBPLANE planes, as over the full volume
-    assert_close(out["depth"], subplane_depth(full, depths), 1e-9, f"{direction}/{chunk} depth")
+    same = out["index"] == index_full  # where the winners agree (not at a near-tie), the same window
+    assert_close(out["depth"][same], subplane_depth(full, depths)[same], 1e-9, f"{direction}/{chunk} depth")
     # probabilities actually vary (the comparison is not between constants)
     assert float(prob_full.max() - prob_full.min()) > 1e-3
 
@@ -62,8 +63,9 @@ def test_both_directions_streamed_equal_the_mean_of_the_two_full_volumes(model_a
     assert torch.allclose(out["prob"], prob_full, atol=1e-9, rtol=0)
     ref = model.infer(images, K, E, depths, direction="both", streaming=False)
     assert torch.allclose(out["prob"], ref["prob"], atol=1e-9, rtol=0)
-    assert_close(out["depth"], subplane_depth(full, depths), 1e-9, f"both/{chunk} depth")
-    assert_close(ref["depth"], subplane_depth(full, depths), 1e-9, f"both/{chunk} depth, full volumes")
+    same = (out["index"] == index_full) & (ref["index"] == index_full)
+    assert_close(out["depth"][same], subplane_depth(full, depths)[same], 1e-9, f"both/{chunk} depth")
+    assert_close(ref["depth"][same], subplane_depth(full, depths)[same], 1e-9, f"both/{chunk} depth, full volumes")
     if model.regularizer.recurrent:  # the mean is not either sweep alone (the test is not vacuous)
         fwd = model.infer(images, K, E, depths, direction="forward")
         assert float((out["prob"] - fwd["prob"]).abs().max()) > 1e-3
@@ -98,7 +100,8 @@ def test_full_volume_infer_equals_streaming(model_and_inputs):
         scores = model(images, K, E, depths)[0]
     assert_same_winner(a["index"], b["index"], scores, 1e-9, "streaming vs volume")
     assert torch.allclose(a["prob"], b["prob"], atol=1e-10)
-    assert_close(a["depth"], b["depth"], 1e-9, "streaming vs volume depth")
+    same = a["index"] == b["index"]
+    assert_close(a["depth"][same], b["depth"][same], 1e-9, "streaming vs volume depth")
 
 
 def test_cnn3d_full_volume_infer(plane_scene):
@@ -114,7 +117,8 @@ def test_cnn3d_full_volume_infer(plane_scene):
     prob, index = torch.softmax(logits, 1).max(1)
     assert_same_winner(out["index"], index, logits, 1e-9, "cnn3d")
     assert torch.allclose(out["prob"], prob, atol=1e-10)
-    assert_close(out["depth"], subplane_depth(logits, depths), 1e-9, "cnn3d depth")
+    same = out["index"] == index
+    assert_close(out["depth"][same], subplane_depth(logits, depths)[same], 1e-9, "cnn3d depth")
 
 
 def test_float32_model_accepts_float64_cameras(plane_scene):

@@ -60,7 +60,8 @@ def test_zncc_streaming_equals_volume_and_chunks(plane_scene):
         out = sweep.infer(s.images, s.K, s.E, depths, direction=direction, chunk=chunk)
         assert_same_winner(out["index"], index, vol, 1e-9, f"zncc {direction}/{chunk}")
         assert torch.allclose(out["prob"], prob, atol=1e-10)
-        assert_close(out["depth"], subplane_depth(vol, depths), 1e-9, f"zncc {direction}/{chunk} depth")
+        same = out["index"] == index
+        assert_close(out["depth"][same], subplane_depth(vol, depths)[same], 1e-9, f"zncc {direction}/{chunk} depth")
 
 
 def test_zncc_sweep_on_generated_scene(tmp_path):
