@@ -83,6 +83,12 @@ class PooledViews:
         return cov, prec
 
 
+def at_bound(T: float, bounds=T_BOUNDS) -> bool:
+    """Whether a chosen T sits at an end of the search (within 1 %): then no temperature matched the curves, and
+    the one found only says which way the candidate was off."""
+    return not bounds[0] * 1.01 < T < bounds[1] / 1.01
+
+
 def choose_temperature(pooled: PooledViews, target: np.ndarray, thresholds=THRESHOLDS,
                        bounds=T_BOUNDS) -> float:
     """The T in ``bounds`` whose precision curve is nearest ``target`` (least squares over ``thresholds``; a
@@ -154,6 +160,10 @@ def main(argv: list[str] | None = None) -> int:
                    help="the reference's sweep (default: --direction)")
     p.add_argument("--regularizer", default="gru",
                    help="the candidate's and the reference's regularizer (default gru; spatial, wta: the ablations)")
+    p.add_argument("--reference-regularizer",
+                   help="the reference's regularizer when it differs (default: --regularizer), e.g. gru to match "
+                        "a cnn3d candidate to the shipped GRU's curve when cnn3d's own shipped weights are too "
+                        "poor a reference")
     a = p.parse_args(argv)
     os.environ.setdefault("RMVSNET_NATIVE", "0")  # the volumes are captured on the torch backend, as the lab's
 
@@ -171,8 +181,9 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--thresholds {a.thresholds!r} / --refs {a.refs!r}: expected comma lists of numbers")
     try:
         candidate = W.load_weights_option(a.regularizer, a.candidate)
-        reference = (W.load_pretrained(a.regularizer) if a.reference == "shipped"
-                     else W.load_weights_option(a.regularizer, a.reference))
+        ref_reg = a.reference_regularizer or a.regularizer
+        reference = (W.load_pretrained(ref_reg) if a.reference == "shipped"
+                     else W.load_weights_option(ref_reg, a.reference))
         meta_in = source_meta(a.candidate)
     except InputError as e:
         print(f"calibrate_weights: error: {e}", file=sys.stderr)
@@ -180,7 +191,7 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(a.cache)
     t0 = time.time()
     scenes = C.tuning_scenes(out)
-    ref_tag = (a.regularizer if a.reference == "shipped" else "reference") + f"-{C.weights_digest(reference)}"
+    ref_tag = (ref_reg if a.reference == "shipped" else "reference") + f"-{C.weights_digest(reference)}"
     cand_tag = f"candidate-{C.weights_digest(candidate)}"
     ref_dir = a.reference_direction or a.direction
     ref_views = PooledViews(C.tuning_views(reference, ref_tag, scenes, refs, out, ref_dir))
@@ -197,11 +208,16 @@ def main(argv: list[str] | None = None) -> int:
                  thresholds)
     print(f"temperature T = {T:.4f} (scores x {1 / T:.4f}); precision curve rms difference from the reference "
           f"{rms['before']:.4f} -> {rms['after']:.4f}")
+    if at_bound(T):
+        print(f"calibrate_weights: error: T = {T:.4f} is at the search bound {T_BOUNDS}: no temperature brings the "
+              "candidate's precision curve near the reference's (a reference far worse or better than the "
+              "candidate? try --reference-regularizer gru); nothing written", file=sys.stderr)
+        return 1
 
     calibrated = W.scale_scores(candidate, 1 / T)
     meta = {"temperature": T, "score_factor": 1 / T, "calibrated_from": os.fspath(a.candidate), "source": meta_in,
             "reference": (a.reference if a.reference != "shipped"
-                          else f"shipped {a.regularizer} (rmvsnet_{a.regularizer}.pt)"),
+                          else f"shipped {ref_reg} (rmvsnet_{ref_reg}.pt)"),
             "direction": a.direction, "reference_direction": ref_dir,
             "chosen_on": {"seeds": list(C.TUNING), "families": list(C.TUNING.values()), "refs": refs,
                           "size": list(Q.SIZE), "views": Q.SCENE_VIEWS, "num_depth": Q.NUM_DEPTH},

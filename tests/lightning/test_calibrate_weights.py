@@ -51,3 +51,21 @@ def test_recovers_the_temperature_that_maps_candidate_onto_reference():
     assert T == pytest.approx(0.6, rel=0.02)
     assert np.nanmax(np.abs(cand.curve(T)[1] - target)) < 0.005
     assert math.isclose(calib.choose_temperature(ref, target), 1.0, rel_tol=0.02)
+
+
+def test_a_reference_no_temperature_reaches_ends_at_a_bound():
+    """A reference far less precise than the candidate at every threshold (its right pixels are a coin toss): no
+    T brings the curves together, the search runs to its lower end, and ``at_bound`` flags it (the script then
+    writes nothing); the matched case above is not flagged."""
+    rng = np.random.default_rng(2)
+    D, n = 48, 40000
+    sharp = rng.gamma(2.0, 1.5, size=n)
+    s = rng.normal(size=(D, n))
+    s[0] += sharp * 2.5
+    good = rng.random(n) < 1 / (1 + np.exp(-(sharp - 2.0)))
+    cand = calib.PooledViews(_views(s, good))
+    poor = calib.PooledViews(_views(s, rng.random(n) < 0.3))  # same confidences, 30 % right whatever they say
+    T = calib.choose_temperature(cand, poor.curve(1.0)[1])
+    print(f"chosen T {T:.4f}, bounds {calib.T_BOUNDS}")
+    assert calib.at_bound(T) and T < 0.21
+    assert not calib.at_bound(calib.choose_temperature(cand, cand.curve(1.0)[1]))
