@@ -49,12 +49,13 @@ PROB_THRESHOLD = 0.3
 CURVE_THRESHOLDS = (0.1, 0.2, 0.3, 0.4, 0.5)
 REPO = Path(__file__).resolve().parents[1]
 DTU_DIR = REPO.parent / "shared" / "realdata" / "dtu_scan65_12v"
-DEFAULT_MODELS = "gru,gru-2d,spatial,wta,cnn3d,zncc,authors-dtu"
+DEFAULT_MODELS = "gru,gru-2d,spatial,wta,cnn3d,zncc,authors-dtu,authors-synthetic"
 LABELS = {
     "gru": "gru (shipped)", "gru-2d": "gru, 2D = 384 planes", "spatial": "spatial", "wta": "wta",
     "cnn3d": "cnn3d (MVSNet 3D U-Net)", "cnn3d-window": "cnn3d-window (its U-Net on 64-plane windows, stride 32)",
     "cnn3d-window16": "cnn3d-window, stride 16",
     "zncc": "zncc (7x7 sweep)", "authors-dtu": "authors-dtu (DTU-trained)",
+    "authors-synthetic": "authors-synthetic (authors-dtu fine-tuned on generated scenes)",
     "candidate": "candidate (--weights)", "opencv-sgbm": "OpenCV StereoSGBM (holes filled)",
 }
 
@@ -247,6 +248,8 @@ def load_model(name: str, weights: str | None, candidate_model: str = "gru"):
         if "authors-dtu" not in getattr(W, "SHIPPED", {}) or loader is None:
             raise LookupError("rmvsnet.weights does not know 'authors-dtu' yet")
         return loader("gru", "authors-dtu")
+    if name in getattr(W, "NAMED_WEIGHTS", ()) and loader is not None:  # e.g. authors-synthetic
+        return loader("gru", name)
     if name == "cnn3d-window16":  # the sliding window at stride 16 (the middle 16 planes of each window kept)
         from rmvsnet.models import build_model
 

@@ -248,7 +248,8 @@ def add_depth_arguments(p: argparse.ArgumentParser, upsample: int = 1) -> None:
     p.add_argument("--uniform-depth", action="store_true", help="uniform instead of inverse-depth hypotheses")
     p.add_argument("--regularizer", choices=REGULARIZERS, default="gru", help="cost regularizer")
     p.add_argument("--weights", help="weights file (.pt or Lightning .ckpt), or 'authors-dtu' (the R-MVSNet "
-                   "authors' DTU-trained network, shipped); default: the shipped ones of --regularizer")
+                   "authors' DTU-trained network, shipped) or 'authors-synthetic' (that network fine-tuned on "
+                   "generated scenes, shipped); default: the shipped ones of --regularizer")
     p.add_argument("--refine", action=argparse.BooleanOptionalAction, default=True,
                    help="variational depth refinement")
     p.add_argument("--upsample", type=int_range(1, MAX_UPSAMPLE), default=upsample,

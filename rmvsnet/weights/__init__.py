@@ -11,9 +11,11 @@ that a Lightning checkpoint may hold. A file that needs anything else is refused
 tensors-only weights file. A state dict is checked before it reaches the model: a mapping of the model's
 keys to tensors of its shapes, all finite (NaN weights would give a plausible-looking depth = d_min map).
 
-Shipped: the project's own GRU and ablation weights, and ``rmvsnet_authors_dtu.pt``, the R-MVSNet authors'
+Shipped: the project's own GRU and ablation weights, ``rmvsnet_authors_dtu.pt``, the R-MVSNet authors'
 DTU-trained weights of their released architecture (:class:`rmvsnet.models.authors.AuthorsRMVSNet`),
-converted by ``scripts/convert_authors_weights.py``; MIT licence and attribution in ``LICENSE.authors_dtu``.
+converted by ``scripts/convert_authors_weights.py``, and ``rmvsnet_authors_synthetic.pt``, those weights
+fine-tuned on the generated scenes (``--weights authors-synthetic``); MIT licence and attribution of both in
+``LICENSE.authors_dtu``.
 """
 
 from __future__ import annotations
@@ -43,8 +45,11 @@ SHIPPED = {"gru": "rmvsnet_gru.pt", "spatial": "rmvsnet_spatial.pt", "wta": "rmv
 #: models that run another's network and load its weights: the sliding-window U-Net is cnn3d's, windowed at
 #: test time (as the paper did); weights of either name load into both
 SAME_WEIGHTS = {"cnn3d-window": "cnn3d"}
-#: names ``--weights`` takes instead of a path: shipped weights of a model that ``--regularizer`` does not name
-NAMED_WEIGHTS = ("authors-dtu",)
+#: names ``--weights`` takes instead of a path: shipped weights of a model that ``--regularizer`` does not name,
+#: each the model it loads into and its file. ``authors-dtu``: the authors' release, converted; ``authors-synthetic``:
+#: those weights fine-tuned on the generated scenes at the test regime and temperature-calibrated (its meta says how)
+NAMED_WEIGHTS = {"authors-dtu": ("authors-dtu", "rmvsnet_authors_dtu.pt"),
+                 "authors-synthetic": ("authors-dtu", "rmvsnet_authors_synthetic.pt")}
 # keys of the authors' PyTorch port (a plain state dict), to point at the converter
 _AUTHORS_PORT_KEYS = ("feature_extractor.conv0_1.0.weight", "gru1.gate_conv.weight")
 #: the types besides tensors and plain containers that a Lightning checkpoint may hold and that are safe to
@@ -330,21 +335,24 @@ def _declared_model(path: Path) -> str | None:
 def load_weights_option(regularizer: str = "gru", weights: str | None = None) -> torch.nn.Module:
     """The model that ``--regularizer`` and ``--weights`` select, in eval mode.
 
-    ``weights`` is None (the shipped weights of ``regularizer``), a name of :data:`NAMED_WEIGHTS` (that
-    model's shipped weights; ``regularizer`` must be left at "gru") or a path; a weights file of a named
+    ``weights`` is None (the shipped weights of ``regularizer``), a name of :data:`NAMED_WEIGHTS` (those shipped
+    weights in their model; ``regularizer`` must be left at "gru") or a path; a weights file of a named
     model (the converted authors' weights, or a checkpoint of their fine-tuned model) loads as that model
     whatever ``regularizer`` says.
 
     Example:
         >>> load_weights_option("gru", "authors-dtu").regularizer_name
         'authors-dtu'
+        >>> load_weights_option("gru", "authors-synthetic").regularizer_name
+        'authors-dtu'
     """
     if weights in NAMED_WEIGHTS:
         if regularizer != "gru":
             raise InputError(f"--weights {weights} is a model of its own; leave out --regularizer {regularizer}")
-        return load_pretrained(weights)
+        model, file = NAMED_WEIGHTS[weights]
+        return load_pretrained(model, Path(__file__).with_name(file))
     if weights is not None and Path(weights).is_file():
         declared = _declared_model(Path(weights))
-        if declared in NAMED_WEIGHTS:
+        if declared in {model for model, _ in NAMED_WEIGHTS.values()}:
             return load_pretrained(declared, weights)
     return load_pretrained(regularizer, weights)

@@ -278,9 +278,61 @@ def test_authors_weights_on_a_generated_scene(tmp_path):
     scene = Scene.from_folder(root)
     opts = DepthOptions(num_views=5, num_depth=48, refine=False)
     authors = mean_metrics(evaluate_scene_depths(scene, load_pretrained("authors-dtu"), opts, views=[0, 2, 4]))
+    tuned = mean_metrics(evaluate_scene_depths(scene, load_weights_option("gru", "authors-synthetic"), opts,
+                                               views=[0, 2, 4]))
     torch.manual_seed(0)
     random = mean_metrics(evaluate_scene_depths(scene, AuthorsRMVSNet().eval(), opts, views=[0, 2, 4]))
-    print("authors", authors, "random", random)
+    print("authors", authors, "fine-tuned", tuned, "random", random)
     # measured (ring seeds 9100-9102, views 0/2/4): authors 0.65-0.73, random weights 0.04-0.14 within 2 intervals
     assert authors["within_2_interval"] > 0.5
     assert authors["within_2_interval"] > random["within_2_interval"] + 0.3
+    assert tuned["within_2_interval"] > random["within_2_interval"] + 0.3
+
+
+def test_cli_depth_with_the_fine_tuned_authors_weights(tmp_path, capsys):
+    """``rmvsnet depth SCENE --weights authors-synthetic`` through the CLI: maps written, and the view's record
+    names the authors' architecture with weights other than the release's."""
+    import json
+
+    from rmvsnet.cli import main
+    from rmvsnet.data.synthetic import generate_scene
+
+    root = generate_scene(tmp_path / "s", seed=9101, num_views=4, size=(160, 128), kind="ring", num_depth=32,
+                          gt_points=2000)
+    models = {}
+    for name in ("authors-synthetic", "authors-dtu"):
+        out = tmp_path / name
+        rc = main(["depth", str(root), "-o", str(out), "--weights", name, "--no-refine", "--ref", "0",
+                   "--num-depth", "32", "--views", "3"])
+        err = capsys.readouterr().err
+        assert rc == 0, err
+        assert (out / "depths" / "00000000_init.pfm").is_file() and (out / "depths" / "00000000_init.png").is_file()
+        models[name] = json.loads((out / "depths" / "00000000_record.json").read_text())["model"]
+    assert models["authors-synthetic"]["name"] == models["authors-dtu"]["name"] == "authors-dtu"
+    assert models["authors-synthetic"]["architecture"] == models["authors-dtu"]["architecture"]
+    assert models["authors-synthetic"]["weights"] != models["authors-dtu"]["weights"]
+
+
+def test_fine_tuned_authors_weights_ship(tmp_path):
+    """``--weights authors-synthetic``: the authors' network with their DTU weights fine-tuned on generated scenes
+    and temperature-calibrated, shipped beside the release and loading into the same architecture."""
+    from rmvsnet.weights import NAMED_WEIGHTS
+
+    assert NAMED_WEIGHTS["authors-synthetic"][0] == "authors-dtu"
+    tuned = load_weights_option("gru", "authors-synthetic")
+    assert isinstance(tuned, AuthorsRMVSNet) and not tuned.training
+    path = shipped_path("authors-dtu").with_name(NAMED_WEIGHTS["authors-synthetic"][1])
+    raw = torch.load(path, map_location="cpu", weights_only=True)
+    assert raw["regularizer"] == "authors-dtu"
+    release = load_pretrained("authors-dtu").state_dict()
+    got = tuned.state_dict()
+    assert set(got) == set(release)
+    # trained: every layer kind moved from the release (the features and the GRU cells, not only the score conv)
+    moved = [k for k in got if not torch.allclose(got[k], release[k], rtol=0, atol=1e-6)]
+    assert any(".feature_net." in k for k in moved) and any(".regularizer.cells." in k for k in moved), moved[:5]
+    meta = raw["meta"]
+    assert 0.2 < meta["temperature"] < 5.0 and "training" in meta
+    assert meta["chosen_on"]["seeds"] == [40010, 40011, 40012, 40013, 40014]  # tuning seeds, never held-out ones
+    assert (ROOT / "rmvsnet" / "weights" / "LICENSE.authors_dtu").read_text().count(path.name) >= 1
+    with pytest.raises(InputError, match="model of its own"):
+        load_weights_option("spatial", "authors-synthetic")
