@@ -283,7 +283,8 @@ def test_authors_weights_on_a_generated_scene(tmp_path):
     torch.manual_seed(0)
     random = mean_metrics(evaluate_scene_depths(scene, AuthorsRMVSNet().eval(), opts, views=[0, 2, 4]))
     print("authors", authors, "fine-tuned", tuned, "random", random)
-    # measured (ring seeds 9100-9102, views 0/2/4): authors 0.65-0.73, random weights 0.04-0.14 within 2 intervals
+    # measured (ring seeds 9100-9102, views 0/2/4): authors 0.65-0.73, random weights 0.04-0.14 within 2 intervals;
+    # seed 9100: authors 0.677, authors-synthetic 0.754, random 0.063
     assert authors["within_2_interval"] > 0.5
     assert authors["within_2_interval"] > random["within_2_interval"] + 0.3
     assert tuned["within_2_interval"] > random["within_2_interval"] + 0.3
@@ -313,7 +314,7 @@ def test_cli_depth_with_the_fine_tuned_authors_weights(tmp_path, capsys):
     assert models["authors-synthetic"]["weights"] != models["authors-dtu"]["weights"]
 
 
-def test_fine_tuned_authors_weights_ship(tmp_path):
+def test_fine_tuned_authors_weights_ship():
     """``--weights authors-synthetic``: the authors' network with their DTU weights fine-tuned on generated scenes
     and temperature-calibrated, shipped beside the release and loading into the same architecture."""
     from rmvsnet.weights import NAMED_WEIGHTS
