@@ -14,7 +14,8 @@ def add_parser(sub) -> None:
     p.add_argument("-o", "--out", default="demo_out", help="output folder")
     p.add_argument("--seed", type=SEED, default=7, help="scene seed")
     p.add_argument("--kind", choices=("ring", "walk"), default="ring", help="scene kind (see rmvsnet synth --help)")
-    p.add_argument("--weights", help="weights file (default: the shipped ones)")
+    p.add_argument("--weights", help="weights file, or a shipped network: 'authors-dtu', 'authors-synthetic' "
+                   "(default: the shipped GRU weights)")
     p.add_argument("--no-refine", action="store_true", help="skip the variational refinement")
     p.add_argument("--json", action="store_true", help="print the metrics as one JSON line")
     add_engine_arguments(p)

@@ -40,12 +40,14 @@ def run_demo(out: str | Path, cfg: DemoConfig | None = None, weights: str | None
     from rmvsnet.pipeline.depth import read_view_depth
     from rmvsnet.pipeline.evaluation import depth_metrics, evaluate_clouds
     from rmvsnet.pipeline.pointcloud import read_ply
-    from rmvsnet.weights import load_pretrained
+    from rmvsnet.weights import load_weights_option
 
     cfg = cfg or DemoConfig()
     out = Path(out)
     scene_dir = out / "scene"
-    model = load_pretrained(cfg.regularizer, weights)  # a bad weights file fails before any compute
+    # a path, or a shipped name (authors-dtu, authors-synthetic) as rmvsnet depth takes; a bad weights file fails
+    # before any compute
+    model = load_weights_option(cfg.regularizer, weights)
     if not (scene_dir / "pair.txt").exists():
         generate_scene(scene_dir, seed=cfg.seed, num_views=cfg.views, size=cfg.size, kind=cfg.kind,
                        num_depth=cfg.num_depth)

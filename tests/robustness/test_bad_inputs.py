@@ -455,6 +455,20 @@ def test_demo_bad_weights_on_existing_scene(template, tmp_path, capsys):
     assert_user_error(rc, err, w, tmp_path / "demo" / "reconstruction")
 
 
+def test_demo_takes_the_named_weights_that_depth_takes(template, tmp_path, capsys):
+    """``rmvsnet demo --weights authors-synthetic`` runs the authors' network, as ``rmvsnet depth`` does (demo read
+    only weights files before)."""
+    import json
+
+    shutil.copytree(template, tmp_path / "demo" / "scene")
+    rc, out, err = run_cli(capsys, ["demo", "-o", tmp_path / "demo", "--weights", "authors-synthetic", "--no-refine",
+                                    "--json"])
+    assert rc == 0, err
+    assert 0 < json.loads(out.strip().splitlines()[-1])["fscore"] <= 1
+    records = sorted((tmp_path / "demo").rglob("*_record.json"))
+    assert records and all(json.loads(r.read_text())["model"]["name"] == "authors-dtu" for r in records)
+
+
 # ----------------------------------------------------------------------------- the dispatcher itself
 
 
