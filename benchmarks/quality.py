@@ -244,11 +244,9 @@ def load_model(name: str, weights: str | None, candidate_model: str = "gru"):
     loader = getattr(W, "load_weights_option", None)
     if name == "candidate":
         return loader(candidate_model, weights) if loader else W.load_pretrained(candidate_model, weights)
-    if name == "authors-dtu":
-        if "authors-dtu" not in getattr(W, "SHIPPED", {}) or loader is None:
-            raise LookupError("rmvsnet.weights does not know 'authors-dtu' yet")
-        return loader("gru", "authors-dtu")
-    if name in getattr(W, "NAMED_WEIGHTS", ()) and loader is not None:  # e.g. authors-synthetic
+    if name.startswith("authors-"):  # the shipped weights --weights names (authors-dtu, authors-synthetic)
+        if name not in getattr(W, "NAMED_WEIGHTS", ()) or loader is None:
+            raise LookupError(f"rmvsnet.weights does not know {name!r} yet")
         return loader("gru", name)
     if name == "cnn3d-window16":  # the sliding window at stride 16 (the middle 16 planes of each window kept)
         from rmvsnet.models import build_model

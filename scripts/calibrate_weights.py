@@ -159,7 +159,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--reference-direction", choices=("both", "forward"),
                    help="the reference's sweep (default: --direction)")
     p.add_argument("--regularizer", default="gru",
-                   help="the candidate's and the reference's regularizer (default gru; spatial, wta: the ablations)")
+                   help="the candidate's regularizer, and the reference's unless --reference-regularizer "
+                        "(default gru; spatial, wta, cnn3d: the ablations)")
     p.add_argument("--reference-regularizer",
                    help="the reference's regularizer when it differs (default: --regularizer), e.g. gru to match "
                         "a cnn3d candidate to the shipped GRU's curve when cnn3d's own shipped weights are too "

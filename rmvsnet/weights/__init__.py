@@ -48,7 +48,7 @@ SAME_WEIGHTS = {"cnn3d-window": "cnn3d"}
 #: names ``--weights`` takes instead of a path: shipped weights of a model that ``--regularizer`` does not name,
 #: each the model it loads into and its file. ``authors-dtu``: the authors' release, converted; ``authors-synthetic``:
 #: those weights fine-tuned on the generated scenes at the test regime and temperature-calibrated (its meta says how)
-NAMED_WEIGHTS = {"authors-dtu": ("authors-dtu", "rmvsnet_authors_dtu.pt"),
+NAMED_WEIGHTS = {"authors-dtu": ("authors-dtu", SHIPPED["authors-dtu"]),
                  "authors-synthetic": ("authors-dtu", "rmvsnet_authors_synthetic.pt")}
 # keys of the authors' PyTorch port (a plain state dict), to point at the converter
 _AUTHORS_PORT_KEYS = ("feature_extractor.conv0_1.0.weight", "gru1.gate_conv.weight")
