@@ -128,10 +128,13 @@ def main(argv: list[str] | None = None) -> dict:
                 rec = work / "runs" / tag[m] / f"{fam}_{seed}"
                 cmd = [str(Path(sys.executable).with_name("rmvsnet")), "reconstruct", str(scene_dir), "-o", str(rec),
                        "--threads", str(a.threads), *model_args(m, a.weights, a.candidate_model)]
-                t0 = time.time()
+                timing = rec / "clouds_wall_s.txt"  # the run's wall seconds, kept for a re-run that reuses it
                 if not (rec / "fused.ply").exists():
+                    t0 = time.time()
                     subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
-                s = score_run(scene_dir, rec) | {"wall_s": time.time() - t0}
+                    timing.write_text(f"{time.time() - t0:.1f}\n")
+                wall = float(timing.read_text()) if timing.exists() else float("nan")
+                s = score_run(scene_dir, rec) | {"wall_s": wall}
                 rows[m][f"{fam}_{seed}"] = s
                 print(f"{m:18s} {fam:8s} {seed}  F {s['tau_0.005']['fscore']:.3f} / {s['tau_0.01']['fscore']:.3f}"
                       f"  depth {s['depth_within_1pct']:.3f}  {s['wall_s']:.0f} s", flush=True)
@@ -147,9 +150,10 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 def print_table(report: dict, models: list[str], fams: list[str]) -> None:
-    """One row per model: F at 0.5 % / 1 % per family (mean over its scenes), the mean, depth within 1 %."""
-    print("\n| model | " + " | ".join(fams) + " | **mean F** | depth within 1 % |")
-    print("|---|" + "---|" * (len(fams) + 2))
+    """One row per model: F at 0.5 % / 1 % per family (mean over its scenes), the mean, depth within 1 %, and
+    the median wall seconds of a reconstruction."""
+    print("\n| model | " + " | ".join(fams) + " | **mean F** | depth within 1 % | wall s per scene (median) |")
+    print("|---|" + "---|" * (len(fams) + 3))
     for m in models:
         r = report["rows"][m]
         cells, f5, f10 = [], [], []
@@ -161,7 +165,9 @@ def print_table(report: dict, models: list[str], fams: list[str]) -> None:
             f10.append(a10)
             cells.append(f"{a5:.3f} / {a10:.3f}")
         depth = float(np.mean([v["depth_within_1pct"] for v in r.values()]))
-        print(f"| {m} | " + " | ".join(cells) + f" | **{np.mean(f5):.3f} / {np.mean(f10):.3f}** | {depth:.3f} |")
+        wall = float(np.nanmedian([v["wall_s"] for v in r.values()]))
+        mean = f"**{np.mean(f5):.3f} / {np.mean(f10):.3f}**"
+        print(f"| {m} | " + " | ".join(cells) + f" | {mean} | {depth:.3f} | {wall:.0f} |")
 
 
 if __name__ == "__main__":
