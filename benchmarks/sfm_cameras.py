@@ -92,6 +92,8 @@ def main() -> None:
                    help="no final triangulation of every verified match and robust bundle adjustment")
     p.add_argument("--candidates", action="store_true",
                    help="also print each candidate model's score and errors (the model choice against GT)")
+    p.add_argument("--photo-check", default=None, choices=("off", "report", "choose"),
+                   help="dense photo-consistency of the candidate models (default: run_sfm's); --candidates prints it")
     p.add_argument("--threads", type=int, default=-1, help="COLMAP's threads (-1: all cores; 1: repeatable)")
     p.add_argument("--work", default=os.path.join(tempfile.gettempdir(), "rmvsnet_sfm_cameras"))
     a = p.parse_args()
@@ -109,7 +111,8 @@ def main() -> None:
                               mapper=a.mapper, shared_intrinsics=a.shared_intrinsics, retry=not a.no_retry,
                               refine_principal_point=not a.fixed_principal_point,
                               num_threads=a.threads, keep_candidates=a.candidates, polish=not a.no_polish,
-                              progress=lambda _: None)
+                              progress=lambda _: None,
+                              **({} if a.photo_check is None else {"photo_check": a.photo_check}))
                 secs, cpu = time.time() - t0, time.process_time() - c0  # CPU: all of pycolmap's threads
                 n, rot, pos = camera_errors(gt_dir, root / "sfm_scene")
                 rows.append((kind, V, seed, rep.num_registered, len(rep.conversion.views), rot, pos,
@@ -118,8 +121,11 @@ def main() -> None:
                 print(rows[-1], flush=True)
                 for name, folder in rep.candidates.items():
                     cn, crot, cpos = model_errors(gt_dir, folder)
-                    choice.append((kind, V, seed, name, rep.scores[name], cn, crot, cpos,
-                                   folder == rep.model_dir))
+                    choice.append((kind, V, seed, name, rep.scores[name], rep.photo_scores.get(name),
+                                   rep.photo_consistent.get(name), cn, crot, cpos, folder == rep.model_dir))
+                if rep.photo_scores:
+                    print(f"photo check {rep.seconds.get('photo_check', 0.0):.1f} s for {len(rep.photo_scores)} "
+                          f"candidates; {rep.consensus}", flush=True)
     print(f"\n{W}x{H}, matcher {a.matcher}, mapper {a.mapper}, shared intrinsics {a.shared_intrinsics}, "
           f"retry {'off' if a.no_retry else 'on'}, polish {'off' if a.no_polish else 'on'}, threads {a.threads}, "
           f"principal point {'fixed' if a.fixed_principal_point else 'refined'}")
@@ -131,12 +137,13 @@ def main() -> None:
               f"{secs:.0f} | {cpu:.0f} | {fm:.0f} |")
 
     if choice:
-        print("\n| kind | views | seed | candidate | verified matches explained | registered | "
-              "max rotation error (°) | max centre error / spread | kept |")
-        print("|---|---|---|---|---|---|---|---|---|")
-        for kind, V, seed, name, score, n, rot, pos, kept in choice:
-            print(f"| {kind} | {V} | {seed} | {name} | {100 * score:.1f} % | {n}/{V} | {rot:.3f} | {100 * pos:.2f} % | "
-                  f"{'yes' if kept else ''} |")
+        pct = lambda x: "–" if x is None else f"{100 * x:.1f} %"  # noqa: E731
+        print("\n| kind | views | seed | candidate | verified matches explained | densely matched | "
+              "depths consistent | registered | max rotation error (°) | max centre error / spread | kept |")
+        print("|---|---|---|---|---|---|---|---|---|---|---|")
+        for kind, V, seed, name, score, photo, cons, n, rot, pos, kept in choice:
+            print(f"| {kind} | {V} | {seed} | {name} | {100 * score:.1f} % | {pct(photo)} | {pct(cons)} | {n}/{V} | "
+                  f"{rot:.3f} | {100 * pos:.2f} % | {'yes' if kept else ''} |")
 
 
 if __name__ == "__main__":

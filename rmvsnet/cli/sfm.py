@@ -35,7 +35,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         "sfm",
         help="structure from motion on a folder of photos (pycolmap, CPU), then convert to a scene",
         description="Run COLMAP's SIFT extraction, matching, global mapping (GLOMAP, from two focal length "
-        "estimates, the candidate that explains the verified matches kept; incremental mapping, then "
+        "estimates, the candidate that explains the verified matches kept, a dense photo-consistency check "
+        "where candidates disagree; incremental mapping, then "
         "again with relaxed thresholds, when photos are left out), every verified match triangulated from the kept "
         "poses with a robust bundle adjustment, and undistortion "
         "(pycolmap, CPU) on IMAGES_DIR, then write the scene to SCENE (images/, cams/, pair.txt, views.json). "

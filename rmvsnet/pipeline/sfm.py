@@ -2,10 +2,11 @@
 
 :func:`run_sfm` runs pycolmap's CPU pipeline (SIFT extraction, matching, global mapping with COLMAP's
 GLOMAP, incremental mapping where that leaves photos out, a choice between the candidate models by the
-verified matches they explain (:func:`score_model`), a polish of the kept model (every verified match
-triangulated from its poses, a robust bundle adjustment, the principal point included through wide lenses:
-:func:`_polish`), undistortion to pinhole) and
-converts the result with :func:`rmvsnet.data.colmap_import.colmap_to_scene`.
+verified matches they explain (:func:`score_model`), and where candidates disagree grossly by a dense
+photo-consistency check (:mod:`rmvsnet.pipeline.sfm_photo`, :func:`_choose_photo`), a polish of the kept model
+(every verified match triangulated from its poses, a robust bundle adjustment, the principal point included
+through wide lenses: :func:`_polish`), undistortion to pinhole) and converts the result with
+:func:`rmvsnet.data.colmap_import.colmap_to_scene`.
 
 Why global mapping first: on walk-throughs (a camera moving forward along a street, focal length
 unknown) COLMAP's incremental mapper settles in wrong models from its initial pair: 8/8 views
@@ -72,6 +73,15 @@ MAX_PHOTO_DROP = 0.25
 #: spread after aligning them; the incremental model then votes, agreeing with one within ``AGREE``.
 DISAGREE = 0.1
 AGREE = 0.05
+#: Dense photo-consistency check between the candidate models (:mod:`rmvsnet.pipeline.sfm_photo`): ``off``;
+#: ``report`` (each candidate's score in the report, the choice unchanged); ``choose`` (:func:`_choose_photo`).
+PHOTO_CHECKS = ("off", "report", "choose")
+#: ``choose``: a candidate whose cameras are more than ``DISAGREE`` of the spread from the current choice's is kept
+#: instead only when it densely matches this fraction more of the pixels (``PhotoScore.matched_all``). On the
+#: tuning scenes a mirrored model and one 13 % off scored 7-8 points below the right one; between models that agree
+#: within 10 % the score differed by up to 7 points (objects 40002: for the model closer to the truth as made, but
+#: the polish then left it 0.80 % off against the other's 0.70 %), hence the gate (docs/RESULTS.md).
+PHOTO_MARGIN = 0.04
 #: Final polish of the kept model: every verified match triangulated from its poses, tracks seen in two photos
 #: included (the mappers keep tracks of three or more: 98 points on a low-texture scene of objects), then a
 #: bundle adjustment with a Cauchy loss of this scale in pixels, so the wrong matches a repeated or weak texture
@@ -100,6 +110,8 @@ class SfmReport:
     scores: dict[str, float] = field(default_factory=dict)  # per candidate model: ModelScore.consistent
     candidates: dict[str, Path] = field(default_factory=dict)  # with keep_candidates: each candidate's folder
     consensus: str = ""  # when the global models disagreed: what the incremental model's vote decided
+    photo_scores: dict[str, float] = field(default_factory=dict)  # photo_check: per candidate, PhotoScore.matched_all
+    photo_consistent: dict[str, float] = field(default_factory=dict)  # the same, PhotoScore.consistent_all
 
     def summary(self) -> str:
         t = ", ".join(f"{k} {v:.1f} s" for k, v in self.seconds.items())
@@ -108,6 +120,9 @@ class SfmReport:
         if len(self.scores) > 1:
             lines.append("candidate models, verified matches explained: "
                          + ", ".join(f"{k} {100 * v:.1f} %" for k, v in self.scores.items()))
+        if self.photo_scores:
+            lines.append("candidate models, pixels densely matched (photo-consistency): "
+                         + ", ".join(f"{k} {100 * v:.1f} %" for k, v in self.photo_scores.items()))
         if self.consensus:
             lines.append(self.consensus)
         lines += [f"not registered: {n} ({self.reasons.get(n, 'no pose found')})" for n in self.unregistered]
@@ -444,6 +459,22 @@ def _choose(scores: list[ModelScore], max_drop: float = MAX_PHOTO_DROP) -> int:
     return next(i for i, s in enumerate(scores) if keeps(s))
 
 
+def _choose_photo(photo: list, chosen: int, apart: list[float], margin: float = PHOTO_MARGIN,
+                  gate: float = DISAGREE) -> int:
+    """Index of the model to keep given each candidate's dense photo-consistency
+    (:class:`rmvsnet.pipeline.sfm_photo.PhotoScore`, photos a model leaves out counted as unmatched), the
+    choice ``chosen`` made from the verified matches (:func:`_choose`, the vote) and how far each candidate's
+    cameras are from the chosen one's (``apart``, :func:`_disagreement`): among the candidates more than ``gate``
+    apart, the one matching the most pixels when it matches more than ``margin`` more than ``chosen`` does, else
+    ``chosen``. It settles gross disagreements only (a mirrored model, cameras a tenth of the spread off): between
+    models that agree the score's differences are not the models' errors."""
+    rivals = [i for i in range(len(photo)) if i != chosen and apart[i] > gate]
+    if not rivals:
+        return chosen
+    top = max(rivals, key=lambda i: photo[i].matched_all)
+    return top if photo[top].matched_all - photo[chosen].matched_all > margin else chosen
+
+
 def _relaxed(mapping):
     """A copy of the mapper options with lower registration thresholds (second attempt)."""
     import copy
@@ -560,6 +591,7 @@ def run_sfm(
     num_threads: int = -1,
     keep_candidates: bool = False,
     polish: bool = True,
+    photo_check: str = "choose",
 ) -> SfmReport:
     """Photos → rmvsnet scene with pycolmap on the CPU.
 
@@ -570,7 +602,9 @@ def run_sfm(
     (``calibrate_view_graph``), global mapping (GLOMAP: rotation averaging, global positioning, bundle
     adjustment), global mapping from COLMAP's focal guess, then, only when both leave photos out or
     fail, incremental mapping; the candidates are scored by the verified matches they explain
-    (:func:`score_model`) and the first one not far worse for any photo is kept (:func:`_choose`); when
+    (:func:`score_model`) and the first one not far worse for any photo is kept (:func:`_choose`); where a
+    candidate's cameras are more than ``DISAGREE`` of the spread from the kept one's, a dense photo-consistency
+    check can keep it instead (``photo_check``, :func:`_choose_photo`); when
     photos are still left out, a relaxed incremental attempt (:data:`RELAXED`) that
     continues from the kept model (registering into it; its poses are refined, not replaced); with one
     shared camera the principal point is freed in the polish
@@ -605,6 +639,10 @@ def run_sfm(
             ``sparse/0``), listed in the report's ``candidates``.
         polish: the kept model's points triangulated again from every verified match and a robust bundle
             adjustment (:func:`_polish`).
+        photo_check: ``report``: each candidate model's dense photo-consistency
+            (:func:`rmvsnet.pipeline.sfm_photo.model_photo_score`) in the report; ``choose``: where a candidate's
+            cameras are more than ``DISAGREE`` of the spread from the chosen model's, the check runs and can keep
+            it instead (:func:`_choose_photo`); ``off``: neither.
     """
     import pycolmap
 
@@ -625,6 +663,8 @@ def run_sfm(
         raise InputError(f"shared intrinsics must be auto, yes or no, got {shared_intrinsics!r}")
     if mapper not in MAPPERS:
         raise InputError(f"mapper must be {', '.join(MAPPERS)}, got {mapper!r}")
+    if photo_check not in PHOTO_CHECKS:
+        raise InputError(f"photo check must be {', '.join(PHOTO_CHECKS)}, got {photo_check!r}")
     if matcher not in ("auto", "exhaustive", "sequential"):
         raise InputError(f"matcher must be auto, exhaustive or sequential, got {matcher!r}")
     marker = work_dir / SFM_MARKER
@@ -768,6 +808,21 @@ def run_sfm(
         scores = stage("scoring", "[3/5] scoring the candidate models against the verified matches",
                        lambda: [score_model(t[1], db, SCORE_THRESHOLD_PX) for t in tried])
         chosen = _choose(scores)
+        photo: list = []
+        apart = [0.0 if i == chosen else _disagreement(t[1], tried[chosen][1]) for i, t in enumerate(tried)]
+        if photo_check == "report" or (photo_check == "choose" and max(apart) > DISAGREE):
+            # only where a candidate's cameras are far from the chosen one's does the check decide anything
+            from rmvsnet.pipeline.sfm_photo import model_photo_score
+
+            photo = stage("photo_check", "[3/5] dense photo-consistency of the candidate models",
+                          lambda: [model_photo_score(t[1], colmap_images, names) for t in tried])
+            if photo_check == "choose":
+                by_photo = _choose_photo(photo, chosen, apart)
+                if by_photo != chosen:
+                    consensus = (f"{consensus}; " if consensus else "") + (
+                        f"kept {tried[by_photo][0]} over {tried[chosen][0]}: dense photo-consistency "
+                        f"{100 * photo[by_photo].matched_all:.1f} % against {100 * photo[chosen].matched_all:.1f} %")
+                    chosen = by_photo
         used, rec, kept, num_models = tried[chosen]
         candidates = {t[0]: sparse_root / "0" if i == chosen else t[2] for i, t in enumerate(tried)}
         if retry and rec.num_reg_images() < reachable:
@@ -819,4 +874,6 @@ def run_sfm(
     return SfmReport(work_dir, model_dir, len(names), rec.num_reg_images(), num_models,
                      float(rec.compute_mean_reprojection_error()), seconds, conversion, unregistered, reasons,
                      attempts, used, {t[0]: v.consistent for t, v in zip(tried, scores, strict=True)},
-                     candidates if keep_candidates else {}, consensus)
+                     candidates if keep_candidates else {}, consensus,
+                     {t[0]: p.matched_all for t, p in zip(tried, photo, strict=False)},
+                     {t[0]: p.consistent_all for t, p in zip(tried, photo, strict=False)})  # photo: [] when not run
