@@ -781,6 +781,7 @@ def run_sfm(
                   lambda: attempt("incremental", lambda root: pycolmap.incremental_mapping(
                       db, colmap_images, root, options=mapping), work_dir / "sparse_incremental"))
         consensus = ""
+        unsettled = False
         glob = [t for t in tried if t[0].startswith("global")]
         if mapper == "auto" and len(glob) == 2 and (gap := _disagreement(glob[0][1], glob[1][1])) > DISAGREE:
             # the two global models disagree: one of them is wrong (ring 50002: one camera 91 % of the spread
@@ -799,8 +800,8 @@ def run_sfm(
                              "incremental model agrees with")
             else:
                 consensus = (f"the global models disagree by {100 * gap:.0f} % of the camera spread and the "
-                             "incremental model agrees with neither: the cameras may be unreliable")
-                logger.warning("SfM: %s", consensus)
+                             "incremental model agrees with neither")
+                unsettled = True  # warned below unless the photo-consistency check settles it
         if not tried:
             raise InputError("structure from motion registered no images: the photos may not overlap, may be "
                              "too few or too textureless (run with --verbose for COLMAP's log)", images_dir)
@@ -823,6 +824,10 @@ def run_sfm(
                         f"kept {tried[by_photo][0]} over {tried[chosen][0]}: dense photo-consistency "
                         f"{100 * photo[by_photo].matched_all:.1f} % against {100 * photo[chosen].matched_all:.1f} %")
                     chosen = by_photo
+                    unsettled = False
+        if unsettled:
+            consensus += ": the cameras may be unreliable"
+            logger.warning("SfM: %s", consensus)
         used, rec, kept, num_models = tried[chosen]
         candidates = {t[0]: sparse_root / "0" if i == chosen else t[2] for i, t in enumerate(tried)}
         if retry and rec.num_reg_images() < reachable:
