@@ -64,8 +64,7 @@ def model_args(name: str, weights: str | None, candidate_model: str) -> list[str
     if name == "candidate":
         if not weights:
             raise SystemExit("--models candidate needs --weights")
-        return ["--regularizer", candidate_model, "--weights", weights] if candidate_model != "gru" else [
-            "--weights", weights]
+        return (["--regularizer", candidate_model] if candidate_model != "gru" else []) + ["--weights", weights]
     return ["--regularizer", name]
 
 
@@ -73,25 +72,23 @@ def score_run(scene_dir: Path, rec_dir: Path) -> dict:
     """Cloud and depth scores of one finished reconstruction."""
     from rmvsnet.data.scene import Scene
     from rmvsnet.pipeline.depth import read_view_depth
-    from rmvsnet.pipeline.evaluation import evaluate_clouds
+    from rmvsnet.pipeline.depth_eval import gt_at_resolution
+    from rmvsnet.pipeline.evaluation import default_tau, evaluate_clouds
     from rmvsnet.pipeline.pointcloud import read_ply
 
     pred, _ = read_ply(rec_dir / "fused.ply")
     gt, _ = read_ply(scene_dir / "gt.ply")
-    diag = float(np.linalg.norm(gt.max(0) - gt.min(0)))
     out: dict = {"points": int(len(pred))}
     for t in TAUS:
-        c = evaluate_clouds(pred, gt, tau=t * diag, max_dist=20 * t * diag)
+        tau = default_tau(gt, t)
+        c = evaluate_clouds(pred, gt, tau=tau, max_dist=20 * tau)
         out[f"tau_{t:g}"] = {k: float(c[k]) for k in ("precision", "recall", "fscore")}
     scene = Scene.from_folder(scene_dir)
     views = []
     for v in range(len(scene)):
         vd = read_view_depth(rec_dir, v)
         d = vd.refined if vd.refined is not None else vd.depth
-        g = scene.load_view(v).depth
-        f = g.shape[0] // d.shape[0]
-        if f > 1:  # GT at the prediction's pixel centres
-            g = g[f // 2:: f, f // 2:: f][: d.shape[0], : d.shape[1]]
+        g = gt_at_resolution(scene.load_view(v).depth, d.shape)  # GT at the prediction's pixel centres
         views.append(score_depth(d, g, vd.depth_min, vd.depth_max, vd.num_depth)["within_1pct"])
     out["depth_within_1pct"] = float(np.mean(views))
     return out
