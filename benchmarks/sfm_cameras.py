@@ -94,6 +94,8 @@ def main() -> None:
                    help="also print each candidate model's score and errors (the model choice against GT)")
     p.add_argument("--photo-check", default=None, choices=("off", "report", "choose"),
                    help="dense photo-consistency of the candidate models (default: run_sfm's); --candidates prints it")
+    p.add_argument("--no-dense", action="store_true",
+                   help="no dense photometric registration of the photos SfM leaves out")
     p.add_argument("--threads", type=int, default=-1, help="COLMAP's threads (-1: all cores; 1: repeatable)")
     p.add_argument("--work", default=os.path.join(tempfile.gettempdir(), "rmvsnet_sfm_cameras"))
     a = p.parse_args()
@@ -111,6 +113,7 @@ def main() -> None:
                               mapper=a.mapper, shared_intrinsics=a.shared_intrinsics, retry=not a.no_retry,
                               refine_principal_point=not a.fixed_principal_point,
                               num_threads=a.threads, keep_candidates=a.candidates, polish=not a.no_polish,
+                              dense_registration=not a.no_dense,
                               progress=lambda _: None,
                               **({} if a.photo_check is None else {"photo_check": a.photo_check}))
                 secs, cpu = time.time() - t0, time.process_time() - c0  # CPU: all of pycolmap's threads
@@ -123,6 +126,11 @@ def main() -> None:
                     cn, crot, cpos = model_errors(gt_dir, folder)
                     choice.append((kind, V, seed, name, rep.scores[name], rep.photo_scores.get(name),
                                    rep.photo_consistent.get(name), cn, crot, cpos, folder == rep.model_dir))
+                if rep.densely_registered:
+                    print(f"posed densely: {', '.join(rep.densely_registered)} ({rep.seconds.get('dense', 0.0):.1f} s)",
+                          flush=True)
+                for n in rep.unregistered:
+                    print(f"not registered: {n}: {rep.reasons.get(n)}", flush=True)
                 if rep.photo_scores:
                     print(f"photo check {rep.seconds.get('photo_check', 0.0):.1f} s for {len(rep.photo_scores)} "
                           f"candidates; {rep.consensus}", flush=True)

@@ -112,6 +112,7 @@ class SfmReport:
     consensus: str = ""  # when the global models disagreed: what the incremental model's vote decided
     photo_scores: dict[str, float] = field(default_factory=dict)  # photo_check: per candidate, PhotoScore.matched_all
     photo_consistent: dict[str, float] = field(default_factory=dict)  # the same, PhotoScore.consistent_all
+    densely_registered: list[str] = field(default_factory=list)  # photos posed by dense alignment (sfm_dense)
 
     def summary(self) -> str:
         t = ", ".join(f"{k} {v:.1f} s" for k, v in self.seconds.items())
@@ -125,6 +126,9 @@ class SfmReport:
                          + ", ".join(f"{k} {100 * v:.1f} %" for k, v in self.photo_scores.items()))
         if self.consensus:
             lines.append(self.consensus)
+        if self.densely_registered:
+            lines.append("posed by dense photometric alignment (too few verified matches): "
+                         + ", ".join(self.densely_registered))
         lines += [f"not registered: {n} ({self.reasons.get(n, 'no pose found')})" for n in self.unregistered]
         return "\n".join(lines + [self.conversion.summary()])
 
@@ -592,6 +596,7 @@ def run_sfm(
     keep_candidates: bool = False,
     polish: bool = True,
     photo_check: str = "choose",
+    dense_registration: bool = True,
 ) -> SfmReport:
     """Photos → rmvsnet scene with pycolmap on the CPU.
 
@@ -643,6 +648,10 @@ def run_sfm(
             (:func:`rmvsnet.pipeline.sfm_photo.model_photo_score`) in the report; ``choose``: where a candidate's
             cameras are more than ``DISAGREE`` of the spread from the chosen model's, the check runs and can keep
             it instead (:func:`_choose_photo`); ``off``: neither.
+        dense_registration: with one shared camera, photos still left out after the retry are posed by direct
+            photometric alignment against the registered photos' depth maps, checked, and matched along that
+            pose (:func:`rmvsnet.pipeline.sfm_dense.register_densely`); those that pass join the model before
+            the polish.
     """
     import pycolmap
 
@@ -846,6 +855,18 @@ def run_sfm(
                     rec, kept, used = more[k], retry_root / str(k), f"{used} + relaxed incremental"
                     kept.mkdir(exist_ok=True)  # continuing from a model, COLMAP does not always write it
                     rec.write(str(kept))
+        dense: dict = {}
+        left = [n for n in names if stats[0].get(n, 0) >= MIN_FEATURES
+                and n not in {im.name for im in rec.images.values() if im.has_pose}]
+        if dense_registration and shared and left:
+            from rmvsnet.pipeline.sfm_dense import register_densely
+
+            rec = pycolmap.Reconstruction(rec)
+            dense = stage("dense", f"[3/5] {len(left)} photo(s) left out: posing them by dense photometric alignment",
+                          lambda: register_densely(rec, db, colmap_images, left, progress=say, seed=seed))
+            if any(d.accepted for d in dense.values()):
+                used = f"{used} + dense alignment"
+                rec.write(str(kept))
         best = "0"
         shutil.move(kept, sparse_root / best)
         free_pp = shared and refine_principal_point and _min_fov_deg(rec) >= MIN_PP_FOV
@@ -868,6 +889,9 @@ def run_sfm(
         registered = {im.name for im in rec.images.values() if im.has_pose}
         reasons = _why_unregistered(stats, names, registered, _match_partners(db) if len(registered) < len(names)
                                     else None)
+        for n, d in dense.items():
+            if n in reasons and not d.accepted:
+                reasons[n] += f"; dense alignment: {d.why}"
         unregistered = sorted(reasons)
         for n in unregistered:
             logger.warning("SfM could not register %s: %s", n, reasons[n])
@@ -881,4 +905,5 @@ def run_sfm(
                      attempts, used, {t[0]: v.consistent for t, v in zip(tried, scores, strict=True)},
                      candidates if keep_candidates else {}, consensus,
                      {t[0]: p.matched_all for t, p in zip(tried, photo, strict=False)},
-                     {t[0]: p.consistent_all for t, p in zip(tried, photo, strict=False)})  # photo: [] when not run
+                     {t[0]: p.consistent_all for t, p in zip(tried, photo, strict=False)},  # photo: [] when not run
+                     sorted(n for n, d in dense.items() if d.accepted))

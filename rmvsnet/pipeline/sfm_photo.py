@@ -38,7 +38,7 @@ from rmvsnet.geometry import depth_hypotheses, geometric_consistency, intrinsics
 from rmvsnet.geometry._checks import check_shape
 from rmvsnet.models.zncc_sweep import ZNCCSweep
 
-__all__ = ["PhotoScore", "model_photo_score", "model_views", "photo_consistency"]
+__all__ = ["PhotoScore", "low_res_photo", "model_photo_score", "model_views", "photo_consistency"]
 
 #: The working resolution's longer side, planes and neighbours (chosen on the tuning scenes, docs/RESULTS.md:
 #: with 2 neighbours a mirrored model of objects scored as high as the right one; 160 px / 48 planes separated
@@ -170,6 +170,20 @@ def _undistort(image: torch.Tensor, camera, K_low: np.ndarray, scale: tuple[floa
     return remap(image[None], mx, my, mode="bilinear", padding_mode="border", align_corners=True)[0]
 
 
+def low_res_photo(camera, path: str | os.PathLike, long_side: int = LONG_SIDE) -> tuple[torch.Tensor, torch.Tensor]:
+    """The photo at ``path`` seen by the pycolmap ``camera``, area-averaged to a longer side of ``long_side`` px and
+    undistorted to its pinhole camera: ((3, h, w) in [0, 1], (3, 3) float64 intrinsics at that size, integer
+    pixel centres)."""
+    s = long_side / max(camera.width, camera.height)
+    w, h = max(1, round(camera.width * s)), max(1, round(camera.height * s))
+    sx, sy = w / camera.width, h / camera.height
+    K_full = torch.tensor([[camera.focal_length_x, 0.0, camera.principal_point_x - 0.5],
+                           [0.0, camera.focal_length_y, camera.principal_point_y - 0.5], [0.0, 0.0, 1.0]],
+                          dtype=torch.float64)  # COLMAP's pixel centres at 0.5 → integers
+    K_low = intrinsics_scale(K_full, sx, sy)
+    return _undistort(_photo_pixels(Path(path), (w, h)), camera, K_low.numpy(), (sx, sy)), K_low
+
+
 def model_views(rec, image_dir: str | os.PathLike, long_side: int = LONG_SIDE,
                 num_neighbours: int = NUM_NEIGHBOURS) -> tuple[list[str], torch.Tensor, torch.Tensor, torch.Tensor,
                                                                torch.Tensor, torch.Tensor]:
@@ -206,15 +220,8 @@ def model_views(rec, image_dir: str | os.PathLike, long_side: int = LONG_SIDE,
         rng[i] = torch.tensor([lo / DEPTH_MARGIN, max(hi * DEPTH_MARGIN, lo / DEPTH_MARGIN * 1.01)])
     images, Ks = [], []
     for im in ims:
-        cam = im.camera
-        s = long_side / max(cam.width, cam.height)
-        w, h = max(1, round(cam.width * s)), max(1, round(cam.height * s))
-        sx, sy = w / cam.width, h / cam.height
-        K_full = torch.tensor([[cam.focal_length_x, 0.0, cam.principal_point_x - 0.5],
-                               [0.0, cam.focal_length_y, cam.principal_point_y - 0.5], [0.0, 0.0, 1.0]],
-                              dtype=torch.float64)  # COLMAP's pixel centres at 0.5 → integers
-        K_low = intrinsics_scale(K_full, sx, sy)
-        images.append(_undistort(_photo_pixels(Path(image_dir) / im.name, (w, h)), cam, K_low.numpy(), (sx, sy)))
+        image, K_low = low_res_photo(im.camera, Path(image_dir) / im.name, long_side)
+        images.append(image)
         Ks.append(K_low)
     E = torch.from_numpy(np.stack([np.r_[P, [[0.0, 0.0, 0.0, 1.0]]] for P in poses])) if ims else torch.zeros(0, 4, 4)
     sizes = {tuple(x.shape) for x in images}

@@ -307,3 +307,61 @@ def test_polish_pulls_a_moved_camera_back_and_keeps_two_view_tracks(sfm_run):
     assert max(_max_reprojection_px(polished, i) for i in polished.point3D_ids()) <= POLISH_MAX_ERROR_PX
     assert moved.num_points3D() == points_before  # the input model is not changed
     assert centre_error(moved) == pytest.approx(before, rel=1e-12)
+
+
+def test_dense_registration_poses_a_left_out_photo_and_rejects_a_mirrored_one(sfm_run, tmp_path):
+    """Leave one photo out of the kept model (its frame deregistered, the database copied): the dense photometric
+    registration (its verified pairs deleted, as for a photo whose pairs all failed verification) poses it within
+    0.3° and 1 % of the camera spread of where SfM had it (measured 0.06° / 0.3 % on
+    tuning rows; here at 640×480 through the ring's lens), finds at least ``MIN_MATCHES`` SIFT matches along
+    that pose, and registers it in the model; the same photo mirrored left-right is refused and the model keeps
+    its registered photos."""
+    import pycolmap
+
+    from rmvsnet.pipeline.sfm_dense import MIN_MATCHES, register_densely
+
+    work = sfm_run["root"] / "scene" / "colmap"
+    photos = sfm_run["root"] / "photos"
+    for mirrored in (False, True):
+        rec = pycolmap.Reconstruction(str(work / "sparse" / "0"))
+        ims = sorted((im for im in rec.images.values() if im.has_pose), key=lambda im: im.name)
+        victim = ims[3]
+        E0 = victim.cam_from_world().matrix().copy()
+        C = np.stack([im.projection_center() for im in ims])
+        spread = np.linalg.norm(C - C.mean(0), axis=1).mean()
+        rec.deregister_frame(victim.frame_id)
+        db = tmp_path / f"database_{mirrored}.db"
+        shutil.copyfile(work / "database.db", db)
+        handle = pycolmap.Database.open(str(db))  # as for a photo whose pairs all failed verification
+        try:
+            for other in ims:
+                if other.image_id != victim.image_id and handle.exists_two_view_geometry(victim.image_id,
+                                                                                          other.image_id):
+                    handle.delete_two_view_geometry(victim.image_id, other.image_id)
+        finally:
+            handle.close()
+        image_dir = photos
+        if mirrored:
+            image_dir = tmp_path / "mirrored"
+            shutil.copytree(photos, image_dir)
+            Image.open(photos / victim.name).transpose(Image.Transpose.FLIP_LEFT_RIGHT).save(image_dir / victim.name)
+        res = register_densely(rec, db, image_dir, [victim.name], progress=lambda _: None)[victim.name]
+        if mirrored:
+            assert not res.accepted and res.why, res
+            assert rec.num_reg_images() == len(ims) - 1
+            continue
+        assert res.accepted, res.why
+        assert res.matches >= MIN_MATCHES
+        assert rec.num_reg_images() == len(ims)
+        E1 = rec.images[victim.image_id].cam_from_world().matrix()
+        assert rotation_angle_deg(E1[:3, :3] @ E0[:3, :3].T) < 0.3
+        c0, c1 = -E0[:3, :3].T @ E0[:3, 3], -E1[:3, :3].T @ E1[:3, 3]
+        assert np.linalg.norm(c1 - c0) / spread < 0.01
+        handle = pycolmap.Database.open(str(db))  # the guided matches are in the database as verified pairs
+        try:
+            written = sum(handle.read_two_view_geometry(victim.image_id, other.image_id).inlier_matches.shape[0]
+                          for other in ims if other.image_id != victim.image_id
+                          and handle.exists_two_view_geometry(victim.image_id, other.image_id))
+        finally:
+            handle.close()
+        assert written >= MIN_MATCHES

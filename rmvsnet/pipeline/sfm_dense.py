@@ -1,0 +1,386 @@
+"""Posing the photos SfM leaves out by direct photometric alignment, then matching them along that pose.
+
+COLMAP registers a photo from its verified SIFT matches with the model. A photo of a smooth or striped surface
+can overlap its neighbours well and still have too few matches that pass verification; it is left out. Here
+such a photo is posed densely (:func:`rmvsnet.geometry.direct_alignment.align_pose`) against the depth maps of
+the registered photos that look most like it (a windowed-ZNCC plane sweep of the model's own photos,
+:func:`rmvsnet.pipeline.sfm_photo.photo_consistency`, at :data:`LONG_SIDE` px), from several starts near each of
+them, and then checked three ways before it joins the model:
+
+- its alignment cost is no worse than :data:`COST_FACTOR` times the worst cost of registered photos aligned the
+  same way from their own poses (a leave-one-out calibration on the model itself);
+- at that pose it matches densely (the ZNCC sweep against its nearest registered cameras) at least
+  :data:`MIN_MATCHED_FRACTION` of the registered photos' median;
+- SIFT matching along that pose's epipolar lines (:func:`guided_matches`) finds at least :data:`MIN_MATCHES`
+  matches with the model's photos; they are written to the COLMAP database as verified pairs, so the polish
+  (:func:`rmvsnet.pipeline.sfm._polish`) triangulates them and refines the new pose by bundle adjustment with
+  the rest, and the scene conversion gets points (depth range, source views) for the photo.
+
+A photo that fails is left out as before, and the report says which check it failed.
+
+Convention: COLMAP's model (world→camera), pixel centres at 0.5 in COLMAP's keypoints and at integers in the
+low-resolution arrays (:func:`rmvsnet.pipeline.sfm_photo.model_views`).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from rmvsnet.geometry import camera_centers
+from rmvsnet.geometry.direct_alignment import align_pose, local_std, points_from_depth
+from rmvsnet.pipeline.sfm_photo import low_res_photo, model_views, photo_consistency
+
+__all__ = ["DensePose", "guided_matches", "register_densely"]
+
+logger = logging.getLogger(__name__)
+
+LONG_SIDE = 128  # px, working resolution (as the photo-consistency check)
+NUM_DEPTH = 48  # planes of the references' depth sweep
+NUM_REFERENCES = 3  # registered photos most like the left-out one, posed against jointly
+THUMB_SIDE = 32  # px, thumbnails for choosing the references
+MAX_SHIFT = 0.3  # of the thumbnail's size: the shifts tried when comparing thumbnails
+MIN_CONFIDENCE = 0.5  # a reference pixel's winning ZNCC, to lend its depth
+MIN_TEXTURE = 0.04  # a reference pixel's local grey-level standard deviation (flat pixels say nothing)
+MAX_POINTS = 4000  # per reference
+MIN_INSIDE = 0.5  # of the references' points, in front of the posed photo and inside it
+COST_FACTOR = 1.5
+MIN_MATCHED_FRACTION = 0.6
+MIN_MATCHES = 30  # guided SIFT matches with the model, all pairs together
+GUIDED_PX = 3.0  # epipolar distance for a guided match, full-resolution pixels
+GUIDED_RATIO = 0.85  # Lowe's ratio among the candidates near the epipolar line
+NUM_CALIBRATION = 4  # registered photos aligned from their own poses to set the cost threshold
+ROUNDS = 3  # a photo posed in one round can lend its depth to another in the next
+
+
+@dataclass
+class DensePose:
+    """What :func:`register_densely` found for one left-out photo; ``accepted`` when it joined the model,
+    else ``why`` names the check it failed."""
+
+    name: str
+    accepted: bool
+    why: str = ""
+    cost: float = float("nan")
+    threshold: float = float("nan")
+    inside: float = 0.0
+    matched: float = 0.0
+    matched_median: float = 0.0
+    matches: int = 0
+    references: list[str] = field(default_factory=list)
+    cam_from_world: np.ndarray | None = None
+
+
+class _Depths:
+    """The references' depth maps, swept on first use (a sweep costs about 1-2 s per photo at 128 px)."""
+
+    def __init__(self, images, K, E, rng, nb):
+        self.images, self.K, self.E, self.rng, self.nb = images, K, E, rng, nb
+        self.depth = torch.zeros(images.shape[0], *images.shape[-2:])
+        self.best = torch.full_like(self.depth, -1.0)
+        self.matched: dict[int, float] = {}
+
+    def need(self, views) -> None:
+        todo = [v for v in dict.fromkeys(views) if v not in self.matched]
+        if not todo:
+            return
+        nb = torch.full_like(self.nb, -1)
+        nb[todo] = self.nb[todo]
+        out = photo_consistency(self.images, self.K, self.E, self.rng, nb, num_depth=NUM_DEPTH)
+        for v in todo:
+            self.depth[v], self.best[v], self.matched[v] = out["depth"][v], out["best"][v], float(out["matched"][v])
+
+
+def _thumb(image: torch.Tensor) -> torch.Tensor:
+    """(h, w) grey thumbnail, longer side :data:`THUMB_SIDE`."""
+    _, H, W = image.shape
+    s = THUMB_SIDE / max(H, W)
+    return F.interpolate(image.mean(0)[None, None], size=(max(4, round(H * s)), max(4, round(W * s))),
+                         mode="area")[0, 0]
+
+
+def _similarity(q: torch.Tensor, refs: torch.Tensor) -> torch.Tensor:
+    """(R,) the best ZNCC of thumbnail ``q`` (h, w) with each of ``refs`` (R, h, w) over shifts up to
+    :data:`MAX_SHIFT` of the size (the overlap at least half the thumbnail)."""
+    h, w = q.shape
+    best = torch.full((refs.shape[0],), -1.0)
+    for dy in range(-int(MAX_SHIFT * h), int(MAX_SHIFT * h) + 1):
+        for dx in range(-int(MAX_SHIFT * w), int(MAX_SHIFT * w) + 1):
+            a = q[max(0, dy): h + min(0, dy), max(0, dx): w + min(0, dx)]
+            b = refs[:, max(0, -dy): h + min(0, -dy), max(0, -dx): w + min(0, -dx)]
+            a = (a - a.mean()) / a.std().clamp_min(1e-6)
+            b = (b - b.mean((1, 2), keepdim=True)) / b.std((1, 2), keepdim=True).clamp_min(1e-6)
+            best = torch.maximum(best, (a * b).mean((1, 2)))
+    return best
+
+
+def _starts(E_ref: torch.Tensor, step: float) -> torch.Tensor:
+    """(5, 4, 4): the reference pose, and its camera moved by ``step`` left, right, up and down."""
+    out = E_ref[None].repeat(5, 1, 1)
+    for k, (ax, sign) in enumerate(((0, 1), (0, -1), (1, 1), (1, -1)), start=1):
+        out[k, ax, 3] -= sign * step  # centre C + s·(camera axis) ⇒ t − s·e_axis
+    return out
+
+
+def _reference_points(v: int, images: torch.Tensor, K: torch.Tensor, E: torch.Tensor, depths: _Depths,
+                      generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """World points (N, 3) and their pixels (N, 2) of view ``v``'s confident, textured depths."""
+    depths.need([v])
+    depth, best = depths.depth, depths.best
+    ok = (depth[v] > 0) & (best[v] >= MIN_CONFIDENCE) & (local_std(images[v][None])[0, 0] >= MIN_TEXTURE)
+    vv, uu = torch.nonzero(ok, as_tuple=True)
+    if len(vv) > MAX_POINTS:
+        keep = torch.randperm(len(vv), generator=generator)[:MAX_POINTS]
+        vv, uu = vv[keep], uu[keep]
+    P = points_from_depth(depth[v].double(), K[v].double(), E[v].double())[vv, uu]
+    return P, torch.stack([uu, vv], -1).double()
+
+
+def _align(target: torch.Tensor, K_t: torch.Tensor, refs: list[int], starts: torch.Tensor, images, K, E,
+           depths: _Depths, generator) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    depths.need(refs)
+    pts, uvs = zip(*(_reference_points(r, images, K, E, depths, generator) for r in refs), strict=True)
+    return align_pose(target, K_t.double(), torch.cat(pts), [images[r] for r in refs], list(uvs),
+                      [K[r].double() for r in refs], starts.double())
+
+
+def _nearest(E_q: torch.Tensor, E: torch.Tensor, k: int, exclude: int | None = None) -> list[int]:
+    """The ``k`` views of ``E`` (V, 4, 4) nearest to ``E_q``'s centre whose optical axes are within 60° of its."""
+    C = camera_centers(E.double())
+    c = camera_centers(E_q.double()[None])[0]
+    axis = E[:, 2, :3].double()
+    cos = axis @ E_q[2, :3].double()
+    d = (C - c).norm(dim=-1)
+    order = [int(i) for i in torch.argsort(d) if float(cos[i]) > 0.5 and int(i) != exclude]
+    return order[:k]
+
+
+def guided_matches(kp_a: np.ndarray, desc_a: np.ndarray, cam_a, E_a: np.ndarray, kp_b: np.ndarray,
+                   desc_b: np.ndarray, cam_b, E_b: np.ndarray, max_px: float = GUIDED_PX,
+                   ratio: float = GUIDED_RATIO) -> np.ndarray:
+    """SIFT matches (M, 2) between photos a and b along the epipolar geometry of their poses.
+
+    Args:
+        kp_a, kp_b: (N, ≥2) keypoints in COLMAP's pixels (centres at 0.5), as in the database.
+        desc_a, desc_b: (N, 128) descriptors. cam_a, cam_b: their pycolmap cameras (distortion included).
+        E_a, E_b: (4, 4) world→camera. max_px: distance to the epipolar line, in b's pixels (and a's: the match is
+            kept only when both ways are within it). ratio: Lowe's ratio between the best and second-best
+            descriptor distance among b's keypoints near a keypoint's line.
+
+    Returns:
+        (M, 2) uint32 indices (a, b), each keypoint used once (mutual best among the candidates).
+    """
+    if len(kp_a) == 0 or len(kp_b) == 0:
+        return np.zeros((0, 2), np.uint32)
+    xa = np.asarray(cam_a.cam_from_img(kp_a[:, :2].astype(np.float64)))  # (N, 2) normalised, undistorted
+    xb = np.asarray(cam_b.cam_from_img(kp_b[:, :2].astype(np.float64)))
+    T = E_b @ np.linalg.inv(E_a)  # a's camera → b's camera
+    R, t = T[:3, :3], T[:3, 3]
+    Ess = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]]) @ R
+    ha = np.c_[xa, np.ones(len(xa))]
+    hb = np.c_[xb, np.ones(len(xb))]
+    lb = ha @ Ess.T  # lines in b: l = E x_a
+    la = hb @ Ess  # lines in a: l = Eᵀ x_b
+    num = hb @ lb.T  # (Nb, Na): x_bᵀ E x_a
+    dist_b = np.abs(num) / np.linalg.norm(lb[:, :2], axis=1).clip(1e-12)[None] * cam_b.mean_focal_length()
+    dist_a = np.abs(num) / np.linalg.norm(la[:, :2], axis=1).clip(1e-12)[:, None] * cam_a.mean_focal_length()
+    near = (dist_b <= max_px) & (dist_a <= max_px)  # (Nb, Na)
+    da = desc_a.astype(np.float32)
+    db = desc_b.astype(np.float32)
+    da /= np.linalg.norm(da, axis=1, keepdims=True).clip(1e-12)
+    db /= np.linalg.norm(db, axis=1, keepdims=True).clip(1e-12)
+    dist = np.sqrt(np.clip(2 - 2 * db @ da.T, 0, None))  # (Nb, Na)
+    dist = np.where(near, dist, np.inf)
+    best_b = np.argmin(dist, axis=0)  # per a
+    srt = np.sort(dist, axis=0)
+    ok_a = np.isfinite(srt[0]) & (srt[0] < ratio * srt[1])
+    best_a = np.argmin(dist, axis=1)  # per b
+    pairs = [(i, int(best_b[i])) for i in np.flatnonzero(ok_a) if best_a[best_b[i]] == i]
+    return np.asarray(pairs, dtype=np.uint32).reshape(-1, 2)
+
+
+def _write_pair(db, id_a: int, id_b: int, matches: np.ndarray, E_a: np.ndarray, E_b: np.ndarray) -> None:
+    """Matches of images ``id_a``/``id_b`` written to the database as a verified (calibrated) pair, replacing
+    what it held for the pair."""
+    import pycolmap
+
+    if id_a > id_b:
+        id_a, id_b, E_a, E_b, matches = id_b, id_a, E_b, E_a, matches[:, ::-1]
+    matches = np.ascontiguousarray(matches, dtype=np.uint32)
+    if db.exists_matches(id_a, id_b):
+        db.delete_matches(id_a, id_b)
+    db.write_matches(id_a, id_b, matches)
+    T = E_b @ np.linalg.inv(E_a)
+    tvg = pycolmap.TwoViewGeometry()
+    tvg.config = pycolmap.TwoViewGeometryConfiguration.CALIBRATED
+    tvg.cam2_from_cam1 = pycolmap.Rigid3d(T[:3])
+    tvg.inlier_matches = matches
+    if db.exists_two_view_geometry(id_a, id_b):
+        db.delete_two_view_geometry(id_a, id_b)
+    db.write_two_view_geometry(id_a, id_b, tvg)
+
+
+def register_densely(rec, db_path: str | os.PathLike, image_dir: str | os.PathLike, left_out: list[str],
+                     progress=None, seed: int = 0) -> dict[str, DensePose]:
+    """Pose the ``left_out`` photos (names in ``image_dir``) densely and add those that pass the checks to the
+    pycolmap model ``rec`` (in place), their guided matches to the database at ``db_path`` (module docstring).
+    Only photos whose camera (intrinsics) is shared with a registered photo are tried.
+
+    Returns: per tried photo, a :class:`DensePose`.
+    """
+    import pycolmap
+
+    say = progress or logger.info
+    generator = torch.Generator().manual_seed(seed)
+    db = pycolmap.Database.open(str(db_path))
+    try:
+        db_images = {im.name: im for im in db.read_all_images()}
+        registered_cams = {im.camera_id for im in rec.images.values() if im.has_pose}
+        out: dict[str, DensePose] = {}
+        todo = []
+        for n in left_out:
+            im = db_images.get(n)
+            if im is None:
+                continue
+            if im.camera_id not in registered_cams:
+                out[n] = DensePose(n, False, "its camera is its own (no registered photo shares its intrinsics)")
+                continue
+            todo.append(n)
+        for _round in range(ROUNDS):
+            if not todo:
+                break
+            names, images, K, E, rng, nb = model_views(rec, image_dir, LONG_SIDE)
+            # photos posed densely in an earlier round share no points yet: neighbours by pose
+            for i in range(len(names)):
+                if int(nb[i, 0]) < 0:
+                    picks = _nearest(E[i], E, nb.shape[1], exclude=i)
+                    nb[i] = -1
+                    nb[i, : len(picks)] = torch.tensor(picks, dtype=torch.long)
+            depths = _Depths(images, K, E, rng, nb)
+            thumbs = torch.stack([_thumb(x) for x in images])
+            targets, similar = {}, {}
+            for n in todo:
+                cam = rec.cameras[db_images[n].camera_id]
+                targets[n] = low_res_photo(cam, Path(image_dir) / n, LONG_SIDE)
+                sim = _similarity(_thumb(targets[n][0]), thumbs)
+                similar[n] = [int(i) for i in torch.argsort(sim, descending=True)[:NUM_REFERENCES]]
+            # the cost threshold, from the references themselves aligned from their own poses
+            calibration = list(dict.fromkeys(r for n in todo for r in similar[n]))[:NUM_CALIBRATION]
+            threshold = _calibrate(calibration, images, K, E, depths, thumbs, generator)
+            matched_median = float(np.median(list(depths.matched.values())))
+            added = []
+            for n in todo:
+                im_db = db_images[n]
+                cam = rec.cameras[im_db.camera_id]
+                target, K_t = targets[n]
+                refs = similar[n]
+                C = camera_centers(E.double())
+                gaps = torch.cdist(C, C) + torch.eye(len(C), dtype=C.dtype) * 1e30
+                step = float(gaps.min(1).values.median())  # the typical distance to the nearest camera
+                starts = torch.cat([_starts(E[r].double(), step) for r in refs])
+                say(f"[3/5] posing {n} densely against {', '.join(names[r] for r in refs)}")
+                Es, cost, inside = _align(target, K_t, refs, starts, images, K, E, depths, generator)
+                k = int(torch.argmin(cost))
+                E_q = Es[k]
+                near = _nearest(E_q, E, NUM_REFERENCES)  # refine against the nearest registered cameras
+                Es2, cost2, inside2 = _align(target, K_t, near, E_q[None], images, K, E, depths, generator)
+                E_q, c, ins = Es2[0], float(cost2[0]), float(inside2[0])
+                res = DensePose(n, False, cost=c, threshold=threshold, inside=ins, matched_median=matched_median,
+                                references=[names[r] for r in near], cam_from_world=E_q[:3].numpy().copy())
+                out[n] = res
+                if ins < MIN_INSIDE or c > threshold:
+                    res.why = (f"dense alignment did not converge (cost {c:.3f}, threshold {threshold:.3f}; "
+                               f"{100 * ins:.0f} % of the reference points inside)")
+                    continue
+                res.matched = _matched_at(target, K_t, E_q, near, images, K, E, depths)
+                if res.matched < MIN_MATCHED_FRACTION * matched_median:
+                    res.why = (f"at the dense pose it matches {100 * res.matched:.0f} % of its pixels against a median "
+                               f"{100 * matched_median:.0f} % for the registered photos")
+                    continue
+                pairs = []
+                kp_q, desc_q = db.read_keypoints(im_db.image_id), db.read_descriptors(im_db.image_id).data
+                E_q4 = np.r_[E_q[:3].numpy(), [[0, 0, 0, 1.0]]]
+                for r in _nearest(E_q, E, 2 * NUM_REFERENCES):
+                    other = db_images[names[r]]
+                    m = guided_matches(kp_q, desc_q, cam, E_q4, db.read_keypoints(other.image_id),
+                                       db.read_descriptors(other.image_id).data, rec.cameras[other.camera_id],
+                                       E[r].double().numpy(), )
+                    pairs.append((other.image_id, m, E[r].double().numpy()))
+                res.matches = int(sum(len(m) for _, m, _ in pairs))
+                if res.matches < MIN_MATCHES:
+                    res.why = (f"posed densely, but only {res.matches} SIFT matches along that pose with the model "
+                               f"(want {MIN_MATCHES})")
+                    continue
+                for other_id, m, E_r in pairs:
+                    if len(m):
+                        _write_pair(db, im_db.image_id, other_id, m, E_q4, E_r)
+                _add(rec, n, im_db, kp_q, E_q4)
+                res.accepted = True
+                added.append(n)
+            todo = [n for n in todo if n not in added]
+            if not added:
+                break
+    finally:
+        db.close()
+    return out
+
+
+def _add(rec, name: str, im_db, keypoints: np.ndarray, E_q: np.ndarray) -> None:
+    """Photo ``name`` (its database record ``im_db``) registered in ``rec`` with pose ``E_q`` (4, 4)."""
+    import pycolmap
+
+    pose = pycolmap.Rigid3d(E_q[:3])
+    if rec.exists_image(im_db.image_id):  # in the model but left out
+        im = rec.images[im_db.image_id]
+        frame = rec.frame(im.frame_id)
+        frame.set_cam_from_world(im.camera_id, pose)
+        rec.register_frame(im.frame_id)
+        return
+    image = pycolmap.Image(name=name, keypoints=keypoints[:, :2].astype(np.float64), camera_id=im_db.camera_id,
+                           image_id=im_db.image_id)
+    rec.add_image_with_trivial_frame(image, pose)
+
+
+def _calibrate(views: list[int], images, K, E, depths: _Depths, thumbs, generator) -> float:
+    """:data:`COST_FACTOR` times the worst alignment cost of the registered ``views``, each aligned from its own
+    pose against its most similar other photos (as a left-out photo is)."""
+    costs = []
+    for v in views:
+        sim = _similarity(thumbs[v], thumbs)
+        sim[v] = -2
+        refs = [int(i) for i in torch.argsort(sim, descending=True)[:NUM_REFERENCES]]
+        _, cost, _ = _align(images[v], K[v], refs, E[v][None].double(), images, K, E, depths, generator)
+        costs.append(float(cost[0]))
+    return COST_FACTOR * max(costs)
+
+
+def _matched_at(target, K_t, E_q, near, images, K, E, depths: _Depths) -> float:
+    """The fraction of the posed photo's pixels the ZNCC sweep matches against its nearest registered cameras."""
+    depths.need(near)
+    depth, best = depths.depth, depths.best
+    z = []
+    for r in near:  # the depths its references lend, seen from the new pose
+        ok = (depth[r] > 0) & (best[r] >= MIN_CONFIDENCE)
+        P = points_from_depth(depth[r].double(), K[r].double(), E[r].double())[ok]
+        zc = P @ E_q[2, :3].double() + E_q[2, 3].double()
+        z.append(zc[zc > 0])
+    z = torch.cat(z) if z else torch.zeros(0)
+    if len(z) < 2:
+        return 0.0
+    lo, hi = float(torch.quantile(z, 0.02)) / 1.25, float(torch.quantile(z, 0.98)) * 1.25
+    imgs = torch.cat([target[None], images[near]])
+    if imgs.shape[-2:] != target.shape[-2:]:
+        return 0.0
+    Ks = torch.cat([K_t[None].float(), K[near]])
+    Es = torch.cat([E_q[None].float(), E[near]])
+    rng = torch.tensor([[lo, hi]] * len(imgs), dtype=torch.float32)
+    nb = torch.full((len(imgs), len(near)), -1, dtype=torch.long)
+    nb[0] = torch.arange(1, len(imgs))
+    res = photo_consistency(imgs, Ks, Es, rng, nb, num_depth=NUM_DEPTH)
+    return float(res["matched"][0])
