@@ -5,12 +5,15 @@ can overlap its neighbours well and still have too few matches that pass verific
 such a photo is posed densely (:func:`rmvsnet.geometry.direct_alignment.align_pose`) against the depth maps of
 the registered photos that look most like it (a windowed-ZNCC plane sweep of the model's own photos,
 :func:`rmvsnet.pipeline.sfm_photo.photo_consistency`, at :data:`LONG_SIDE` px), from several starts near each of
-them, and then checked three ways before it joins the model:
+them, and then checked four ways before it joins the model:
 
 - its alignment cost is no worse than :data:`COST_FACTOR` times the worst cost of registered photos aligned the
   same way from their own poses (a leave-one-out calibration on the model itself);
-- at that pose it matches densely (the ZNCC sweep against its nearest registered cameras) at least
-  :data:`MIN_MATCHED_FRACTION` of the registered photos' median;
+- at that pose its textured pixels match densely (the ZNCC sweep against its nearest registered cameras) at
+  least :data:`MIN_MATCHED_FRACTION` as often as the registered photos' do (the median);
+- of its own putative SIFT matches (made before any pose, the ones that failed verification), at least
+  :data:`MIN_AGREEING` with one registered photo, and :data:`MIN_AGREEING_FRACTION` of them, lie near that pose's
+  epipolar lines (a smooth texture can fit a wrong pose densely; it does not move unverified matches onto it);
 - SIFT matching along that pose's epipolar lines (:func:`guided_matches`) finds at least :data:`MIN_MATCHES`
   matches with the model's photos; they are written to the COLMAP database as verified pairs, so the polish
   (:func:`rmvsnet.pipeline.sfm._polish`) triangulates them and refines the new pose by bundle adjustment with
@@ -35,7 +38,7 @@ import torch.nn.functional as F
 
 from rmvsnet.geometry import camera_centers
 from rmvsnet.geometry.direct_alignment import align_pose, local_std, points_from_depth
-from rmvsnet.pipeline.sfm_photo import low_res_photo, model_views, photo_consistency
+from rmvsnet.pipeline.sfm_photo import ZNCC_MIN, low_res_photo, model_views, photo_consistency
 
 __all__ = ["DensePose", "guided_matches", "register_densely"]
 
@@ -52,6 +55,8 @@ MAX_POINTS = 4000  # per reference
 MIN_INSIDE = 0.5  # of the references' points, in front of the posed photo and inside it
 COST_FACTOR = 1.5
 MIN_MATCHED_FRACTION = 0.6
+MIN_AGREEING = 8  # putative (unverified) SIFT matches with one registered photo that agree with the dense pose
+MIN_AGREEING_FRACTION = 0.3  # of that pair's putative matches
 MIN_MATCHES = 30  # guided SIFT matches with the model, all pairs together
 GUIDED_PX = 3.0  # epipolar distance for a guided match, full-resolution pixels
 GUIDED_RATIO = 0.85  # Lowe's ratio among the candidates near the epipolar line
@@ -72,6 +77,8 @@ class DensePose:
     inside: float = 0.0
     matched: float = 0.0
     matched_median: float = 0.0
+    putative: int = 0
+    agreeing: int = 0
     matches: int = 0
     references: list[str] = field(default_factory=list)
     cam_from_world: np.ndarray | None = None
@@ -84,7 +91,7 @@ class _Depths:
         self.images, self.K, self.E, self.rng, self.nb = images, K, E, rng, nb
         self.depth = torch.zeros(images.shape[0], *images.shape[-2:])
         self.best = torch.full_like(self.depth, -1.0)
-        self.matched: dict[int, float] = {}
+        self.matched: dict[int, float | None] = {}
 
     def need(self, views) -> None:
         todo = [v for v in dict.fromkeys(views) if v not in self.matched]
@@ -94,7 +101,18 @@ class _Depths:
         nb[todo] = self.nb[todo]
         out = photo_consistency(self.images, self.K, self.E, self.rng, nb, num_depth=NUM_DEPTH)
         for v in todo:
-            self.depth[v], self.best[v], self.matched[v] = out["depth"][v], out["best"][v], float(out["matched"][v])
+            self.depth[v], self.best[v] = out["depth"][v], out["best"][v]
+            self.matched[v] = _textured_matched(self.images[v], self.best[v])
+
+
+def _textured_matched(image: torch.Tensor, best: torch.Tensor) -> float | None:
+    """The fraction of the textured pixels of ``image`` (3, h, w) (local grey-level deviation at least
+    :data:`MIN_TEXTURE`) whose best ZNCC ``best`` (h, w) reaches ``ZNCC_MIN``: flat pixels (a sky, a smooth wall)
+    cannot match at any pose, so they are left out of both counts); None when no pixel is textured."""
+    textured = local_std(image[None])[0, 0] >= MIN_TEXTURE
+    if not bool(textured.any()):
+        return None
+    return float((best[textured] >= ZNCC_MIN).float().mean())
 
 
 def _thumb(image: torch.Tensor) -> torch.Tensor:
@@ -161,6 +179,13 @@ def _nearest(E_q: torch.Tensor, E: torch.Tensor, k: int, exclude: int | None = N
     return order[:k]
 
 
+def _essential(E_a: np.ndarray, E_b: np.ndarray) -> np.ndarray:
+    """(3, 3) essential matrix [t]ₓR of camera a → camera b (x_bᵀ E x_a = 0 in normalised coordinates)."""
+    T = E_b @ np.linalg.inv(E_a)
+    t = T[:3, 3]
+    return np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]]) @ T[:3, :3]
+
+
 def guided_matches(kp_a: np.ndarray, desc_a: np.ndarray, cam_a, E_a: np.ndarray, kp_b: np.ndarray,
                    desc_b: np.ndarray, cam_b, E_b: np.ndarray, max_px: float = GUIDED_PX,
                    ratio: float = GUIDED_RATIO) -> np.ndarray:
@@ -180,9 +205,7 @@ def guided_matches(kp_a: np.ndarray, desc_a: np.ndarray, cam_a, E_a: np.ndarray,
         return np.zeros((0, 2), np.uint32)
     xa = np.asarray(cam_a.cam_from_img(kp_a[:, :2].astype(np.float64)))  # (N, 2) normalised, undistorted
     xb = np.asarray(cam_b.cam_from_img(kp_b[:, :2].astype(np.float64)))
-    T = E_b @ np.linalg.inv(E_a)  # a's camera → b's camera
-    R, t = T[:3, :3], T[:3, 3]
-    Ess = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]]) @ R
+    Ess = _essential(E_a, E_b)
     ha = np.c_[xa, np.ones(len(xa))]
     hb = np.c_[xb, np.ones(len(xb))]
     lb = ha @ Ess.T  # lines in b: l = E x_a
@@ -244,6 +267,7 @@ def register_densely(rec, db_path: str | os.PathLike, image_dir: str | os.PathLi
         registered_cams = {im.camera_id for im in rec.images.values() if im.has_pose}
         out: dict[str, DensePose] = {}
         todo = []
+        ranges: dict[str, tuple[float, float]] = {}
         for n in left_out:
             im = db_images.get(n)
             if im is None:
@@ -256,8 +280,11 @@ def register_densely(rec, db_path: str | os.PathLike, image_dir: str | os.PathLi
             if not todo:
                 break
             names, images, K, E, rng, nb = model_views(rec, image_dir, LONG_SIDE)
-            # photos posed densely in an earlier round share no points yet: neighbours by pose
-            for i in range(len(names)):
+            # photos posed densely in an earlier round have no points yet: the depth range their references lent
+            # them, and neighbours by pose
+            for i, n in enumerate(names):
+                if n in ranges:
+                    rng[i] = torch.tensor(ranges[n], dtype=rng.dtype)
                 if int(nb[i, 0]) < 0:
                     picks = _nearest(E[i], E, nb.shape[1], exclude=i)
                     nb[i] = -1
@@ -273,7 +300,7 @@ def register_densely(rec, db_path: str | os.PathLike, image_dir: str | os.PathLi
             # the cost threshold, from the references themselves aligned from their own poses
             calibration = list(dict.fromkeys(r for n in todo for r in similar[n]))[:NUM_CALIBRATION]
             threshold = _calibrate(calibration, images, K, E, depths, thumbs, generator)
-            matched_median = float(np.median(list(depths.matched.values())))
+            matched_median = float(np.median([m for m in depths.matched.values() if m is not None] or [0.0]))
             added = []
             for n in todo:
                 im_db = db_images[n]
@@ -298,14 +325,27 @@ def register_densely(rec, db_path: str | os.PathLike, image_dir: str | os.PathLi
                     res.why = (f"dense alignment did not converge (cost {c:.3f}, threshold {threshold:.3f}; "
                                f"{100 * ins:.0f} % of the reference points inside)")
                     continue
-                res.matched = _matched_at(target, K_t, E_q, near, images, K, E, depths)
+                res.matched, span = _matched_at(target, K_t, E_q, near, images, K, E, depths)
+                if res.matched is None:
+                    res.matched = 0.0
+                    res.why = f"no textured pixels at {LONG_SIDE} px (a smooth surface cannot be posed densely)"
+                    continue
                 if res.matched < MIN_MATCHED_FRACTION * matched_median:
                     res.why = (f"at the dense pose it matches {100 * res.matched:.0f} % of its pixels against a median "
                                f"{100 * matched_median:.0f} % for the registered photos")
                     continue
-                pairs = []
                 kp_q, desc_q = db.read_keypoints(im_db.image_id), db.read_descriptors(im_db.image_id).data
                 E_q4 = np.r_[E_q[:3].numpy(), [[0, 0, 0, 1.0]]]
+                # the photo's own putative SIFT matches (made before any pose, unverified) must agree with the pose
+                res.putative, res.agreeing = _putative_agreement(db, im_db.image_id, kp_q, cam, E_q4, [
+                    (db_images[names[r]].image_id, rec.cameras[db_images[names[r]].camera_id], E[r].double().numpy())
+                    for r in range(len(names))])
+                if res.agreeing < MIN_AGREEING or res.agreeing < MIN_AGREEING_FRACTION * res.putative:
+                    res.why = (f"posed densely, but only {res.agreeing} of its {res.putative} putative SIFT matches "
+                               f"with its best registered partner agree with that pose (want {MIN_AGREEING} and "
+                               f"{100 * MIN_AGREEING_FRACTION:.0f} %)")
+                    continue
+                pairs = []
                 for r in _nearest(E_q, E, 2 * NUM_REFERENCES):
                     other = db_images[names[r]]
                     m = guided_matches(kp_q, desc_q, cam, E_q4, db.read_keypoints(other.image_id),
@@ -321,6 +361,7 @@ def register_densely(rec, db_path: str | os.PathLike, image_dir: str | os.PathLi
                     if len(m):
                         _write_pair(db, im_db.image_id, other_id, m, E_q4, E_r)
                 _add(rec, n, im_db, kp_q, E_q4)
+                ranges[n] = span
                 res.accepted = True
                 added.append(n)
             todo = [n for n in todo if n not in added]
@@ -329,6 +370,39 @@ def register_densely(rec, db_path: str | os.PathLike, image_dir: str | os.PathLi
     finally:
         db.close()
     return out
+
+
+def _epipolar_px(x_a: np.ndarray, x_b: np.ndarray, E_a: np.ndarray, E_b: np.ndarray, f_a: float,
+                 f_b: float) -> np.ndarray:
+    """(M,) the larger of the two point-to-epipolar-line distances, in pixels, of normalised (undistorted)
+    correspondences ``x_a`` ↔ ``x_b`` (M, 2) under poses ``E_a``, ``E_b`` (4, 4, world→camera)."""
+    Ess = _essential(E_a, E_b)
+    ha, hb = np.c_[x_a, np.ones(len(x_a))], np.c_[x_b, np.ones(len(x_b))]
+    lb, la = ha @ Ess.T, hb @ Ess
+    num = np.abs((hb * lb).sum(1))
+    return np.maximum(num / np.linalg.norm(lb[:, :2], axis=1).clip(1e-12) * f_b,
+                      num / np.linalg.norm(la[:, :2], axis=1).clip(1e-12) * f_a)
+
+
+def _putative_agreement(db, image_id: int, kp: np.ndarray, cam, E_q: np.ndarray, others) -> tuple[int, int]:
+    """(putative, agreeing): over the registered photos ``others`` ((image id, camera, E (4, 4))), the putative
+    (unverified) SIFT matches of image ``image_id`` with the photo it has most agreeing ones with, and how many
+    of them lie within :data:`GUIDED_PX` of the epipolar lines of pose ``E_q``; (0, 0) when it has none."""
+    x_q = np.asarray(cam.cam_from_img(kp[:, :2].astype(np.float64)))
+    best = (0, 0)
+    for other_id, cam_o, E_o in others:
+        if other_id == image_id or not db.exists_matches(image_id, other_id):
+            continue
+        m = db.read_matches(image_id, other_id)
+        if len(m) == 0:
+            continue
+        kp_o = db.read_keypoints(other_id)
+        x_o = np.asarray(cam_o.cam_from_img(kp_o[m[:, 1], :2].astype(np.float64)))
+        d = _epipolar_px(x_q[m[:, 0]], x_o, E_q, E_o, cam.mean_focal_length(), cam_o.mean_focal_length())
+        agree = int((d <= GUIDED_PX).sum())
+        if agree > best[1]:
+            best = (len(m), agree)
+    return best
 
 
 def _add(rec, name: str, im_db, keypoints: np.ndarray, E_q: np.ndarray) -> None:
@@ -360,8 +434,9 @@ def _calibrate(views: list[int], images, K, E, depths: _Depths, thumbs, generato
     return COST_FACTOR * max(costs)
 
 
-def _matched_at(target, K_t, E_q, near, images, K, E, depths: _Depths) -> float:
-    """The fraction of the posed photo's pixels the ZNCC sweep matches against its nearest registered cameras."""
+def _matched_at(target, K_t, E_q, near, images, K, E, depths: _Depths) -> tuple[float, tuple[float, float]]:
+    """The fraction of the posed photo's pixels the ZNCC sweep matches against its nearest registered cameras, and
+    the depth range swept (from the depths those cameras lend it)."""
     depths.need(near)
     depth, best = depths.depth, depths.best
     z = []
@@ -372,15 +447,15 @@ def _matched_at(target, K_t, E_q, near, images, K, E, depths: _Depths) -> float:
         z.append(zc[zc > 0])
     z = torch.cat(z) if z else torch.zeros(0)
     if len(z) < 2:
-        return 0.0
+        return 0.0, (1.0, 2.0)
     lo, hi = float(torch.quantile(z, 0.02)) / 1.25, float(torch.quantile(z, 0.98)) * 1.25
+    if images.shape[-2:] != target.shape[-2:]:  # photos of several sizes (padded): not matched here
+        return 0.0, (lo, hi)
     imgs = torch.cat([target[None], images[near]])
-    if imgs.shape[-2:] != target.shape[-2:]:
-        return 0.0
     Ks = torch.cat([K_t[None].float(), K[near]])
     Es = torch.cat([E_q[None].float(), E[near]])
     rng = torch.tensor([[lo, hi]] * len(imgs), dtype=torch.float32)
     nb = torch.full((len(imgs), len(near)), -1, dtype=torch.long)
     nb[0] = torch.arange(1, len(imgs))
     res = photo_consistency(imgs, Ks, Es, rng, nb, num_depth=NUM_DEPTH)
-    return float(res["matched"][0])
+    return _textured_matched(target, res["best"][0]), (lo, hi)

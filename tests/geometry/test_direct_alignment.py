@@ -140,3 +140,34 @@ def test_guided_matches_recover_true_correspondences_and_ignore_off_line_lookali
     assert all(truth[int(a)] == int(b) for a, b in m)
     assert 300 not in set(m[:, 1].tolist())
     assert len(set(m[:, 0].tolist())) == len(m) and len(set(m[:, 1].tolist())) == len(m)
+
+
+def test_epipolar_distance_matches_the_fundamental_matrix_in_pixels():
+    """``_epipolar_px`` (normalised coordinates, scaled by f) against the point-to-line distance under the
+    fundamental matrix F = K⁻ᵀ E K⁻¹ in pixels, both ways, for random pinhole correspondences with noise."""
+    from rmvsnet.pipeline.sfm_dense import _epipolar_px
+
+    rng = np.random.default_rng(1)
+    f, cx, cy = 480.0, 320.0, 240.0
+    K = np.array([[f, 0, cx], [0, f, cy], [0, 0, 1.0]])
+    E_a, E_b = np.eye(4), np.eye(4)
+    c, s = math.cos(0.2), math.sin(0.2)
+    E_b[:3, :3] = np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+    E_b[:3, 3] = [0.7, -0.1, 0.2]
+    X = np.c_[rng.uniform(-1, 1, 50), rng.uniform(-1, 1, 50), rng.uniform(3, 6, 50)]
+    pa = X @ K.T
+    pa = pa[:, :2] / pa[:, 2:]
+    Xb = X @ E_b[:3, :3].T + E_b[:3, 3]
+    pb = Xb @ K.T
+    pb = pb[:, :2] / pb[:, 2:] + rng.normal(0, 2.0, (50, 2))
+    T = E_b @ np.linalg.inv(E_a)
+    t = T[:3, 3]
+    Fm = np.linalg.inv(K).T @ (np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]]) @ T[:3, :3]) \
+        @ np.linalg.inv(K)
+    ha, hb = np.c_[pa, np.ones(50)], np.c_[pb, np.ones(50)]
+    lb, la = ha @ Fm.T, hb @ Fm
+    num = np.abs((hb * lb).sum(1))
+    want = np.maximum(num / np.linalg.norm(lb[:, :2], axis=1), num / np.linalg.norm(la[:, :2], axis=1))
+    got = _epipolar_px((pa - [cx, cy]) / f, (pb - [cx, cy]) / f, E_a, E_b, f, f)
+    assert np.allclose(got, want, rtol=1e-9, atol=1e-9)
+    assert want.max() > 1.0  # the noise shows
