@@ -650,8 +650,8 @@ def run_sfm(
             it instead (:func:`_choose_photo`); ``off``: neither.
         dense_registration: with one shared camera, photos still left out after the retry are posed by direct
             photometric alignment against the registered photos' depth maps, checked, and matched along that
-            pose (:func:`rmvsnet.pipeline.sfm_dense.register_densely`); those that pass join the model before
-            the polish.
+            pose (:func:`rmvsnet.pipeline.sfm_dense.register_densely`), after the polish; those that pass join
+            the model, which is polished again.
     """
     import pycolmap
 
@@ -855,18 +855,6 @@ def run_sfm(
                     rec, kept, used = more[k], retry_root / str(k), f"{used} + relaxed incremental"
                     kept.mkdir(exist_ok=True)  # continuing from a model, COLMAP does not always write it
                     rec.write(str(kept))
-        dense: dict = {}
-        left = [n for n in names if stats[0].get(n, 0) >= MIN_FEATURES
-                and n not in {im.name for im in rec.images.values() if im.has_pose}]
-        if dense_registration and shared and left:
-            from rmvsnet.pipeline.sfm_dense import register_densely
-
-            rec = pycolmap.Reconstruction(rec)
-            dense = stage("dense", f"[3/5] {len(left)} photo(s) left out: posing them by dense photometric alignment",
-                          lambda: register_densely(rec, db, colmap_images, left, progress=say, seed=seed))
-            if any(d.accepted for d in dense.values()):
-                used = f"{used} + dense alignment"
-                rec.write(str(kept))
         best = "0"
         shutil.move(kept, sparse_root / best)
         free_pp = shared and refine_principal_point and _min_fov_deg(rec) >= MIN_PP_FOV
@@ -880,6 +868,30 @@ def run_sfm(
                         f"adjustment{' with the principal point' if free_pp else ''}",
                         lambda: _polish(rec, db, colmap_images, num_threads, refine_principal_point=free_pp))
             rec.write(str(sparse_root / best))
+        dense: dict = {}
+        left = [n for n in names if stats[0].get(n, 0) >= MIN_FEATURES
+                and n not in {im.name for im in rec.images.values() if im.has_pose}]
+        if dense_registration and shared and left:
+            # after the polish: its poses lend the depth maps; a photo posed in one round is triangulated (polished
+            # with the rest) before it lends its own depths to the next
+            from rmvsnet.pipeline.sfm_dense import ROUNDS, register_densely
+
+            for _round in range(ROUNDS):
+                todo = [n for n in left if not (n in dense and dense[n].accepted)]
+                rec = pycolmap.Reconstruction(rec)
+                found = stage("dense", f"[3/5] {len(todo)} photo(s) left out: posing them by dense photometric "
+                              "alignment", lambda rec=rec, todo=todo: register_densely(
+                                  rec, db, colmap_images, todo, progress=say, seed=seed, rounds=1))
+                dense.update(found)
+                if not any(d.accepted for d in found.values()):
+                    break
+                if polish:
+                    rec = stage("polish", "[3/5] triangulating and adjusting again with the photos posed densely",
+                                lambda rec=rec: _polish(rec, db, colmap_images, num_threads,
+                                                        refine_principal_point=free_pp))
+            if any(d.accepted for d in dense.values()):
+                used = f"{used} + dense alignment"
+                rec.write(str(sparse_root / best))
         for d in SCRATCH if not keep_candidates else ():
             shutil.rmtree(work_dir / d, ignore_errors=True)
         if num_models > 1:

@@ -250,10 +250,11 @@ def _write_pair(db, id_a: int, id_b: int, matches: np.ndarray, E_a: np.ndarray, 
 
 
 def register_densely(rec, db_path: str | os.PathLike, image_dir: str | os.PathLike, left_out: list[str],
-                     progress=None, seed: int = 0) -> dict[str, DensePose]:
+                     progress=None, seed: int = 0, rounds: int = ROUNDS) -> dict[str, DensePose]:
     """Pose the ``left_out`` photos (names in ``image_dir``) densely and add those that pass the checks to the
     pycolmap model ``rec`` (in place), their guided matches to the database at ``db_path`` (module docstring).
-    Only photos whose camera (intrinsics) is shared with a registered photo are tried.
+    Only photos whose camera (intrinsics) is shared with a registered photo are tried. With ``rounds`` > 1, photos
+    posed in one round lend their depths to the others in the next (without points of their own yet).
 
     Returns: per tried photo, a :class:`DensePose`.
     """
@@ -276,7 +277,7 @@ def register_densely(rec, db_path: str | os.PathLike, image_dir: str | os.PathLi
                 out[n] = DensePose(n, False, "its camera is its own (no registered photo shares its intrinsics)")
                 continue
             todo.append(n)
-        for _round in range(ROUNDS):
+        for _round in range(rounds):
             if not todo:
                 break
             names, images, K, E, rng, nb = model_views(rec, image_dir, LONG_SIDE)
@@ -387,9 +388,10 @@ def _epipolar_px(x_a: np.ndarray, x_b: np.ndarray, E_a: np.ndarray, E_b: np.ndar
 def _putative_agreement(db, image_id: int, kp: np.ndarray, cam, E_q: np.ndarray, others) -> tuple[int, int]:
     """(putative, agreeing): over the registered photos ``others`` ((image id, camera, E (4, 4))), the putative
     (unverified) SIFT matches of image ``image_id`` with the photo it has most agreeing ones with, and how many
-    of them lie within :data:`GUIDED_PX` of the epipolar lines of pose ``E_q``; (0, 0) when it has none."""
+    of them lie within :data:`GUIDED_PX` of the epipolar lines of pose ``E_q``; when none agrees, (the largest
+    pair's putative matches, 0)."""
     x_q = np.asarray(cam.cam_from_img(kp[:, :2].astype(np.float64)))
-    best = (0, 0)
+    best, most = (0, 0), 0
     for other_id, cam_o, E_o in others:
         if other_id == image_id or not db.exists_matches(image_id, other_id):
             continue
@@ -400,9 +402,10 @@ def _putative_agreement(db, image_id: int, kp: np.ndarray, cam, E_q: np.ndarray,
         x_o = np.asarray(cam_o.cam_from_img(kp_o[m[:, 1], :2].astype(np.float64)))
         d = _epipolar_px(x_q[m[:, 0]], x_o, E_q, E_o, cam.mean_focal_length(), cam_o.mean_focal_length())
         agree = int((d <= GUIDED_PX).sum())
+        most = max(most, len(m))
         if agree > best[1]:
             best = (len(m), agree)
-    return best
+    return best if best[1] else (most, 0)
 
 
 def _add(rec, name: str, im_db, keypoints: np.ndarray, E_q: np.ndarray) -> None:
