@@ -614,7 +614,9 @@ def run_sfm(
     continues from the kept model (registering into it; its poses are refined, not replaced); with one
     shared camera the principal point is freed in the polish
     (:func:`_polish`: every verified match triangulated from the kept poses, a bundle adjustment with a
-    Cauchy loss); undistortion
+    Cauchy loss); photos still left out are posed by dense photometric alignment and join the model only when
+    four checks pass (``dense_registration``, :mod:`rmvsnet.pipeline.sfm_dense`), the model then polished
+    again; undistortion
     to pinhole (``pycolmap.undistort_images``), then :func:`colmap_to_scene`. COLMAP's files stay in
     ``work_dir`` (``database.db``, ``sparse/``, ``undistorted/``; ``upright/``, photos turned by their
     EXIF orientation, which COLMAP ignores, when any has one) for users who continue in COLMAP;
