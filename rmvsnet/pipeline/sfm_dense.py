@@ -341,6 +341,10 @@ def register_densely(rec, db_path: str | os.PathLike, image_dir: str | os.PathLi
                 res.putative, res.agreeing = _putative_agreement(db, im_db.image_id, kp_q, cam, E_q4, [
                     (db_images[names[r]].image_id, rec.cameras[db_images[names[r]].camera_id], E[r].double().numpy())
                     for r in range(len(names))])
+                if res.putative == 0:
+                    res.why = ("posed densely, but it has no putative SIFT match with a registered photo to confirm "
+                               "the pose")
+                    continue
                 if res.agreeing < MIN_AGREEING or res.agreeing < MIN_AGREEING_FRACTION * res.putative:
                     res.why = (f"posed densely, but only {res.agreeing} of its {res.putative} putative SIFT matches "
                                f"with its best registered partner agree with that pose (want {MIN_AGREEING} and "
