@@ -108,7 +108,7 @@ class _Depths:
 def _textured_matched(image: torch.Tensor, best: torch.Tensor) -> float | None:
     """The fraction of the textured pixels of ``image`` (3, h, w) (local grey-level deviation at least
     :data:`MIN_TEXTURE`) whose best ZNCC ``best`` (h, w) reaches ``ZNCC_MIN``: flat pixels (a sky, a smooth wall)
-    cannot match at any pose, so they are left out of both counts); None when no pixel is textured."""
+    cannot match at any pose, so they are left out of both counts. None when no pixel is textured."""
     textured = local_std(image[None])[0, 0] >= MIN_TEXTURE
     if not bool(textured.any()):
         return None
@@ -332,8 +332,8 @@ def register_densely(rec, db_path: str | os.PathLike, image_dir: str | os.PathLi
                     res.why = f"no textured pixels at {LONG_SIDE} px (a smooth surface cannot be posed densely)"
                     continue
                 if res.matched < MIN_MATCHED_FRACTION * matched_median:
-                    res.why = (f"at the dense pose it matches {100 * res.matched:.0f} % of its pixels against a median "
-                               f"{100 * matched_median:.0f} % for the registered photos")
+                    res.why = (f"at the dense pose {100 * res.matched:.0f} % of its textured pixels match, against a "
+                               f"median {100 * matched_median:.0f} % for the registered photos")
                     continue
                 kp_q, desc_q = db.read_keypoints(im_db.image_id), db.read_descriptors(im_db.image_id).data
                 E_q4 = np.r_[E_q[:3].numpy(), [[0, 0, 0, 1.0]]]
@@ -355,7 +355,7 @@ def register_densely(rec, db_path: str | os.PathLike, image_dir: str | os.PathLi
                     other = db_images[names[r]]
                     m = guided_matches(kp_q, desc_q, cam, E_q4, db.read_keypoints(other.image_id),
                                        db.read_descriptors(other.image_id).data, rec.cameras[other.camera_id],
-                                       E[r].double().numpy(), )
+                                       E[r].double().numpy())
                     pairs.append((other.image_id, m, E[r].double().numpy()))
                 res.matches = int(sum(len(m) for _, m, _ in pairs))
                 if res.matches < MIN_MATCHES:
