@@ -118,9 +118,10 @@ def main() -> None:
                               **({} if a.photo_check is None else {"photo_check": a.photo_check}))
                 secs, cpu = time.time() - t0, time.process_time() - c0  # CPU: all of pycolmap's threads
                 n, rot, pos = camera_errors(gt_dir, root / "sfm_scene")
+                sig = max(rep.position_sigma.values(), default=float("nan"))
                 rows.append((kind, V, seed, rep.num_registered, len(rep.conversion.views), rot, pos,
                              rep.reprojection_error, rep.mapper, secs, cpu,
-                             rep.seconds["features"] + rep.seconds["matching"]))
+                             rep.seconds["features"] + rep.seconds["matching"], sig))
                 print(rows[-1], flush=True)
                 for name, folder in rep.candidates.items():
                     cn, crot, cpos = model_errors(gt_dir, folder)
@@ -138,11 +139,12 @@ def main() -> None:
           f"retry {'off' if a.no_retry else 'on'}, polish {'off' if a.no_polish else 'on'}, threads {a.threads}, "
           f"principal point {'fixed' if a.fixed_principal_point else 'refined'}")
     print("| kind | views | seed | registered | in scene | max rotation error (°) | max centre error / spread | "
-          "reprojection (px) | model from | SfM wall s | SfM CPU s | features + matching wall s |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
-    for kind, V, seed, reg, n, rot, pos, rep_err, used, secs, cpu, fm in rows:
+          "reprojection (px) | model from | SfM wall s | SfM CPU s | features + matching wall s | "
+          "largest position sigma / spread (1 px) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for kind, V, seed, reg, n, rot, pos, rep_err, used, secs, cpu, fm, sig in rows:
         print(f"| {kind} | {V} | {seed} | {reg}/{V} | {n} | {rot:.3f} | {100 * pos:.2f} % | {rep_err:.3f} | {used} | "
-              f"{secs:.0f} | {cpu:.0f} | {fm:.0f} |")
+              f"{secs:.0f} | {cpu:.0f} | {fm:.0f} | {100 * sig:.1f} % |")
 
     if choice:
         pct = lambda x: "–" if x is None else f"{100 * x:.1f} %"  # noqa: E731

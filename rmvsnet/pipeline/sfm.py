@@ -88,6 +88,13 @@ PHOTO_MARGIN = 0.04
 #: lets through weigh little. Chosen on the tuning scenes (0.25 / 0.5 / 1 / 2 px; docs/RESULTS.md).
 POLISH_LOSS_SCALE_PX = 0.25
 POLISH_MAX_ERROR_PX = 4.0  # after the polish, points reprojecting further than this in a photo are dropped
+#: Camera positions: the standard deviation of each camera centre from the covariance of a bundle adjustment of the
+#: kept model at this reprojection noise (pixels), as a fraction of the camera spread; above ``MAX_POSITION_SIGMA``
+#: for a photo, the report warns that the positions are poorly determined. On the 30-view wide tuning rows
+#: 40020-40031 the largest was 1.8-5.0 % on the nine rows within 1 deg / 1 % and 12-4700 % on three of the five that
+#: were not (docs/RESULTS.md).
+POSITION_NOISE_PX = 1.0
+MAX_POSITION_SIGMA = 0.08
 EXIF_IFD, EXIF_MAKE, EXIF_MODEL, EXIF_FOCAL_LENGTH = 0x8769, 0x010F, 0x0110, 0x920A  # EXIF tags
 
 
@@ -113,6 +120,7 @@ class SfmReport:
     photo_scores: dict[str, float] = field(default_factory=dict)  # photo_check: per candidate, PhotoScore.matched_all
     photo_consistent: dict[str, float] = field(default_factory=dict)  # the same, PhotoScore.consistent_all
     densely_registered: list[str] = field(default_factory=list)  # photos posed by dense alignment (sfm_dense)
+    position_sigma: dict[str, float] = field(default_factory=dict)  # per photo, position_uncertainty (of the spread)
 
     def summary(self) -> str:
         t = ", ".join(f"{k} {v:.1f} s" for k, v in self.seconds.items())
@@ -129,6 +137,15 @@ class SfmReport:
         if self.densely_registered:
             lines.append("posed by dense photometric alignment (too few verified matches): "
                          + ", ".join(self.densely_registered))
+        if self.position_sigma:
+            worst = max(self.position_sigma, key=self.position_sigma.get)
+            values = sorted(self.position_sigma.values())
+            loose = sum(v > MAX_POSITION_SIGMA for v in values)
+            lines.append(f"camera position uncertainty at {POSITION_NOISE_PX:g} px: median "
+                         f"{100 * values[len(values) // 2]:.1f} %, largest {100 * self.position_sigma[worst]:.1f} % "
+                         f"({worst}) of the camera spread"
+                         + (f"; {loose} camera(s) above {100 * MAX_POSITION_SIGMA:.0f} %: poorly determined" if loose
+                            else ""))
         lines += [f"not registered: {n} ({self.reasons.get(n, 'no pose found')})" for n in self.unregistered]
         return "\n".join(lines + [self.conversion.summary()])
 
@@ -321,6 +338,46 @@ def _robust_adjustment(rec, num_threads: int, refine_principal_point: bool):
     pycolmap.create_default_bundle_adjuster(ba, config, out).solve()  # not pycolmap.bundle_adjustment: its log
     out.update_point_3d_errors()
     return out
+
+
+def position_uncertainty(rec, noise_px: float = POSITION_NOISE_PX, num_threads: int = -1) -> dict[str, float]:
+    """Per registered photo name: the standard deviation of its camera centre (the root of the trace of its 3×3
+    covariance) over the camera spread (mean distance of the centres to their centroid), from the covariance of a
+    bundle adjustment of a copy of ``rec`` (poses and points, the intrinsics held, squared loss) with ``noise_px``
+    of reprojection noise per coordinate; the gauge holds two cameras (COLMAP's ``TWO_CAMS_FROM_WORLD``), which are
+    not listed. Large values say the photos do not pin the positions down (e.g. a row of cameras seeing mostly
+    distant scenery, where moving a camera along the row hardly moves any projection). ``{}`` when COLMAP cannot
+    estimate it."""
+    import numpy as np
+    import pycolmap
+
+    out = pycolmap.Reconstruction(rec)
+    ba = pycolmap.BundleAdjustmentOptions()
+    ba.print_summary = False
+    ba.refine_focal_length = ba.refine_principal_point = ba.refine_extra_params = False
+    ba.ceres.solver_options.num_threads = num_threads
+    config = pycolmap.BundleAdjustmentConfig()
+    for image_id in out.reg_image_ids():
+        config.add_image(image_id)
+    config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+    adjuster = pycolmap.create_default_ceres_bundle_adjuster(ba, config, out)
+    adjuster.solve()
+    options = pycolmap.BACovarianceOptions()
+    options.params = pycolmap.BACovarianceOptionsParams.POSES
+    cov = pycolmap.estimate_ba_covariance(options, out, adjuster)
+    ims = [out.images[i] for i in out.reg_image_ids()]
+    if cov is None or len(ims) < 3:
+        return {}
+    C = np.stack([im.projection_center() for im in ims])
+    spread = float(np.linalg.norm(C - C.mean(0), axis=1).mean())
+    sigma = {}
+    for im in ims:
+        P = cov.get_cam_cov_from_world(im.image_id)  # tangent space [rotation, translation]
+        if P is None or np.asarray(P).shape != (6, 6):  # a gauge camera: (partly) held
+            continue
+        world_from_cam = pycolmap.get_covariance_for_inverse(im.cam_from_world(), np.asarray(P))
+        sigma[im.name] = float(noise_px * np.sqrt(np.trace(world_from_cam[3:, 3:])) / max(spread, 1e-12))
+    return sigma
 
 
 def _max_reprojection_px(rec, point_id: int) -> float:
@@ -654,6 +711,9 @@ def run_sfm(
             photometric alignment against the registered photos' depth maps, checked, and matched along that
             pose (:func:`rmvsnet.pipeline.sfm_dense.register_densely`), after the polish; those that pass join
             the model, which is polished again.
+
+    The report also holds each camera's position uncertainty (:func:`position_uncertainty`) and warns when one is
+    above :data:`MAX_POSITION_SIGMA` of the camera spread.
     """
     import pycolmap
 
@@ -894,6 +954,14 @@ def run_sfm(
             if any(d.accepted for d in dense.values()):
                 used = f"{used} + dense alignment"
                 rec.write(str(sparse_root / best))
+        sigma = stage("uncertainty", "[3/5] camera position uncertainty (bundle adjustment covariance)",
+                      lambda: position_uncertainty(rec, num_threads=num_threads))
+        loose = sorted((n for n, v in sigma.items() if v > MAX_POSITION_SIGMA), key=lambda n: -sigma[n])
+        if loose:
+            logger.warning("SfM: the positions of %d camera(s) are poorly determined (up to %.0f %% of the camera "
+                           "spread at %g px of reprojection noise: %s); depth maps from them may be wrong",
+                           len(loose), 100 * sigma[loose[0]], POSITION_NOISE_PX,
+                           ", ".join(loose[:5]) + (", ..." if len(loose) > 5 else ""))
         for d in SCRATCH if not keep_candidates else ():
             shutil.rmtree(work_dir / d, ignore_errors=True)
         if num_models > 1:
@@ -920,4 +988,4 @@ def run_sfm(
                      candidates if keep_candidates else {}, consensus,
                      {t[0]: p.matched_all for t, p in zip(tried, photo, strict=False)},
                      {t[0]: p.consistent_all for t, p in zip(tried, photo, strict=False)},  # photo: [] when not run
-                     sorted(n for n, d in dense.items() if d.accepted))
+                     sorted(n for n, d in dense.items() if d.accepted), sigma)

@@ -1,0 +1,88 @@
+"""Camera position uncertainty of an SfM model (:func:`rmvsnet.pipeline.sfm.position_uncertainty`) on models built by
+hand: a row of 8 cameras seeing points at 3-20 units (well determined) and the same row seeing only points 100
+times further away (moving a camera along the row hardly moves a projection). The near row's predicted standard
+deviations are checked against the spread of the centres over repeated bundle adjustments with fresh keypoint
+noise (Monte Carlo, the same gauge)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pycolmap = pytest.importorskip("pycolmap")
+
+from rmvsnet.pipeline.sfm import MAX_POSITION_SIGMA, position_uncertainty  # noqa: E402
+from tests.data.test_sfm_polish_pp import _row_cameras  # noqa: E402
+
+W, H, F = 640, 512, 400.0
+NOISE = 0.3  # px
+
+
+def _model(points: np.ndarray, rng: np.random.Generator):
+    """A model of the row with ``points`` (P, 3) triangulated exactly and their keypoints with NOISE px of noise."""
+    cams = _row_cameras()
+    K = np.array([[F, 0, W / 2], [0, F, H / 2], [0, 0, 1.0]])
+    rec = pycolmap.Reconstruction()
+    rec.add_camera_with_trivial_rig(pycolmap.Camera(camera_id=1, model="SIMPLE_PINHOLE", width=W, height=H,
+                                                    params=[F, W / 2, H / 2]))
+    tracks: dict[int, list[tuple[int, int]]] = {}
+    for v, E in enumerate(cams):
+        x = (points @ E[:3, :3].T + E[:3, 3]) @ K.T
+        uv = x[:, :2] / x[:, 2:]
+        ok = np.flatnonzero((x[:, 2] > 0.1) & (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H))
+        kp = uv[ok] + rng.normal(0, NOISE, (len(ok), 2))
+        rec.add_image_with_trivial_frame(
+            pycolmap.Image(name=f"{v:08d}.png", keypoints=kp, camera_id=1, image_id=v + 1),
+            pycolmap.Rigid3d(pycolmap.Rotation3d(E[:3, :3]), E[:3, 3]))
+        for i, p in enumerate(ok):
+            tracks.setdefault(int(p), []).append((v + 1, i))
+    for p, obs in tracks.items():
+        if len(obs) >= 2:
+            track = pycolmap.Track()
+            for image_id, idx in obs:
+                track.add_element(image_id, idx)
+            rec.add_point3D(points[p], track)
+    return rec
+
+
+def _near(rng):
+    return np.c_[rng.uniform(-4, 4, 600), rng.uniform(3, 20, 600), rng.uniform(0, 3, 600)]
+
+
+def test_a_row_seeing_only_distant_points_is_flagged_and_a_near_one_is_not():
+    rng = np.random.default_rng(0)
+    near = position_uncertainty(_model(_near(rng), rng), noise_px=NOISE, num_threads=1)
+    far_points = _near(rng) * np.array([100.0, 100.0, 100.0]) + np.array([0.0, 0.0, -100.0])
+    far = position_uncertainty(_model(far_points, rng), noise_px=NOISE, num_threads=1)
+    assert len(near) == len(far) == 6  # 8 cameras, two hold the gauge
+    assert max(near.values()) < MAX_POSITION_SIGMA, near
+    assert min(far.values()) > MAX_POSITION_SIGMA, far
+    assert min(far.values()) > 10 * max(near.values())
+
+
+def test_predicted_centre_deviation_matches_repeated_adjustments():
+    """Predicted σ (root of the trace of each centre's covariance) against the empirical one over 16 bundle
+    adjustments of the same row with fresh 0.3 px keypoint noise, each started from the truth with the same two
+    gauge cameras held: within a factor of 1.6 either way for every camera."""
+    rng = np.random.default_rng(1)
+    points = _near(rng)
+    predicted = position_uncertainty(_model(points, rng), noise_px=NOISE, num_threads=1)
+    centres = []
+    for _ in range(16):
+        rec = _model(points, rng)
+        ba = pycolmap.BundleAdjustmentOptions()
+        ba.print_summary = False
+        ba.refine_focal_length = ba.refine_principal_point = ba.refine_extra_params = False
+        ba.ceres.solver_options.num_threads = 1
+        config = pycolmap.BundleAdjustmentConfig()
+        for image_id in rec.reg_image_ids():
+            config.add_image(image_id)
+        config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+        pycolmap.create_default_ceres_bundle_adjuster(ba, config, rec).solve()
+        centres.append({rec.images[i].name: rec.images[i].projection_center() for i in rec.reg_image_ids()})
+    C0 = np.stack([-E[:3, :3].T @ E[:3, 3] for E in _row_cameras()])
+    spread = np.linalg.norm(C0 - C0.mean(0), axis=1).mean()
+    for name, sigma in predicted.items():
+        c = np.stack([run[name] for run in centres])
+        empirical = np.sqrt(((c - c.mean(0)) ** 2).sum(1).mean() * 16 / 15) / spread
+        assert sigma / 1.6 < empirical < sigma * 1.6, (name, sigma, empirical)
