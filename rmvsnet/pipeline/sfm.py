@@ -89,10 +89,11 @@ PHOTO_MARGIN = 0.04
 POLISH_LOSS_SCALE_PX = 0.25
 POLISH_MAX_ERROR_PX = 4.0  # after the polish, points reprojecting further than this in a photo are dropped
 #: Camera positions: the standard deviation of each camera centre from the covariance of a bundle adjustment of the
-#: kept model at this reprojection noise (pixels), as a fraction of the camera spread; above ``MAX_POSITION_SIGMA``
-#: for a photo, the report warns that the positions are poorly determined. On the 30-view wide tuning rows
-#: 40020-40031 the largest was 1.8-5.0 % on the nine rows within 1 deg / 1 % and 12-4700 % on three of the five that
-#: were not (docs/RESULTS.md).
+#: kept model at this reprojection noise (pixels), as a fraction of the camera spread, relative to the two cameras
+#: that fix the frame (so it grows along a chain of photos); above ``MAX_POSITION_SIGMA`` for a photo, the report
+#: warns that the positions are poorly determined. On the 30-view wide tuning rows 40020-40031 the largest was
+#: 1.8-4.9 % on the seven rows within 1 deg / 1 %, 4.9 and 5.3 % on two that were not (1.07 %; a row folded in two)
+#: and 12-4600 % on the other three; on 8-view tuning scenes at most 3.2 % (docs/RESULTS.md).
 POSITION_NOISE_PX = 1.0
 MAX_POSITION_SIGMA = 0.08
 EXIF_IFD, EXIF_MAKE, EXIF_MODEL, EXIF_FOCAL_LENGTH = 0x8769, 0x010F, 0x0110, 0x920A  # EXIF tags
@@ -958,8 +959,9 @@ def run_sfm(
                       lambda: position_uncertainty(rec, num_threads=num_threads))
         loose = sorted((n for n, v in sigma.items() if v > MAX_POSITION_SIGMA), key=lambda n: -sigma[n])
         if loose:
-            logger.warning("SfM: the positions of %d camera(s) are poorly determined (up to %.0f %% of the camera "
-                           "spread at %g px of reprojection noise: %s); depth maps from them may be wrong",
+            logger.warning("SfM: the positions of %d camera(s) are poorly determined relative to the two that fix the "
+                           "frame (up to %.0f %% of the camera spread at %g px of reprojection noise: %s); depth "
+                           "maps and the fused cloud from them may be wrong",
                            len(loose), 100 * sigma[loose[0]], POSITION_NOISE_PX,
                            ", ".join(loose[:5]) + (", ..." if len(loose) > 5 else ""))
         for d in SCRATCH if not keep_candidates else ():
