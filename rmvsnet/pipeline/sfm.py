@@ -89,13 +89,14 @@ PHOTO_MARGIN = 0.04
 POLISH_LOSS_SCALE_PX = 0.25
 POLISH_MAX_ERROR_PX = 4.0  # after the polish, points reprojecting further than this in a photo are dropped
 #: Camera positions: the standard deviation of each camera centre from the covariance of a bundle adjustment of the
-#: kept model at this reprojection noise (pixels), as a fraction of the camera spread, relative to the two cameras
-#: that fix the frame (so it grows along a chain of photos); above ``MAX_POSITION_SIGMA`` for a photo, the report
-#: warns that the positions are poorly determined. On the 30-view wide tuning rows 40020-40031 the largest was
-#: 1.8-4.9 % on the seven rows within 1 deg / 1 %, 4.9 and 5.3 % on two that were not (1.07 %; a row folded in two)
-#: and 12-4600 % on the other three; on 8-view tuning scenes at most 3.2 % (docs/RESULTS.md).
+#: kept model at this reprojection noise (pixels), as a fraction of the camera spread, relative to the two
+#: best-connected cameras, which are held (so it grows along a chain of photos); above ``MAX_POSITION_SIGMA`` for a
+#: photo, the report warns that the positions are poorly determined (docs/RESULTS.md: the tuning rows and scenes).
 POSITION_NOISE_PX = 1.0
-MAX_POSITION_SIGMA = 0.08
+MAX_POSITION_SIGMA = 0.03
+#: With dense registration, when at most this fraction of the cameras is above ``MAX_POSITION_SIGMA``, they are taken
+#: out of the model and posed again densely against the rest (more: the report warns only).
+MAX_WEAK_FRACTION = 1 / 3
 EXIF_IFD, EXIF_MAKE, EXIF_MODEL, EXIF_FOCAL_LENGTH = 0x8769, 0x010F, 0x0110, 0x920A  # EXIF tags
 
 
@@ -341,13 +342,27 @@ def _robust_adjustment(rec, num_threads: int, refine_principal_point: bool):
     return out
 
 
+def _core_pair(rec) -> list[int]:
+    """Image ids of the registered photo that sees the most 3D points and of the photo sharing the most with it."""
+    seen: dict[int, set[int]] = {i: set() for i in rec.reg_image_ids()}
+    for pid, p in rec.points3D.items():
+        for el in p.track.elements:
+            if el.image_id in seen:
+                seen[el.image_id].add(pid)
+    first = max(seen, key=lambda i: (len(seen[i]), -i))
+    second = max((i for i in seen if i != first), key=lambda i: (len(seen[i] & seen[first]), -i))
+    return [first, second]
+
+
 def position_uncertainty(rec, noise_px: float = POSITION_NOISE_PX, num_threads: int = -1) -> dict[str, float]:
     """Per registered photo name: the standard deviation of its camera centre (the root of the trace of its 3×3
     covariance) over the camera spread (mean distance of the centres to their centroid), from the covariance of a
     bundle adjustment of a copy of ``rec`` (poses and points, the intrinsics held, squared loss) with ``noise_px``
-    of reprojection noise per coordinate; the gauge holds two cameras (COLMAP's ``TWO_CAMS_FROM_WORLD``), which are
-    not listed. Large values say the photos do not pin the positions down (e.g. a row of cameras seeing mostly
-    distant scenery, where moving a camera along the row hardly moves any projection). ``{}`` when COLMAP cannot
+    of reprojection noise per coordinate, relative to the frame of two photos held fixed (:func:`_core_pair`: the
+    photo seeing the most points and its best partner; they are not listed). Large values say the photos do not
+    pin the positions down (e.g. a row of cameras seeing mostly distant scenery, where moving a camera along the
+    row hardly moves any projection, or a part of the model joined to the rest by few points). ``{}`` when COLMAP
+    cannot
     estimate it."""
     import numpy as np
     import pycolmap
@@ -360,7 +375,8 @@ def position_uncertainty(rec, noise_px: float = POSITION_NOISE_PX, num_threads: 
     config = pycolmap.BundleAdjustmentConfig()
     for image_id in out.reg_image_ids():
         config.add_image(image_id)
-    config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+    for image_id in _core_pair(out):  # the frame: the best-connected photo and its best partner, held
+        config.set_constant_rig_from_world_pose(out.images[image_id].frame_id)
     adjuster = pycolmap.create_default_ceres_bundle_adjuster(ba, config, out)
     adjuster.solve()
     options = pycolmap.BACovarianceOptions()
@@ -932,19 +948,34 @@ def run_sfm(
                         lambda: _polish(rec, db, colmap_images, num_threads, refine_principal_point=free_pp))
             rec.write(str(sparse_root / best))
         dense: dict = {}
+        dropped: dict[str, float] = {}
         left = [n for n in names if stats[0].get(n, 0) >= MIN_FEATURES
                 and n not in {im.name for im in rec.images.values() if im.has_pose}]
+        sigma = stage("uncertainty", "[3/5] camera position uncertainty (bundle adjustment covariance)",
+                      lambda: position_uncertainty(rec, num_threads=num_threads))
+        weak = sorted(n for n, v in sigma.items() if v > MAX_POSITION_SIGMA)
+        if dense_registration and shared and weak and len(weak) <= MAX_WEAK_FRACTION * rec.num_reg_images():
+            # a minority of cameras hangs on the rest by little (tuning rows: a block posed 68 deg wrong, a bent or
+            # folded end): they are taken out and posed again densely against the well-determined rest
+            rec = pycolmap.Reconstruction(rec)
+            for im in list(rec.images.values()):
+                if im.name in weak:
+                    dropped[im.name] = sigma[im.name]
+                    rec.deregister_frame(im.frame_id)
+            left += weak
         if dense_registration and shared and left:
             # after the polish: its poses lend the depth maps; a photo posed in one round is triangulated (polished
-            # with the rest) before it lends its own depths to the next
-            from rmvsnet.pipeline.sfm_dense import ROUNDS, register_densely
+            # with the rest) before it lends its own depths to the next; each round tries the photos most like the
+            # registered ones first
+            from rmvsnet.pipeline.sfm_dense import MAX_TRIES, register_densely
 
-            for _round in range(ROUNDS):
+            for _round in range(len(left)):
                 todo = [n for n in left if not (n in dense and dense[n].accepted)]
                 rec = pycolmap.Reconstruction(rec)
                 found = stage("dense", f"[3/5] {len(todo)} photo(s) left out: posing them by dense photometric "
                               "alignment", lambda rec=rec, todo=todo: register_densely(
-                                  rec, db, colmap_images, todo, progress=say, seed=seed, rounds=1))
+                                  rec, db, colmap_images, todo, progress=say, seed=seed, rounds=1,
+                                  max_tries=MAX_TRIES))
                 dense.update(found)
                 if not any(d.accepted for d in found.values()):
                     break
@@ -952,15 +983,15 @@ def run_sfm(
                     rec = stage("polish", "[3/5] triangulating and adjusting again with the photos posed densely",
                                 lambda rec=rec: _polish(rec, db, colmap_images, num_threads,
                                                         refine_principal_point=free_pp))
-            if any(d.accepted for d in dense.values()):
+            if dropped or any(d.accepted for d in dense.values()):
                 used = f"{used} + dense alignment"
                 rec.write(str(sparse_root / best))
-        sigma = stage("uncertainty", "[3/5] camera position uncertainty (bundle adjustment covariance)",
-                      lambda: position_uncertainty(rec, num_threads=num_threads))
+                sigma = stage("uncertainty", "[3/5] camera position uncertainty (bundle adjustment covariance)",
+                              lambda: position_uncertainty(rec, num_threads=num_threads))
         loose = sorted((n for n, v in sigma.items() if v > MAX_POSITION_SIGMA), key=lambda n: -sigma[n])
         if loose:
-            logger.warning("SfM: the positions of %d camera(s) are poorly determined relative to the two that fix the "
-                           "frame (up to %.0f %% of the camera spread at %g px of reprojection noise: %s); depth "
+            logger.warning("SfM: the positions of %d camera(s) are poorly determined relative to the best-connected "
+                           "ones (up to %.0f %% of the camera spread at %g px of reprojection noise: %s); depth "
                            "maps and the fused cloud from them may be wrong",
                            len(loose), 100 * sigma[loose[0]], POSITION_NOISE_PX,
                            ", ".join(loose[:5]) + (", ..." if len(loose) > 5 else ""))
@@ -974,7 +1005,11 @@ def run_sfm(
         reasons = _why_unregistered(stats, names, registered, _match_partners(db) if len(registered) < len(names)
                                     else None)
         for n, d in dense.items():
-            if n in reasons and not d.accepted:
+            if n in dropped and not d.accepted:
+                reasons[n] = (f"SfM posed it, but its position was poorly determined ({100 * dropped[n]:.0f} % of the "
+                              f"camera spread at {POSITION_NOISE_PX:g} px) and it was taken out; dense alignment: "
+                              f"{d.why}")
+            elif n in reasons and not d.accepted:
                 reasons[n] += f"; dense alignment: {d.why}"
         unregistered = sorted(reasons)
         for n in unregistered:

@@ -62,6 +62,7 @@ GUIDED_PX = 3.0  # epipolar distance for a guided match, full-resolution pixels
 GUIDED_RATIO = 0.85  # Lowe's ratio among the candidates near the epipolar line
 NUM_CALIBRATION = 4  # registered photos aligned from their own poses to set the cost threshold
 ROUNDS = 3  # a photo posed in one round can lend its depth to another in the next
+MAX_TRIES = 2  # photos tried per round by run_sfm: those most like the registered ones
 
 
 @dataclass
@@ -250,11 +251,13 @@ def _write_pair(db, id_a: int, id_b: int, matches: np.ndarray, E_a: np.ndarray, 
 
 
 def register_densely(rec, db_path: str | os.PathLike, image_dir: str | os.PathLike, left_out: list[str],
-                     progress=None, seed: int = 0, rounds: int = ROUNDS) -> dict[str, DensePose]:
+                     progress=None, seed: int = 0, rounds: int = ROUNDS,
+                     max_tries: int | None = None) -> dict[str, DensePose]:
     """Pose the ``left_out`` photos (names in ``image_dir``) densely and add those that pass the checks to the
     pycolmap model ``rec`` (in place), their guided matches to the database at ``db_path`` (module docstring).
     Only photos whose camera (intrinsics) is shared with a registered photo are tried. With ``rounds`` > 1, photos
-    posed in one round lend their depths to the others in the next (without points of their own yet).
+    posed in one round lend their depths to the others in the next (without points of their own yet). With
+    ``max_tries``, each round tries only that many photos, those whose thumbnails are most like a registered one's.
 
     Returns: per tried photo, a :class:`DensePose`.
     """
@@ -292,18 +295,21 @@ def register_densely(rec, db_path: str | os.PathLike, image_dir: str | os.PathLi
                     nb[i, : len(picks)] = torch.tensor(picks, dtype=torch.long)
             depths = _Depths(images, K, E, rng, nb)
             thumbs = torch.stack([_thumb(x) for x in images])
-            targets, similar = {}, {}
+            targets, similar, likeness = {}, {}, {}
             for n in todo:
                 cam = rec.cameras[db_images[n].camera_id]
                 targets[n] = low_res_photo(cam, Path(image_dir) / n, LONG_SIDE)
                 sim = _similarity(_thumb(targets[n][0]), thumbs)
                 similar[n] = [int(i) for i in torch.argsort(sim, descending=True)[:NUM_REFERENCES]]
+                likeness[n] = float(sim.max())
+            # with max_tries, the photos most like a registered one first
+            tries = list(todo) if max_tries is None else sorted(todo, key=lambda n: -likeness[n])[:max_tries]
             # the cost threshold, from the references themselves aligned from their own poses
-            calibration = list(dict.fromkeys(r for n in todo for r in similar[n]))[:NUM_CALIBRATION]
+            calibration = list(dict.fromkeys(r for n in tries for r in similar[n]))[:NUM_CALIBRATION]
             threshold = _calibrate(calibration, images, K, E, depths, thumbs, generator)
             matched_median = float(np.median([m for m in depths.matched.values() if m is not None] or [0.0]))
             added = []
-            for n in todo:
+            for n in tries:
                 im_db = db_images[n]
                 cam = rec.cameras[im_db.camera_id]
                 target, K_t = targets[n]
