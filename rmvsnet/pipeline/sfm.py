@@ -143,9 +143,9 @@ class SfmReport:
             worst = max(self.position_sigma, key=self.position_sigma.get)
             values = sorted(self.position_sigma.values())
             loose = sum(v > MAX_POSITION_SIGMA for v in values)
-            lines.append(f"camera position uncertainty at {POSITION_NOISE_PX:g} px: median "
-                         f"{100 * values[len(values) // 2]:.1f} %, largest {100 * self.position_sigma[worst]:.1f} % "
-                         f"({worst}) of the camera spread"
+            pct = lambda v: "not determined" if math.isinf(v) else f"{100 * v:.1f} %"  # noqa: E731
+            lines.append(f"camera position uncertainty at {POSITION_NOISE_PX:g} px, of the camera spread: median "
+                         f"{pct(values[len(values) // 2])}, largest {pct(self.position_sigma[worst])} ({worst})"
                          + (f"; {loose} camera(s) above {100 * MAX_POSITION_SIGMA:.0f} %: poorly determined" if loose
                             else ""))
         lines += [f"not registered: {n} ({self.reasons.get(n, 'no pose found')})" for n in self.unregistered]
@@ -361,9 +361,9 @@ def position_uncertainty(rec, noise_px: float = POSITION_NOISE_PX, num_threads: 
     of reprojection noise per coordinate, relative to the frame of two photos held fixed (:func:`_core_pair`: the
     photo seeing the most points and its best partner; they are not listed). Large values say the photos do not
     pin the positions down (e.g. a row of cameras seeing mostly distant scenery, where moving a camera along the
-    row hardly moves any projection, or a part of the model joined to the rest by few points). ``{}`` when COLMAP
-    cannot
-    estimate it."""
+    row hardly moves any projection, or a part of the model joined to the rest by few points); ``inf`` for every
+    photo when COLMAP finds the problem rank deficient (some positions not determined at all); ``{}`` for fewer
+    than three photos."""
     import numpy as np
     import pycolmap
 
@@ -375,7 +375,10 @@ def position_uncertainty(rec, noise_px: float = POSITION_NOISE_PX, num_threads: 
     config = pycolmap.BundleAdjustmentConfig()
     for image_id in out.reg_image_ids():
         config.add_image(image_id)
-    for image_id in _core_pair(out):  # the frame: the best-connected photo and its best partner, held
+    if out.num_reg_images() < 3:
+        return {}
+    held = _core_pair(out)
+    for image_id in held:  # the frame: the best-connected photo and its best partner, held
         config.set_constant_rig_from_world_pose(out.images[image_id].frame_id)
     adjuster = pycolmap.create_default_ceres_bundle_adjuster(ba, config, out)
     adjuster.solve()
@@ -383,8 +386,8 @@ def position_uncertainty(rec, noise_px: float = POSITION_NOISE_PX, num_threads: 
     options.params = pycolmap.BACovarianceOptionsParams.POSES
     cov = pycolmap.estimate_ba_covariance(options, out, adjuster)
     ims = [out.images[i] for i in out.reg_image_ids()]
-    if cov is None or len(ims) < 3:
-        return {}
+    if cov is None:  # COLMAP found the problem rank deficient: some positions are not determined at all
+        return {im.name: math.inf for im in ims if im.image_id not in held}
     C = np.stack([im.projection_center() for im in ims])
     spread = float(np.linalg.norm(C - C.mean(0), axis=1).mean())
     sigma = {}
@@ -991,9 +994,9 @@ def run_sfm(
         loose = sorted((n for n, v in sigma.items() if v > MAX_POSITION_SIGMA), key=lambda n: -sigma[n])
         if loose:
             logger.warning("SfM: the positions of %d camera(s) are poorly determined relative to the best-connected "
-                           "ones (up to %.0f %% of the camera spread at %g px of reprojection noise: %s); depth "
-                           "maps and the fused cloud from them may be wrong",
-                           len(loose), 100 * sigma[loose[0]], POSITION_NOISE_PX,
+                           "ones (%s at %g px of reprojection noise: %s); depth maps and the fused cloud from them "
+                           "may be wrong", len(loose), "not determined at all" if math.isinf(sigma[loose[0]]) else
+                           f"up to {100 * sigma[loose[0]]:.0f} % of the camera spread", POSITION_NOISE_PX,
                            ", ".join(loose[:5]) + (", ..." if len(loose) > 5 else ""))
         for d in SCRATCH if not keep_candidates else ():
             shutil.rmtree(work_dir / d, ignore_errors=True)

@@ -2,7 +2,7 @@
 hand: a row of 8 cameras seeing points at 3-20 units (well determined) and the same row seeing only points 100
 times further away (moving a camera along the row hardly moves a projection). The near row's predicted standard
 deviations are checked against the spread of the centres over repeated bundle adjustments with fresh keypoint
-noise (Monte Carlo, the same gauge)."""
+noise (Monte Carlo, the same two cameras held)."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import pytest
 
 pycolmap = pytest.importorskip("pycolmap")
 
-from rmvsnet.pipeline.sfm import MAX_POSITION_SIGMA, position_uncertainty  # noqa: E402
+from rmvsnet.pipeline.sfm import MAX_POSITION_SIGMA, _core_pair, position_uncertainty  # noqa: E402
 from tests.data.test_sfm_polish_pp import _row_cameras  # noqa: E402
 
 W, H, F = 640, 512, 400.0
@@ -63,10 +63,13 @@ def test_a_row_seeing_only_distant_points_is_flagged_and_a_near_one_is_not():
 def test_predicted_centre_deviation_matches_repeated_adjustments():
     """Predicted σ (root of the trace of each centre's covariance) against the empirical one over 16 bundle
     adjustments of the same row with fresh 0.3 px keypoint noise, each started from the truth with the same two
-    gauge cameras held: within a factor of 1.6 either way for every camera."""
+    two cameras holding the frame: within a factor of 1.6 either way for every camera."""
     rng = np.random.default_rng(1)
     points = _near(rng)
-    predicted = position_uncertainty(_model(points, rng), noise_px=NOISE, num_threads=1)
+    model = _model(points, rng)
+    predicted = position_uncertainty(model, noise_px=NOISE, num_threads=1)
+    held = _core_pair(model)  # the same two cameras hold the frame in every run
+    assert {model.images[i].name for i in held}.isdisjoint(predicted)
     centres = []
     for _ in range(16):
         rec = _model(points, rng)
@@ -77,7 +80,8 @@ def test_predicted_centre_deviation_matches_repeated_adjustments():
         config = pycolmap.BundleAdjustmentConfig()
         for image_id in rec.reg_image_ids():
             config.add_image(image_id)
-        config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+        for image_id in held:
+            config.set_constant_rig_from_world_pose(rec.images[image_id].frame_id)
         pycolmap.create_default_ceres_bundle_adjuster(ba, config, rec).solve()
         centres.append({rec.images[i].name: rec.images[i].projection_center() for i in rec.reg_image_ids()})
     C0 = np.stack([-E[:3, :3].T @ E[:3, 3] for E in _row_cameras()])
@@ -86,3 +90,27 @@ def test_predicted_centre_deviation_matches_repeated_adjustments():
         c = np.stack([run[name] for run in centres])
         empirical = np.sqrt(((c - c.mean(0)) ** 2).sum(1).mean() * 16 / 15) / spread
         assert sigma / 1.6 < empirical < sigma * 1.6, (name, sigma, empirical)
+
+
+def test_a_block_joined_by_few_points_is_flagged_and_the_rest_is_not():
+    """The near row with cameras 6 and 7 joined to cameras 0-5 by only 4 points (every other point they share with
+    0-5 loses its observations in 6 and 7): 6 and 7 are above ``MAX_POSITION_SIGMA`` (measured 12-13 %), the others
+    are not (at most 0.5 %)."""
+    rng = np.random.default_rng(2)
+    rec = _model(_near(rng), rng)
+    block, rest = {7, 8}, {1, 2, 3, 4, 5, 6}  # image ids of cameras 6-7 and 0-5
+    kept = 0
+    for pid in list(rec.point3D_ids()):
+        ids = {el.image_id for el in rec.points3D[pid].track.elements}
+        if ids & block and ids & rest:
+            if kept < 4:
+                kept += 1
+                continue
+            for el in list(rec.points3D[pid].track.elements):
+                if el.image_id in block:
+                    rec.delete_observation(el.image_id, el.point2D_idx)
+                    if pid not in rec.points3D:  # the track fell under two observations
+                        break
+    sigma = position_uncertainty(rec, noise_px=NOISE, num_threads=1)
+    assert sigma["00000006.png"] > MAX_POSITION_SIGMA and sigma["00000007.png"] > MAX_POSITION_SIGMA, sigma
+    assert max(v for n, v in sigma.items() if n not in ("00000006.png", "00000007.png")) < MAX_POSITION_SIGMA, sigma
