@@ -368,6 +368,10 @@ def position_uncertainty(rec, noise_px: float = POSITION_NOISE_PX, num_threads: 
     import pycolmap
 
     out = pycolmap.Reconstruction(rec)
+    registered = set(out.reg_frame_ids())
+    for im in out.images.values():  # COLMAP's covariance reads every frame's pose: placeholders, not registered
+        if im.frame_id not in registered:
+            out.frame(im.frame_id).set_cam_from_world(im.camera_id, pycolmap.Rigid3d())
     ba = pycolmap.BundleAdjustmentOptions()
     ba.print_summary = False
     ba.refine_focal_length = ba.refine_principal_point = ba.refine_extra_params = False

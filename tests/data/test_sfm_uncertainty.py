@@ -114,3 +114,16 @@ def test_a_block_joined_by_few_points_is_flagged_and_the_rest_is_not():
     sigma = position_uncertainty(rec, noise_px=NOISE, num_threads=1)
     assert sigma["00000006.png"] > MAX_POSITION_SIGMA and sigma["00000007.png"] > MAX_POSITION_SIGMA, sigma
     assert max(v for n, v in sigma.items() if n not in ("00000006.png", "00000007.png")) < MAX_POSITION_SIGMA, sigma
+
+
+def test_a_model_with_a_photo_taken_out_still_gets_its_uncertainty():
+    """A photo deregistered from the model (as run_sfm takes a poorly determined one out) is not listed, and the
+    others keep their values (the same problem without that photo's observations: within 25 %)."""
+    rng = np.random.default_rng(0)
+    rec = _model(_near(rng), rng)
+    before = position_uncertainty(rec, noise_px=NOISE, num_threads=1)
+    rec.deregister_frame(rec.images[8].frame_id)  # camera 7, at the end of the row
+    after = position_uncertainty(rec, noise_px=NOISE, num_threads=1)
+    assert "00000007.png" not in after and set(after) == set(before) - {"00000007.png"}
+    for name, value in after.items():
+        assert value == pytest.approx(before[name], rel=0.25), (name, value, before[name])
