@@ -976,8 +976,11 @@ def run_sfm(
             # registered ones first
             from rmvsnet.pipeline.sfm_dense import MAX_TRIES, register_densely
 
-            for _round in range(len(left)):
-                todo = [n for n in left if not (n in dense and dense[n].accepted)]
+            refused: set[str] = set()  # tried since the model last changed, and refused
+            for _round in range(2 * len(left)):
+                todo = [n for n in left if not (n in dense and dense[n].accepted) and n not in refused]
+                if not todo:
+                    break
                 rec = pycolmap.Reconstruction(rec)
                 found = stage("dense", f"[3/5] {len(todo)} photo(s) left out: posing them by dense photometric "
                               "alignment", lambda rec=rec, todo=todo: register_densely(
@@ -985,7 +988,9 @@ def run_sfm(
                                   max_tries=MAX_TRIES))
                 dense.update(found)
                 if not any(d.accepted for d in found.values()):
-                    break
+                    refused |= set(found)  # the model is as it was: try the others
+                    continue
+                refused.clear()
                 if polish:
                     rec = stage("polish", "[3/5] triangulating and adjusting again with the photos posed densely",
                                 lambda rec=rec: _polish(rec, db, colmap_images, num_threads,
@@ -1011,12 +1016,14 @@ def run_sfm(
         registered = {im.name for im in rec.images.values() if im.has_pose}
         reasons = _why_unregistered(stats, names, registered, _match_partners(db) if len(registered) < len(names)
                                     else None)
-        for n, d in dense.items():
-            if n in dropped and not d.accepted:
+        for n in dropped:
+            if n in reasons:
+                d = dense.get(n)
                 reasons[n] = (f"SfM posed it, but its position was poorly determined ({100 * dropped[n]:.0f} % of the "
                               f"camera spread at {POSITION_NOISE_PX:g} px) and it was taken out; dense alignment: "
-                              f"{d.why}")
-            elif n in reasons and not d.accepted:
+                              + (d.why if d is not None else "not tried"))
+        for n, d in dense.items():
+            if n in reasons and n not in dropped and not d.accepted:
                 reasons[n] += f"; dense alignment: {d.why}"
         unregistered = sorted(reasons)
         for n in unregistered:
