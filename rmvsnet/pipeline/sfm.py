@@ -970,6 +970,10 @@ def run_sfm(
                     dropped[im.name] = sigma[im.name]
                     rec.deregister_frame(im.frame_id)
             left += weak
+            if polish:  # the rest adjusted again without them
+                rec = stage("polish", f"[3/5] {len(weak)} camera(s) poorly determined, taken out: triangulating and "
+                            "adjusting the rest again", lambda: _polish(rec, db, colmap_images, num_threads,
+                                                                        refine_principal_point=free_pp))
         if dense_registration and shared and left:
             # after the polish: its poses lend the depth maps; a photo posed in one round is triangulated (polished
             # with the rest) before it lends its own depths to the next; each round tries the photos most like the
