@@ -17,12 +17,14 @@ from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
-from kornia.geometry.conversions import axis_angle_to_rotation_matrix
+from kornia.geometry.conversions import axis_angle_to_rotation_matrix, vector_to_skew_symmetric_matrix
 
 from rmvsnet.geometry._checks import check_shape
+from rmvsnet.geometry.cameras import intrinsics_scale
 from rmvsnet.geometry.photometric import image_gradients, window_mean
+from rmvsnet.geometry.reprojection import sample_map
 
-__all__ = ["align_pose", "local_std", "normalise_locally", "points_from_depth"]
+__all__ = ["align_pose", "local_std", "normalise_locally"]
 
 NORM_WINDOW = 5  # px, local normalisation box
 NORM_FLOOR = 0.02  # grey levels in [0, 1]: windows flatter than this are damped, not amplified
@@ -42,9 +44,10 @@ def normalise_locally(image: torch.Tensor, window: int = NORM_WINDOW, floor: flo
     """(B, 1, H, W) grey of ``image`` (B, C, H, W), each pixel minus its ``window²`` box mean, divided by the box's
     standard deviation (at least ``floor``).
 
-    Example:
-        >>> x = torch.rand(1, 3, 16, 16)
-        >>> bool(torch.allclose(normalise_locally(x), normalise_locally(0.5 * x + 0.2), atol=0.2))
+    Example (gain and offset do not change it, the floor scaled with the gain):
+        >>> x = torch.rand(1, 3, 16, 16, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+        >>> a, b = normalise_locally(x, floor=1e-3), normalise_locally(0.5 * x + 0.2, floor=0.5e-3)
+        >>> bool(torch.allclose(a, b, atol=1e-9))
         True
     """
     check_shape(image, ["B", "C", "H", "W"], "image")
@@ -54,38 +57,9 @@ def normalise_locally(image: torch.Tensor, window: int = NORM_WINDOW, floor: flo
     return (g - m) / torch.sqrt(var + floor**2)
 
 
-def points_from_depth(depth: torch.Tensor, K: torch.Tensor, E: torch.Tensor) -> torch.Tensor:
-    """World points (H, W, 3) of every pixel of a depth map.
-
-    Args:
-        depth: (H, W) z-depth (≤ 0: no depth; those points are returned but meaningless). K: (3, 3). E: (4, 4)
-            world→camera.
-    """
-    check_shape(depth, ["H", "W"], "depth")
-    H, W = depth.shape
-    v, u = torch.meshgrid(torch.arange(H, dtype=depth.dtype), torch.arange(W, dtype=depth.dtype), indexing="ij")
-    rays = torch.stack([u, v, torch.ones_like(u)], -1) @ torch.linalg.inv(K.to(depth.dtype)).T  # (H, W, 3)
-    X_cam = rays * depth[..., None]
-    R, t = E[:3, :3].to(depth.dtype), E[:3, 3].to(depth.dtype)
-    return (X_cam - t) @ R  # R^T (X - t)
-
-
 def _sample(image: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
-    """Bilinear samples (S, C, N) of ``image`` (C, H, W) at pixel coordinates ``uv`` (S, N, 2), integer centres;
-    zeros outside."""
-    C, H, W = image.shape
-    grid = torch.stack([2 * uv[..., 0] / max(W - 1, 1) - 1, 2 * uv[..., 1] / max(H - 1, 1) - 1], -1)
-    S = uv.shape[0]
-    out = F.grid_sample(image[None].expand(S, C, H, W), grid[:, None], mode="bilinear", padding_mode="zeros",
-                        align_corners=True)
-    return out[:, :, 0]
-
-
-def _skew(x: torch.Tensor) -> torch.Tensor:
-    """(…, 3, 3) cross-product matrices of (…, 3) vectors."""
-    z = torch.zeros_like(x[..., 0])
-    return torch.stack([torch.stack([z, -x[..., 2], x[..., 1]], -1), torch.stack([x[..., 2], z, -x[..., 0]], -1),
-                        torch.stack([-x[..., 1], x[..., 0], z], -1)], -2)
+    """Bilinear samples (S, C, N) of ``image`` (C, H, W) at pixel coordinates ``uv`` (S, N, 2); zeros outside."""
+    return sample_map(image[None].expand(uv.shape[0], *image.shape), uv[:, None])[:, :, 0]
 
 
 def _update(E: torch.Tensor, xi: torch.Tensor) -> torch.Tensor:
@@ -103,13 +77,7 @@ def _level(target: torch.Tensor, K: torch.Tensor, scale: float) -> tuple[torch.T
     img = F.interpolate(target[None], size=(h, w), mode="area") if (h, w) != (H, W) else target[None]
     n = normalise_locally(img)
     grad = image_gradients(n)[0, 0]  # (2, h, w): d/dx, d/dy (Sobel, normalised)
-    sx, sy = w / W, h / H
-    Kl = K.clone()
-    Kl[0] = K[0] * sx
-    Kl[1] = K[1] * sy
-    Kl[0, 2] = (K[0, 2] + 0.5) * sx - 0.5
-    Kl[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
-    return n[0], grad, Kl
+    return n[0], grad, intrinsics_scale(K, w / W, h / H)
 
 
 def _evaluate(E: torch.Tensor, X: torch.Tensor, K: torch.Tensor, target: torch.Tensor, colours: torch.Tensor,
@@ -192,7 +160,8 @@ def align_pose(
             du = torch.stack([fx / zs, torch.zeros_like(zs), -fx * x / zs**2], -1)  # (S, N, 3)
             dv = torch.stack([torch.zeros_like(zs), fy / zs, -fy * y / zs**2], -1)
             dI = g[:, 0, :, None] * du + g[:, 1, :, None] * dv  # (S, N, 3): d residual / d X_cam
-            dX = torch.cat([-_skew(Xc), torch.eye(3, dtype=dt).expand(S, X.shape[0], 3, 3)], -1)  # (S, N, 3, 6)
+            skew = vector_to_skew_symmetric_matrix(Xc.reshape(-1, 3)).view(S, -1, 3, 3)
+            dX = torch.cat([-skew, torch.eye(3, dtype=dt).expand(S, X.shape[0], 3, 3)], -1)  # (S, N, 3, 6)
             J = (dI[..., None, :] @ dX)[..., 0, :]  # (S, N, 6)
             wgt = torch.where(r.abs() <= HUBER, torch.ones_like(r), HUBER / r.abs().clamp_min(1e-12)) * ok
             JtW = J.transpose(1, 2) * wgt[:, None]

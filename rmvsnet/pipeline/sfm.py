@@ -988,8 +988,7 @@ def run_sfm(
                 rec = pycolmap.Reconstruction(rec)
                 found = stage("dense", f"[3/5] {len(todo)} photo(s) left out: posing them by dense photometric "
                               "alignment", lambda rec=rec, todo=todo: register_densely(
-                                  rec, db, colmap_images, todo, progress=say, seed=seed, rounds=1,
-                                  max_tries=MAX_TRIES))
+                                  rec, db, colmap_images, todo, progress=say, seed=seed, max_tries=MAX_TRIES))
                 dense.update(found)
                 if not any(d.accepted for d in found.values()):
                     refused |= set(found)  # the model is as it was: try the others

@@ -36,9 +36,16 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from rmvsnet.geometry import camera_centers
-from rmvsnet.geometry.direct_alignment import align_pose, local_std, points_from_depth
-from rmvsnet.pipeline.sfm_photo import ZNCC_MIN, low_res_photo, model_views, photo_consistency
+from rmvsnet.geometry import camera_centers, depth_to_points
+from rmvsnet.geometry.direct_alignment import align_pose, local_std
+from rmvsnet.pipeline.sfm_photo import (
+    DEPTH_MARGIN,
+    DEPTH_PERCENTILES,
+    ZNCC_MIN,
+    low_res_photo,
+    model_views,
+    photo_consistency,
+)
 
 __all__ = ["DensePose", "guided_matches", "register_densely"]
 
@@ -61,7 +68,6 @@ MIN_MATCHES = 30  # guided SIFT matches with the model, all pairs together
 GUIDED_PX = 3.0  # epipolar distance for a guided match, full-resolution pixels
 GUIDED_RATIO = 0.85  # Lowe's ratio among the candidates near the epipolar line
 NUM_CALIBRATION = 4  # registered photos aligned from their own poses to set the cost threshold
-ROUNDS = 3  # a photo posed in one round can lend its depth to another in the next
 MAX_TRIES = 2  # photos tried per round by run_sfm: those most like the registered ones
 
 
@@ -147,6 +153,11 @@ def _starts(E_ref: torch.Tensor, step: float) -> torch.Tensor:
     return out
 
 
+def _world_points(depth: torch.Tensor, K: torch.Tensor, E: torch.Tensor) -> torch.Tensor:
+    """(H, W, 3) float64 world points of a view's depth map (H, W) with intrinsics K (3, 3) and world→camera E."""
+    return depth_to_points(depth.double()[None], K.double()[None], E.double()[None])[0]
+
+
 def _reference_points(v: int, images: torch.Tensor, K: torch.Tensor, E: torch.Tensor, depths: _Depths,
                       generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
     """World points (N, 3) and their pixels (N, 2) of view ``v``'s confident, textured depths."""
@@ -157,7 +168,7 @@ def _reference_points(v: int, images: torch.Tensor, K: torch.Tensor, E: torch.Te
     if len(vv) > MAX_POINTS:
         keep = torch.randperm(len(vv), generator=generator)[:MAX_POINTS]
         vv, uu = vv[keep], uu[keep]
-    P = points_from_depth(depth[v].double(), K[v].double(), E[v].double())[vv, uu]
+    P = _world_points(depth[v], K[v], E[v])[vv, uu]
     return P, torch.stack([uu, vv], -1).double()
 
 
@@ -251,13 +262,12 @@ def _write_pair(db, id_a: int, id_b: int, matches: np.ndarray, E_a: np.ndarray, 
 
 
 def register_densely(rec, db_path: str | os.PathLike, image_dir: str | os.PathLike, left_out: list[str],
-                     progress=None, seed: int = 0, rounds: int = ROUNDS,
-                     max_tries: int | None = None) -> dict[str, DensePose]:
+                     progress=None, seed: int = 0, max_tries: int | None = None) -> dict[str, DensePose]:
     """Pose the ``left_out`` photos (names in ``image_dir``) densely and add those that pass the checks to the
     pycolmap model ``rec`` (in place), their guided matches to the database at ``db_path`` (module docstring).
-    Only photos whose camera (intrinsics) is shared with a registered photo are tried. With ``rounds`` > 1, photos
-    posed in one round lend their depths to the others in the next (without points of their own yet). With
-    ``max_tries``, each round tries only that many photos, those whose thumbnails are most like a registered one's.
+    Only photos whose camera (intrinsics) is shared with a registered photo are tried; with ``max_tries``, only that
+    many, those whose thumbnails are most like a registered one's. Each is posed against the model as it is passed
+    in (:func:`rmvsnet.pipeline.sfm.run_sfm` calls it again after polishing in the photos it added).
 
     Returns: per tried photo, a :class:`DensePose`.
     """
@@ -271,7 +281,6 @@ def register_densely(rec, db_path: str | os.PathLike, image_dir: str | os.PathLi
         registered_cams = {im.camera_id for im in rec.images.values() if im.has_pose}
         out: dict[str, DensePose] = {}
         todo = []
-        ranges: dict[str, tuple[float, float]] = {}
         for n in left_out:
             im = db_images.get(n)
             if im is None:
@@ -280,104 +289,93 @@ def register_densely(rec, db_path: str | os.PathLike, image_dir: str | os.PathLi
                 out[n] = DensePose(n, False, "its camera is its own (no registered photo shares its intrinsics)")
                 continue
             todo.append(n)
-        for _round in range(rounds):
-            if not todo:
-                break
-            names, images, K, E, rng, nb = model_views(rec, image_dir, LONG_SIDE)
-            # photos posed densely in an earlier round have no points yet: the depth range their references lent
-            # them, and neighbours by pose
-            for i, n in enumerate(names):
-                if n in ranges:
-                    rng[i] = torch.tensor(ranges[n], dtype=rng.dtype)
-                if int(nb[i, 0]) < 0:
-                    picks = _nearest(E[i], E, nb.shape[1], exclude=i)
-                    nb[i] = -1
-                    nb[i, : len(picks)] = torch.tensor(picks, dtype=torch.long)
-            depths = _Depths(images, K, E, rng, nb)
-            thumbs = torch.stack([_thumb(x) for x in images])
-            targets, similar, likeness = {}, {}, {}
-            for n in todo:
-                cam = rec.cameras[db_images[n].camera_id]
-                targets[n] = low_res_photo(cam, Path(image_dir) / n, LONG_SIDE)
-                sim = _similarity(_thumb(targets[n][0]), thumbs)
-                similar[n] = [int(i) for i in torch.argsort(sim, descending=True)[:NUM_REFERENCES]]
-                likeness[n] = float(sim.max())
-            # with max_tries, the photos most like a registered one first
-            tries = list(todo) if max_tries is None else sorted(todo, key=lambda n: -likeness[n])[:max_tries]
-            # the cost threshold, from the references themselves aligned from their own poses
-            calibration = list(dict.fromkeys(r for n in tries for r in similar[n]))[:NUM_CALIBRATION]
-            threshold = _calibrate(calibration, images, K, E, depths, thumbs, generator)
-            matched_median = float(np.median([m for m in depths.matched.values() if m is not None] or [0.0]))
-            added = []
-            for n in tries:
-                im_db = db_images[n]
-                cam = rec.cameras[im_db.camera_id]
-                target, K_t = targets[n]
-                refs = similar[n]
-                C = camera_centers(E.double())
-                gaps = torch.cdist(C, C) + torch.eye(len(C), dtype=C.dtype) * 1e30
-                step = float(gaps.min(1).values.median())  # the typical distance to the nearest camera
-                starts = torch.cat([_starts(E[r].double(), step) for r in refs])
-                say(f"[3/5] posing {n} densely against {', '.join(names[r] for r in refs)}")
-                Es, cost, inside = _align(target, K_t, refs, starts, images, K, E, depths, generator)
-                k = int(torch.argmin(cost))
-                E_q = Es[k]
-                near = _nearest(E_q, E, NUM_REFERENCES)  # refine against the nearest registered cameras
-                Es2, cost2, inside2 = _align(target, K_t, near, E_q[None], images, K, E, depths, generator)
-                E_q, c, ins = Es2[0], float(cost2[0]), float(inside2[0])
-                res = DensePose(n, False, cost=c, threshold=threshold, inside=ins, matched_median=matched_median,
-                                references=[names[r] for r in near], cam_from_world=E_q[:3].numpy().copy())
-                out[n] = res
-                if ins < MIN_INSIDE or c > threshold:
-                    res.why = (f"dense alignment did not converge (cost {c:.3f}, threshold {threshold:.3f}; "
-                               f"{100 * ins:.0f} % of the reference points inside)")
-                    continue
-                res.matched, span = _matched_at(target, K_t, E_q, near, images, K, E, depths)
-                if res.matched is None:
-                    res.matched = 0.0
-                    res.why = f"no textured pixels at {LONG_SIDE} px (a smooth surface cannot be posed densely)"
-                    continue
-                if res.matched < MIN_MATCHED_FRACTION * matched_median:
-                    res.why = (f"at the dense pose {100 * res.matched:.0f} % of its textured pixels match, against a "
-                               f"median {100 * matched_median:.0f} % for the registered photos")
-                    continue
-                kp_q, desc_q = db.read_keypoints(im_db.image_id), db.read_descriptors(im_db.image_id).data
-                E_q4 = np.r_[E_q[:3].numpy(), [[0, 0, 0, 1.0]]]
-                # the photo's own putative SIFT matches (made before any pose, unverified) must agree with the pose
-                res.putative, res.agreeing = _putative_agreement(db, im_db.image_id, kp_q, cam, E_q4, [
-                    (db_images[names[r]].image_id, rec.cameras[db_images[names[r]].camera_id], E[r].double().numpy())
-                    for r in range(len(names))])
-                if res.putative == 0:
-                    res.why = ("posed densely, but it has no putative SIFT match with a registered photo to confirm "
-                               "the pose")
-                    continue
-                if res.agreeing < MIN_AGREEING or res.agreeing < MIN_AGREEING_FRACTION * res.putative:
-                    res.why = (f"posed densely, but only {res.agreeing} of its {res.putative} putative SIFT matches "
-                               f"with its best registered partner agree with that pose (want {MIN_AGREEING} and "
-                               f"{100 * MIN_AGREEING_FRACTION:.0f} %)")
-                    continue
-                pairs = []
-                for r in _nearest(E_q, E, 2 * NUM_REFERENCES):
-                    other = db_images[names[r]]
-                    m = guided_matches(kp_q, desc_q, cam, E_q4, db.read_keypoints(other.image_id),
-                                       db.read_descriptors(other.image_id).data, rec.cameras[other.camera_id],
-                                       E[r].double().numpy())
-                    pairs.append((other.image_id, m, E[r].double().numpy()))
-                res.matches = int(sum(len(m) for _, m, _ in pairs))
-                if res.matches < MIN_MATCHES:
-                    res.why = (f"posed densely, but only {res.matches} SIFT matches along that pose with the model "
-                               f"(want {MIN_MATCHES})")
-                    continue
-                for other_id, m, E_r in pairs:
-                    if len(m):
-                        _write_pair(db, im_db.image_id, other_id, m, E_q4, E_r)
-                _add(rec, n, im_db, kp_q, E_q4)
-                ranges[n] = span
-                res.accepted = True
-                added.append(n)
-            todo = [n for n in todo if n not in added]
-            if not added:
-                break
+        if not todo:
+            return out
+        names, images, K, E, rng, nb = model_views(rec, image_dir, LONG_SIDE)
+        for i in range(len(names)):  # a photo sharing too few points with the others: neighbours by pose
+            if int(nb[i, 0]) < 0:
+                picks = _nearest(E[i], E, nb.shape[1], exclude=i)
+                nb[i] = -1
+                nb[i, : len(picks)] = torch.tensor(picks, dtype=torch.long)
+        depths = _Depths(images, K, E, rng, nb)
+        thumbs = torch.stack([_thumb(x) for x in images])
+        targets, similar, likeness = {}, {}, {}
+        for n in todo:
+            cam = rec.cameras[db_images[n].camera_id]
+            targets[n] = low_res_photo(cam, Path(image_dir) / n, LONG_SIDE)
+            sim = _similarity(_thumb(targets[n][0]), thumbs)
+            similar[n] = [int(i) for i in torch.argsort(sim, descending=True)[:NUM_REFERENCES]]
+            likeness[n] = float(sim.max())
+        # with max_tries, the photos most like a registered one first
+        tries = list(todo) if max_tries is None else sorted(todo, key=lambda n: -likeness[n])[:max_tries]
+        # the cost threshold, from the references themselves aligned from their own poses
+        calibration = list(dict.fromkeys(r for n in tries for r in similar[n]))[:NUM_CALIBRATION]
+        threshold = _calibrate(calibration, images, K, E, depths, thumbs, generator)
+        matched_median = float(np.median([m for m in depths.matched.values() if m is not None] or [0.0]))
+        for n in tries:
+            im_db = db_images[n]
+            cam = rec.cameras[im_db.camera_id]
+            target, K_t = targets[n]
+            refs = similar[n]
+            C = camera_centers(E.double())
+            gaps = torch.cdist(C, C) + torch.eye(len(C), dtype=C.dtype) * 1e30
+            step = float(gaps.min(1).values.median())  # the typical distance to the nearest camera
+            starts = torch.cat([_starts(E[r].double(), step) for r in refs])
+            say(f"[3/5] posing {n} densely against {', '.join(names[r] for r in refs)}")
+            Es, cost, inside = _align(target, K_t, refs, starts, images, K, E, depths, generator)
+            k = int(torch.argmin(cost))
+            E_q = Es[k]
+            near = _nearest(E_q, E, NUM_REFERENCES)  # refine against the nearest registered cameras
+            Es2, cost2, inside2 = _align(target, K_t, near, E_q[None], images, K, E, depths, generator)
+            E_q, c, ins = Es2[0], float(cost2[0]), float(inside2[0])
+            res = DensePose(n, False, cost=c, threshold=threshold, inside=ins, matched_median=matched_median,
+                            references=[names[r] for r in near], cam_from_world=E_q[:3].numpy().copy())
+            out[n] = res
+            if not (ins >= MIN_INSIDE and c <= threshold):  # also refuses NaN (references that lend no point)
+                res.why = (f"dense alignment did not converge (cost {c:.3f}, threshold {threshold:.3f}; "
+                           f"{100 * ins:.0f} % of the reference points inside)")
+                continue
+            res.matched = _matched_at(target, K_t, E_q, near, images, K, E, depths)
+            if res.matched is None:
+                res.matched = 0.0
+                res.why = f"no textured pixels at {LONG_SIDE} px (a smooth surface cannot be posed densely)"
+                continue
+            if res.matched < MIN_MATCHED_FRACTION * matched_median:
+                res.why = (f"at the dense pose {100 * res.matched:.0f} % of its textured pixels match, against a "
+                           f"median {100 * matched_median:.0f} % for the registered photos")
+                continue
+            kp_q, desc_q = db.read_keypoints(im_db.image_id), db.read_descriptors(im_db.image_id).data
+            E_q4 = np.r_[E_q[:3].numpy(), [[0, 0, 0, 1.0]]]
+            # the photo's own putative SIFT matches (made before any pose, unverified) must agree with the pose
+            res.putative, res.agreeing = _putative_agreement(db, im_db.image_id, kp_q, cam, E_q4, [
+                (db_images[names[r]].image_id, rec.cameras[db_images[names[r]].camera_id], E[r].double().numpy())
+                for r in range(len(names))])
+            if res.putative == 0:
+                res.why = ("posed densely, but it has no putative SIFT match with a registered photo to confirm "
+                           "the pose")
+                continue
+            if res.agreeing < MIN_AGREEING or res.agreeing < MIN_AGREEING_FRACTION * res.putative:
+                res.why = (f"posed densely, but only {res.agreeing} of its {res.putative} putative SIFT matches "
+                           f"with its best registered partner agree with that pose (want {MIN_AGREEING} and "
+                           f"{100 * MIN_AGREEING_FRACTION:.0f} %)")
+                continue
+            pairs = []
+            for r in _nearest(E_q, E, 2 * NUM_REFERENCES):
+                other = db_images[names[r]]
+                m = guided_matches(kp_q, desc_q, cam, E_q4, db.read_keypoints(other.image_id),
+                                   db.read_descriptors(other.image_id).data, rec.cameras[other.camera_id],
+                                   E[r].double().numpy())
+                pairs.append((other.image_id, m, E[r].double().numpy()))
+            res.matches = int(sum(len(m) for _, m, _ in pairs))
+            if res.matches < MIN_MATCHES:
+                res.why = (f"posed densely, but only {res.matches} SIFT matches along that pose with the model "
+                           f"(want {MIN_MATCHES})")
+                continue
+            for other_id, m, E_r in pairs:
+                if len(m):
+                    _write_pair(db, im_db.image_id, other_id, m, E_q4, E_r)
+            _add(rec, n, im_db, kp_q, E_q4)
+            res.accepted = True
     finally:
         db.close()
     return out
@@ -447,23 +445,24 @@ def _calibrate(views: list[int], images, K, E, depths: _Depths, thumbs, generato
     return COST_FACTOR * max(costs)
 
 
-def _matched_at(target, K_t, E_q, near, images, K, E, depths: _Depths) -> tuple[float, tuple[float, float]]:
-    """The fraction of the posed photo's pixels the ZNCC sweep matches against its nearest registered cameras, and
-    the depth range swept (from the depths those cameras lend it)."""
+def _matched_at(target, K_t, E_q, near, images, K, E, depths: _Depths) -> float | None:
+    """:func:`_textured_matched` of the posed photo swept with the ZNCC sweep against its nearest registered cameras,
+    on planes spanning the depths those cameras lend it; 0 when they lend none."""
     depths.need(near)
     depth, best = depths.depth, depths.best
     z = []
     for r in near:  # the depths its references lend, seen from the new pose
         ok = (depth[r] > 0) & (best[r] >= MIN_CONFIDENCE)
-        P = points_from_depth(depth[r].double(), K[r].double(), E[r].double())[ok]
+        P = _world_points(depth[r], K[r], E[r])[ok]
         zc = P @ E_q[2, :3].double() + E_q[2, 3].double()
         z.append(zc[zc > 0])
     z = torch.cat(z) if z else torch.zeros(0)
     if len(z) < 2:
-        return 0.0, (1.0, 2.0)
-    lo, hi = float(torch.quantile(z, 0.02)) / 1.25, float(torch.quantile(z, 0.98)) * 1.25
+        return 0.0
+    lo = float(torch.quantile(z, DEPTH_PERCENTILES[0] / 100)) / DEPTH_MARGIN  # as model_views spans a photo's points
+    hi = float(torch.quantile(z, DEPTH_PERCENTILES[1] / 100)) * DEPTH_MARGIN
     if images.shape[-2:] != target.shape[-2:]:  # photos of several sizes (padded): not matched here
-        return 0.0, (lo, hi)
+        return 0.0
     imgs = torch.cat([target[None], images[near]])
     Ks = torch.cat([K_t[None].float(), K[near]])
     Es = torch.cat([E_q[None].float(), E[near]])
@@ -471,4 +470,4 @@ def _matched_at(target, K_t, E_q, near, images, K, E, depths: _Depths) -> tuple[
     nb = torch.full((len(imgs), len(near)), -1, dtype=torch.long)
     nb[0] = torch.arange(1, len(imgs))
     res = photo_consistency(imgs, Ks, Es, rng, nb, num_depth=NUM_DEPTH)
-    return _textured_matched(target, res["best"][0]), (lo, hi)
+    return _textured_matched(target, res["best"][0])

@@ -13,8 +13,8 @@ import torch.nn.functional as F
 from PIL import Image
 
 from rmvsnet.data.io import read_cam, read_pfm
-from rmvsnet.geometry import camera_centers, intrinsics_scale
-from rmvsnet.geometry.direct_alignment import _update, align_pose, normalise_locally, points_from_depth
+from rmvsnet.geometry import camera_centers, depth_to_points, intrinsics_scale
+from rmvsnet.geometry.direct_alignment import _update, align_pose, normalise_locally
 from tests._rigs import one_thread  # noqa: F401  (autouse: one torch thread)
 
 synthetic = pytest.importorskip("rmvsnet.data.synthetic")
@@ -48,7 +48,7 @@ def _refs(row, views):
         img, K, E, d = row[r]
         ok = d > 0
         vv, uu = torch.nonzero(ok, as_tuple=True)
-        pts.append(points_from_depth(d, K, E)[ok])
+        pts.append(depth_to_points(d[None], K[None], E[None])[0][ok])
         uvs.append(torch.stack([uu, vv], -1).double())
         imgs.append(img)
         Ks.append(K)
@@ -59,19 +59,6 @@ def _errors(E, E_true):
     dR = E[:3, :3] @ E_true[:3, :3].T
     angle = math.degrees(math.acos(max(-1.0, min(1.0, (float(torch.trace(dR)) - 1) / 2))))
     return angle, float((camera_centers(E[None]) - camera_centers(E_true[None])).norm())
-
-
-def test_points_from_depth_reproject_to_their_pixels(row):
-    """Brute force: every back-projected point projects to its own pixel at its depth."""
-    _, K, E, d = row[0]
-    P = points_from_depth(d, K, E)
-    Xc = P @ E[:3, :3].T + E[:3, 3]
-    uv = Xc @ K.T
-    v, u = torch.meshgrid(torch.arange(d.shape[0]).double(), torch.arange(d.shape[1]).double(), indexing="ij")
-    ok = d > 0
-    assert torch.allclose(Xc[..., 2][ok], d[ok], rtol=1e-9)
-    assert torch.allclose((uv[..., 0] / uv[..., 2])[ok], u[ok], atol=1e-6)
-    assert torch.allclose((uv[..., 1] / uv[..., 2])[ok], v[ok], atol=1e-6)
 
 
 def test_normalisation_ignores_gain_and_offset():
