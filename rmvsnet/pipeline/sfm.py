@@ -121,7 +121,8 @@ class SfmReport:
     consensus: str = ""  # when the global models disagreed: what the incremental model's vote decided
     photo_scores: dict[str, float] = field(default_factory=dict)  # photo_check: per candidate, PhotoScore.matched_all
     photo_consistent: dict[str, float] = field(default_factory=dict)  # the same, PhotoScore.consistent_all
-    densely_registered: list[str] = field(default_factory=list)  # photos posed by dense alignment (sfm_dense)
+    densely_registered: list[str] = field(default_factory=list)  # photos posed again after SfM (sfm_dense)
+    reposed_how: dict[str, str] = field(default_factory=dict)  # each of them: "SIFT" (relative pose) or "dense"
     position_sigma: dict[str, float] = field(default_factory=dict)  # per photo, position_uncertainty (of the spread)
 
     def summary(self) -> str:
@@ -137,8 +138,9 @@ class SfmReport:
         if self.consensus:
             lines.append(self.consensus)
         if self.densely_registered:
-            lines.append("posed by dense photometric alignment (too few verified matches): "
-                         + ", ".join(self.densely_registered))
+            lines.append("posed again after SfM (from SIFT matches with the model, or by dense photometric "
+                         "alignment): " + ", ".join(f"{n} ({self.reposed_how.get(n, 'dense')})"
+                                                   for n in self.densely_registered))
         if self.position_sigma:
             worst = max(self.position_sigma, key=self.position_sigma.get)
             values = sorted(self.position_sigma.values())
@@ -986,9 +988,10 @@ def run_sfm(
                 if not todo:
                     break
                 rec = pycolmap.Reconstruction(rec)
-                found = stage("dense", f"[3/5] {len(todo)} photo(s) left out: posing them by dense photometric "
-                              "alignment", lambda rec=rec, todo=todo: register_densely(
-                                  rec, db, colmap_images, todo, progress=say, seed=seed, max_tries=MAX_TRIES))
+                found = stage("dense", f"[3/5] {len(todo)} photo(s) left out: posing them from their SIFT matches "
+                              "with the model or by dense photometric alignment",
+                              lambda rec=rec, todo=todo: register_densely(rec, db, colmap_images, todo, progress=say,
+                                                                          seed=seed, max_tries=MAX_TRIES))
                 dense.update(found)
                 if not any(d.accepted for d in found.values()):
                     refused |= set(found)  # the model is as it was: try the others
@@ -999,7 +1002,7 @@ def run_sfm(
                                 lambda rec=rec: _polish(rec, db, colmap_images, num_threads,
                                                         refine_principal_point=free_pp))
             if dropped or any(d.accepted for d in dense.values()):
-                used = f"{used} + dense alignment"
+                used = f"{used} + photos posed again"
                 rec.write(str(sparse_root / best))
                 sigma = stage("uncertainty", "[3/5] camera position uncertainty (bundle adjustment covariance)",
                               lambda: position_uncertainty(rec, num_threads=num_threads))
@@ -1023,11 +1026,11 @@ def run_sfm(
             if n in reasons:
                 d = dense.get(n)
                 reasons[n] = (f"SfM posed it, but its position was poorly determined ({100 * dropped[n]:.0f} % of the "
-                              f"camera spread at {POSITION_NOISE_PX:g} px) and it was taken out; dense alignment: "
+                              f"camera spread at {POSITION_NOISE_PX:g} px) and it was taken out; posing it again: "
                               + (d.why if d is not None else "not tried"))
         for n, d in dense.items():
             if n in reasons and n not in dropped and not d.accepted:
-                reasons[n] += f"; dense alignment: {d.why}"
+                reasons[n] += f"; posing it again: {d.why}"
         unregistered = sorted(reasons)
         for n in unregistered:
             logger.warning("SfM could not register %s: %s", n, reasons[n])
@@ -1042,4 +1045,5 @@ def run_sfm(
                      candidates if keep_candidates else {}, consensus,
                      {t[0]: p.matched_all for t, p in zip(tried, photo, strict=False)},
                      {t[0]: p.consistent_all for t, p in zip(tried, photo, strict=False)},  # photo: [] when not run
-                     sorted(n for n, d in dense.items() if d.accepted), sigma)
+                     sorted(n for n, d in dense.items() if d.accepted), sigma,
+                     {n: d.method for n, d in dense.items() if d.accepted})

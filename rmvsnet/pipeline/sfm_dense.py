@@ -1,14 +1,27 @@
-"""Posing the photos SfM leaves out by direct photometric alignment, then matching them along that pose.
+"""Posing the photos SfM leaves out (or takes out), from their SIFT matches with the model or by direct
+photometric alignment, then matching them along that pose.
 
 COLMAP registers a photo from its verified SIFT matches with the model. A photo of a smooth or striped surface
-can overlap its neighbours well and still have too few matches that pass verification; it is left out. Here
-such a photo is posed densely (:func:`rmvsnet.geometry.direct_alignment.align_pose`) against the depth maps of
-the registered photos that look most like it (a windowed-ZNCC plane sweep of the model's own photos,
-:func:`rmvsnet.pipeline.sfm_photo.photo_consistency`, at :data:`LONG_SIDE` px), from several starts near each of
-them, and then checked four ways before it joins the model:
+can overlap its neighbours well and still have too few matches that pass verification; it is left out. A photo
+at the end of a row of cameras seeing distant scenery can be registered wrongly (the few model points it sees pin
+its pose poorly) and is then taken out by :func:`rmvsnet.pipeline.sfm.run_sfm` for its position uncertainty.
 
-- its alignment cost is no worse than :data:`COST_FACTOR` times the worst cost of registered photos aligned the
-  same way from their own poses (a leave-one-out calibration on the model itself);
+Each such photo is posed in up to two ways, and each pose is checked before the photo joins the model:
+
+1. From its SIFT matches (putative and verified) with the registered photos (:func:`_sift_pose`): the relative
+   pose to each of the photos it matches most, its baseline length set by the model's points, and COLMAP's
+   absolute pose from those points; the candidate that the most points and matches agree with, if at least
+   :data:`MIN_SUPPORT_POINTS` model points reproject within :data:`GUIDED_PX` of it. Its checks are the last
+   three below.
+2. When that fails: densely (:func:`rmvsnet.geometry.direct_alignment.align_pose`) against the depth maps of
+   the registered photos that look most like it (a windowed-ZNCC plane sweep of the model's own photos,
+   :func:`rmvsnet.pipeline.sfm_photo.photo_consistency`, at :data:`LONG_SIDE` px), from several starts near each
+   of them. All four checks.
+
+The checks:
+
+- (a dense pose) its alignment cost is no worse than :data:`COST_FACTOR` times the worst cost of registered
+  photos aligned the same way from their own poses (a leave-one-out calibration on the model itself);
 - at that pose its textured pixels match densely (the ZNCC sweep against its nearest registered cameras) at
   least :data:`MIN_MATCHED_FRACTION` as often as the registered photos' do (the median);
 - of its own putative SIFT matches (made before any pose, the ones that failed verification), at least
@@ -69,6 +82,8 @@ GUIDED_PX = 3.0  # epipolar distance for a guided match, full-resolution pixels
 GUIDED_RATIO = 0.85  # Lowe's ratio among the candidates near the epipolar line
 NUM_CALIBRATION = 4  # registered photos aligned from their own poses to set the cost threshold
 MAX_TRIES = 2  # photos tried per round by run_sfm: those most like the registered ones
+SIFT_PARTNERS = 3  # registered photos a left-out one matches most: each lends a relative-pose candidate
+MIN_SUPPORT_POINTS = 8  # model points a SIFT pose must reproject within GUIDED_PX
 
 
 @dataclass
@@ -89,6 +104,8 @@ class DensePose:
     matches: int = 0
     references: list[str] = field(default_factory=list)
     cam_from_world: np.ndarray | None = None
+    method: str = "dense"  # "SIFT": from its SIFT matches with the model (:func:`_sift_pose`); "dense": aligned
+    support: int = 0  # SIFT: model points and putative matches agreeing with the pose
 
 
 class _Depths:
@@ -262,9 +279,11 @@ def _write_pair(db, id_a: int, id_b: int, matches: np.ndarray, E_a: np.ndarray, 
 
 
 def register_densely(rec, db_path: str | os.PathLike, image_dir: str | os.PathLike, left_out: list[str],
-                     progress=None, seed: int = 0, max_tries: int | None = None) -> dict[str, DensePose]:
-    """Pose the ``left_out`` photos (names in ``image_dir``) densely and add those that pass the checks to the
-    pycolmap model ``rec`` (in place), their guided matches to the database at ``db_path`` (module docstring).
+                     progress=None, seed: int = 0, max_tries: int | None = None,
+                     sift: bool = True) -> dict[str, DensePose]:
+    """Pose the ``left_out`` photos (names in ``image_dir``), first from their SIFT matches with the model
+    (:func:`_sift_pose`, with ``sift``), else densely, and add those that pass the checks to the pycolmap model
+    ``rec`` (in place), their guided matches to the database at ``db_path`` (module docstring).
     Only photos whose camera (intrinsics) is shared with a registered photo are tried; with ``max_tries``, only that
     many, those whose thumbnails are most like a registered one's. Each is posed against the model as it is passed
     in (:func:`rmvsnet.pipeline.sfm.run_sfm` calls it again after polishing in the photos it added).
@@ -316,6 +335,24 @@ def register_densely(rec, db_path: str | os.PathLike, image_dir: str | os.PathLi
             im_db = db_images[n]
             cam = rec.cameras[im_db.camera_id]
             target, K_t = targets[n]
+            kp_q, desc_q = db.read_keypoints(im_db.image_id), db.read_descriptors(im_db.image_id).data
+            others = [(db_images[names[r]].image_id, rec.cameras[db_images[names[r]].camera_id], E[r].double().numpy())
+                      for r in range(len(names))]
+            found = _sift_pose(db, rec, im_db.image_id, kp_q, cam, seed) if sift else None
+            if found is not None:  # from its SIFT matches with the model first: no photometric ambiguity along the row
+                E_s, partner, support = found
+                E_q = torch.from_numpy(E_s)
+                near = _nearest(E_q, E, NUM_REFERENCES)
+                res = DensePose(n, False, method="SIFT", support=support, matched_median=matched_median,
+                                references=[names[r] for r in near], cam_from_world=E_s[:3].copy())
+                out[n] = res
+                say(f"[3/5] posing {n} from its SIFT matches with the model ({partner}: {support} agree)")
+                if _confirm(res, db, rec, n, im_db, kp_q, desc_q, cam, E_q, near, target, K_t, others, images, K, E,
+                            names, db_images, depths):
+                    continue
+                sift_why = f"from its SIFT matches with the model ({partner}), {res.why}"
+            else:
+                sift_why = "its SIFT matches with the model give no pose" if sift else ""
             refs = similar[n]
             C = camera_centers(E.double())
             gaps = torch.cdist(C, C) + torch.eye(len(C), dtype=C.dtype) * 1e30
@@ -334,51 +371,177 @@ def register_densely(rec, db_path: str | os.PathLike, image_dir: str | os.PathLi
             if not (ins >= MIN_INSIDE and c <= threshold):  # also refuses NaN (references that lend no point)
                 res.why = (f"dense alignment did not converge (cost {c:.3f}, threshold {threshold:.3f}; "
                            f"{100 * ins:.0f} % of the reference points inside)")
-                continue
-            res.matched = _matched_at(target, K_t, E_q, near, images, K, E, depths)
-            if res.matched is None:
-                res.matched = 0.0
-                res.why = f"no textured pixels at {LONG_SIDE} px (a smooth surface cannot be posed densely)"
-                continue
-            if res.matched < MIN_MATCHED_FRACTION * matched_median:
-                res.why = (f"at the dense pose {100 * res.matched:.0f} % of its textured pixels match, against a "
-                           f"median {100 * matched_median:.0f} % for the registered photos")
-                continue
-            kp_q, desc_q = db.read_keypoints(im_db.image_id), db.read_descriptors(im_db.image_id).data
-            E_q4 = np.r_[E_q[:3].numpy(), [[0, 0, 0, 1.0]]]
-            # the photo's own putative SIFT matches (made before any pose, unverified) must agree with the pose
-            res.putative, res.agreeing = _putative_agreement(db, im_db.image_id, kp_q, cam, E_q4, [
-                (db_images[names[r]].image_id, rec.cameras[db_images[names[r]].camera_id], E[r].double().numpy())
-                for r in range(len(names))])
-            if res.putative == 0:
-                res.why = ("posed densely, but it has no putative SIFT match with a registered photo to confirm "
-                           "the pose")
-                continue
-            if res.agreeing < MIN_AGREEING or res.agreeing < MIN_AGREEING_FRACTION * res.putative:
-                res.why = (f"posed densely, but only {res.agreeing} of its {res.putative} putative SIFT matches "
-                           f"with its best registered partner agree with that pose (want {MIN_AGREEING} and "
-                           f"{100 * MIN_AGREEING_FRACTION:.0f} %)")
-                continue
-            pairs = []
-            for r in _nearest(E_q, E, 2 * NUM_REFERENCES):
-                other = db_images[names[r]]
-                m = guided_matches(kp_q, desc_q, cam, E_q4, db.read_keypoints(other.image_id),
-                                   db.read_descriptors(other.image_id).data, rec.cameras[other.camera_id],
-                                   E[r].double().numpy())
-                pairs.append((other.image_id, m, E[r].double().numpy()))
-            res.matches = int(sum(len(m) for _, m, _ in pairs))
-            if res.matches < MIN_MATCHES:
-                res.why = (f"posed densely, but only {res.matches} SIFT matches along that pose with the model "
-                           f"(want {MIN_MATCHES})")
-                continue
-            for other_id, m, E_r in pairs:
-                if len(m):
-                    _write_pair(db, im_db.image_id, other_id, m, E_q4, E_r)
-            _add(rec, n, im_db, kp_q, E_q4)
-            res.accepted = True
+            elif not _confirm(res, db, rec, n, im_db, kp_q, desc_q, cam, E_q, near, target, K_t, others, images, K,
+                              E, names, db_images, depths):
+                res.why = f"dense alignment: {res.why}"
+            if not res.accepted and sift_why:
+                res.why = f"{sift_why}; {res.why}"
     finally:
         db.close()
     return out
+
+
+def _matches_with(db, id_q: int, id_o: int) -> np.ndarray:
+    """(M, 2) keypoint indices (photo ``id_q``, photo ``id_o``): its putative matches and the verified (guided)
+    ones of the pair, without repeats; (0, 2) when the pair has none."""
+    parts = []
+    if db.exists_matches(id_q, id_o):
+        parts.append(np.asarray(db.read_matches(id_q, id_o)).reshape(-1, 2))
+    if db.exists_two_view_geometry(id_q, id_o):
+        parts.append(np.asarray(db.read_two_view_geometry(id_q, id_o).inlier_matches).reshape(-1, 2))
+    if not parts:
+        return np.zeros((0, 2), dtype=np.int64)
+    return np.unique(np.concatenate(parts).astype(np.int64), axis=0)
+
+
+def _sift_pose(db, rec, id_q: int, kp_q: np.ndarray, cam, seed: int) -> tuple[np.ndarray, str, int] | None:
+    """A pose of photo ``id_q`` (not in ``rec``'s registered photos; keypoints ``kp_q``, camera ``cam``) from its
+    SIFT matches with the registered photos, or None: (world→camera (4, 4), where it came from, support).
+
+    Candidates: COLMAP's absolute pose (P3P, LO-RANSAC, refined) from the 2D–3D correspondences its matches give
+    with the model's points; and, for each of the :data:`SIFT_PARTNERS` registered photos it matches most, the
+    relative pose of the pair (LO-RANSAC on the tangent Sampson error) with its baseline length set by the model's
+    points (the length that reprojects the most of them within :data:`GUIDED_PX`), and that pose refined on those
+    points. Along a row of cameras seeing distant scenery few model points link a photo to the model, and the
+    absolute pose from them is often wrong (on a tuning row 160 % of the camera spread off); the relative pose
+    takes five of the six degrees of freedom from all the pair's matches, the points only the length. The
+    candidate kept is the one that the most 2D–3D correspondences and putative matches (with every registered
+    photo) agree with, within :data:`GUIDED_PX`; support: that count. None when fewer than
+    :data:`MIN_SUPPORT_POINTS` model points agree with any candidate."""
+    import pycolmap
+
+    f_q = cam.mean_focal_length()
+    x_q = np.asarray(cam.cam_from_img(kp_q[:, :2].astype(np.float64)))
+    pairs, X, x = [], [], []
+    for im in rec.images.values():
+        if not im.has_pose or im.image_id == id_q:
+            continue
+        m = _matches_with(db, id_q, im.image_id)
+        if not len(m):
+            continue
+        cam_o = rec.cameras[im.camera_id]
+        kp_o = np.asarray(db.read_keypoints(im.image_id))[:, :2].astype(np.float64)
+        E_o = np.r_[im.cam_from_world().matrix(), [[0, 0, 0, 1.0]]]
+        pairs.append((im, cam_o, kp_o, E_o, m))
+        for a, b in m:
+            p2 = im.points2D[int(b)]
+            if p2.has_point3D():
+                X.append(rec.points3D[p2.point3D_id].xyz)
+                x.append(kp_q[a, :2])
+    if len(X) < MIN_SUPPORT_POINTS:
+        return None
+    corr = np.unique(np.c_[np.asarray(X), np.asarray(x)], axis=0)  # a point seen through several partners once
+    X, x = corr[:, :3], corr[:, 3:]
+    x_n = np.asarray(cam.cam_from_img(x.astype(np.float64)))
+
+    def reprojected(E4: np.ndarray) -> np.ndarray:
+        Xc = X @ E4[:3, :3].T + E4[:3, 3]
+        ok = Xc[:, 2] > 1e-9
+        err = np.full(len(X), np.inf)
+        err[ok] = np.linalg.norm(Xc[ok, :2] / Xc[ok, 2:] - x_n[ok], axis=1) * f_q
+        return err <= GUIDED_PX
+
+    def support(E4: np.ndarray) -> int:
+        n = int(reprojected(E4).sum())
+        for _im, cam_o, kp_o, E_o, m in pairs:
+            x_o = np.asarray(cam_o.cam_from_img(kp_o[m[:, 1]]))
+            n += int((_epipolar_px(x_q[m[:, 0]], x_o, E4, E_o, f_q, cam_o.mean_focal_length()) <= GUIDED_PX).sum())
+        return n
+
+    def pose4(rigid) -> np.ndarray:
+        return np.r_[rigid.matrix(), [[0, 0, 0, 1.0]]]
+
+    def refined(E4: np.ndarray) -> np.ndarray | None:
+        inl = reprojected(E4)
+        if inl.sum() < MIN_SUPPORT_POINTS:
+            return None
+        out = pycolmap.refine_absolute_pose(pycolmap.Rigid3d(E4[:3]), x, X, inl, cam)
+        return None if out is None else pose4(out["cam_from_world"])
+
+    candidates: list[tuple[np.ndarray, str]] = []
+    absolute = pycolmap.AbsolutePoseEstimationOptions()
+    absolute.ransac.max_error = GUIDED_PX
+    absolute.ransac.random_seed = seed
+    pnp = pycolmap.estimate_and_refine_absolute_pose(x, X, cam, absolute)
+    if pnp is not None:
+        candidates.append((pose4(pnp["cam_from_world"]), "absolute pose from the model's points"))
+    ransac = pycolmap.RANSACOptions()
+    ransac.max_error = GUIDED_PX
+    ransac.random_seed = seed
+    for im, cam_o, kp_o, E_o, m in sorted(pairs, key=lambda t: -len(t[4]))[:SIFT_PARTNERS]:
+        if len(m) < MIN_AGREEING:
+            continue
+        rel = pycolmap.estimate_relative_pose(cam_o, kp_o[m[:, 1]], cam, kp_q[m[:, 0], :2].astype(np.float64), ransac)
+        if rel is None:
+            continue
+        R_rel = rel["cam2_from_cam1"].rotation.matrix()
+        t_dir = np.asarray(rel["cam2_from_cam1"].translation)
+        R, t0 = R_rel @ E_o[:3, :3], R_rel @ E_o[:3, 3]  # this photo's camera = R X + t0 + λ t_dir
+        h = np.c_[x_n, np.ones(len(x_n))]
+        a, b = np.cross(h, X @ R.T + t0), np.cross(h, np.broadcast_to(t_dir, h.shape))
+        bb = (b * b).sum(1)
+        lam = -(a * b).sum(1)[bb > 1e-12] / bb[bb > 1e-12]  # each point's own baseline length
+        best, best_n = None, 0
+        for lam_k in np.unique(lam[lam > 0]):
+            E4 = np.eye(4)
+            E4[:3, :3], E4[:3, 3] = R, t0 + lam_k * t_dir
+            k = int(reprojected(E4).sum())
+            if k > best_n:
+                best, best_n = E4, k
+        if best is None:
+            continue
+        candidates.append((best, im.name))
+        if (r := refined(best)) is not None:
+            candidates.append((r, im.name))
+    scored = [(support(E4), E4, where) for E4, where in candidates if reprojected(E4).sum() >= MIN_SUPPORT_POINTS]
+    if not scored:
+        return None
+    n, E4, where = max(scored, key=lambda t: t[0])
+    return E4, where, n
+
+
+def _confirm(res: DensePose, db, rec, n: str, im_db, kp_q, desc_q, cam, E_q: torch.Tensor, near: list[int], target,
+             K_t, others, images, K, E, names, db_images, depths: _Depths) -> bool:
+    """The checks after the pose (module docstring, the last three) of photo ``n`` at ``E_q`` (4, 4), filled into
+    ``res``; when all pass, its guided matches go into the database and the photo into ``rec``."""
+    res.matched = _matched_at(target, K_t, E_q, near, images, K, E, depths)
+    if res.matched is None:
+        res.matched = 0.0
+        res.why = f"no textured pixels at {LONG_SIDE} px (a smooth surface cannot be posed densely)"
+        return False
+    if res.matched < MIN_MATCHED_FRACTION * res.matched_median:
+        res.why = (f"at that pose {100 * res.matched:.0f} % of its textured pixels match, against a "
+                   f"median {100 * res.matched_median:.0f} % for the registered photos")
+        return False
+    E_q4 = np.r_[E_q[:3].double().numpy(), [[0, 0, 0, 1.0]]]
+    # the photo's own putative SIFT matches (made before any pose, unverified) must agree with the pose
+    res.putative, res.agreeing = _putative_agreement(db, im_db.image_id, kp_q, cam, E_q4, others)
+    if res.putative == 0:
+        res.why = "it has no putative SIFT match with a registered photo to confirm the pose"
+        return False
+    if res.agreeing < MIN_AGREEING or res.agreeing < MIN_AGREEING_FRACTION * res.putative:
+        res.why = (f"only {res.agreeing} of its {res.putative} putative SIFT matches with its best registered "
+                   f"partner agree with that pose (want {MIN_AGREEING} and {100 * MIN_AGREEING_FRACTION:.0f} %)")
+        return False
+    pairs = []
+    for r in _nearest(E_q, E, 2 * NUM_REFERENCES):
+        other = db_images[names[r]]
+        m = guided_matches(kp_q, desc_q, cam, E_q4, db.read_keypoints(other.image_id),
+                           db.read_descriptors(other.image_id).data, rec.cameras[other.camera_id],
+                           E[r].double().numpy())
+        pairs.append((other.image_id, m, E[r].double().numpy()))
+    res.matches = int(sum(len(m) for _, m, _ in pairs))
+    if res.matches < MIN_MATCHES:
+        res.why = f"only {res.matches} SIFT matches along that pose with the model (want {MIN_MATCHES})"
+        return False
+    for other_id, m, E_r in pairs:
+        if len(m):
+            _write_pair(db, im_db.image_id, other_id, m, E_q4, E_r)
+    _add(rec, n, im_db, kp_q, E_q4)
+    res.cam_from_world = E_q4[:3].copy()
+    res.accepted = True
+    res.why = ""
+    return True
 
 
 def _epipolar_px(x_a: np.ndarray, x_b: np.ndarray, E_a: np.ndarray, E_b: np.ndarray, f_a: float,

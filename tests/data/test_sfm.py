@@ -309,20 +309,21 @@ def test_polish_pulls_a_moved_camera_back_and_keeps_two_view_tracks(sfm_run):
     assert centre_error(moved) == pytest.approx(before, rel=1e-12)
 
 
-def test_dense_registration_poses_a_left_out_photo_and_rejects_a_mirrored_one(sfm_run, tmp_path):
-    """Leave one photo out of the kept model (its frame deregistered, the database copied): the dense photometric
-    registration (its verified pairs deleted, as for a photo whose pairs all failed verification) poses it within
-    0.3° and 1 % of the camera spread of where SfM had it (measured 0.06° / 0.3 % on
-    tuning rows; here at 640×480 through the ring's lens), finds at least ``MIN_MATCHES`` SIFT matches along
-    that pose, and registers it in the model; the same photo mirrored left-right is refused and the model keeps
-    its registered photos."""
+def test_registration_poses_a_left_out_photo_and_rejects_a_mirrored_one(sfm_run, tmp_path):
+    """Leave one photo out of the kept model (its frame deregistered, the database copied, its verified pairs
+    deleted, as for a photo whose pairs all failed verification). Posed again, by dense photometric alignment
+    (``sift=False``) and from its putative SIFT matches with the model (``sift=True``, the relative pose to a partner
+    scaled by the model's points), it lands within 0.3° and 1 % of the camera spread of where SfM had it (dense:
+    measured 0.06° / 0.3 % on tuning rows; here at 640×480 through the ring's lens), at least ``MIN_MATCHES`` SIFT
+    matches are found along that pose, and it is registered in the model; the same photo mirrored left-right is
+    refused and the model keeps its registered photos."""
     import pycolmap
 
     from rmvsnet.pipeline.sfm_dense import MIN_MATCHES, register_densely
 
     work = sfm_run["root"] / "scene" / "colmap"
     photos = sfm_run["root"] / "photos"
-    for mirrored in (False, True):
+    for sift, mirrored in ((False, False), (True, False), (True, True)):
         rec = pycolmap.Reconstruction(str(work / "sparse" / "0"))
         ims = sorted((im for im in rec.images.values() if im.has_pose), key=lambda im: im.name)
         victim = ims[3]
@@ -330,7 +331,7 @@ def test_dense_registration_poses_a_left_out_photo_and_rejects_a_mirrored_one(sf
         C = np.stack([im.projection_center() for im in ims])
         spread = np.linalg.norm(C - C.mean(0), axis=1).mean()
         rec.deregister_frame(victim.frame_id)
-        db = tmp_path / f"database_{mirrored}.db"
+        db = tmp_path / f"database_{sift}_{mirrored}.db"
         shutil.copyfile(work / "database.db", db)
         handle = pycolmap.Database.open(str(db))  # as for a photo whose pairs all failed verification
         try:
@@ -342,15 +343,16 @@ def test_dense_registration_poses_a_left_out_photo_and_rejects_a_mirrored_one(sf
             handle.close()
         image_dir = photos
         if mirrored:
-            image_dir = tmp_path / "mirrored"
+            image_dir = tmp_path / f"mirrored_{sift}"
             shutil.copytree(photos, image_dir)
             Image.open(photos / victim.name).transpose(Image.Transpose.FLIP_LEFT_RIGHT).save(image_dir / victim.name)
-        res = register_densely(rec, db, image_dir, [victim.name], progress=lambda _: None)[victim.name]
+        res = register_densely(rec, db, image_dir, [victim.name], progress=lambda _: None, sift=sift)[victim.name]
         if mirrored:
             assert not res.accepted and res.why, res
             assert rec.num_reg_images() == len(ims) - 1
             continue
         assert res.accepted, res.why
+        assert res.method == ("SIFT" if sift else "dense"), res
         assert res.matches >= MIN_MATCHES
         assert rec.num_reg_images() == len(ims)
         E1 = rec.images[victim.image_id].cam_from_world().matrix()
