@@ -122,8 +122,8 @@ class SfmReport:
     photo_scores: dict[str, float] = field(default_factory=dict)  # photo_check: per candidate, PhotoScore.matched_all
     photo_consistent: dict[str, float] = field(default_factory=dict)  # the same, PhotoScore.consistent_all
     densely_registered: list[str] = field(default_factory=list)  # photos posed again after SfM (sfm_dense)
-    reposed_how: dict[str, str] = field(default_factory=dict)  # each of them: "SIFT" (relative pose) or "dense"
     position_sigma: dict[str, float] = field(default_factory=dict)  # per photo, position_uncertainty (of the spread)
+    reposed_how: dict[str, str] = field(default_factory=dict)  # each of them: "SIFT" (relative pose) or "dense"
 
     def summary(self) -> str:
         t = ", ".join(f"{k} {v:.1f} s" for k, v in self.seconds.items())

@@ -41,6 +41,7 @@ low-resolution arrays (:func:`rmvsnet.pipeline.sfm_photo.model_views`).
 from __future__ import annotations
 
 import logging
+import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -51,6 +52,7 @@ import torch.nn.functional as F
 
 from rmvsnet.geometry import camera_centers, depth_to_points
 from rmvsnet.geometry.direct_alignment import align_pose, local_std
+from rmvsnet.pipeline.sfm import MAX_POSITION_SIGMA
 from rmvsnet.pipeline.sfm_photo import (
     DEPTH_MARGIN,
     DEPTH_PERCENTILES,
@@ -106,6 +108,7 @@ class DensePose:
     cam_from_world: np.ndarray | None = None
     method: str = "dense"  # "SIFT": from its SIFT matches with the model (:func:`_sift_pose`); "dense": aligned
     support: int = 0  # SIFT: model points and putative matches agreeing with the pose
+    sigma: float = float("nan")  # SIFT: its position's standard deviation from the model's points, of the spread
 
 
 class _Depths:
@@ -340,15 +343,18 @@ def register_densely(rec, db_path: str | os.PathLike, image_dir: str | os.PathLi
                       for r in range(len(names))]
             found = _sift_pose(db, rec, im_db.image_id, kp_q, cam, seed) if sift else None
             if found is not None:  # from its SIFT matches with the model first: no photometric ambiguity along the row
-                E_s, partner, support = found
+                E_s, partner, support, sigma = found
                 E_q = torch.from_numpy(E_s)
                 near = _nearest(E_q, E, NUM_REFERENCES)
                 res = DensePose(n, False, method="SIFT", support=support, matched_median=matched_median,
-                                references=[names[r] for r in near], cam_from_world=E_s[:3].copy())
+                                references=[names[r] for r in near], cam_from_world=E_s[:3].copy(), sigma=sigma)
                 out[n] = res
                 say(f"[3/5] posing {n} from its SIFT matches with the model ({partner}: {support} agree)")
-                if _confirm(res, db, rec, n, im_db, kp_q, desc_q, cam, E_q, near, target, K_t, others, images, K, E,
-                            names, db_images, depths):
+                if not sigma <= MAX_POSITION_SIGMA:  # also refuses NaN
+                    res.why = (f"its position is poorly determined by the model's points ({100 * sigma:.0f} % of the "
+                               f"camera spread at 1 px)")
+                elif _confirm(res, db, rec, n, im_db, kp_q, desc_q, cam, E_q, near, target, K_t, others, images, K,
+                              E, names, db_images, depths):
                     continue
                 sift_why = f"from its SIFT matches with the model ({partner}), {res.why}"
             else:
@@ -394,9 +400,10 @@ def _matches_with(db, id_q: int, id_o: int) -> np.ndarray:
     return np.unique(np.concatenate(parts).astype(np.int64), axis=0)
 
 
-def _sift_pose(db, rec, id_q: int, kp_q: np.ndarray, cam, seed: int) -> tuple[np.ndarray, str, int] | None:
+def _sift_pose(db, rec, id_q: int, kp_q: np.ndarray, cam, seed: int) -> tuple[np.ndarray, str, int, float] | None:
     """A pose of photo ``id_q`` (not in ``rec``'s registered photos; keypoints ``kp_q``, camera ``cam``) from its
-    SIFT matches with the registered photos, or None: (world→camera (4, 4), where it came from, support).
+    SIFT matches with the registered photos, or None: (world→camera (4, 4), where it came from, support, position
+    sigma).
 
     Candidates: COLMAP's absolute pose (P3P, LO-RANSAC, refined) from the 2D–3D correspondences its matches give
     with the model's points; and, for each of the :data:`SIFT_PARTNERS` registered photos it matches most, the
@@ -406,8 +413,12 @@ def _sift_pose(db, rec, id_q: int, kp_q: np.ndarray, cam, seed: int) -> tuple[np
     absolute pose from them is often wrong (on a tuning row 160 % of the camera spread off); the relative pose
     takes five of the six degrees of freedom from all the pair's matches, the points only the length. The
     candidate kept is the one that the most 2D–3D correspondences and putative matches (with every registered
-    photo) agree with, within :data:`GUIDED_PX`; support: that count. None when fewer than
-    :data:`MIN_SUPPORT_POINTS` model points agree with any candidate."""
+    photo) agree with, within :data:`GUIDED_PX`; support: that count. Position sigma: how well the model points
+    that agree with it pin its camera centre down (the standard deviation from the covariance of COLMAP's pose
+    refinement on them, at 1 px of noise, over the camera spread); the matches with one partner fix the direction
+    from it but not the distance, and along a row of cameras no partner fixes it either (their epipoles coincide),
+    so the distance rests on these points. None when fewer than :data:`MIN_SUPPORT_POINTS` model points agree with
+    any candidate."""
     import pycolmap
 
     f_q = cam.mean_focal_length()
@@ -497,7 +508,14 @@ def _sift_pose(db, rec, id_q: int, kp_q: np.ndarray, cam, seed: int) -> tuple[np
     if not scored:
         return None
     n, E4, where = max(scored, key=lambda t: t[0])
-    return E4, where, n
+    fit = pycolmap.refine_absolute_pose(pycolmap.Rigid3d(E4[:3]), x, X, reprojected(E4), cam, return_covariance=True)
+    sigma = math.inf
+    if fit is not None and fit.get("covariance") is not None:
+        world_from_cam = pycolmap.get_covariance_for_inverse(fit["cam_from_world"], np.asarray(fit["covariance"]))
+        C = np.stack([im.projection_center() for im in rec.images.values() if im.has_pose])
+        spread = float(np.linalg.norm(C - C.mean(0), axis=1).mean())
+        sigma = float(np.sqrt(max(np.trace(world_from_cam[3:, 3:]), 0.0))) / max(spread, 1e-12)
+    return E4, where, n, sigma
 
 
 def _confirm(res: DensePose, db, rec, n: str, im_db, kp_q, desc_q, cam, E_q: torch.Tensor, near: list[int], target,
