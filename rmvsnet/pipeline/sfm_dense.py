@@ -41,7 +41,6 @@ low-resolution arrays (:func:`rmvsnet.pipeline.sfm_photo.model_views`).
 from __future__ import annotations
 
 import logging
-import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -49,6 +48,7 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
+from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 
 from rmvsnet.geometry import camera_centers, depth_to_points
 from rmvsnet.geometry.direct_alignment import align_pose, local_std
@@ -508,14 +508,71 @@ def _sift_pose(db, rec, id_q: int, kp_q: np.ndarray, cam, seed: int) -> tuple[np
     if not scored:
         return None
     n, E4, where = max(scored, key=lambda t: t[0])
-    fit = pycolmap.refine_absolute_pose(pycolmap.Rigid3d(E4[:3]), x, X, reprojected(E4), cam, return_covariance=True)
-    sigma = math.inf
-    if fit is not None and fit.get("covariance") is not None:
-        world_from_cam = pycolmap.get_covariance_for_inverse(fit["cam_from_world"], np.asarray(fit["covariance"]))
-        C = np.stack([im.projection_center() for im in rec.images.values() if im.has_pose])
-        spread = float(np.linalg.norm(C - C.mean(0), axis=1).mean())
-        sigma = float(np.sqrt(max(np.trace(world_from_cam[3:, 3:]), 0.0))) / max(spread, 1e-12)
+    links = []
+    for _im, cam_o, kp_o, E_o, m in pairs:  # the matches that agree with it, for the refinement
+        x_o = np.asarray(cam_o.cam_from_img(kp_o[m[:, 1]]))
+        ok = _epipolar_px(x_q[m[:, 0]], x_o, E4, E_o, f_q, cam_o.mean_focal_length()) <= GUIDED_PX
+        links.append((x_q[m[ok, 0]], x_o[ok], E_o, cam_o.mean_focal_length()))
+    inl = reprojected(E4)
+    E4, cov_c = _refine_on_matches(E4, X[inl], x_n[inl], f_q, links)
+    C = np.stack([im.projection_center() for im in rec.images.values() if im.has_pose])
+    spread = float(np.linalg.norm(C - C.mean(0), axis=1).mean())
+    sigma = float(np.sqrt(max(np.trace(cov_c), 0.0))) / max(spread, 1e-12)
     return E4, where, n, sigma
+
+
+def _refine_on_matches(E4: np.ndarray, X: np.ndarray, x_n: np.ndarray, f_q: float, links: list,
+                       iterations: int = 15) -> tuple[np.ndarray, np.ndarray]:
+    """Photo pose ``E4`` (4, 4, world→camera) refined on both kinds of evidence, and the 3×3 covariance of its
+    camera centre at 1 px of noise: the reprojection errors (px) of model points ``X`` (N, 3) at their normalised
+    keypoints ``x_n`` (N, 2), and the epipolar distances (:func:`_epipolar_px`) of its matches with registered
+    photos, ``links``: (its normalised keypoints (M, 2), the partner's, the partner's E (4, 4), its focal length).
+    Levenberg-Marquardt on (rotation increment, centre), Cauchy weights of 1 px, Jacobians by central differences.
+    The matches fix its rotation and the directions to its partners, the points the rest (along a row of
+    cameras, its position along the row)."""
+    R0, C0 = E4[:3, :3], -E4[:3, :3].T @ E4[:3, 3]
+
+    def pose(p: np.ndarray) -> np.ndarray:
+        R = axis_angle_to_rotation_matrix(torch.from_numpy(p[:3])[None])[0].numpy() @ R0
+        out = np.eye(4)
+        out[:3, :3], out[:3, 3] = R, -R @ (C0 + p[3:])
+        return out
+
+    def residuals(p: np.ndarray) -> np.ndarray:
+        E = pose(p)
+        Xc = X @ E[:3, :3].T + E[:3, 3]
+        parts = [((Xc[:, :2] / np.clip(Xc[:, 2:], 1e-9, None)) - x_n).ravel() * f_q]
+        parts += [_epipolar_px(a, b, E, E_o, f_q, f_o) for a, b, E_o, f_o in links]
+        return np.concatenate(parts)
+
+    def jacobian(p: np.ndarray) -> np.ndarray:
+        h = 1e-6 * max(1.0, float(np.linalg.norm(C0)))
+        cols = []
+        for k in range(6):
+            d = np.zeros(6)
+            d[k] = 1e-7 if k < 3 else h
+            cols.append((residuals(p + d) - residuals(p - d)) / (2 * d[k]))
+        return np.stack(cols, 1)
+
+    p, damping = np.zeros(6), 1e-3
+    cost = lambda r: float(np.log1p(r * r).sum())  # noqa: E731  Cauchy, 1 px
+    r = residuals(p)
+    for _ in range(iterations):
+        w = 1.0 / (1.0 + r * r)
+        J = jacobian(p)
+        A, g = J.T @ (J * w[:, None]), J.T @ (w * r)
+        step = -np.linalg.solve(A + damping * np.diag(np.diag(A) + 1e-12), g)
+        r_new = residuals(p + step)
+        if cost(r_new) < cost(r):
+            p, r, damping = p + step, r_new, damping / 3
+        else:
+            damping *= 10
+        if np.abs(step).max() < 1e-10:
+            break
+    w = 1.0 / (1.0 + r * r)
+    J = jacobian(p)
+    cov = np.linalg.pinv(J.T @ (J * w[:, None]))
+    return pose(p), cov[3:, 3:]
 
 
 def _confirm(res: DensePose, db, rec, n: str, im_db, kp_q, desc_q, cam, E_q: torch.Tensor, near: list[int], target,
