@@ -408,17 +408,17 @@ def _sift_pose(db, rec, id_q: int, kp_q: np.ndarray, cam, seed: int) -> tuple[np
     Candidates: COLMAP's absolute pose (P3P, LO-RANSAC, refined) from the 2D–3D correspondences its matches give
     with the model's points; and, for each of the :data:`SIFT_PARTNERS` registered photos it matches most, the
     relative pose of the pair (LO-RANSAC on the tangent Sampson error) with its baseline length set by the model's
-    points (the length that reprojects the most of them within :data:`GUIDED_PX`), and that pose refined on those
-    points. Along a row of cameras seeing distant scenery few model points link a photo to the model, and the
-    absolute pose from them is often wrong (on a tuning row 160 % of the camera spread off); the relative pose
-    takes five of the six degrees of freedom from all the pair's matches, the points only the length. The
-    candidate kept is the one that the most 2D–3D correspondences and putative matches (with every registered
-    photo) agree with, within :data:`GUIDED_PX`; support: that count. Position sigma: how well the model points
-    that agree with it pin its camera centre down (the standard deviation from the covariance of COLMAP's pose
-    refinement on them, at 1 px of noise, over the camera spread); the matches with one partner fix the direction
-    from it but not the distance, and along a row of cameras no partner fixes it either (their epipoles coincide),
-    so the distance rests on these points. None when fewer than :data:`MIN_SUPPORT_POINTS` model points agree with
-    any candidate."""
+    points (the length that reprojects the most of them within :data:`GUIDED_PX`). Along a row of cameras seeing
+    distant scenery few model points link a photo to the model, and the absolute pose from them alone is often
+    wrong (on a tuning row 160 % of the camera spread off); the relative pose takes five of the six degrees of
+    freedom from all the pair's matches, the points only the length. Each candidate is then refined on all the
+    evidence together, the points and every match with a registered photo (:func:`_refine_on_matches`), and the
+    one with the lowest robust cost is kept. Support: the points and matches within :data:`GUIDED_PX` of it.
+    Position sigma: the standard deviation of its camera centre from that fit's covariance, at 1 px of noise, over
+    the camera spread. The matches with one partner fix the direction from it but not the distance, and along a
+    row of cameras no second partner fixes it either (their epipoles coincide), so the distance rests on the
+    points, which this measures. None when no candidate reprojects :data:`MIN_SUPPORT_POINTS` model points within
+    :data:`GUIDED_PX`."""
     import pycolmap
 
     f_q = cam.mean_focal_length()
@@ -462,13 +462,6 @@ def _sift_pose(db, rec, id_q: int, kp_q: np.ndarray, cam, seed: int) -> tuple[np
     def pose4(rigid) -> np.ndarray:
         return np.r_[rigid.matrix(), [[0, 0, 0, 1.0]]]
 
-    def refined(E4: np.ndarray) -> np.ndarray | None:
-        inl = reprojected(E4)
-        if inl.sum() < MIN_SUPPORT_POINTS:
-            return None
-        out = pycolmap.refine_absolute_pose(pycolmap.Rigid3d(E4[:3]), x, X, inl, cam)
-        return None if out is None else pose4(out["cam_from_world"])
-
     candidates: list[tuple[np.ndarray, str]] = []
     absolute = pycolmap.AbsolutePoseEstimationOptions()
     absolute.ransac.max_error = GUIDED_PX
@@ -502,19 +495,18 @@ def _sift_pose(db, rec, id_q: int, kp_q: np.ndarray, cam, seed: int) -> tuple[np
         if best is None:
             continue
         candidates.append((best, im.name))
-        if (r := refined(best)) is not None:
-            candidates.append((r, im.name))
-    scored = [(support(E4), E4, where) for E4, where in candidates if reprojected(E4).sum() >= MIN_SUPPORT_POINTS]
-    if not scored:
+    links = [(x_q[m[:, 0]], np.asarray(cam_o.cam_from_img(kp_o[m[:, 1]])), E_o, cam_o.mean_focal_length())
+             for _im, cam_o, kp_o, E_o, m in pairs]
+    fits = []  # each candidate refined on all the evidence; the lowest robust cost is kept
+    for E4, where in candidates:
+        if reprojected(E4).sum() >= MIN_SUPPORT_POINTS:
+            E_r, cov_r, c = _refine_on_matches(E4, X, x_n, f_q, links)
+            if reprojected(E_r).sum() >= MIN_SUPPORT_POINTS:
+                fits.append((c, E_r, cov_r, where))
+    if not fits:
         return None
-    n, E4, where = max(scored, key=lambda t: t[0])
-    links = []
-    for _im, cam_o, kp_o, E_o, m in pairs:  # the matches that agree with it, for the refinement
-        x_o = np.asarray(cam_o.cam_from_img(kp_o[m[:, 1]]))
-        ok = _epipolar_px(x_q[m[:, 0]], x_o, E4, E_o, f_q, cam_o.mean_focal_length()) <= GUIDED_PX
-        links.append((x_q[m[ok, 0]], x_o[ok], E_o, cam_o.mean_focal_length()))
-    inl = reprojected(E4)
-    E4, cov_c = _refine_on_matches(E4, X[inl], x_n[inl], f_q, links)
+    _c, E4, cov_c, where = min(fits, key=lambda t: t[0])
+    n = support(E4)
     C = np.stack([im.projection_center() for im in rec.images.values() if im.has_pose])
     spread = float(np.linalg.norm(C - C.mean(0), axis=1).mean())
     sigma = float(np.sqrt(max(np.trace(cov_c), 0.0))) / max(spread, 1e-12)
@@ -522,15 +514,20 @@ def _sift_pose(db, rec, id_q: int, kp_q: np.ndarray, cam, seed: int) -> tuple[np
 
 
 def _refine_on_matches(E4: np.ndarray, X: np.ndarray, x_n: np.ndarray, f_q: float, links: list,
-                       iterations: int = 15) -> tuple[np.ndarray, np.ndarray]:
-    """Photo pose ``E4`` (4, 4, world→camera) refined on both kinds of evidence, and the 3×3 covariance of its
-    camera centre at 1 px of noise: the reprojection errors (px) of model points ``X`` (N, 3) at their normalised
-    keypoints ``x_n`` (N, 2), and the epipolar distances (:func:`_epipolar_px`) of its matches with registered
-    photos, ``links``: (its normalised keypoints (M, 2), the partner's, the partner's E (4, 4), its focal length).
-    Levenberg-Marquardt on (rotation increment, centre), Cauchy weights of 1 px, Jacobians by central differences.
-    The matches fix its rotation and the directions to its partners, the points the rest (along a row of
-    cameras, its position along the row)."""
+                       iterations: int = 15) -> tuple[np.ndarray, np.ndarray, float]:
+    """Photo pose ``E4`` (4, 4, world→camera) refined on both kinds of evidence, the 3×3 covariance of its camera
+    centre at 1 px of noise, and the final robust cost: the reprojection errors (px) of model points ``X`` (N, 3)
+    at their normalised keypoints ``x_n`` (N, 2), and the epipolar distances (as :func:`_epipolar_px`) of its
+    matches with registered photos, ``links``: (its normalised keypoints (M, 2), the partner's, the partner's E
+    (4, 4), its focal length). Levenberg-Marquardt on (rotation increment, centre), Cauchy weights of 1 px (wrong
+    matches weigh little), Jacobians by central differences. The matches fix its rotation and the directions to
+    its partners, the points the rest (along a row of cameras, its position along the row)."""
     R0, C0 = E4[:3, :3], -E4[:3, :3].T @ E4[:3, 3]
+    xa = np.concatenate([a for a, _, _, _ in links] + [np.zeros((0, 2))])
+    xb = np.concatenate([b for _, b, _, _ in links] + [np.zeros((0, 2))])
+    Eb = np.concatenate([np.repeat(E_o[None], len(a), 0) for a, _, E_o, _ in links] + [np.zeros((0, 4, 4))])
+    fb = np.concatenate([np.full(len(a), f_o) for a, _, _, f_o in links] + [np.zeros(0)])
+    ha, hb = np.c_[xa, np.ones(len(xa))], np.c_[xb, np.ones(len(xb))]
 
     def pose(p: np.ndarray) -> np.ndarray:
         R = axis_angle_to_rotation_matrix(torch.from_numpy(p[:3])[None])[0].numpy() @ R0
@@ -541,9 +538,17 @@ def _refine_on_matches(E4: np.ndarray, X: np.ndarray, x_n: np.ndarray, f_q: floa
     def residuals(p: np.ndarray) -> np.ndarray:
         E = pose(p)
         Xc = X @ E[:3, :3].T + E[:3, 3]
-        parts = [((Xc[:, :2] / np.clip(Xc[:, 2:], 1e-9, None)) - x_n).ravel() * f_q]
-        parts += [_epipolar_px(a, b, E, E_o, f_q, f_o) for a, b, E_o, f_o in links]
-        return np.concatenate(parts)
+        reproj = ((Xc[:, :2] / np.clip(Xc[:, 2:], 1e-9, None)) - x_n).ravel() * f_q
+        T = Eb @ np.linalg.inv(E)  # this photo → each match's partner
+        t = T[:, :3, 3]
+        zero = np.zeros(len(t))
+        tx = np.stack([zero, -t[:, 2], t[:, 1], t[:, 2], zero, -t[:, 0], -t[:, 1], t[:, 0], zero], 1).reshape(-1, 3, 3)
+        Ess = tx @ T[:, :3, :3]
+        lb, la = np.einsum("mij,mj->mi", Ess, ha), np.einsum("mij,mi->mj", Ess, hb)
+        num = np.abs((hb * lb).sum(1))
+        epi = np.maximum(num / np.linalg.norm(lb[:, :2], axis=1).clip(1e-12) * fb,
+                         num / np.linalg.norm(la[:, :2], axis=1).clip(1e-12) * f_q)
+        return np.concatenate([reproj, epi])
 
     def jacobian(p: np.ndarray) -> np.ndarray:
         h = 1e-6 * max(1.0, float(np.linalg.norm(C0)))
@@ -572,8 +577,7 @@ def _refine_on_matches(E4: np.ndarray, X: np.ndarray, x_n: np.ndarray, f_q: floa
     w = 1.0 / (1.0 + r * r)
     J = jacobian(p)
     cov = np.linalg.pinv(J.T @ (J * w[:, None]))
-    return pose(p), cov[3:, 3:]
-
+    return pose(p), cov[3:, 3:], cost(r)
 
 def _confirm(res: DensePose, db, rec, n: str, im_db, kp_q, desc_q, cam, E_q: torch.Tensor, near: list[int], target,
              K_t, others, images, K, E, names, db_images, depths: _Depths) -> bool:
