@@ -86,6 +86,8 @@ NUM_CALIBRATION = 4  # registered photos aligned from their own poses to set the
 MAX_TRIES = 2  # photos tried per round by run_sfm: those most like the registered ones
 SIFT_PARTNERS = 3  # registered photos a left-out one matches most: each lends a relative-pose candidate
 MIN_SUPPORT_POINTS = 8  # model points a SIFT pose must reproject within GUIDED_PX
+PROBE_STEPS = (0.5, 1.0, 2.0)  # SIFT pose: starts this many camera steps away, looking for another minimum
+AMBIGUITY = 0.2  # ... as good as the best when it reprojects at least 1 - this of the best one's model points
 
 
 @dataclass
@@ -343,7 +345,7 @@ def register_densely(rec, db_path: str | os.PathLike, image_dir: str | os.PathLi
                       for r in range(len(names))]
             found = _sift_pose(db, rec, im_db.image_id, kp_q, cam, seed) if sift else None
             if found is not None:  # from its SIFT matches with the model first: no photometric ambiguity along the row
-                E_s, partner, support, sigma = found
+                E_s, partner, support, sigma, rival = found
                 E_q = torch.from_numpy(E_s)
                 near = _nearest(E_q, E, NUM_REFERENCES)
                 res = DensePose(n, False, method="SIFT", support=support, matched_median=matched_median,
@@ -353,6 +355,9 @@ def register_densely(rec, db_path: str | os.PathLike, image_dir: str | os.PathLi
                 if not sigma <= MAX_POSITION_SIGMA:  # also refuses NaN
                     res.why = (f"its position is poorly determined by the model's points ({100 * sigma:.0f} % of the "
                                f"camera spread at 1 px)")
+                elif rival:
+                    res.why = (f"another pose {100 * rival:.0f} % of the camera spread away fits the model's points "
+                               f"about as well (at least {100 * (1 - AMBIGUITY):.0f} % as many; repeated structure?)")
                 elif _confirm(res, db, rec, n, im_db, kp_q, desc_q, cam, E_q, near, target, K_t, others, images, K,
                               E, names, db_images, depths):
                     continue
@@ -400,10 +405,11 @@ def _matches_with(db, id_q: int, id_o: int) -> np.ndarray:
     return np.unique(np.concatenate(parts).astype(np.int64), axis=0)
 
 
-def _sift_pose(db, rec, id_q: int, kp_q: np.ndarray, cam, seed: int) -> tuple[np.ndarray, str, int, float] | None:
+def _sift_pose(db, rec, id_q: int, kp_q: np.ndarray, cam,
+               seed: int) -> tuple[np.ndarray, str, int, float, float] | None:
     """A pose of photo ``id_q`` (not in ``rec``'s registered photos; keypoints ``kp_q``, camera ``cam``) from its
     SIFT matches with the registered photos, or None: (world→camera (4, 4), where it came from, support, position
-    sigma).
+    sigma, rival).
 
     Candidates: COLMAP's absolute pose (P3P, LO-RANSAC, refined) from the 2D–3D correspondences its matches give
     with the model's points; and, for each of the :data:`SIFT_PARTNERS` registered photos it matches most, the
@@ -413,12 +419,17 @@ def _sift_pose(db, rec, id_q: int, kp_q: np.ndarray, cam, seed: int) -> tuple[np
     wrong (on a tuning row 160 % of the camera spread off); the relative pose takes five of the six degrees of
     freedom from all the pair's matches, the points only the length. Each candidate is then refined on all the
     evidence together, the points and every match with a registered photo (:func:`_refine_on_matches`), and the
-    one with the lowest robust cost is kept. Support: the points and matches within :data:`GUIDED_PX` of it.
+    one that reprojects the most model points within :data:`GUIDED_PX` is kept (the robust cost breaks ties: it is
+    dominated by the many matches, which do not fix the distance along a row). Support: the points and matches
+    within :data:`GUIDED_PX` of it.
     Position sigma: the standard deviation of its camera centre from that fit's covariance, at 1 px of noise, over
     the camera spread. The matches with one partner fix the direction from it but not the distance, and along a
     row of cameras no second partner fixes it either (their epipoles coincide), so the distance rests on the
-    points, which this measures. None when no candidate reprojects :data:`MIN_SUPPORT_POINTS` model points within
-    :data:`GUIDED_PX`."""
+    points, which this measures. Rival: 0, or how far (of the spread) the furthest other minimum lies that
+    reprojects at least 1 - :data:`AMBIGUITY` as many model points and is more than :data:`MAX_POSITION_SIGMA` away
+    (found from the other candidates, and from starts :data:`PROBE_STEPS` camera steps from the best pose towards
+    the nearest registered camera and along the optical axis, both ways). None when no candidate reprojects
+    :data:`MIN_SUPPORT_POINTS` model points within :data:`GUIDED_PX`."""
     import pycolmap
 
     f_q = cam.mean_focal_length()
@@ -505,12 +516,30 @@ def _sift_pose(db, rec, id_q: int, kp_q: np.ndarray, cam, seed: int) -> tuple[np
                 fits.append((c, E_r, cov_r, where))
     if not fits:
         return None
-    _c, E4, cov_c, where = min(fits, key=lambda t: t[0])
-    n = support(E4)
+    _cost, E4, cov_c, where = max(fits, key=lambda t: (int(reprojected(t[1]).sum()), -t[0]))  # most points, then cost
     C = np.stack([im.projection_center() for im in rec.images.values() if im.has_pose])
     spread = float(np.linalg.norm(C - C.mean(0), axis=1).mean())
     sigma = float(np.sqrt(max(np.trace(cov_c), 0.0))) / max(spread, 1e-12)
-    return E4, where, n, sigma
+    # another minimum about as good, elsewhere: from the other candidates and from starts moved along the
+    # direction to the nearest registered camera and along the optical axis (repeated structure, e.g. fence posts
+    # along a row, fits a pose shifted by a period about as well as the true one)
+    c_best = -E4[:3, :3].T @ E4[:3, 3]
+    gaps = np.linalg.norm(C - c_best, axis=1)
+    step = float(gaps.min())
+    toward = (C[int(np.argmin(gaps))] - c_best) / max(step, 1e-12)
+    probes = []
+    for axis in (toward, E4[2, :3]):
+        for k in PROBE_STEPS:
+            for sign in (1.0, -1.0):
+                S = E4.copy()
+                S[:3, 3] = -E4[:3, :3] @ (c_best + sign * k * step * axis)
+                probes.append(_refine_on_matches(S, X, x_n, f_q, links)[::2])
+    rival, best_points = 0.0, int(reprojected(E4).sum())
+    for E_o in [f[1] for f in fits] + [E_p for E_p, _c in probes]:
+        apart = float(np.linalg.norm(-E_o[:3, :3].T @ E_o[:3, 3] - c_best)) / max(spread, 1e-12)
+        if apart > MAX_POSITION_SIGMA and reprojected(E_o).sum() >= (1 - AMBIGUITY) * best_points:
+            rival = max(rival, apart)
+    return E4, where, support(E4), sigma, rival
 
 
 def _refine_on_matches(E4: np.ndarray, X: np.ndarray, x_n: np.ndarray, f_q: float, links: list,

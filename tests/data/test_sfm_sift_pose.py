@@ -68,13 +68,14 @@ def test_a_photo_seeing_near_points_is_posed_and_well_determined(tmp_path):
     rec, db, query, truth = _left_out(_near(rng), tmp_path, rng)
     found = _pose(rec, db, query)
     assert found is not None
-    E, _where, support, sigma = found
+    E, _where, support, sigma, rival = found
     R_err = np.degrees(np.arccos(np.clip((np.trace(E[:3, :3] @ truth[:3, :3].T) - 1) / 2, -1, 1)))
     c, c_true = -E[:3, :3].T @ E[:3, 3], -truth[:3, :3].T @ truth[:3, 3]
     assert R_err < 0.1, R_err
     assert np.linalg.norm(c - c_true) / _spread(rec) < 0.01
     assert support > 100  # its model points and its correct matches
     assert sigma < MAX_POSITION_SIGMA / 3, sigma
+    assert rival == 0.0, rival
 
 
 def test_a_photo_seeing_only_distant_points_is_poorly_determined(tmp_path):
