@@ -128,8 +128,9 @@ def main() -> None:
                     choice.append((kind, V, seed, name, rep.scores[name], rep.photo_scores.get(name),
                                    rep.photo_consistent.get(name), cn, crot, cpos, folder == rep.model_dir))
                 if rep.densely_registered:
-                    print(f"posed densely: {', '.join(rep.densely_registered)} ({rep.seconds.get('dense', 0.0):.1f} s)",
-                          flush=True)
+                    print("posed again: " + ", ".join(f"{n} ({rep.reposed_how.get(n, 'dense')})"
+                                                      for n in rep.densely_registered)
+                          + f" ({rep.seconds.get('dense', 0.0):.1f} s)", flush=True)
                 for n in rep.unregistered:
                     print(f"not registered: {n}: {rep.reasons.get(n)}", flush=True)
                 if rep.photo_scores:
