@@ -697,9 +697,10 @@ def run_sfm(
     continues from the kept model (registering into it; its poses are refined, not replaced); with one
     shared camera the principal point is freed in the polish
     (:func:`_polish`: every verified match triangulated from the kept poses, a bundle adjustment with a
-    Cauchy loss); photos still left out are posed by dense photometric alignment and join the model only when
-    four checks pass (``dense_registration``, :mod:`rmvsnet.pipeline.sfm_dense`), the model then polished
-    again; undistortion
+    Cauchy loss); cameras whose position is poorly determined (:func:`position_uncertainty`) are taken out when
+    they are a minority; photos still left out, and those, are posed again from their SIFT matches with the model
+    or by dense photometric alignment and join the model only when the checks pass (``dense_registration``,
+    :mod:`rmvsnet.pipeline.sfm_dense`), the model then polished again; undistortion
     to pinhole (``pycolmap.undistort_images``), then :func:`colmap_to_scene`. COLMAP's files stay in
     ``work_dir`` (``database.db``, ``sparse/``, ``undistorted/``; ``upright/``, photos turned by their
     EXIF orientation, which COLMAP ignores, when any has one) for users who continue in COLMAP;
@@ -733,7 +734,8 @@ def run_sfm(
             (:func:`rmvsnet.pipeline.sfm_photo.model_photo_score`) in the report; ``choose``: where a candidate's
             cameras are more than ``DISAGREE`` of the spread from the chosen model's, the check runs and can keep
             it instead (:func:`_choose_photo`); ``off``: neither.
-        dense_registration: with one shared camera, photos still left out after the retry are posed by direct
+        dense_registration: with one shared camera, photos still left out after the retry, and the cameras taken
+            out for their position uncertainty, are posed again from their SIFT matches with the model or by direct
             photometric alignment against the registered photos' depth maps, checked, and matched along that
             pose (:func:`rmvsnet.pipeline.sfm_dense.register_densely`), after the polish; those that pass join
             the model, which is polished again.

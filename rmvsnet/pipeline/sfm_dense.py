@@ -10,9 +10,10 @@ Each such photo is posed in up to two ways, and each pose is checked before the 
 
 1. From its SIFT matches (putative and verified) with the registered photos (:func:`_sift_pose`): the relative
    pose to each of the photos it matches most, its baseline length set by the model's points, and COLMAP's
-   absolute pose from those points; the candidate that the most points and matches agree with, if at least
-   :data:`MIN_SUPPORT_POINTS` model points reproject within :data:`GUIDED_PX` of it. Its checks are the last
-   three below.
+   absolute pose from those points, each refined on the points and all its matches together; the fit that
+   reprojects the most model points is kept. It is refused when the points pin its position poorly (a standard
+   deviation above :data:`rmvsnet.pipeline.sfm.MAX_POSITION_SIGMA` of the camera spread at 1 px) or when another
+   pose fits them about as well (:data:`AMBIGUITY`; repeated structure). Then the last three checks below.
 2. When that fails: densely (:func:`rmvsnet.geometry.direct_alignment.align_pose`) against the depth maps of
    the registered photos that look most like it (a windowed-ZNCC plane sweep of the model's own photos,
    :func:`rmvsnet.pipeline.sfm_photo.photo_consistency`, at :data:`LONG_SIDE` px), from several starts near each
@@ -508,7 +509,7 @@ def _sift_pose(db, rec, id_q: int, kp_q: np.ndarray, cam,
         candidates.append((best, im.name))
     links = [(x_q[m[:, 0]], np.asarray(cam_o.cam_from_img(kp_o[m[:, 1]])), E_o, cam_o.mean_focal_length())
              for _im, cam_o, kp_o, E_o, m in pairs]
-    fits = []  # each candidate refined on all the evidence; the lowest robust cost is kept
+    fits = []  # each candidate refined on all the evidence
     for E4, where in candidates:
         if reprojected(E4).sum() >= MIN_SUPPORT_POINTS:
             E_r, cov_r, c = _refine_on_matches(E4, X, x_n, f_q, links)
