@@ -426,8 +426,9 @@ def _sift_pose(db, rec, id_q: int, kp_q: np.ndarray, cam,
     Position sigma: the standard deviation of its camera centre from that fit's covariance, at 1 px of noise, over
     the camera spread. The matches with one partner fix the direction from it but not the distance, and along a
     row of cameras no second partner fixes it either (their epipoles coincide), so the distance rests on the
-    points, which this measures. Rival: 0, or how far (of the spread) the furthest other minimum lies that
-    reprojects at least 1 - :data:`AMBIGUITY` as many model points and is more than :data:`MAX_POSITION_SIGMA` away
+    points, which this measures. Rival: 0, or how far (of the spread) the furthest other minimum lies that is more
+    than :data:`MAX_POSITION_SIGMA` away and reprojects at least 1 - :data:`AMBIGUITY` as many of the model points
+    that tell the two apart (those the two poses project more than :data:`GUIDED_PX` apart; distant points fit both)
     (found from the other candidates, and from starts :data:`PROBE_STEPS` camera steps from the best pose towards
     the nearest registered camera and along the optical axis, both ways). None when no candidate reprojects
     :data:`MIN_SUPPORT_POINTS` model points within :data:`GUIDED_PX`."""
@@ -457,12 +458,16 @@ def _sift_pose(db, rec, id_q: int, kp_q: np.ndarray, cam,
     X, x = corr[:, :3], corr[:, 3:]
     x_n = np.asarray(cam.cam_from_img(x.astype(np.float64)))
 
-    def reprojected(E4: np.ndarray) -> np.ndarray:
+    def projected(E4: np.ndarray) -> np.ndarray:  # (N, 2) normalised; inf behind the camera
         Xc = X @ E4[:3, :3].T + E4[:3, 3]
+        out = np.full((len(X), 2), np.inf)
         ok = Xc[:, 2] > 1e-9
-        err = np.full(len(X), np.inf)
-        err[ok] = np.linalg.norm(Xc[ok, :2] / Xc[ok, 2:] - x_n[ok], axis=1) * f_q
-        return err <= GUIDED_PX
+        out[ok] = Xc[ok, :2] / Xc[ok, 2:]
+        return out
+
+    def reprojected(E4: np.ndarray) -> np.ndarray:
+        with np.errstate(invalid="ignore"):
+            return np.linalg.norm(projected(E4) - x_n, axis=1) * f_q <= GUIDED_PX
 
     def support(E4: np.ndarray) -> int:
         n = int(reprojected(E4).sum())
@@ -535,10 +540,15 @@ def _sift_pose(db, rec, id_q: int, kp_q: np.ndarray, cam,
                 S = E4.copy()
                 S[:3, 3] = -E4[:3, :3] @ (c_best + sign * k * step * axis)
                 probes.append(_refine_on_matches(S, X, x_n, f_q, links)[::2])
-    rival, best_points = 0.0, int(reprojected(E4).sum())
+    rival, best_in, best_xy = 0.0, reprojected(E4), projected(E4)
     for E_o in [f[1] for f in fits] + [E_p for E_p, _c in probes]:
         apart = float(np.linalg.norm(-E_o[:3, :3].T @ E_o[:3, 3] - c_best)) / max(spread, 1e-12)
-        if apart > MAX_POSITION_SIGMA and reprojected(E_o).sum() >= (1 - AMBIGUITY) * best_points:
+        if apart <= MAX_POSITION_SIGMA:
+            continue
+        # only the points the two poses project apart can tell them apart (distant points fit both)
+        with np.errstate(invalid="ignore"):
+            telling = ~(np.linalg.norm(projected(E_o) - best_xy, axis=1) * f_q <= GUIDED_PX)
+        if (reprojected(E_o) & telling).sum() >= (1 - AMBIGUITY) * (best_in & telling).sum():
             rival = max(rival, apart)
     return E4, where, support(E4), sigma, rival
 
