@@ -215,10 +215,13 @@ def _nearest(E_q: torch.Tensor, E: torch.Tensor, k: int, exclude: int | None = N
 
 
 def _essential(E_a: np.ndarray, E_b: np.ndarray) -> np.ndarray:
-    """(3, 3) essential matrix [t]ₓR of camera a → camera b (x_bᵀ E x_a = 0 in normalised coordinates)."""
+    """(…, 3, 3) essential matrix [t]ₓR of camera a → camera b (x_bᵀ E x_a = 0 in normalised coordinates), for
+    world→camera poses ``E_a``, ``E_b`` (…, 4, 4) (leading axes broadcast)."""
     T = E_b @ np.linalg.inv(E_a)
-    t = T[:3, 3]
-    return np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]]) @ T[:3, :3]
+    t = T[..., :3, 3]
+    z = np.zeros_like(t[..., 0])
+    tx = np.stack([z, -t[..., 2], t[..., 1], t[..., 2], z, -t[..., 0], -t[..., 1], t[..., 0], z], -1)
+    return tx.reshape(*t.shape[:-1], 3, 3) @ T[..., :3, :3]
 
 
 def guided_matches(kp_a: np.ndarray, desc_a: np.ndarray, cam_a, E_a: np.ndarray, kp_b: np.ndarray,
@@ -469,12 +472,16 @@ def _sift_pose(db, rec, id_q: int, kp_q: np.ndarray, cam,
         with np.errstate(invalid="ignore"):
             return np.linalg.norm(projected(E4) - x_n, axis=1) * f_q <= GUIDED_PX
 
+    # every match with a registered photo, stacked: its normalised keypoint, the partner's, the partner's pose and
+    # focal length
+    matches = (np.concatenate([x_q[m[:, 0]] for *_, m in pairs]),
+               np.concatenate([np.asarray(cam_o.cam_from_img(kp_o[m[:, 1]])) for _im, cam_o, kp_o, _E, m in pairs]),
+               np.concatenate([np.repeat(E_o[None], len(m), 0) for *_, E_o, m in pairs]),
+               np.concatenate([np.full(len(m), cam_o.mean_focal_length()) for _im, cam_o, _kp, _E, m in pairs]))
+
     def support(E4: np.ndarray) -> int:
-        n = int(reprojected(E4).sum())
-        for _im, cam_o, kp_o, E_o, m in pairs:
-            x_o = np.asarray(cam_o.cam_from_img(kp_o[m[:, 1]]))
-            n += int((_epipolar_px(x_q[m[:, 0]], x_o, E4, E_o, f_q, cam_o.mean_focal_length()) <= GUIDED_PX).sum())
-        return n
+        x_a, x_b, E_b, f_b = matches
+        return int(reprojected(E4).sum()) + int((_epipolar_px(x_a, x_b, E4, E_b, f_q, f_b) <= GUIDED_PX).sum())
 
     def pose4(rigid) -> np.ndarray:
         return np.r_[rigid.matrix(), [[0, 0, 0, 1.0]]]
@@ -512,12 +519,10 @@ def _sift_pose(db, rec, id_q: int, kp_q: np.ndarray, cam,
         if best is None:
             continue
         candidates.append((best, im.name))
-    links = [(x_q[m[:, 0]], np.asarray(cam_o.cam_from_img(kp_o[m[:, 1]])), E_o, cam_o.mean_focal_length())
-             for _im, cam_o, kp_o, E_o, m in pairs]
     fits = []  # each candidate refined on all the evidence
     for E4, where in candidates:
         if reprojected(E4).sum() >= MIN_SUPPORT_POINTS:
-            E_r, cov_r, c = _refine_on_matches(E4, X, x_n, f_q, links)
+            E_r, cov_r, c = _refine_on_matches(E4, X, x_n, f_q, matches)
             if reprojected(E_r).sum() >= MIN_SUPPORT_POINTS:
                 fits.append((c, E_r, cov_r, where))
     if not fits:
@@ -539,7 +544,7 @@ def _sift_pose(db, rec, id_q: int, kp_q: np.ndarray, cam,
             for sign in (1.0, -1.0):
                 S = E4.copy()
                 S[:3, 3] = -E4[:3, :3] @ (c_best + sign * k * step * axis)
-                probes.append(_refine_on_matches(S, X, x_n, f_q, links)[::2])
+                probes.append(_refine_on_matches(S, X, x_n, f_q, matches)[::2])
     rival, best_in, best_xy = 0.0, reprojected(E4), projected(E4)
     for E_o in [f[1] for f in fits] + [E_p for E_p, _c in probes]:
         apart = float(np.linalg.norm(-E_o[:3, :3].T @ E_o[:3, 3] - c_best)) / max(spread, 1e-12)
@@ -553,21 +558,17 @@ def _sift_pose(db, rec, id_q: int, kp_q: np.ndarray, cam,
     return E4, where, support(E4), sigma, rival
 
 
-def _refine_on_matches(E4: np.ndarray, X: np.ndarray, x_n: np.ndarray, f_q: float, links: list,
+def _refine_on_matches(E4: np.ndarray, X: np.ndarray, x_n: np.ndarray, f_q: float, matches: tuple,
                        iterations: int = 15) -> tuple[np.ndarray, np.ndarray, float]:
     """Photo pose ``E4`` (4, 4, world→camera) refined on both kinds of evidence, the 3×3 covariance of its camera
     centre at 1 px of noise, and the final robust cost: the reprojection errors (px) of model points ``X`` (N, 3)
     at their normalised keypoints ``x_n`` (N, 2), and the epipolar distances (as :func:`_epipolar_px`) of its
-    matches with registered photos, ``links``: (its normalised keypoints (M, 2), the partner's, the partner's E
-    (4, 4), its focal length). Levenberg-Marquardt on (rotation increment, centre), Cauchy weights of 1 px (wrong
-    matches weigh little), Jacobians by central differences. The matches fix its rotation and the directions to
-    its partners, the points the rest (along a row of cameras, its position along the row)."""
+    matches with registered photos, ``matches``: (its normalised keypoints (M, 2), the partners', the partners' E
+    (M, 4, 4), their focal lengths (M,)). Levenberg-Marquardt on (rotation increment, centre), Cauchy weights of
+    1 px (wrong matches weigh little), Jacobians by central differences. The matches fix its rotation and the
+    directions to its partners, the points the rest (along a row of cameras, its position along the row)."""
     R0, C0 = E4[:3, :3], -E4[:3, :3].T @ E4[:3, 3]
-    xa = np.concatenate([a for a, _, _, _ in links] + [np.zeros((0, 2))])
-    xb = np.concatenate([b for _, b, _, _ in links] + [np.zeros((0, 2))])
-    Eb = np.concatenate([np.repeat(E_o[None], len(a), 0) for a, _, E_o, _ in links] + [np.zeros((0, 4, 4))])
-    fb = np.concatenate([np.full(len(a), f_o) for a, _, _, f_o in links] + [np.zeros(0)])
-    ha, hb = np.c_[xa, np.ones(len(xa))], np.c_[xb, np.ones(len(xb))]
+    xa, xb, Eb, fb = matches
 
     def pose(p: np.ndarray) -> np.ndarray:
         R = axis_angle_to_rotation_matrix(torch.from_numpy(p[:3])[None])[0].numpy() @ R0
@@ -579,16 +580,7 @@ def _refine_on_matches(E4: np.ndarray, X: np.ndarray, x_n: np.ndarray, f_q: floa
         E = pose(p)
         Xc = X @ E[:3, :3].T + E[:3, 3]
         reproj = ((Xc[:, :2] / np.clip(Xc[:, 2:], 1e-9, None)) - x_n).ravel() * f_q
-        T = Eb @ np.linalg.inv(E)  # this photo → each match's partner
-        t = T[:, :3, 3]
-        zero = np.zeros(len(t))
-        tx = np.stack([zero, -t[:, 2], t[:, 1], t[:, 2], zero, -t[:, 0], -t[:, 1], t[:, 0], zero], 1).reshape(-1, 3, 3)
-        Ess = tx @ T[:, :3, :3]
-        lb, la = np.einsum("mij,mj->mi", Ess, ha), np.einsum("mij,mi->mj", Ess, hb)
-        num = np.abs((hb * lb).sum(1))
-        epi = np.maximum(num / np.linalg.norm(lb[:, :2], axis=1).clip(1e-12) * fb,
-                         num / np.linalg.norm(la[:, :2], axis=1).clip(1e-12) * f_q)
-        return np.concatenate([reproj, epi])
+        return np.concatenate([reproj, _epipolar_px(xa, xb, E, Eb, f_q, fb)])
 
     def jacobian(p: np.ndarray) -> np.ndarray:
         h = 1e-6 * max(1.0, float(np.linalg.norm(C0)))
@@ -664,12 +656,13 @@ def _confirm(res: DensePose, db, rec, n: str, im_db, kp_q, desc_q, cam, E_q: tor
 
 
 def _epipolar_px(x_a: np.ndarray, x_b: np.ndarray, E_a: np.ndarray, E_b: np.ndarray, f_a: float,
-                 f_b: float) -> np.ndarray:
+                 f_b: float | np.ndarray) -> np.ndarray:
     """(M,) the larger of the two point-to-epipolar-line distances, in pixels, of normalised (undistorted)
-    correspondences ``x_a`` ↔ ``x_b`` (M, 2) under poses ``E_a``, ``E_b`` (4, 4, world→camera)."""
+    correspondences ``x_a`` ↔ ``x_b`` (M, 2) under poses ``E_a``, ``E_b`` (4, 4, world→camera; either may also be
+    one pose per correspondence, (M, 4, 4), with ``f_b`` then (M,) too)."""
     Ess = _essential(E_a, E_b)
     ha, hb = np.c_[x_a, np.ones(len(x_a))], np.c_[x_b, np.ones(len(x_b))]
-    lb, la = ha @ Ess.T, hb @ Ess
+    lb, la = (Ess @ ha[:, :, None])[:, :, 0], (hb[:, None, :] @ Ess)[:, 0]
     num = np.abs((hb * lb).sum(1))
     return np.maximum(num / np.linalg.norm(lb[:, :2], axis=1).clip(1e-12) * f_b,
                       num / np.linalg.norm(la[:, :2], axis=1).clip(1e-12) * f_a)
