@@ -75,7 +75,7 @@ def test_a_photo_seeing_near_points_is_posed_and_well_determined(tmp_path):
     assert np.linalg.norm(c - c_true) / _spread(rec) < 0.01
     assert support > 100  # its model points and its correct matches
     assert sigma < MAX_POSITION_SIGMA / 3, sigma
-    assert rival == 0.0, rival
+    assert rival == 0.0, rival  # the no-rival sentinel, not a computed value
 
 
 def test_a_photo_seeing_only_distant_points_is_poorly_determined(tmp_path):
