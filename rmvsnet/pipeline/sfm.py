@@ -99,13 +99,13 @@ MAX_POSITION_SIGMA = 0.03
 #: With dense registration, when at most this fraction of the cameras is above ``MAX_POSITION_SIGMA``, they are taken
 #: out of the model and posed again densely against the rest (more: the report warns only).
 MAX_WEAK_FRACTION = 1 / 3
-#: Second starts (:func:`_restart_weak`): the photos whose position sigma is above ``RESTART_SIGMA`` (at most
-#: ``RESTART_PHOTOS`` of them, the largest first) are moved this many camera steps (the distance to the nearest
-#: camera) along their optical axis and towards the nearest camera, and the model is polished from each start;
-#: the start whose polished model gives the verified matches the lowest mean Cauchy cost (this scale, pixels) is
-#: kept when it is lower than the model's by more than ``RESTART_MARGIN`` of it. Why: the end camera of a row can
-#: settle in a second minimum of the bundle adjustment, 4 % of the spread off, that the polish does not leave
-#: (docs/RESULTS.md).
+#: Second starts (:func:`_restart_weak`): the photos whose position sigma is above ``RESTART_SIGMA`` and not above
+#: ``MAX_POSITION_SIGMA`` (at most ``RESTART_PHOTOS`` of them, the largest first) are moved this many camera steps
+#: (the distance to the nearest camera) along their optical axis and towards the nearest camera, and the model is
+#: polished from each start; the start whose polished model gives the verified matches the lowest mean Cauchy cost
+#: (this scale, pixels) is kept when it is lower than the model's by more than ``RESTART_MARGIN`` of it. Why: the end
+#: camera of a row can settle in a second minimum of the bundle adjustment, 4 % of the spread off, that the polish
+#: does not leave (docs/RESULTS.md).
 RESTART_SIGMA = 0.01
 RESTART_PHOTOS = 2
 RESTART_STEPS = (-1.0, -0.5, 0.5, 1.0)
@@ -519,12 +519,12 @@ def _sampson_px(E, x1, x2, f: float):
     return f * np.abs(num) / np.sqrt(np.maximum(den, 1e-300))
 
 
-def _pair_distances(rec, db_path: str | os.PathLike) -> Iterator[tuple[str, str, np.ndarray | None]]:
+def _pair_distances(rec, db_path: str | os.PathLike) -> Iterator[tuple[str, str, np.ndarray]]:
     """Per geometrically verified pair of the database at ``db_path`` with inlier matches: (name a, name b, the
-    Sampson distances in pixels of its inlier matches under ``rec``'s relative pose and intrinsics, or None when a
-    photo of the pair is not registered in ``rec``). Keypoints are unprojected through each photo's camera
-    (distortion included); the distance is Sampson's first-order epipolar distance, in pixels at the mean focal
-    length of the pair."""
+    Sampson distances in pixels of its inlier matches under ``rec``'s relative pose and intrinsics, (M,); all
+    infinite when a photo of the pair is not registered in ``rec``). Keypoints are unprojected through each photo's
+    camera (distortion included); the distance is Sampson's first-order epipolar distance, in pixels at the mean
+    focal length of the pair."""
     import pycolmap
 
     by_name = {im.name: im for im in rec.images.values() if im.has_pose}
@@ -782,10 +782,11 @@ def run_sfm(
     continues from the kept model (registering into it; its poses are refined, not replaced); with one
     shared camera the principal point is freed in the polish
     (:func:`_polish`: every verified match triangulated from the kept poses, a bundle adjustment with a
-    Cauchy loss); cameras whose position is poorly determined (:func:`position_uncertainty`) are taken out when
-    they are a minority; photos still left out, and those, are posed again from their SIFT matches with the model
-    or by dense photometric alignment and join the model only when the checks pass (``dense_registration``,
-    :mod:`rmvsnet.pipeline.sfm_dense`), the model then polished again; undistortion
+    Cauchy loss); the least determined cameras get second starts, the model polished again from each
+    (:func:`_restart_weak`); cameras whose position is poorly determined (:func:`position_uncertainty`) are taken
+    out when they are a minority; photos still left out, and those, are posed again from their SIFT matches with
+    the model or by dense photometric alignment and join the model only when the checks pass
+    (``dense_registration``, :mod:`rmvsnet.pipeline.sfm_dense`), the model then polished again; undistortion
     to pinhole (``pycolmap.undistort_images``), then :func:`colmap_to_scene`. COLMAP's files stay in
     ``work_dir`` (``database.db``, ``sparse/``, ``undistorted/``; ``upright/``, photos turned by their
     EXIF orientation, which COLMAP ignores, when any has one) for users who continue in COLMAP;
@@ -814,7 +815,7 @@ def run_sfm(
         keep_candidates: keep every candidate model's folder in ``work_dir`` (the kept one is moved to
             ``sparse/0``), listed in the report's ``candidates``.
         polish: the kept model's points triangulated again from every verified match and a robust bundle
-            adjustment (:func:`_polish`).
+            adjustment (:func:`_polish`); also the second starts (:func:`_restart_weak`), which polish from each.
         photo_check: ``report``: each candidate model's dense photo-consistency
             (:func:`rmvsnet.pipeline.sfm_photo.model_photo_score`) in the report; ``choose``: where a candidate's
             cameras are more than ``DISAGREE`` of the spread from the chosen model's, the check runs and can keep
