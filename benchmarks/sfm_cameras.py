@@ -131,10 +131,6 @@ def main() -> None:
                     print("posed again: " + ", ".join(f"{n} ({rep.reposed_how.get(n, 'dense')})"
                                                       for n in rep.densely_registered)
                           + f" ({rep.seconds.get('dense', 0.0):.1f} s)", flush=True)
-                if rep.restarts:
-                    print("second starts: " + ", ".join(f"{n} ({'moved, cost -%.2f %%' % (100 * v) if v else 'kept'})"
-                                                        for n, v in rep.restarts.items())
-                          + f" ({rep.seconds.get('restarts', 0.0):.1f} s)", flush=True)
                 for n in rep.unregistered:
                     print(f"not registered: {n}: {rep.reasons.get(n)}", flush=True)
                 if rep.photo_scores:

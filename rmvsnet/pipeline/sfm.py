@@ -33,8 +33,6 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
-
 from rmvsnet.data.colmap_import import DEPTH_MARGIN, ConversionReport, colmap_to_scene
 from rmvsnet.data.io import write_text
 from rmvsnet.data.photos import IMAGE_FILE_SUFFIXES, exif_orientation, list_images, write_upright_photo
@@ -99,18 +97,6 @@ MAX_POSITION_SIGMA = 0.03
 #: With dense registration, when at most this fraction of the cameras is above ``MAX_POSITION_SIGMA``, they are taken
 #: out of the model and posed again densely against the rest (more: the report warns only).
 MAX_WEAK_FRACTION = 1 / 3
-#: Second starts (:func:`_restart_weak`): the photos whose position sigma is above ``RESTART_SIGMA`` and not above
-#: ``MAX_POSITION_SIGMA`` (at most ``RESTART_PHOTOS`` of them, the largest first) are moved this many camera steps
-#: (the distance to the nearest camera) along their optical axis and towards the nearest camera, and the model is
-#: polished from each start; the start whose polished model gives the verified matches the lowest mean Cauchy cost
-#: (this scale, pixels) is kept when it is lower than the model's by more than ``RESTART_MARGIN`` of it. Why: the end
-#: camera of a row can settle in a second minimum of the bundle adjustment, 4 % of the spread off, that the polish
-#: does not leave (docs/RESULTS.md).
-RESTART_SIGMA = 0.01
-RESTART_PHOTOS = 2
-RESTART_STEPS = (-1.0, -0.5, 0.5, 1.0)
-RESTART_LOSS_SCALE_PX = 1.0
-RESTART_MARGIN = 0.001
 EXIF_IFD, EXIF_MAKE, EXIF_MODEL, EXIF_FOCAL_LENGTH = 0x8769, 0x010F, 0x0110, 0x920A  # EXIF tags
 
 
@@ -138,7 +124,6 @@ class SfmReport:
     densely_registered: list[str] = field(default_factory=list)  # photos posed again after SfM (sfm_dense)
     position_sigma: dict[str, float] = field(default_factory=dict)  # per photo, position_uncertainty (of the spread)
     reposed_how: dict[str, str] = field(default_factory=dict)  # each of them: "SIFT" (relative pose) or "dense"
-    restarts: dict[str, float] = field(default_factory=dict)  # _restart_weak: per photo tried, cost decrease kept
 
     def summary(self) -> str:
         t = ", ".join(f"{k} {v:.1f} s" for k, v in self.seconds.items())
@@ -156,10 +141,6 @@ class SfmReport:
             lines.append("posed again after SfM (from SIFT matches with the model, or by dense photometric "
                          "alignment): " + ", ".join(f"{n} ({self.reposed_how.get(n, 'dense')})"
                                                    for n in self.densely_registered))
-        if self.restarts:
-            lines.append("second starts for the least determined cameras: " + ", ".join(
-                f"{n} ({f'moved: matches cost {100 * v:.2f} % less' if v else 'pose kept'})"
-                for n, v in self.restarts.items()))
         if self.position_sigma:
             worst = max(self.position_sigma, key=self.position_sigma.get)
             values = sorted(self.position_sigma.values())
@@ -342,52 +323,6 @@ def _polish(rec, db_path: Path, image_dir: Path, num_threads: int = -1, refine_p
     return out
 
 
-def _restart_weak(rec, sigma: dict[str, float], polish: Callable, cost: Callable) -> tuple[object, dict[str, float]]:
-    """``rec`` after second starts for its least determined photos, and per photo tried, the relative decrease of
-    ``cost`` kept (0.0: its pose kept). The photos: those with ``sigma`` (:func:`position_uncertainty`) above
-    :data:`RESTART_SIGMA` and not above :data:`MAX_POSITION_SIGMA` (those are taken out), at most
-    :data:`RESTART_PHOTOS`, the largest first. For each, its centre is moved :data:`RESTART_STEPS` camera steps
-    along its optical axis and towards the nearest registered camera (rotation kept), ``polish`` (a model → the
-    model triangulated and adjusted from those poses, or the same object when that fails) is run from each start,
-    and the polished model with the lowest ``cost`` (a model → its mean robust cost of the verified matches,
-    :func:`match_cost`) replaces ``rec`` when that is below ``rec``'s by more than :data:`RESTART_MARGIN` of it.
-
-    Why: along a row of cameras seeing distant scenery the bundle adjustment has more than one minimum for the end
-    camera, the matches telling them apart only a little (0.2 % of the cost); a wrong one is kept by every later
-    adjustment (held-out-then-tuning row: 4.3 % of the spread off; from a start half a step forward, 0.5 %)."""
-    import pycolmap
-
-    order = sorted((n for n, v in sigma.items() if RESTART_SIGMA < v <= MAX_POSITION_SIGMA), key=lambda n: -sigma[n])
-    tried: dict[str, float] = {}
-    best_cost = cost(rec)
-    for name in order[:RESTART_PHOTOS]:
-        ims = {im.name: im for im in rec.images.values() if im.has_pose}
-        q = ims[name]
-        R, C = q.cam_from_world().rotation.matrix(), q.projection_center()
-        others = np.stack([im.projection_center() for n, im in ims.items() if n != name])
-        near = others[np.argmin(np.linalg.norm(others - C, axis=1))]
-        step = float(np.linalg.norm(near - C))
-        tried[name] = 0.0
-        if step <= 0:
-            continue
-        best = None
-        for direction in (R[2], (near - C) / step):
-            for k in RESTART_STEPS:
-                start = pycolmap.Reconstruction(rec)
-                C_new = C + k * step * direction
-                start.frame(q.frame_id).set_cam_from_world(q.camera_id, pycolmap.Rigid3d(np.c_[R, -R @ C_new]))
-                out = polish(start)
-                if out is start:  # the polish lost a photo or found no point
-                    continue
-                c = cost(out)
-                if best is None or c < best[0]:
-                    best = (c, out)
-        if best is not None and best[0] < best_cost * (1 - RESTART_MARGIN):
-            tried[name] = 1 - best[0] / best_cost
-            rec, best_cost = best[1], best[0]
-    return rec, tried
-
-
 def _robust_adjustment(rec, num_threads: int, refine_principal_point: bool):
     """A copy of ``rec`` after a bundle adjustment of poses, points, focal length, distortion (and the principal
     point with ``refine_principal_point``) with a Cauchy loss of :data:`POLISH_LOSS_SCALE_PX`."""
@@ -519,12 +454,14 @@ def _sampson_px(E, x1, x2, f: float):
     return f * np.abs(num) / np.sqrt(np.maximum(den, 1e-300))
 
 
-def _pair_distances(rec, db_path: str | os.PathLike) -> Iterator[tuple[str, str, np.ndarray]]:
-    """Per geometrically verified pair of the database at ``db_path`` with inlier matches: (name a, name b, the
-    Sampson distances in pixels of its inlier matches under ``rec``'s relative pose and intrinsics, (M,); all
-    infinite when a photo of the pair is not registered in ``rec``). Keypoints are unprojected through each photo's
-    camera (distortion included); the distance is Sampson's first-order epipolar distance, in pixels at the mean
-    focal length of the pair."""
+def score_model(rec, db_path: str | os.PathLike, threshold_px: float = 2.0) -> ModelScore:
+    """Score the model ``rec`` by the verified two-view matches of the database at ``db_path`` it explains
+    (:class:`ModelScore`). Unlike the mean reprojection error, which only sees the observations the mapper
+    kept (a camera placed wrong keeps few, and low-error, ones), this checks every verified match, so one
+    camera far from where its matches put it, or two consistent-looking but different models, are told apart.
+    Keypoints are unprojected through each photo's camera (distortion included); the distance is Sampson's
+    first-order epipolar distance, in pixels at the mean focal length of the pair."""
+    import numpy as np
     import pycolmap
 
     by_name = {im.name: im for im in rec.images.values() if im.has_pose}
@@ -539,6 +476,8 @@ def _pair_distances(rec, db_path: str | os.PathLike) -> Iterator[tuple[str, str,
                 keypoints[image_id] = model_image.camera.cam_from_img(xy)
             return keypoints[image_id]
 
+        total = {n: 0 for n in names.values()}
+        good = {n: 0 for n in names.values()}
         for pair_id, tvg in zip(*db.read_two_view_geometries(), strict=False):
             m = np.asarray(tvg.inlier_matches)
             if len(m) == 0:
@@ -547,47 +486,23 @@ def _pair_distances(rec, db_path: str | os.PathLike) -> Iterator[tuple[str, str,
             na, nb = names.get(a), names.get(b)
             if na is None or nb is None:
                 continue
+            total[na] += len(m)
+            total[nb] += len(m)
             ia, ib = by_name.get(na), by_name.get(nb)
             if ia is None or ib is None:
-                yield na, nb, np.full(len(m), np.inf)
                 continue
             b_from_a = ib.cam_from_world() * ia.cam_from_world().inverse()
             E = pycolmap.essential_matrix_from_pose(b_from_a)
             f = math.sqrt(ia.camera.mean_focal_length() * ib.camera.mean_focal_length())
-            yield na, nb, _sampson_px(E, normalized(a, ia)[m[:, 0]], normalized(b, ib)[m[:, 1]], f)
+            d = _sampson_px(E, normalized(a, ia)[m[:, 0]], normalized(b, ib)[m[:, 1]], f)
+            k = int((d <= threshold_px).sum())
+            good[na] += k
+            good[nb] += k
     finally:
         db.close()
-
-
-def score_model(rec, db_path: str | os.PathLike, threshold_px: float = 2.0) -> ModelScore:
-    """Score the model ``rec`` by the verified two-view matches of the database at ``db_path`` it explains
-    (:class:`ModelScore`; distances as :func:`_pair_distances`). Unlike the mean reprojection error, which only
-    sees the observations the mapper kept (a camera placed wrong keeps few, and low-error, ones), this checks
-    every verified match, so one camera far from where its matches put it, or two consistent-looking but
-    different models, are told apart."""
-    total: dict[str, int] = {}
-    good: dict[str, int] = {}
-    for na, nb, d in _pair_distances(rec, db_path):
-        k = int((d <= threshold_px).sum())
-        for n in (na, nb):
-            total[n] = total.get(n, 0) + len(d)
-            good[n] = good.get(n, 0) + k
     all_matches = sum(total.values())
-    per_image = {n: good[n] / total[n] for n in total}  # photos with no verified match: nothing to explain
+    per_image = {n: good[n] / total[n] for n in total if total[n]}  # photos with no verified match: nothing to explain
     return ModelScore(sum(good.values()) / all_matches if all_matches else 0.0, per_image, threshold_px)
-
-
-def match_cost(rec, db_path: str | os.PathLike, scale_px: float = RESTART_LOSS_SCALE_PX) -> float:
-    """The mean robust cost of the verified matches of the database at ``db_path`` between photos ``rec`` registers:
-    Cauchy, log(1 + (d / ``scale_px``)²), of each match's Sampson distance d in pixels (:func:`_pair_distances`).
-    A continuous counterpart of :func:`score_model` for comparing models with the same photos: every match
-    counts, the wrong ones little."""
-    cost, count = 0.0, 0
-    for _na, _nb, d in _pair_distances(rec, db_path):
-        if np.isfinite(d).all():
-            cost += float(np.log1p((d / scale_px) ** 2).sum())
-            count += len(d)
-    return cost / count if count else math.inf
 
 
 def _disagreement(a, b) -> float:
@@ -782,11 +697,10 @@ def run_sfm(
     continues from the kept model (registering into it; its poses are refined, not replaced); with one
     shared camera the principal point is freed in the polish
     (:func:`_polish`: every verified match triangulated from the kept poses, a bundle adjustment with a
-    Cauchy loss); the least determined cameras get second starts, the model polished again from each
-    (:func:`_restart_weak`); cameras whose position is poorly determined (:func:`position_uncertainty`) are taken
-    out when they are a minority; photos still left out, and those, are posed again from their SIFT matches with
-    the model or by dense photometric alignment and join the model only when the checks pass
-    (``dense_registration``, :mod:`rmvsnet.pipeline.sfm_dense`), the model then polished again; undistortion
+    Cauchy loss); cameras whose position is poorly determined (:func:`position_uncertainty`) are taken out when
+    they are a minority; photos still left out, and those, are posed again from their SIFT matches with the model
+    or by dense photometric alignment and join the model only when the checks pass (``dense_registration``,
+    :mod:`rmvsnet.pipeline.sfm_dense`), the model then polished again; undistortion
     to pinhole (``pycolmap.undistort_images``), then :func:`colmap_to_scene`. COLMAP's files stay in
     ``work_dir`` (``database.db``, ``sparse/``, ``undistorted/``; ``upright/``, photos turned by their
     EXIF orientation, which COLMAP ignores, when any has one) for users who continue in COLMAP;
@@ -815,7 +729,7 @@ def run_sfm(
         keep_candidates: keep every candidate model's folder in ``work_dir`` (the kept one is moved to
             ``sparse/0``), listed in the report's ``candidates``.
         polish: the kept model's points triangulated again from every verified match and a robust bundle
-            adjustment (:func:`_polish`); also the second starts (:func:`_restart_weak`), which polish from each.
+            adjustment (:func:`_polish`).
         photo_check: ``report``: each candidate model's dense photo-consistency
             (:func:`rmvsnet.pipeline.sfm_photo.model_photo_score`) in the report; ``choose``: where a candidate's
             cameras are more than ``DISAGREE`` of the spread from the chosen model's, the check runs and can keep
@@ -1050,18 +964,6 @@ def run_sfm(
                 and n not in {im.name for im in rec.images.values() if im.has_pose}]
         sigma = stage("uncertainty", "[3/5] camera position uncertainty (bundle adjustment covariance)",
                       lambda: position_uncertainty(rec, num_threads=num_threads))
-        restarts: dict[str, float] = {}
-        if polish and any(RESTART_SIGMA < v <= MAX_POSITION_SIGMA for v in sigma.values()):
-            rec, restarts = stage(
-                "restarts", "[3/5] second starts for the least determined cameras",
-                lambda: _restart_weak(rec, sigma, lambda r: _polish(r, db, colmap_images, num_threads,
-                                                                    refine_principal_point=free_pp),
-                                      lambda r: match_cost(r, db)))
-            if any(restarts.values()):
-                used = f"{used} + second start"
-                rec.write(str(sparse_root / best))
-                sigma = stage("uncertainty", "[3/5] camera position uncertainty (bundle adjustment covariance)",
-                              lambda: position_uncertainty(rec, num_threads=num_threads))
         weak = sorted(n for n, v in sigma.items() if v > MAX_POSITION_SIGMA)
         if dense_registration and shared and weak and len(weak) <= MAX_WEAK_FRACTION * rec.num_reg_images():
             # a minority of cameras hangs on the rest by little (tuning rows: a block posed 68 deg wrong, a bent or
@@ -1146,4 +1048,4 @@ def run_sfm(
                      {t[0]: p.matched_all for t, p in zip(tried, photo, strict=False)},
                      {t[0]: p.consistent_all for t, p in zip(tried, photo, strict=False)},  # photo: [] when not run
                      sorted(n for n, d in dense.items() if d.accepted), sigma,
-                     {n: d.method for n, d in dense.items() if d.accepted}, restarts)
+                     {n: d.method for n, d in dense.items() if d.accepted})
