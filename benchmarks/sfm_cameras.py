@@ -96,7 +96,10 @@ def main() -> None:
                    help="dense photo-consistency of the candidate models (default: run_sfm's); --candidates prints it")
     p.add_argument("--no-dense", action="store_true",
                    help="no dense photometric registration of the photos SfM leaves out")
-    p.add_argument("--threads", type=int, default=-1, help="COLMAP's threads (-1: all cores; 1: repeatable)")
+    p.add_argument("--threads", type=int, default=-1,
+                   help="COLMAP's threads (-1: all cores; the feature extraction only, unless --parallel)")
+    p.add_argument("--parallel", action="store_true",
+                   help="run_sfm(repeatable=False): matching and mapping on --threads too (runs differ)")
     p.add_argument("--work", default=os.path.join(tempfile.gettempdir(), "rmvsnet_sfm_cameras"))
     a = p.parse_args()
     W, H = map(int, a.size.split("x"))
@@ -113,7 +116,7 @@ def main() -> None:
                               mapper=a.mapper, shared_intrinsics=a.shared_intrinsics, retry=not a.no_retry,
                               refine_principal_point=not a.fixed_principal_point,
                               num_threads=a.threads, keep_candidates=a.candidates, polish=not a.no_polish,
-                              dense_registration=not a.no_dense,
+                              dense_registration=not a.no_dense, repeatable=not a.parallel,
                               progress=lambda _: None,
                               **({} if a.photo_check is None else {"photo_check": a.photo_check}))
                 secs, cpu = time.time() - t0, time.process_time() - c0  # CPU: all of pycolmap's threads

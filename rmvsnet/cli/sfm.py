@@ -22,12 +22,17 @@ def add_sfm_arguments(p: argparse.ArgumentParser, prefix: str = "") -> None:
     p.add_argument("--shared-intrinsics", choices=("auto", "yes", "no"), default="auto",
                    help="one camera for all photos (one device, fixed zoom); auto: when all have one size and the "
                    "same EXIF make, model and focal length")
+    p.add_argument(f"--{prefix}parallel", dest="sfm_parallel", action="store_true",
+                   help="match and map on every core too: faster on many cores, but two runs on the same photos can "
+                   "end with different cameras (default: only the feature extraction uses every core, and a run "
+                   "repeats exactly)")
 
 
 def sfm_options(args: argparse.Namespace) -> dict:
     """run_sfm keyword arguments from :func:`add_sfm_arguments`' options."""
     shared = "no" if getattr(args, "per_image_camera", False) else args.shared_intrinsics
-    return {"matcher": args.sfm_matcher, "mapper": args.sfm_mapper, "shared_intrinsics": shared}
+    return {"matcher": args.sfm_matcher, "mapper": args.sfm_mapper, "shared_intrinsics": shared,
+            "repeatable": not args.sfm_parallel}
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:

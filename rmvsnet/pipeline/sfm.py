@@ -16,8 +16,8 @@ Rotation averaging and global positioning use every pair at once and do not depe
 same scenes they land within 0.3° and 0.7 % (docs/RESULTS.md, "SfM cameras per scene kind"). Known
 limits there: a principal point off the image centre, which COLMAP keeps at the centre for lenses under
 50°, leaves up to about its offset over the focal length in rotation error; repeated texture can lead
-every global model astray (a tuning scene of objects); runs on several threads are not repeatable
-(``num_threads=1`` is).
+every global model astray (a tuning scene of objects). Runs repeat exactly by default (``repeatable``: the photos
+enter the database in name order, and only the feature extraction uses several threads).
 """
 
 from __future__ import annotations
@@ -676,6 +676,7 @@ def run_sfm(
     mapper: str = "auto",
     refine_principal_point: bool = True,
     num_threads: int = -1,
+    repeatable: bool = True,
     keep_candidates: bool = False,
     polish: bool = True,
     photo_check: str = "choose",
@@ -725,7 +726,14 @@ def run_sfm(
         refine_principal_point: with one shared camera seen through a lens of at least ``MIN_PP_FOV``, the
             principal point is refined too: in the polish (:func:`_polish`), or without it in a final bundle
             adjustment (:func:`_refine_principal_point`).
-        num_threads: COLMAP's threads (-1: all cores; 1 makes a run repeatable, see docs/RESULTS.md).
+        num_threads: COLMAP's threads (-1: all cores): for the feature extraction, and with ``repeatable=False``
+            for every stage.
+        repeatable: the same photos give the same cameras: the photos are entered into the database in name
+            order before the feature extraction (its threads would number them in the order they finish), and
+            matching, mapping and the adjustments run on one thread (with several, RANSAC's random draws and the
+            adjustments' sums depend on the threads' timing; on one held-out 8-view row 14 runs on all cores
+            ended 0.60-1.47 % of the camera spread off, docs/RESULTS.md). The extraction gives the same features
+            on any number of threads. ``False``: every stage on ``num_threads`` (faster on many cores).
         keep_candidates: keep every candidate model's folder in ``work_dir`` (the kept one is moved to
             ``sparse/0``), listed in the report's ``candidates``.
         polish: the kept model's points triangulated again from every verified match and a robust bundle
@@ -806,9 +814,14 @@ def run_sfm(
         extraction.num_threads = num_threads
         shared = shared_intrinsics == "yes" or (shared_intrinsics == "auto" and _same_camera(colmap_images, names))
         mode = pycolmap.CameraMode.SINGLE if shared else pycolmap.CameraMode.PER_IMAGE
-        extract = lambda: pycolmap.extract_features(  # noqa: E731
-            db, colmap_images, image_names=names, camera_mode=mode, reader_options=reader,
-            extraction_options=extraction, device=cpu)
+
+        def extract() -> None:
+            if repeatable:  # image ids in name order, whatever order the extraction threads finish in
+                pycolmap.Database.open(str(db)).close()
+                pycolmap.import_images(db, colmap_images, mode, names, reader)
+            pycolmap.extract_features(db, colmap_images, image_names=names, camera_mode=mode, reader_options=reader,
+                                      extraction_options=extraction, device=cpu)
+
         stage("features", f"[1/5] extracting SIFT features from {len(names)} images "
               f"({'one shared camera' if shared else 'one camera per photo'})", extract)
         typical = _median_keypoints(db)
@@ -817,6 +830,8 @@ def run_sfm(
             extraction.sift.peak_threshold = LOW_TEXTURE_PEAK_THRESHOLD
             stage("features", f"[1/5] {typical} SIFT features in the median photo: extracting again with peak "
                   f"threshold {LOW_TEXTURE_PEAK_THRESHOLD}", extract)
+        if repeatable:  # from here on one thread: see ``repeatable``
+            num_threads = 1
         matching = pycolmap.FeatureMatchingOptions()
         matching.use_gpu = False
         matching.num_threads = num_threads

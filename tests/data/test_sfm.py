@@ -114,6 +114,21 @@ def test_sfm_recovers_the_cameras(sfm_run):
     assert max(errors) < 1.0, errors
 
 
+def test_sfm_runs_again_give_the_same_cameras(sfm_run):
+    """The default run (all cores, ``repeatable``) again on the same photos gives the same cameras: the photos enter
+    the database in name order whatever order the extraction threads finish in, and matching, mapping and the
+    adjustments run on one thread. (Before, two runs of a held-out 8-view row ended 0.6 % and 1.5 % of the camera
+    spread off.) Same code, same machine: equal to 1e-9, the cam files' printed precision aside."""
+    root = sfm_run["root"]
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+        assert main(["sfm", str(root / "photos"), "-o", str(root / "scene_again")]) == 0
+    again, est = Scene.from_folder(root / "scene_again"), sfm_run["est"]
+    assert again.ids == est.ids
+    for v in est.ids:
+        np.testing.assert_allclose(again.views[v].cam.extrinsic, est.views[v].cam.extrinsic, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(again.views[v].cam.intrinsic, est.views[v].cam.intrinsic, rtol=0, atol=1e-9)
+
+
 def test_depth_ranges_hold_the_gt_depths(sfm_run):
     est, gt, to_gt = sfm_run["est"], sfm_run["gt"], sfm_run["to_gt"]
     s = sfm_run["align"][0]
