@@ -246,7 +246,7 @@ def _min_fov_deg(rec) -> float:
     return min(math.degrees(2 * math.atan(c.width / (2 * c.focal_length_x))) for c in rec.cameras.values())
 
 
-def _refine_principal_point(rec, model_dir: Path):
+def _refine_principal_point(rec, model_dir: Path, num_threads: int = -1):
     """A final bundle adjustment of ``rec`` (saved in ``model_dir``) that also frees the principal point
     (COLMAP keeps it at the image centre); kept, and written to ``model_dir``, when every principal point
     stays within :data:`MAX_PP_OFFSET` of the image size from the centre, else the saved model is
@@ -261,6 +261,7 @@ def _refine_principal_point(rec, model_dir: Path):
     opts = pycolmap.BundleAdjustmentOptions()
     opts.refine_principal_point = True
     opts.print_summary = False
+    opts.ceres.solver_options.num_threads = num_threads
     config = pycolmap.BundleAdjustmentConfig()
     for image_id in rec.reg_image_ids():
         config.add_image(image_id)
@@ -731,7 +732,7 @@ def run_sfm(
         repeatable: the same photos give the same cameras: the photos are entered into the database in name
             order before the feature extraction (its threads would number them in the order they finish), and
             matching, mapping and the adjustments run on one thread (with several, RANSAC's random draws and the
-            adjustments' sums depend on the threads' timing; on one held-out 8-view row 14 runs on all cores
+            adjustments' sums depend on the threads' timing; on one 8-view row 14 runs on all cores
             ended 0.60-1.47 % of the camera spread off, docs/RESULTS.md). The extraction gives the same features
             on any number of threads. ``False``: every stage on ``num_threads`` (faster on many cores).
         keep_candidates: keep every candidate model's folder in ``work_dir`` (the kept one is moved to
@@ -965,7 +966,7 @@ def run_sfm(
         free_pp = shared and refine_principal_point and _min_fov_deg(rec) >= MIN_PP_FOV
         if free_pp and not polish:
             rec = stage("refinement", "[3/5] bundle adjustment with the principal point",
-                        lambda: _refine_principal_point(rec, sparse_root / best))
+                        lambda: _refine_principal_point(rec, sparse_root / best, num_threads))
         # with free_pp the polish frees the principal point itself: on the tuning walks and rows that took the
         # worst centre error from 1.56 % (a squared-loss adjustment with it, then the polish holding it) to 0.89 %
         if polish:

@@ -117,7 +117,7 @@ def test_sfm_recovers_the_cameras(sfm_run):
 def test_sfm_runs_again_give_the_same_cameras(sfm_run):
     """The default run (all cores, ``repeatable``) again on the same photos gives the same cameras: the photos enter
     the database in name order whatever order the extraction threads finish in, and matching, mapping and the
-    adjustments run on one thread. (Before, two runs of a held-out 8-view row ended 0.6 % and 1.5 % of the camera
+    adjustments run on one thread. (Before, two runs of an 8-view wide row ended 0.6 % and 1.5 % of the camera
     spread off.) Same code, same machine: equal to 1e-9, the cam files' printed precision aside."""
     root = sfm_run["root"]
     with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
