@@ -544,9 +544,9 @@ def _sift_pose(db, rec, id_q: int, kp_q: np.ndarray, cam,
             for sign in (1.0, -1.0):
                 S = E4.copy()
                 S[:3, 3] = -E4[:3, :3] @ (c_best + sign * k * step * axis)
-                probes.append(_refine_on_matches(S, X, x_n, f_q, matches)[::2])
+                probes.append(_refine_on_matches(S, X, x_n, f_q, matches)[0])
     rival, best_in, best_xy = 0.0, reprojected(E4), projected(E4)
-    for E_o in [f[1] for f in fits] + [E_p for E_p, _c in probes]:
+    for E_o in [f[1] for f in fits] + probes:
         apart = float(np.linalg.norm(-E_o[:3, :3].T @ E_o[:3, 3] - c_best)) / max(spread, 1e-12)
         if apart <= MAX_POSITION_SIGMA:
             continue
