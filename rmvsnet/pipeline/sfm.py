@@ -4,8 +4,9 @@
 GLOMAP, incremental mapping where that leaves photos out, a choice between the candidate models by the
 verified matches they explain (:func:`score_model`), and where candidates disagree grossly by a dense
 photo-consistency check (:mod:`rmvsnet.pipeline.sfm_photo`, :func:`_choose_photo`), a polish of the kept model
-(every verified match triangulated from its poses, a robust bundle adjustment, the principal point included
-through wide lenses: :func:`_polish`), undistortion to pinhole) and converts the result with
+(every verified match triangulated from its poses, a robust bundle adjustment, the principal point freed
+through wide lenses and, through narrow ones, estimated with a prior at the image centre: :func:`_polish`),
+undistortion to pinhole) and converts the result with
 :func:`rmvsnet.data.colmap_import.colmap_to_scene`.
 
 Why global mapping first: on walk-throughs (a camera moving forward along a street, focal length
@@ -14,8 +15,8 @@ registered but 11–16° and 30–90 % of the camera spread off, even with the t
 and only correct matches kept, and with a mean reprojection error about 3× that of the right model.
 Rotation averaging and global positioning use every pair at once and do not depend on one pair; on the
 same scenes they land within 0.3° and 0.7 % (docs/RESULTS.md, "SfM cameras per scene kind"). Known
-limits there: a principal point off the image centre, which COLMAP keeps at the centre for lenses under
-50°, leaves up to about its offset over the focal length in rotation error; repeated texture can lead
+limits there: a principal point off the image centre, which COLMAP keeps at the centre, leaves up to about its
+offset over the focal length in rotation error (hence the polish's principal point); repeated texture can lead
 every global model astray (a tuning scene of objects). Runs repeat exactly by default (``repeatable``: the photos
 enter the database in name order, and only the feature extraction uses several threads).
 """
@@ -61,8 +62,20 @@ RELAXED = {"min_num_matches": 8,  # [15] verified matches for a pair to count
            "init_min_tri_angle": 8.0}  # [16] degrees, initial pair
 MAPPERS = ("auto", "global", "incremental")
 SCRATCH = ("sparse_global", "sparse_global_guess", "sparse_incremental", "sparse_retry")  # attempts' folders
-MIN_PP_FOV = 50.0  # degrees, horizontal: narrower lenses keep the principal point at the centre
+MIN_PP_FOV = 50.0  # degrees, horizontal: narrower lenses get the principal point with a prior (PP_PRIOR)
 MAX_PP_OFFSET = 0.1  # principal point refinement: furthest from the image centre, as a fraction of the size
+#: Through lenses narrower than ``MIN_PP_FOV`` the principal point is not freed outright: the freed estimate is
+#: pulled toward the image centre by a Gaussian prior of this standard deviation (a fraction of the image size
+#: along each axis; real and generated cameras are within 1-2 %), weighed against its covariance from the bundle
+#: adjustment at ``PP_NOISE_PX`` of reprojection noise (:func:`_principal_point_with_prior`), then held there.
+#: Around a ring the vertical coordinate is hardly determined (σ 10-19 px at 1 px against 1-3 px for the
+#: horizontal one on the tuning rings and objects) and freed it went 28 px wrong on one; with the prior the eight
+#: 8-view tuning rings and objects went from 0.16-0.53° / 0.20-1.28 % (held) to 0.11-0.46° / 0.17-0.77 %
+#: (docs/RESULTS.md).
+PP_PRIOR = 0.01
+PP_NOISE_PX = 1.0
+PRINCIPAL_POINT_MODES = ("held", "free", "prior")
+PP_STAGE = {"held": "", "free": " with the principal point", "prior": " with the principal point (prior at the centre)"}
 GUIDED_MATCHING = True  # after verification, match again along the pair's epipolar geometry
 SCORE_THRESHOLD_PX = 2.0  # model choice: a verified match is explained within this Sampson distance
 #: Model choice: a model listed earlier (calibrated global, global from the guess, incremental) is passed over
@@ -284,15 +297,18 @@ def _principal_point_offset(rec) -> float:
                for c in rec.cameras.values())
 
 
-def _polish(rec, db_path: Path, image_dir: Path, num_threads: int = -1, refine_principal_point: bool = False,
+def _polish(rec, db_path: Path, image_dir: Path, num_threads: int = -1, principal_point: str = "held",
             max_pp_offset: float = MAX_PP_OFFSET):
     """``rec`` with its points triangulated again from every verified match in the database at ``db_path``
     (poses held; two-view tracks kept, at COLMAP's triangulation thresholds), then a bundle adjustment of poses,
-    points, focal length and distortion with a Cauchy loss of :data:`POLISH_LOSS_SCALE_PX` (the principal point
-    too with ``refine_principal_point``, kept only while every principal point stays within ``max_pp_offset`` of
-    the image size from the centre; else the adjustment is run again with it held), and the points then further
-    than :data:`POLISH_MAX_ERROR_PX` from one of their observations dropped. ``rec`` itself is not changed; it
-    is returned as it is when the polish loses a photo or finds no point.
+    points, focal length and distortion with a Cauchy loss of :data:`POLISH_LOSS_SCALE_PX`, and the points then
+    further than :data:`POLISH_MAX_ERROR_PX` from one of their observations dropped. ``rec`` itself is not
+    changed; it is returned as it is when the polish loses a photo or finds no point.
+
+    ``principal_point``: ``held`` where ``rec`` has it; ``free``: adjusted too, kept only while every principal
+    point stays within ``max_pp_offset`` of the image size from the centre (else the adjustment is run again with
+    it held); ``prior``: as ``free``, then moved to :func:`_principal_point_with_prior` of that estimate and the
+    polish run again from the freed poses with it held there (one camera only; else as ``held``).
 
     Why: GLOMAP's model keeps only tracks of three or more photos that pass its own filters, and its bundle
     adjustment uses a Huber loss of 1 px; on low-texture scenes that leaves few points per photo (98 in all on
@@ -311,17 +327,96 @@ def _polish(rec, db_path: Path, image_dir: Path, num_threads: int = -1, refine_p
                                           clear_points=True, options=opts)
     if out.num_reg_images() < rec.num_reg_images() or out.num_points3D() == 0:
         return rec
+    if principal_point not in PRINCIPAL_POINT_MODES:
+        raise ValueError(f"principal_point must be one of {PRINCIPAL_POINT_MODES}, got {principal_point!r}")
+    if principal_point == "prior" and out.num_cameras() != 1:
+        principal_point = "held"
     triangulated = out
-    out = _robust_adjustment(triangulated, num_threads, refine_principal_point)
-    if refine_principal_point and (off := _principal_point_offset(out)) > max_pp_offset:
+    out = _robust_adjustment(triangulated, num_threads, principal_point != "held")
+    if principal_point != "held" and (off := _principal_point_offset(out)) > max_pp_offset:
         logger.info("principal point refinement rejected: %.1f %% of the image size off centre", 100 * off)
         out = _robust_adjustment(triangulated, num_threads, False)
+    elif principal_point == "prior":
+        pp = _principal_point_with_prior(out, num_threads)
+        start = pycolmap.Reconstruction(out)
+        camera = next(iter(start.cameras.values()))
+        if pp is None:  # no covariance: the centre, as COLMAP holds it
+            pp = (camera.width / 2, camera.height / 2)
+        params = camera.params.copy()
+        params[list(camera.principal_point_idxs())] = pp
+        camera.params = params
+        return _polish(start, db_path, image_dir, num_threads, "held")
     for point_id in list(out.point3D_ids()):
         if _max_reprojection_px(out, point_id) > POLISH_MAX_ERROR_PX:
             out.delete_point3D(point_id)
     if out.num_points3D() == 0:
         return rec
     return out
+
+
+def _principal_point_with_prior(rec, num_threads: int = -1, prior: float = PP_PRIOR,
+                                noise_px: float = PP_NOISE_PX) -> tuple[float, float] | None:
+    """The principal point of ``rec``'s one camera (a free adjustment's) moved toward the image centre by
+    :func:`principal_point_map` with its covariance from :func:`principal_point_covariance` at ``noise_px``;
+    ``None`` when the covariance cannot be estimated."""
+    camera = next(iter(rec.cameras.values()))
+    cov = principal_point_covariance(rec, noise_px, num_threads)
+    if cov is None:
+        return None
+    x = principal_point_map((camera.principal_point_x, camera.principal_point_y), cov,
+                            (camera.width, camera.height), prior)
+    return float(x[0]), float(x[1])
+
+
+def principal_point_map(estimate, cov, size, prior: float = PP_PRIOR):
+    """The most probable principal point given an estimate ``m`` (2,) px with covariance ``Σ`` (2, 2) px² and a
+    Gaussian prior at the image centre ``c`` (``size`` = (width, height) over 2) whose standard deviations are
+    ``prior`` times the width and the height (diagonal ``P``): ``c + P (P + Σ)⁻¹ (m − c)``, the maximum of the
+    product of the two Gaussians. A coordinate the estimate pins down (small variance) keeps it; one it hardly
+    determines stays near the centre. Returns (2,) float64 numpy."""
+    import numpy as np
+
+    m = np.asarray(estimate, np.float64)
+    c = np.asarray(size, np.float64) / 2
+    P = np.diag((prior * np.asarray(size, np.float64)) ** 2)
+    return c + P @ np.linalg.solve(P + np.asarray(cov, np.float64), m - c)
+
+
+def principal_point_covariance(rec, noise_px: float = PP_NOISE_PX, num_threads: int = -1):
+    """The (2, 2) covariance (px²) of the principal point of ``rec``'s one camera, from a squared-loss bundle
+    adjustment of a copy (poses, points, focal length, distortion and principal point; the gauge held by COLMAP's
+    two-camera frame, so that moving every camera alike stays free) at ``noise_px`` of reprojection noise per
+    coordinate; ``None`` when COLMAP cannot estimate it (rank deficient). Holding two whole poses instead, as
+    :func:`position_uncertainty` does, would hide the trade between the principal point and a common turn of
+    every camera (on a tuning ring σ 1.3 px for the vertical coordinate rather than 13.9 px)."""
+    import numpy as np
+    import pycolmap
+
+    out = pycolmap.Reconstruction(rec)
+    if out.num_cameras() != 1 or out.num_reg_images() < 3:
+        return None
+    ba = pycolmap.BundleAdjustmentOptions()
+    ba.print_summary = False
+    ba.refine_principal_point = True
+    ba.ceres.solver_options.num_threads = num_threads
+    config = pycolmap.BundleAdjustmentConfig()
+    for image_id in out.reg_image_ids():
+        config.add_image(image_id)
+    config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+    adjuster = pycolmap.create_default_ceres_bundle_adjuster(ba, config, out)
+    adjuster.solve()
+    options = pycolmap.BACovarianceOptions()
+    options.params = pycolmap.BACovarianceOptionsParams.ALL
+    cov = pycolmap.estimate_ba_covariance(options, out, adjuster)
+    if cov is None:
+        return None
+    camera = next(iter(out.cameras.values()))
+    C = cov.get_other_params_cov(camera.params)
+    if C is None or np.asarray(C).shape != (len(camera.params),) * 2:
+        return None
+    idx = list(camera.principal_point_idxs())
+    C = np.asarray(C)[np.ix_(idx, idx)] * noise_px ** 2
+    return C if np.isfinite(C).all() else None
 
 
 def _robust_adjustment(rec, num_threads: int, refine_principal_point: bool):
@@ -697,7 +792,8 @@ def run_sfm(
     check can keep it instead (``photo_check``, :func:`_choose_photo`); when
     photos are still left out, a relaxed incremental attempt (:data:`RELAXED`) that
     continues from the kept model (registering into it; its poses are refined, not replaced); with one
-    shared camera the principal point is freed in the polish
+    shared camera the principal point is estimated in the polish (freed through lenses of at least
+    ``MIN_PP_FOV``, pulled toward the image centre by a prior through narrower ones: :data:`PP_PRIOR`)
     (:func:`_polish`: every verified match triangulated from the kept poses, a bundle adjustment with a
     Cauchy loss); cameras whose position is poorly determined (:func:`position_uncertainty`) are taken out when
     they are a minority; photos still left out, and those, are posed again from their SIFT matches with the model
@@ -724,9 +820,10 @@ def run_sfm(
         retry: run the relaxed incremental attempt when photos are left out.
         mapper: ``auto`` (global, then incremental if photos are left out), ``global`` or ``incremental``
             (COLMAP's incremental mapper alone, the earlier default).
-        refine_principal_point: with one shared camera seen through a lens of at least ``MIN_PP_FOV``, the
-            principal point is refined too: in the polish (:func:`_polish`), or without it in a final bundle
-            adjustment (:func:`_refine_principal_point`).
+        refine_principal_point: with one shared camera, the principal point is estimated too: through a lens of
+            at least ``MIN_PP_FOV`` freed, in the polish (:func:`_polish`) or without it in a final bundle
+            adjustment (:func:`_refine_principal_point`); through a narrower lens, in the polish only, with a
+            prior at the image centre (:func:`_principal_point_with_prior`).
         num_threads: COLMAP's threads (-1: all cores): for the feature extraction, and with ``repeatable=False``
             for every stage.
         repeatable: the same photos give the same cameras: the photos are entered into the database in name
@@ -963,7 +1060,9 @@ def run_sfm(
                     rec.write(str(kept))
         best = "0"
         shutil.move(kept, sparse_root / best)
-        free_pp = shared and refine_principal_point and _min_fov_deg(rec) >= MIN_PP_FOV
+        wide = _min_fov_deg(rec) >= MIN_PP_FOV
+        free_pp = shared and refine_principal_point and wide
+        pp_mode = "held" if not (shared and refine_principal_point) else "free" if wide else "prior"
         if free_pp and not polish:
             rec = stage("refinement", "[3/5] bundle adjustment with the principal point",
                         lambda: _refine_principal_point(rec, sparse_root / best, num_threads))
@@ -971,8 +1070,8 @@ def run_sfm(
         # worst centre error from 1.56 % (a squared-loss adjustment with it, then the polish holding it) to 0.89 %
         if polish:
             rec = stage("polish", "[3/5] triangulating every verified match from the kept poses, robust bundle "
-                        f"adjustment{' with the principal point' if free_pp else ''}",
-                        lambda: _polish(rec, db, colmap_images, num_threads, refine_principal_point=free_pp))
+                        f"adjustment{PP_STAGE[pp_mode]}",
+                        lambda: _polish(rec, db, colmap_images, num_threads, principal_point=pp_mode))
             rec.write(str(sparse_root / best))
         dense: dict = {}
         dropped: dict[str, float] = {}
@@ -993,7 +1092,7 @@ def run_sfm(
             if polish:  # the rest adjusted again without them
                 rec = stage("polish", f"[3/5] {len(weak)} camera(s) poorly determined, taken out: triangulating and "
                             "adjusting the rest again", lambda: _polish(rec, db, colmap_images, num_threads,
-                                                                        refine_principal_point=free_pp))
+                                                                        principal_point=pp_mode))
         if dense_registration and shared and left:
             # after the polish: its poses lend the depth maps; a photo posed in one round is triangulated (polished
             # with the rest) before it lends its own depths to the next; each round tries the photos most like the
@@ -1018,7 +1117,7 @@ def run_sfm(
                 if polish:
                     rec = stage("polish", "[3/5] triangulating and adjusting again with the photos posed densely",
                                 lambda rec=rec: _polish(rec, db, colmap_images, num_threads,
-                                                        refine_principal_point=free_pp))
+                                                        principal_point=pp_mode))
             if dropped or any(d.accepted for d in dense.values()):
                 used = f"{used} + photos posed again"
                 rec.write(str(sparse_root / best))

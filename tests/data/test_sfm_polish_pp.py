@@ -11,7 +11,7 @@ import pytest
 
 pycolmap = pytest.importorskip("pycolmap")
 
-from rmvsnet.pipeline.sfm import _polish  # noqa: E402
+from rmvsnet.pipeline.sfm import _polish, principal_point_covariance, principal_point_map  # noqa: E402
 
 W, H, F = 640, 512, 400.0
 PP = (W / 2 + 13.0, H / 2 - 10.0)  # COLMAP's convention: the image centre is (W/2, H/2)
@@ -35,23 +35,21 @@ def _row_cameras(num_views: int = 8) -> list[np.ndarray]:
     return out
 
 
-@pytest.fixture(scope="module")
-def row(tmp_path_factory):
-    """The true model (points included) and a database holding its noisy keypoints and verified matches."""
-    root = tmp_path_factory.mktemp("polish_pp")
-    rng = np.random.default_rng(0)
-    points = np.c_[rng.uniform(-4, 4, 600), rng.uniform(3, 20, 600), rng.uniform(0, 3, 600)]  # (P, 3)
-    cams = _row_cameras()
-    K = np.array([[F, 0, PP[0]], [0, F, PP[1]], [0, 0, 1.0]])
+def _write_scene(root, cams, points, f, pp, rng, noise=0.3):
+    """The true model of ``cams`` (world→camera (4, 4)) seeing ``points`` (P, 3) through one SIMPLE_RADIAL camera
+    (focal length ``f``, principal point ``pp``, no distortion), its keypoints with ``noise`` px of noise, and a
+    COLMAP database at ``root`` holding them and every shared point as a verified match; returns the model (no
+    points)."""
+    K = np.array([[f, 0, pp[0]], [0, f, pp[1]], [0, 0, 1.0]])
     rec = pycolmap.Reconstruction()
     rec.add_camera_with_trivial_rig(pycolmap.Camera(camera_id=1, model="SIMPLE_RADIAL", width=W, height=H,
-                                                    params=[F, PP[0], PP[1], 0.0]))
+                                                    params=[f, pp[0], pp[1], 0.0]))
     seen = []  # per view: point index → keypoint index
     for v, E in enumerate(cams):
         x = (points @ E[:3, :3].T + E[:3, 3]) @ K.T  # (P, 3)
         uv = x[:, :2] / x[:, 2:]
         ok = np.flatnonzero((x[:, 2] > 0.1) & (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H))
-        kp = uv[ok] + rng.normal(0, 0.3, (len(ok), 2))
+        kp = uv[ok] + rng.normal(0, noise, (len(ok), 2))
         seen.append({int(p): i for i, p in enumerate(ok)})
         rec.add_image_with_trivial_frame(
             pycolmap.Image(name=f"{v:08d}.png", keypoints=kp, camera_id=1, image_id=v + 1),
@@ -77,14 +75,24 @@ def row(tmp_path_factory):
     finally:
         db.close()
     (root / "images").mkdir()
-    return dict(root=root, rec=rec, cams=cams)
+    return rec
+
+
+@pytest.fixture(scope="module")
+def row(tmp_path_factory):
+    """The true model and a database holding its noisy keypoints and verified matches."""
+    root = tmp_path_factory.mktemp("polish_pp")
+    rng = np.random.default_rng(0)
+    points = np.c_[rng.uniform(-4, 4, 600), rng.uniform(3, 20, 600), rng.uniform(0, 3, 600)]  # (P, 3)
+    cams = _row_cameras()
+    return dict(root=root, rec=_write_scene(root, cams, points, F, PP, rng), cams=cams)
 
 
 def _start(rec, pp=(W / 2, H / 2)):
     """The true model with its principal point moved to ``pp`` (by default the image centre) and no points."""
     out = pycolmap.Reconstruction(rec)
     cam = out.cameras[1]
-    cam.params = [F, pp[0], pp[1], 0.0]
+    cam.params = [cam.params[0], pp[0], pp[1], 0.0]
     return out
 
 
@@ -107,7 +115,7 @@ def test_polish_with_the_principal_point_recovers_it_and_the_row(row):
     start = _start(row["rec"])
     held = _polish(start, row["root"] / "database.db", row["root"] / "images", num_threads=1)
     freed = _polish(start, row["root"] / "database.db", row["root"] / "images", num_threads=1,
-                    refine_principal_point=True)
+                    principal_point="free")
     cam = freed.cameras[1]
     # measured 3.2 / 2.8 px off (focal length and principal point trade a little along a row), from 13 / 10 px
     assert abs(cam.principal_point_x - PP[0]) < abs(W / 2 - PP[0]) / 3, cam.params
@@ -124,10 +132,109 @@ def test_polish_rejects_a_principal_point_beyond_the_guard(row):
     start = _start(row["rec"])
     held = _polish(start, row["root"] / "database.db", row["root"] / "images", num_threads=1)
     guarded = _polish(start, row["root"] / "database.db", row["root"] / "images", num_threads=1,
-                      refine_principal_point=True, max_pp_offset=0.005)
+                      principal_point="free", max_pp_offset=0.005)
     assert (guarded.cameras[1].principal_point_x, guarded.cameras[1].principal_point_y) == (W / 2, H / 2)
     np.testing.assert_allclose(guarded.cameras[1].params, held.cameras[1].params, rtol=1e-6)
     for v in range(len(row["cams"])):
         np.testing.assert_allclose(guarded.images[v + 1].projection_center(), held.images[v + 1].projection_center(),
                                    atol=1e-6)
     assert start.cameras[1].principal_point_x == W / 2 and start.num_points3D() == 0
+
+
+def test_principal_point_map_is_the_maximum_of_the_two_gaussians():
+    """Against the information form (Σ⁻¹ + P⁻¹)⁻¹ (Σ⁻¹ m + P⁻¹ c), float64, and a zero gradient of the negative log
+    posterior by central differences; a well determined coordinate keeps its estimate, a loose one stays home."""
+    size, prior = (640, 512), 0.01
+    c = np.array([320.0, 256.0])
+    P = np.diag([6.4 ** 2, 5.12 ** 2])
+    m = np.array([331.0, 290.0])
+    cov = np.array([[2.0 ** 2, 0.3 * 2.0 * 14.0], [0.3 * 2.0 * 14.0, 14.0 ** 2]])
+    x = principal_point_map(m, cov, size, prior)
+    Si, Pi = np.linalg.inv(cov), np.linalg.inv(P)
+    np.testing.assert_allclose(x, np.linalg.solve(Si + Pi, Si @ m + Pi @ c), rtol=0, atol=1e-9)
+
+    def nll(p):
+        return 0.5 * (p - m) @ Si @ (p - m) + 0.5 * (p - c) @ Pi @ (p - c)
+
+    h = 1e-4
+    grad = [(nll(x + h * e) - nll(x - h * e)) / (2 * h) for e in np.eye(2)]
+    np.testing.assert_allclose(grad, 0.0, atol=1e-6)
+    # x: σ 2 px against the prior's 6.4 px, most of the estimate kept; y: σ 14 px against 5.12 px, mostly the centre
+    assert abs(x[0] - m[0]) < 0.25 * abs(m[0] - c[0]), x
+    assert abs(x[1] - c[1]) < 0.25 * abs(m[1] - c[1]), x
+    np.testing.assert_allclose(principal_point_map(m, np.eye(2) * 1e-8, size, prior), m, atol=1e-6)
+    np.testing.assert_allclose(principal_point_map(m, np.eye(2) * 1e8, size, prior), c, atol=1e-3)
+
+
+def _ring_cameras(num_views: int = 8, radius: float = 4.0, height: float = 0.6) -> list[np.ndarray]:
+    """World→camera (4, 4) of a ring around the origin at about ``radius`` and ``height`` (z up), every camera
+    looking near the origin (not exactly: a perfect ring leaves the vertical principal point undetermined)."""
+    rng = np.random.default_rng(3)
+    out = []
+    for v in range(num_views):
+        a = 2 * np.pi * v / num_views
+        r, h = radius + rng.uniform(-0.3, 0.3), height + rng.uniform(-0.3, 0.3)
+        c = np.array([r * np.cos(a), r * np.sin(a), h])
+        z = rng.uniform(-0.1, 0.1, 3) - c
+        z /= np.linalg.norm(z)
+        x = np.cross(z, [0.0, 0.0, 1.0])
+        x /= np.linalg.norm(x)
+        R = np.stack([x, np.cross(z, x), z])
+        E = np.eye(4)
+        E[:3, :3], E[:3, 3] = R, -R @ c
+        out.append(E)
+    return out
+
+
+RING_F = W / (2 * np.tan(np.deg2rad(20.0)))  # a 40° lens, narrower than MIN_PP_FOV
+RING_PP = (W / 2 + 12.0, H / 2)  # 12 px right of the centre, as on a tuning ring
+
+
+@pytest.fixture(scope="module")
+def ring(tmp_path_factory):
+    root = tmp_path_factory.mktemp("polish_pp_ring")
+    rng = np.random.default_rng(2)
+    points = rng.uniform([-1.2, -1.2, -0.6], [1.2, 1.2, 0.9], (800, 3))  # (P, 3) an object at the origin
+    cams = _ring_cameras()
+    return dict(root=root, rec=_write_scene(root, cams, points, RING_F, RING_PP, rng), cams=cams)
+
+
+def test_around_a_ring_the_vertical_principal_point_is_the_loose_one(ring):
+    """The covariance with COLMAP's two-camera gauge: pitching every camera alike trades against the vertical
+    coordinate, so its σ is several times the horizontal one's (holding two whole poses would hide that)."""
+    start = _polish(_start(ring["rec"], RING_PP), ring["root"] / "database.db", ring["root"] / "images",
+                    num_threads=1)
+    cov = principal_point_covariance(start, noise_px=1.0, num_threads=1)
+    assert cov is not None and cov.shape == (2, 2)
+    sx, sy = np.sqrt(np.diag(cov))
+    assert sy > 3 * sx, (sx, sy)
+
+
+def _turned_start(rec, dx: float, f: float):
+    """:func:`_start` with every camera turned about its own y axis by atan(dx / f), so that its poses absorb a
+    principal point ``dx`` px right of the centre (as the mapper's poses do when it holds the point at the centre;
+    the true poses with a wrong principal point would leave too few points triangulated)."""
+    out = _start(rec)
+    t = np.arctan2(dx, f)
+    Q = np.array([[np.cos(t), 0, np.sin(t)], [0, 1, 0], [-np.sin(t), 0, np.cos(t)]])
+    for im in out.images.values():
+        E = im.cam_from_world().matrix()
+        out.frame(im.frame_id).set_cam_from_world(im.camera_id, pycolmap.Rigid3d(pycolmap.Rotation3d(Q @ E[:, :3]),
+                                                                                 Q @ E[:, 3]))
+    return out
+
+
+def test_polish_with_the_prior_recovers_the_determined_coordinate(ring):
+    """From poses that absorb the offset, the principal point at the centre: the prior polish finds the horizontal
+    offset (12 px) within a third, keeps the vertical coordinate near the centre (the truth) and places the cameras
+    better than the polish holding it at the centre."""
+    start = _turned_start(ring["rec"], RING_PP[0] - W / 2, RING_F)
+    db, images = ring["root"] / "database.db", ring["root"] / "images"
+    held = _polish(start, db, images, num_threads=1)
+    prior = _polish(start, db, images, num_threads=1, principal_point="prior")
+    cam = prior.cameras[1]
+    assert abs(cam.principal_point_x - RING_PP[0]) < abs(RING_PP[0] - W / 2) / 3, cam.params
+    assert abs(cam.principal_point_y - RING_PP[1]) < 3.0, cam.params
+    assert prior.num_reg_images() == len(ring["cams"])
+    e_held, e_prior = _centre_error(held, ring["cams"]), _centre_error(prior, ring["cams"])
+    assert e_prior < e_held, (e_prior, e_held)
