@@ -49,9 +49,12 @@ def write_upright_photo(src: str | os.PathLike, dst: str | os.PathLike, quality:
     viewers apply it, COLMAP does not. A photo with a tag other than 1 is transposed
     (``PIL.ImageOps.exif_transpose``) and re-encoded in ``dst``'s format (JPEG at ``quality``); the
     orientation tag is dropped, the rest of the EXIF block (camera make, model, focal length: COLMAP's
-    focal-length prior) kept. Any other photo is copied byte for byte, unless ``quarter_turn``: then
-    the (upright) pixels are also turned 90° anticlockwise (a portrait photo among landscape ones, so
-    that structure from motion can give them one camera).
+    focal-length prior) kept. Any other photo is copied byte for byte, unless ``quarter_turn`` (a portrait
+    photo among landscape ones, so that structure from motion can give them one camera): then a photo whose tag
+    transposes it (5-8) is written as stored, the sensor's own orientation, the other one of its upright pixels
+    (turning those back a quarter the other way would leave it upside down against the sensor, its principal
+    point mirrored through the centre, for tag 8), and any other photo is turned 90° anticlockwise (which way a
+    file's pixels were turned is not known).
 
     Returns:
         True when the pixels were turned.
@@ -65,10 +68,13 @@ def write_upright_photo(src: str | os.PathLike, dst: str | os.PathLike, quality:
         return False
     try:
         with Image.open(src) as im:
-            up = ImageOps.exif_transpose(im)
-            up.load()
-            if quarter_turn:
-                up = up.transpose(Image.Transpose.ROTATE_90)
+            if quarter_turn and exif_orientation(src) in (5, 6, 7, 8):
+                up = im.copy()  # as the sensor stored it
+            else:
+                up = ImageOps.exif_transpose(im)
+                up.load()
+                if quarter_turn:
+                    up = up.transpose(Image.Transpose.ROTATE_90)
     except Exception as e:  # PIL raises many types for broken files
         raise InputError(f"unreadable photo ({e.__class__.__name__}); expected PNG/JPEG/TIFF/BMP", src) from None
     fmt = Image.registered_extensions().get(dst.suffix.lower(), "PNG")

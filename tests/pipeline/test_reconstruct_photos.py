@@ -12,7 +12,7 @@ import shutil
 import numpy as np
 import pytest
 import torch
-from PIL import Image
+from PIL import Image, ImageOps
 
 from rmvsnet.cli import main
 from rmvsnet.data import read_image
@@ -148,6 +148,33 @@ def test_exif_rotated_photo_is_written_upright(tmp_path, tag, transpose):
     Image.fromarray(up).save(plain, quality=90)
     assert write_upright_photo(plain, tmp_path / "out" / "plain.jpg") is False
     assert (tmp_path / "out" / "plain.jpg").read_bytes() == plain.read_bytes()
+
+
+@pytest.mark.parametrize("tag,transpose", [(6, Image.Transpose.ROTATE_90), (8, Image.Transpose.ROTATE_270),
+                                           (5, Image.Transpose.TRANSPOSE), (7, Image.Transpose.TRANSVERSE)])
+def test_exif_rotated_minority_photo_reaches_sfm_as_the_sensor_stored_it(tmp_path, tag, transpose):
+    """A landscape sensor's photo tagged to show portrait, among landscape photos: SfM gets the stored pixels (the
+    sensor's orientation, so the shared camera's principal point holds for it), not the upright ones turned a
+    quarter anticlockwise, which for tag 8 would be upside down against the sensor."""
+    from rmvsnet.data.photos import write_upright_photo
+
+    h, w = 96, 160
+    yy, xx = np.mgrid[0:h, 0:w]
+    stored = np.stack([xx * 255 // w, yy * 255 // h, ((xx // 16 + yy // 16) % 2) * 200], -1).astype(np.uint8)
+    exif = Image.Exif()
+    exif[0x0112] = tag
+    src = tmp_path / "portrait.jpg"
+    Image.fromarray(stored).save(src, quality=95, exif=exif)
+    upright = ImageOps.exif_transpose(Image.open(src))
+    assert upright.size == (h, w)  # shown as portrait
+    dst = tmp_path / "out" / "portrait.jpg"
+    assert write_upright_photo(src, dst, quarter_turn=True) is True
+    with Image.open(dst) as im:
+        assert im.size == (w, h) and im.getexif().get(0x0112, 1) == 1
+    got = read_image(dst)
+    assert np.abs(got - stored.astype(np.float32) / 255).mean() < 0.03  # two JPEG encodings at quality 95
+    turned_180 = np.asarray(Image.fromarray(stored).transpose(Image.Transpose.ROTATE_180), dtype=np.float32) / 255
+    assert np.abs(got - turned_180).mean() > 0.1
 
 
 def test_minority_orientation_is_turned_for_sfm(tmp_path):
