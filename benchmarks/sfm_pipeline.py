@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import io
+import json
 import os
 import shutil
 import sys
@@ -124,6 +125,14 @@ def main() -> None:
             out = root / ("rec_photos" if photos == gt_dir / "images" else "rec_mixed")
             shutil.rmtree(out, ignore_errors=True)
             secs, stdout = run_cli(["reconstruct", str(photos), "-o", str(out), *common])
+            turned = json.loads((out / "scene" / "sfm.json").read_text()).get("turned_half", [])
+            if turned:  # SfM turned these 180° back (the portrait view): the render's own camera again
+                seen = root / "gt_mixed_seen"
+                shutil.rmtree(seen, ignore_errors=True)
+                shutil.copytree(gt_cams, seen)
+                for n in turned:
+                    shutil.copy(gt_dir / "cams" / f"{Path(n).stem}_cam.txt", seen / "cams" / f"{Path(n).stem}_cam.txt")
+                gt_cams = seen
             n, rot, pos = camera_errors(gt_cams, out / "scene")
             s, R, t = similarity_to_given(gt_cams, out / "scene")
             pts, _ = read_ply(out / "fused.ply")

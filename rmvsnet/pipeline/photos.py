@@ -129,7 +129,7 @@ def reconstruct_photos(
         rep = run_sfm(photos, scene_dir / "colmap", scene_dir, progress=say, **(sfm_options or {}))
         info = {"photos": names, "num_registered": rep.num_registered, "unregistered": rep.unregistered,
                 "reasons": rep.reasons,
-                "skipped": rep.conversion.skipped}
+                "skipped": rep.conversion.skipped, "turned_half": rep.turned_half}
         write_text(done, json.dumps(info, indent=2) + "\n")
     scene = Scene.from_folder(scene_dir)
     res = reconstruct(scene, out, model, opts, progress=progress, own_scene=True)

@@ -137,6 +137,9 @@ class SfmReport:
     densely_registered: list[str] = field(default_factory=list)  # photos posed again after SfM (sfm_dense)
     position_sigma: dict[str, float] = field(default_factory=dict)  # per photo, position_uncertainty (of the spread)
     reposed_how: dict[str, str] = field(default_factory=dict)  # each of them: "SIFT" (relative pose) or "dense"
+    #: photos quarter-turned to the majority orientation without an EXIF tag (the way they were turned is unknown)
+    #: and then turned 180° because the model fitted them better so (:func:`_choose_half_turns`)
+    turned_half: list[str] = field(default_factory=list)
 
     def summary(self) -> str:
         t = ", ".join(f"{k} {v:.1f} s" for k, v in self.seconds.items())
@@ -163,6 +166,9 @@ class SfmReport:
                          f"{pct(values[len(values) // 2])}, largest {pct(self.position_sigma[worst])} ({worst})"
                          + (f"; {loose} camera(s) above {100 * MAX_POSITION_SIGMA:.0f} %: poorly determined" if loose
                             else ""))
+        if self.turned_half:
+            lines.append("turned 180° after the mapping (quarter-turned photos with no EXIF tag, the other way round "
+                         "fits the shared camera better): " + ", ".join(self.turned_half))
         lines += [f"not registered: {n} ({self.reasons.get(n, 'no pose found')})" for n in self.unregistered]
         return "\n".join(lines + [self.conversion.summary()])
 
@@ -180,12 +186,14 @@ def _colmap_log(verbose: bool) -> Iterator[None]:
         pycolmap.logging.minloglevel = old
 
 
-def _upright_photos(images_dir: Path, names: list[str], staging: Path) -> Path:
+def _upright_photos(images_dir: Path, names: list[str], staging: Path) -> tuple[Path, list[str]]:
     """The folder COLMAP should read: ``images_dir`` when every photo is stored upright and all share
     one orientation, else ``staging`` holding all photos under the same names, the EXIF-rotated ones
     turned upright, and those in the minority orientation (portrait among landscape, or the reverse)
-    turned a quarter anticlockwise so that photos from one camera keep one size and share its
-    intrinsics (the others hard-linked where the file system allows, else copied)."""
+    turned a quarter so that photos from one camera keep one size and share its intrinsics: back to the
+    stored pixels when an EXIF tag turned them, else anticlockwise (the others hard-linked where the file
+    system allows, else copied). Also the names of the photos turned without a tag: which way their pixels
+    had been turned is unknown, so they may be upside down against the sensor (:func:`_choose_half_turns`)."""
     from PIL import Image
 
     tags = {n: exif_orientation(images_dir / n) for n in names}
@@ -203,7 +211,7 @@ def _upright_photos(images_dir: Path, names: list[str], staging: Path) -> Path:
     landscape = 2 * sum(wide.values()) >= len(wide)
     sideways = {n for n, v in wide.items() if v != landscape}
     if all(t == 1 for t in tags.values()) and not sideways:
-        return images_dir
+        return images_dir, []
     turned = []
     for n, t in tags.items():
         src, dst = images_dir / n, staging / n
@@ -216,7 +224,94 @@ def _upright_photos(images_dir: Path, names: list[str], staging: Path) -> Path:
             turned.append(n)
     logger.info("turned %d photo(s) upright (EXIF orientation) or to the majority orientation: %s", len(turned),
                 ", ".join(turned[:10]))
-    return staging
+    return staging, sorted(n for n in sideways if tags[n] not in (5, 6, 7, 8))
+
+
+def _turned_half(rec, name: str):
+    """A copy of ``rec`` with photo ``name`` turned 180° in its image plane: its keypoints (x, y) → (W − x, H − y)
+    and its camera turned half a turn about its optical axis (cam_from_world premultiplied by diag(−1, −1, 1)).
+    With the principal point at the image centre the two models are the same; off it, only one fits."""
+    import numpy as np
+    import pycolmap
+
+    out = pycolmap.Reconstruction(rec)
+    im = next(i for i in out.images.values() if i.name == name)
+    camera = out.cameras[im.camera_id]
+    size = np.array([camera.width, camera.height], np.float64)
+    for point in im.points2D:
+        point.xy = size - np.asarray(point.xy)
+    E = im.cam_from_world().matrix()
+    Q = np.diag([-1.0, -1.0, 1.0])
+    out.frame(im.frame_id).set_cam_from_world(im.camera_id, pycolmap.Rigid3d(pycolmap.Rotation3d(Q @ E[:, :3]),
+                                                                             Q @ E[:, 3]))
+    return out
+
+
+def _match_cost(rec, scale: float = POLISH_LOSS_SCALE_PX) -> float:
+    """The Cauchy cost of the model's observations: the sum of log(1 + (r / scale)²) over every point's track, r its
+    reprojection error in pixels (inf behind a camera), as the polish's adjustment weighs them."""
+    import numpy as np
+
+    errors = []
+    for point in rec.points3D.values():
+        for el in point.track.elements:
+            im = rec.images[el.image_id]
+            uv = im.project_point(point.xyz)
+            errors.append(math.inf if uv is None else float(np.linalg.norm(uv - im.points2D[el.point2D_idx].xy)))
+    e = np.asarray(errors, np.float64)
+    return float(np.log1p((e / scale) ** 2).sum())
+
+
+def _choose_half_turns(rec, names: list[str], num_threads: int = -1) -> list[str]:
+    """Of ``names`` (registered photos quarter-turned without an EXIF tag), those to turn 180°: one at a time in
+    name order, a photo is turned when a robust adjustment with the principal point free fits the model's
+    observations better with it turned (:func:`_turned_half`, :func:`_match_cost`). A file's pixels may have been
+    turned either way: the other way round it reaches SfM upside down against the sensor, its principal point
+    mirrored through the centre, and one shared camera cannot hold both (on a held-out scene of objects: 0.98 % of
+    the camera spread, against 0.12 % turned the right way). Where the principal point is at the centre the two
+    fit alike and either is right."""
+    current = rec
+    cost = _match_cost(_robust_adjustment(current, num_threads, True))
+    turned = []
+    for name in names:
+        candidate = _turned_half(current, name)
+        c = _match_cost(_robust_adjustment(candidate, num_threads, True))
+        if c < cost:
+            current, cost = candidate, c
+            turned.append(name)
+    return turned
+
+
+def _apply_half_turns(rec, names: list[str], db_path: Path, image_dir: Path):
+    """``rec`` with photos ``names`` turned 180° (:func:`_turned_half`), and the same turn applied to their files in
+    ``image_dir`` (the staging folder's own copies) and to their keypoints in the database (positions and affine
+    shapes), so that later triangulations, undistortion and the depth maps see them so."""
+    import numpy as np
+    import pycolmap
+    from PIL import Image
+
+    from rmvsnet.data.io import atomic_path
+
+    db = pycolmap.Database.open(str(db_path))
+    try:
+        for name in names:
+            rec = _turned_half(rec, name)
+            im = next(i for i in rec.images.values() if i.name == name)
+            camera = rec.cameras[im.camera_id]
+            kp = np.array(db.read_keypoints(im.image_id), np.float32)
+            kp[:, 0], kp[:, 1] = camera.width - kp[:, 0], camera.height - kp[:, 1]
+            kp[:, 2:] *= -1  # the affine shape turns with the image
+            db.update_keypoints(im.image_id, kp)
+            path = image_dir / name
+            with Image.open(path) as photo:
+                fmt = photo.format or "PNG"
+                turned = photo.transpose(Image.Transpose.ROTATE_180)
+                turned.load()
+            with atomic_path(path) as tmp:
+                turned.save(tmp, format=fmt, **({"quality": 95} if fmt == "JPEG" else {}))
+    finally:
+        db.close()
+    return rec
 
 
 def _same_camera(images_dir: Path, names: list[str]) -> bool:
@@ -888,7 +983,7 @@ def run_sfm(
         if d.exists():
             shutil.rmtree(d)
     sparse_root.mkdir(parents=True)
-    colmap_images = _upright_photos(images_dir, names, upright)  # COLMAP ignores EXIF orientation
+    colmap_images, unknown_turns = _upright_photos(images_dir, names, upright)  # COLMAP ignores EXIF orientation
     seconds: dict[str, float] = {}
     quiet = int(pycolmap.logging.Level.ERROR.value)
     cpu = pycolmap.Device.cpu
@@ -1061,6 +1156,7 @@ def run_sfm(
         best = "0"
         shutil.move(kept, sparse_root / best)
         wide = _min_fov_deg(rec) >= MIN_PP_FOV
+        turned_half: list[str] = []
         free_pp = shared and refine_principal_point and wide
         pp_mode = "held" if not (shared and refine_principal_point) else "free" if wide else "prior"
         if free_pp and not polish:
@@ -1072,6 +1168,15 @@ def run_sfm(
             rec = stage("polish", "[3/5] triangulating every verified match from the kept poses, robust bundle "
                         f"adjustment{PP_STAGE[pp_mode]}",
                         lambda: _polish(rec, db, colmap_images, num_threads, principal_point=pp_mode))
+            todo = [n for n in unknown_turns if n in {im.name for im in rec.images.values() if im.has_pose}]
+            if todo and pp_mode != "held":
+                turned_half = stage("turns", f"[3/5] {len(todo)} photo(s) turned a quarter with no EXIF tag: which way "
+                                    "round fits the shared camera", lambda: _choose_half_turns(rec, todo, num_threads))
+                if turned_half:
+                    rec = _apply_half_turns(rec, turned_half, db, colmap_images)
+                    rec = stage("polish", f"[3/5] {len(turned_half)} photo(s) turned 180°: triangulating and "
+                                "adjusting again", lambda: _polish(rec, db, colmap_images, num_threads,
+                                                                  principal_point=pp_mode))
             rec.write(str(sparse_root / best))
         dense: dict = {}
         dropped: dict[str, float] = {}
@@ -1163,4 +1268,4 @@ def run_sfm(
                      {t[0]: p.matched_all for t, p in zip(tried, photo, strict=False)},
                      {t[0]: p.consistent_all for t, p in zip(tried, photo, strict=False)},  # photo: [] when not run
                      sorted(n for n, d in dense.items() if d.accepted), sigma,
-                     {n: d.method for n, d in dense.items() if d.accepted})
+                     {n: d.method for n, d in dense.items() if d.accepted}, turned_half)

@@ -6,12 +6,22 @@ COLMAP holds it; the truth is known exactly, so nothing here depends on SIFT or 
 
 from __future__ import annotations
 
+import shutil
+
 import numpy as np
 import pytest
+from PIL import Image
 
 pycolmap = pytest.importorskip("pycolmap")
 
-from rmvsnet.pipeline.sfm import _polish, principal_point_covariance, principal_point_map  # noqa: E402
+from rmvsnet.pipeline.sfm import (  # noqa: E402
+    _apply_half_turns,
+    _choose_half_turns,
+    _polish,
+    _turned_half,
+    principal_point_covariance,
+    principal_point_map,
+)
 
 W, H, F = 640, 512, 400.0
 PP = (W / 2 + 13.0, H / 2 - 10.0)  # COLMAP's convention: the image centre is (W/2, H/2)
@@ -238,3 +248,33 @@ def test_polish_with_the_prior_recovers_the_determined_coordinate(ring):
     assert prior.num_reg_images() == len(ring["cams"])
     e_held, e_prior = _centre_error(held, ring["cams"]), _centre_error(prior, ring["cams"])
     assert e_prior < e_held, (e_prior, e_held)
+
+
+def test_a_photo_upside_down_against_the_sensor_is_turned_back(ring, tmp_path):
+    """A photo turned 180° against the sensor (as an untagged portrait file turned back the other way reaches SfM)
+    has its principal point mirrored through the centre: the model with it turned back fits the shared camera
+    better and is chosen; the right model is left alone. Turning it applies to the file and the database too."""
+    db, images = ring["root"] / "database.db", ring["root"] / "images"
+    model = _polish(_start(ring["rec"], RING_PP), db, images, num_threads=1)
+    name = "00000003.png"
+    upside_down = _turned_half(model, name)
+    assert _choose_half_turns(upside_down, [name], num_threads=1) == [name]
+    assert _choose_half_turns(model, [name], num_threads=1) == []
+
+    shutil.copy(db, tmp_path / "database.db")
+    (tmp_path / "images").mkdir()
+    pixels = np.random.default_rng(4).integers(0, 255, (H, W, 3), dtype=np.uint8)
+    Image.fromarray(pixels).save(tmp_path / "images" / name)
+    back = _apply_half_turns(upside_down, [name], tmp_path / "database.db", tmp_path / "images")
+    np.testing.assert_array_equal(np.asarray(Image.open(tmp_path / "images" / name)), pixels[::-1, ::-1])
+    d0, d1 = pycolmap.Database.open(str(db)), pycolmap.Database.open(str(tmp_path / "database.db"))
+    try:
+        k0, k1 = d0.read_keypoints(4), d1.read_keypoints(4)
+    finally:
+        d0.close()
+        d1.close()
+    np.testing.assert_allclose(k1[:, :2], np.array([W, H]) - k0[:, :2], atol=1e-3)
+    im_back, im_model = (next(i for i in m.images.values() if i.name == name) for m in (back, model))
+    np.testing.assert_allclose(np.stack([p.xy for p in im_back.points2D]),
+                               np.stack([p.xy for p in im_model.points2D]), atol=1e-9)
+    np.testing.assert_allclose(im_back.cam_from_world().matrix(), im_model.cam_from_world().matrix(), atol=1e-12)

@@ -189,12 +189,13 @@ def test_minority_orientation_is_turned_for_sfm(tmp_path):
     for n in ("a.png", "b.png", "c.png"):
         pixels[n] = rng.integers(0, 255, (24, 40, 3), dtype=np.uint8)
         Image.fromarray(pixels[n]).save(src / n)
-    assert _upright_photos(src, ["a.png", "b.png", "c.png"], tmp_path / "staging0") == src
+    assert _upright_photos(src, ["a.png", "b.png", "c.png"], tmp_path / "staging0") == (src, [])
     pixels["p.png"] = rng.integers(0, 255, (40, 24, 3), dtype=np.uint8)  # portrait
     Image.fromarray(pixels["p.png"]).save(src / "p.png")
     names = ["a.png", "b.png", "c.png", "p.png"]
-    staged = _upright_photos(src, names, tmp_path / "staging")
+    staged, unknown = _upright_photos(src, names, tmp_path / "staging")
     assert staged == tmp_path / "staging" and sorted(p.name for p in staged.iterdir()) == names
+    assert unknown == ["p.png"]  # turned without a tag: which way it had been turned is unknown
     for n in names[:3]:
         np.testing.assert_array_equal(np.asarray(Image.open(staged / n)), pixels[n])
     np.testing.assert_array_equal(np.asarray(Image.open(staged / "p.png")), np.rot90(pixels["p.png"]))
