@@ -300,7 +300,10 @@ def _apply_half_turns(rec, names: list[str], db_path: Path, image_dir: Path):
             camera = rec.cameras[im.camera_id]
             kp = np.array(db.read_keypoints(im.image_id), np.float32)
             kp[:, 0], kp[:, 1] = camera.width - kp[:, 0], camera.height - kp[:, 1]
-            kp[:, 2:] *= -1  # the affine shape turns with the image
+            if kp.shape[1] == 6:  # COLMAP's affine shape (a11, a12, a21, a22) turns with the image
+                kp[:, 2:] *= -1
+            elif kp.shape[1] == 4:  # (scale, orientation)
+                kp[:, 3] = np.mod(kp[:, 3] + 2 * np.pi, 2 * np.pi) - np.pi
             db.update_keypoints(im.image_id, kp)
             path = image_dir / name
             with Image.open(path) as photo:
@@ -413,6 +416,8 @@ def _polish(rec, db_path: Path, image_dir: Path, num_threads: int = -1, principa
     (docs/RESULTS.md)."""
     import pycolmap
 
+    if principal_point not in PRINCIPAL_POINT_MODES:
+        raise ValueError(f"principal_point must be one of {PRINCIPAL_POINT_MODES}, got {principal_point!r}")
     opts = pycolmap.IncrementalPipelineOptions()
     opts.num_threads = num_threads
     opts.extract_colors = False
@@ -422,8 +427,6 @@ def _polish(rec, db_path: Path, image_dir: Path, num_threads: int = -1, principa
                                           clear_points=True, options=opts)
     if out.num_reg_images() < rec.num_reg_images() or out.num_points3D() == 0:
         return rec
-    if principal_point not in PRINCIPAL_POINT_MODES:
-        raise ValueError(f"principal_point must be one of {PRINCIPAL_POINT_MODES}, got {principal_point!r}")
     if principal_point == "prior" and out.num_cameras() != 1:
         principal_point = "held"
     triangulated = out
