@@ -357,6 +357,23 @@ def _min_fov_deg(rec) -> float:
     return min(math.degrees(2 * math.atan(c.width / (2 * c.focal_length_x))) for c in rec.cameras.values())
 
 
+def _adjustment(rec, num_threads: int, refine_principal_point: bool):
+    """COLMAP's bundle adjustment options and configuration for every registered photo of ``rec``: poses, points,
+    focal length and distortion (and the principal point with ``refine_principal_point``) free, squared loss, the
+    gauge held by COLMAP's two-camera frame. Returns (options, config)."""
+    import pycolmap
+
+    ba = pycolmap.BundleAdjustmentOptions()
+    ba.print_summary = False
+    ba.refine_principal_point = refine_principal_point
+    ba.ceres.solver_options.num_threads = num_threads
+    config = pycolmap.BundleAdjustmentConfig()
+    for image_id in rec.reg_image_ids():
+        config.add_image(image_id)
+    config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+    return ba, config
+
+
 def _refine_principal_point(rec, model_dir: Path, num_threads: int = -1):
     """A final bundle adjustment of ``rec`` (saved in ``model_dir``) that also frees the principal point
     (COLMAP keeps it at the image centre); kept, and written to ``model_dir``, when every principal point
@@ -369,14 +386,7 @@ def _refine_principal_point(rec, model_dir: Path, num_threads: int = -1):
     lenses it cost up to 1.8° of rotation (docs/RESULTS.md)."""
     import pycolmap
 
-    opts = pycolmap.BundleAdjustmentOptions()
-    opts.refine_principal_point = True
-    opts.print_summary = False
-    opts.ceres.solver_options.num_threads = num_threads
-    config = pycolmap.BundleAdjustmentConfig()
-    for image_id in rec.reg_image_ids():
-        config.add_image(image_id)
-    config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+    opts, config = _adjustment(rec, num_threads, True)
     # the adjuster, not pycolmap.bundle_adjustment, which turns COLMAP's log on
     pycolmap.create_default_bundle_adjuster(opts, config, rec).solve()
     rec.update_point_3d_errors()
@@ -493,14 +503,7 @@ def principal_point_covariance(rec, noise_px: float = PP_NOISE_PX, num_threads: 
     out = pycolmap.Reconstruction(rec)
     if out.num_cameras() != 1 or out.num_reg_images() < 3:
         return None
-    ba = pycolmap.BundleAdjustmentOptions()
-    ba.print_summary = False
-    ba.refine_principal_point = True
-    ba.ceres.solver_options.num_threads = num_threads
-    config = pycolmap.BundleAdjustmentConfig()
-    for image_id in out.reg_image_ids():
-        config.add_image(image_id)
-    config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+    ba, config = _adjustment(out, num_threads, True)
     adjuster = pycolmap.create_default_ceres_bundle_adjuster(ba, config, out)
     adjuster.solve()
     options = pycolmap.BACovarianceOptions()
@@ -523,16 +526,9 @@ def _robust_adjustment(rec, num_threads: int, refine_principal_point: bool):
     import pycolmap
 
     out = pycolmap.Reconstruction(rec)
-    ba = pycolmap.BundleAdjustmentOptions()
-    ba.print_summary = False
-    ba.refine_principal_point = refine_principal_point
+    ba, config = _adjustment(out, num_threads, refine_principal_point)
     ba.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
     ba.ceres.loss_function_scale = POLISH_LOSS_SCALE_PX
-    ba.ceres.solver_options.num_threads = num_threads
-    config = pycolmap.BundleAdjustmentConfig()
-    for image_id in out.reg_image_ids():
-        config.add_image(image_id)
-    config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
     pycolmap.create_default_bundle_adjuster(ba, config, out).solve()  # not pycolmap.bundle_adjustment: its log
     out.update_point_3d_errors()
     return out
