@@ -70,7 +70,7 @@ MAX_PP_OFFSET = 0.1  # principal point refinement: furthest from the image centr
 #: adjustment at ``PP_NOISE_PX`` of reprojection noise (:func:`_principal_point_with_prior`), then held there.
 #: Around a ring the vertical coordinate is hardly determined (σ 10-19 px at 1 px against 1-3 px for the
 #: horizontal one on the tuning rings and objects) and freed it went 28 px wrong on one; with the prior the eight
-#: 8-view tuning rings and objects went from 0.16-0.53° / 0.20-1.28 % (held) to 0.11-0.46° / 0.17-0.77 %
+#: 8-view tuning rings and objects went from 0.16-0.53° / 0.20-1.28 % (held) to 0.11-0.46° / 0.15-0.77 %
 #: (docs/RESULTS.md).
 PP_PRIOR = 0.01
 PP_NOISE_PX = 1.0

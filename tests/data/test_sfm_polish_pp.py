@@ -1,8 +1,10 @@
-"""The polish with the principal point freed (`run_sfm` through a wide lens, one shared camera), on a COLMAP
-database written by hand: a row of 8 cameras stepping sideways through a 77° lens whose principal point is
-about 2 % of the image off centre, 600 points, every projection a keypoint (0.3 px noise), every shared point
-a verified match. The model starts from the true poses with the principal point at the image centre, as
-COLMAP holds it; the truth is known exactly, so nothing here depends on SIFT or a mapper."""
+"""The polish's principal point (`run_sfm` with one shared camera), on COLMAP databases written by hand, every
+projection a keypoint (0.3 px noise), every shared point a verified match, so nothing here depends on SIFT or a
+mapper:
+- a row of 8 cameras stepping sideways through a 77° lens whose principal point is about 2 % of the image off centre
+  (freed, as through wide lenses; the model starts from the true poses with it at the centre, as COLMAP holds it);
+- a ring of 8 cameras around an object through a 40° lens, the principal point 12 px right of the centre (the prior
+  at the centre, as through narrow lenses; and a photo turned upside down against the sensor, turned back)."""
 
 from __future__ import annotations
 
@@ -243,6 +245,7 @@ def test_polish_with_the_prior_recovers_the_determined_coordinate(ring):
     held = _polish(start, db, images, num_threads=1)
     prior = _polish(start, db, images, num_threads=1, principal_point="prior")
     cam = prior.cameras[1]
+    # measured (332.05, 256.55) px; centres 0.018 % of the spread off against 0.042 % held
     assert abs(cam.principal_point_x - RING_PP[0]) < abs(RING_PP[0] - W / 2) / 3, cam.params
     assert abs(cam.principal_point_y - RING_PP[1]) < 3.0, cam.params
     assert prior.num_reg_images() == len(ring["cams"])
