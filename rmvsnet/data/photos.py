@@ -16,10 +16,12 @@ from PIL import Image
 from rmvsnet.data.io import atomic_path
 from rmvsnet.errors import InputError
 
-__all__ = ["EXIF_ORIENTATION", "IMAGE_FILE_SUFFIXES", "exif_orientation", "list_images", "write_upright_photo"]
+__all__ = ["EXIF_ORIENTATION", "IMAGE_FILE_SUFFIXES", "TRANSPOSING_ORIENTATIONS", "exif_orientation", "list_images",
+           "write_upright_photo"]
 
 IMAGE_FILE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
 EXIF_ORIENTATION = 0x0112  # EXIF tag: how to turn the stored pixels upright (1 = already upright)
+TRANSPOSING_ORIENTATIONS = (5, 6, 7, 8)  # orientation values that swap the stored width and height
 
 
 def list_images(images_dir: Path) -> list[str]:
@@ -68,7 +70,7 @@ def write_upright_photo(src: str | os.PathLike, dst: str | os.PathLike, quality:
         return False
     try:
         with Image.open(src) as im:
-            if quarter_turn and exif_orientation(src) in (5, 6, 7, 8):
+            if quarter_turn and exif_orientation(src) in TRANSPOSING_ORIENTATIONS:
                 up = im.copy()  # as the sensor stored it
             else:
                 up = ImageOps.exif_transpose(im)

@@ -36,7 +36,13 @@ from pathlib import Path
 
 from rmvsnet.data.colmap_import import DEPTH_MARGIN, ConversionReport, colmap_to_scene
 from rmvsnet.data.io import write_text
-from rmvsnet.data.photos import IMAGE_FILE_SUFFIXES, exif_orientation, list_images, write_upright_photo
+from rmvsnet.data.photos import (
+    IMAGE_FILE_SUFFIXES,
+    TRANSPOSING_ORIENTATIONS,
+    exif_orientation,
+    list_images,
+    write_upright_photo,
+)
 from rmvsnet.errors import InputError
 
 __all__ = ["SfmReport", "run_sfm"]
@@ -204,7 +210,7 @@ def _upright_photos(images_dir: Path, names: list[str], staging: Path) -> tuple[
                 w, h = im.size
         except Exception:  # PIL raises many types for broken files; COLMAP reports unreadable photos
             continue
-        if tags[n] in (5, 6, 7, 8):  # the tag transposes the pixels
+        if tags[n] in TRANSPOSING_ORIENTATIONS:
             w, h = h, w
         if w != h:
             wide[n] = w > h
@@ -224,7 +230,7 @@ def _upright_photos(images_dir: Path, names: list[str], staging: Path) -> tuple[
             turned.append(n)
     logger.info("turned %d photo(s) upright (EXIF orientation) or to the majority orientation: %s", len(turned),
                 ", ".join(turned[:10]))
-    return staging, sorted(n for n in sideways if tags[n] not in (5, 6, 7, 8))
+    return staging, sorted(n for n in sideways if tags[n] not in TRANSPOSING_ORIENTATIONS)
 
 
 def _turned_half(rec, name: str):
@@ -1156,12 +1162,11 @@ def run_sfm(
         shutil.move(kept, sparse_root / best)
         wide = _min_fov_deg(rec) >= MIN_PP_FOV
         turned_half: list[str] = []
-        free_pp = shared and refine_principal_point and wide
         pp_mode = "held" if not (shared and refine_principal_point) else "free" if wide else "prior"
-        if free_pp and not polish:
+        if pp_mode == "free" and not polish:
             rec = stage("refinement", "[3/5] bundle adjustment with the principal point",
                         lambda: _refine_principal_point(rec, sparse_root / best, num_threads))
-        # with free_pp the polish frees the principal point itself: on the tuning walks and rows that took the
+        # through wide lenses the polish frees the principal point itself: on the tuning walks and rows that took the
         # worst centre error from 1.56 % (a squared-loss adjustment with it, then the polish holding it) to 0.89 %
         if polish:
             rec = stage("polish", "[3/5] triangulating every verified match from the kept poses, robust bundle "
