@@ -116,6 +116,12 @@ MAX_POSITION_SIGMA = 0.03
 #: With dense registration, when at most this fraction of the cameras is above ``MAX_POSITION_SIGMA``, they are taken
 #: out of the model and posed again densely against the rest (more: the report warns only).
 MAX_WEAK_FRACTION = 1 / 3
+#: When every camera taken out is posed again and the model then is within this of the model before the take-out
+#: (:func:`_disagreement`, of the camera spread), the take-out confirmed SfM's poses and the model before it is kept:
+#: adjusted again without them, the principal point and focal length follow the shorter chain (tuning walk 40000,
+#: 8 views: f 3.7 % long and 1.34 % of the spread off, against 0.64 % before the take-out). The wrongly posed blocks
+#: of the tuning rows were posed again tens of % of the spread away.
+CONFIRM_APART = MAX_POSITION_SIGMA
 EXIF_IFD, EXIF_MAKE, EXIF_MODEL, EXIF_FOCAL_LENGTH = 0x8769, 0x010F, 0x0110, 0x920A  # EXIF tags
 
 
@@ -146,6 +152,9 @@ class SfmReport:
     #: photos quarter-turned to the majority orientation without an EXIF tag (the way they were turned is unknown)
     #: and then turned 180° because the model fitted them better so (:func:`_choose_half_turns`)
     turned_half: list[str] = field(default_factory=list)
+    #: photos taken out as poorly determined and posed again close to where SfM had them (:data:`CONFIRM_APART`):
+    #: the model keeps SfM's poses for them
+    confirmed: list[str] = field(default_factory=list)
 
     def summary(self) -> str:
         t = ", ".join(f"{k} {v:.1f} s" for k, v in self.seconds.items())
@@ -172,6 +181,9 @@ class SfmReport:
                          f"{pct(values[len(values) // 2])}, largest {pct(self.position_sigma[worst])} ({worst})"
                          + (f"; {loose} camera(s) above {100 * MAX_POSITION_SIGMA:.0f} %: poorly determined" if loose
                             else ""))
+        if self.confirmed:
+            lines.append("poorly determined, taken out and posed again from the rest where SfM had them (its poses "
+                         "kept): " + ", ".join(self.confirmed))
         if self.turned_half:
             lines.append("turned 180° after the mapping (quarter-turned photos with no EXIF tag, the other way round "
                          "fits the shared camera better): " + ", ".join(self.turned_half))
@@ -722,6 +734,16 @@ def _disagreement(a, b) -> float:
     return float((sc[0] * A @ R[0].T + t[0] - B).norm(dim=-1).max()) / max(spread, 1e-12)
 
 
+def _take_out_confirmed(after, before, dropped: set[str], posed: set[str], apart: float = CONFIRM_APART) -> bool:
+    """Whether taking the cameras ``dropped`` out of the model ``before`` and posing them again from the rest
+    (``posed``: the photos posed again; ``after``: the model then) confirmed SfM's poses: every one of them posed again,
+    no other photo, and ``after`` within ``apart`` of ``before`` (:func:`_disagreement`, of the camera spread). Then
+    ``before`` stands: adjusted with every camera (the principal point and focal length free through wide lenses), it
+    is better determined than the rest adjusted without them (tuning walk 40000, 8 views: 0.64 % of the spread, against
+    0.98-1.34 % posed again; docs/RESULTS.md)."""
+    return bool(dropped) and posed == dropped and _disagreement(after, before) <= apart
+
+
 def _choose(scores: list[ModelScore], max_drop: float = MAX_PHOTO_DROP) -> int:
     """Index of the model to keep, candidates listed in order of preference: the first one that the
     best-scoring model does not beat by more than ``max_drop`` on all verified matches, nor on one photo's
@@ -1184,11 +1206,13 @@ def run_sfm(
             rec.write(str(sparse_root / best))
         dense: dict = {}
         dropped: dict[str, float] = {}
+        confirmed: list[str] = []
         left = [n for n in names if stats[0].get(n, 0) >= MIN_FEATURES
                 and n not in {im.name for im in rec.images.values() if im.has_pose}]
         sigma = stage("uncertainty", "[3/5] camera position uncertainty (bundle adjustment covariance)",
                       lambda: position_uncertainty(rec, num_threads=num_threads))
         weak = sorted(n for n, v in sigma.items() if v > MAX_POSITION_SIGMA)
+        before, before_sigma = rec, sigma  # the model as SfM and the polish left it
         if dense_registration and shared and weak and len(weak) <= MAX_WEAK_FRACTION * rec.num_reg_images():
             # a minority of cameras hangs on the rest by little (tuning rows: a block posed 68 deg wrong, a bent or
             # folded end): they are taken out and posed again densely against the well-determined rest
@@ -1227,7 +1251,15 @@ def run_sfm(
                     rec = stage("polish", "[3/5] triangulating and adjusting again with the photos posed densely",
                                 lambda rec=rec: _polish(rec, db, colmap_images, num_threads,
                                                         principal_point=pp_mode))
-            if dropped or any(d.accepted for d in dense.values()):
+            posed = {n for n, d in dense.items() if d.accepted}
+            if _take_out_confirmed(rec, before, set(dropped), posed):
+                rec, sigma, confirmed = before, before_sigma, sorted(dropped)
+                rec.write(str(sparse_root / best))
+                say(f"[3/5] {len(confirmed)} camera(s) taken out were posed again within "
+                    f"{100 * CONFIRM_APART:.0f} % of the camera spread of where SfM had them: keeping the model "
+                    "with them as SfM posed it")
+                used = f"{used} (poorly determined cameras confirmed)"
+            elif dropped or posed:
                 used = f"{used} + photos posed again"
                 rec.write(str(sparse_root / best))
                 sigma = stage("uncertainty", "[3/5] camera position uncertainty (bundle adjustment covariance)",
@@ -1271,5 +1303,6 @@ def run_sfm(
                      candidates if keep_candidates else {}, consensus,
                      {t[0]: p.matched_all for t, p in zip(tried, photo, strict=False)},
                      {t[0]: p.consistent_all for t, p in zip(tried, photo, strict=False)},  # photo: [] when not run
-                     sorted(n for n, d in dense.items() if d.accepted), sigma,
-                     {n: d.method for n, d in dense.items() if d.accepted}, turned_half)
+                     sorted(n for n, d in dense.items() if d.accepted and n not in confirmed), sigma,
+                     {n: d.method for n, d in dense.items() if d.accepted and n not in confirmed}, turned_half,
+                     confirmed)

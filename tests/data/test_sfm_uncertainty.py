@@ -11,7 +11,13 @@ import pytest
 
 pycolmap = pytest.importorskip("pycolmap")
 
-from rmvsnet.pipeline.sfm import MAX_POSITION_SIGMA, _core_pair, position_uncertainty  # noqa: E402
+from rmvsnet.pipeline.sfm import (  # noqa: E402
+    CONFIRM_APART,
+    MAX_POSITION_SIGMA,
+    _core_pair,
+    _take_out_confirmed,
+    position_uncertainty,
+)
 from tests.data.test_sfm_polish_pp import _row_cameras  # noqa: E402
 
 W, H, F = 640, 512, 400.0
@@ -127,3 +133,32 @@ def test_a_model_with_a_photo_taken_out_still_gets_its_uncertainty():
     assert "00000007.png" not in after and set(after) == set(before) - {"00000007.png"}
     for name, value in after.items():
         assert value == pytest.approx(before[name], rel=0.25), (name, value, before[name])
+
+
+def _moved(rec, name: str, offset: np.ndarray):
+    """A copy of ``rec`` with photo ``name``'s camera centre moved by ``offset`` (world units), its rotation kept."""
+    out = pycolmap.Reconstruction(rec)
+    im = next(i for i in out.images.values() if i.name == name)
+    E = im.cam_from_world().matrix()
+    R, c = E[:, :3], -E[:, :3].T @ E[:, 3]
+    out.frame(im.frame_id).set_cam_from_world(im.camera_id, pycolmap.Rigid3d(pycolmap.Rotation3d(R),
+                                                                             -R @ (c + offset)))
+    return out
+
+
+def test_a_take_out_is_confirmed_only_when_every_camera_comes_back_where_sfm_had_it():
+    """run_sfm takes poorly determined cameras out and poses them again from the rest; the model before stands
+    only when every one of them came back (and no other photo) within ``CONFIRM_APART`` of the camera spread."""
+    rng = np.random.default_rng(3)
+    before = _model(_near(rng), rng)
+    C = np.stack([im.projection_center() for im in before.images.values()])
+    spread = np.linalg.norm(C - C.mean(0), axis=1).mean()
+    end = "00000007.png"
+    near = _moved(before, end, np.array([0.0, 0.3, 0.1]) * CONFIRM_APART * spread)  # 0.32 × the margin away
+    far = _moved(before, end, np.array([0.0, 1.0, 0.0]) * 4 * CONFIRM_APART * spread)
+    assert _take_out_confirmed(near, before, {end}, {end})
+    assert _take_out_confirmed(before, before, {end, "00000006.png"}, {end, "00000006.png"})
+    assert not _take_out_confirmed(far, before, {end}, {end})  # posed again elsewhere: the new model stands
+    assert not _take_out_confirmed(near, before, {end, "00000006.png"}, {end})  # one not posed again
+    assert not _take_out_confirmed(near, before, {end}, {end, "00000003.png"})  # another photo joined too
+    assert not _take_out_confirmed(before, before, set(), set())  # nothing taken out
