@@ -134,6 +134,10 @@ def main() -> None:
                     print("posed again: " + ", ".join(f"{n} ({rep.reposed_how.get(n, 'dense')})"
                                                       for n in rep.densely_registered)
                           + f" ({rep.seconds.get('dense', 0.0):.1f} s)", flush=True)
+                if "probe" in rep.seconds:
+                    print("leave-one-out: " + (", ".join(f"{n} moved ({100 * v:.2f} % apart)"
+                                                         for n, v in rep.moved.items()) or "nothing moved")
+                          + f" ({rep.seconds['probe']:.1f} s)", flush=True)
                 for n in rep.unregistered:
                     print(f"not registered: {n}: {rep.reasons.get(n)}", flush=True)
                 if rep.photo_scores:

@@ -122,6 +122,10 @@ MAX_WEAK_FRACTION = 1 / 3
 #: 8 views: f 3.7 % long and 1.34 % of the spread off, against 0.64 % before the take-out). The wrongly posed blocks
 #: of the tuning rows were posed again tens of % of the spread away.
 CONFIRM_APART = MAX_POSITION_SIGMA
+#: Cameras whose position σ is above this (and not above ``MAX_POSITION_SIGMA``) are posed again from the rest, the
+#: ``PROBE_MAX`` least determined of them, one at a time (:func:`_leave_one_out`).
+PROBE_SIGMA = 0.01
+PROBE_MAX = 2
 EXIF_IFD, EXIF_MAKE, EXIF_MODEL, EXIF_FOCAL_LENGTH = 0x8769, 0x010F, 0x0110, 0x920A  # EXIF tags
 
 
@@ -155,6 +159,8 @@ class SfmReport:
     #: photos taken out as poorly determined and posed again close to where SfM had them (:data:`CONFIRM_APART`):
     #: the model keeps SfM's poses for them
     confirmed: list[str] = field(default_factory=list)
+    #: cameras posed again from the rest alone (:func:`_leave_one_out`) and moved: how far the models were apart
+    moved: dict[str, float] = field(default_factory=dict)
 
     def summary(self) -> str:
         t = ", ".join(f"{k} {v:.1f} s" for k, v in self.seconds.items())
@@ -184,6 +190,9 @@ class SfmReport:
         if self.confirmed:
             lines.append("poorly determined, taken out and posed again from the rest where SfM had them (its poses "
                          "kept): " + ", ".join(self.confirmed))
+        if self.moved:
+            lines.append("posed again from the other photos alone, and moved (the models apart, of the camera spread): "
+                         + ", ".join(f"{n} ({100 * v:.1f} %)" for n, v in self.moved.items()))
         if self.turned_half:
             lines.append("turned 180° after the mapping (quarter-turned photos with no EXIF tag, the other way round "
                          "fits the shared camera better): " + ", ".join(self.turned_half))
@@ -744,6 +753,50 @@ def _take_out_confirmed(after, before, dropped: set[str], posed: set[str], apart
     return bool(dropped) and posed == dropped and _disagreement(after, before) <= apart
 
 
+def _leave_one_out(rec, sigma: dict[str, float], db_path: Path, image_dir: Path, num_threads: int, pp_mode: str,
+                   seed: int = 0, say=None) -> tuple[object, dict[str, float]]:
+    """Each of the (at most :data:`PROBE_MAX`) least determined cameras of ``rec`` whose position σ (``sigma``, of
+    the spread) is above :data:`PROBE_SIGMA` and not above :data:`MAX_POSITION_SIGMA`, one at a time: taken out,
+    the rest polished (:func:`_polish`), posed again from the rest alone
+    (:func:`rmvsnet.pipeline.sfm_dense.register_densely`: its SIFT matches with the model, else densely, with its
+    checks) and polished with it. The new model is kept when it is more than :data:`CONFIRM_APART` from the model
+    before (:func:`_disagreement`): SfM's own pose rested on points triangulated with the camera itself, the new
+    one on points that do not depend on it. Else, or when the photo is refused, the model stays as it was, and so
+    does the database (the pose's guided matches are not kept). Returns the model and, per camera moved, how far
+    the models were apart. Held-out 30-view row 50001: its last camera, σ 2.3 %, was 4.3 % of the spread off, a
+    second minimum of the bundle adjustment; posed again from the rest, 0.81 % (docs/RESULTS.md)."""
+    from rmvsnet.pipeline.sfm_dense import register_densely
+
+    moved: dict[str, float] = {}
+    probes = sorted((n for n, v in sigma.items() if PROBE_SIGMA < v <= MAX_POSITION_SIGMA), key=lambda n: -sigma[n])
+    for name in probes[:PROBE_MAX]:
+        backup = db_path.with_name(db_path.name + ".probe")
+        shutil.copyfile(db_path, backup)
+        rest = _without(rec, name)
+        rest = _polish(rest, db_path, image_dir, num_threads, principal_point=pp_mode)
+        found = register_densely(rest, db_path, image_dir, [name], progress=say, seed=seed).get(name)
+        if found is not None and found.accepted:
+            after = _polish(rest, db_path, image_dir, num_threads, principal_point=pp_mode)
+            apart = _disagreement(after, rec)
+            if apart > CONFIRM_APART and after.num_reg_images() == rec.num_reg_images():
+                rec, moved[name] = after, apart
+                backup.unlink()
+                continue
+        shutil.move(backup, db_path)
+    return rec, moved
+
+
+def _without(rec, name: str):
+    """A copy of the pycolmap model ``rec`` with the photo ``name`` deregistered."""
+    import pycolmap
+
+    out = pycolmap.Reconstruction(rec)
+    for im in list(out.images.values()):
+        if im.name == name:
+            out.deregister_frame(im.frame_id)
+    return out
+
+
 def _choose(scores: list[ModelScore], max_drop: float = MAX_PHOTO_DROP) -> int:
     """Index of the model to keep, candidates listed in order of preference: the first one that the
     best-scoring model does not beat by more than ``max_drop`` on all verified matches, nor on one photo's
@@ -1226,6 +1279,15 @@ def run_sfm(
                 rec = stage("polish", f"[3/5] {len(weak)} camera(s) poorly determined, taken out: triangulating and "
                             "adjusting the rest again", lambda: _polish(rec, db, colmap_images, num_threads,
                                                                         principal_point=pp_mode))
+        moved: dict[str, float] = {}
+        if dense_registration and shared and polish and not dropped:
+            rec, moved = stage("probe", "[3/5] the least determined cameras posed again from the rest",
+                               lambda: _leave_one_out(rec, sigma, db, colmap_images, num_threads, pp_mode, seed, say))
+            if moved:
+                used = f"{used} + cameras posed again from the rest"
+                rec.write(str(sparse_root / best))
+                sigma = stage("uncertainty", "[3/5] camera position uncertainty (bundle adjustment covariance)",
+                              lambda: position_uncertainty(rec, num_threads=num_threads))
         if dense_registration and shared and left:
             # after the polish: its poses lend the depth maps; a photo posed in one round is triangulated (polished
             # with the rest) before it lends its own depths to the next; each round tries the photos most like the
@@ -1305,4 +1367,4 @@ def run_sfm(
                      {t[0]: p.consistent_all for t, p in zip(tried, photo, strict=False)},  # photo: [] when not run
                      sorted(n for n, d in dense.items() if d.accepted and n not in confirmed), sigma,
                      {n: d.method for n, d in dense.items() if d.accepted and n not in confirmed}, turned_half,
-                     confirmed)
+                     confirmed, moved)

@@ -382,3 +382,41 @@ def test_registration_poses_a_left_out_photo_and_rejects_a_mirrored_one(sfm_run,
         finally:
             handle.close()
         assert written >= MIN_MATCHES
+
+
+def test_leave_one_out_moves_a_camera_in_a_second_minimum_and_leaves_a_right_one(sfm_run, tmp_path):
+    """:func:`rmvsnet.pipeline.sfm._leave_one_out` on the kept model: a camera SfM posed right is posed again from the
+    rest within ``CONFIRM_APART``, so the model (the same object) and the database (byte for byte) stay as they were;
+    the same camera moved 8 % of the camera spread along its optical axis (as a second minimum of the bundle
+    adjustment puts an end camera of a row) is posed again from the rest and moved back, within 1 % of the spread of
+    where SfM had it; cameras outside (PROBE_SIGMA, MAX_POSITION_SIGMA] are not tried."""
+    import pycolmap
+
+    from rmvsnet.pipeline.sfm import MAX_POSITION_SIGMA, PROBE_SIGMA, _disagreement, _leave_one_out
+
+    work = sfm_run["root"] / "scene" / "colmap"
+    photos = sfm_run["root"] / "photos"
+    rec = pycolmap.Reconstruction(str(work / "sparse" / "0"))
+    ims = sorted((im for im in rec.images.values() if im.has_pose), key=lambda im: im.name)
+    victim = ims[3]
+    db = tmp_path / "database.db"
+    shutil.copyfile(work / "database.db", db)
+    original = db.read_bytes()
+    for sigma in (0.5 * PROBE_SIGMA, 1.5 * MAX_POSITION_SIGMA):  # not tried: nothing to do
+        out, moved = _leave_one_out(rec, {victim.name: sigma}, db, photos, 1, "held")
+        assert out is rec and moved == {}
+    out, moved = _leave_one_out(rec, {victim.name: 0.02}, db, photos, 1, "held")
+    assert out is rec and moved == {}, moved
+    assert db.read_bytes() == original  # the re-pose's guided matches were not kept
+
+    C = np.stack([im.projection_center() for im in ims])
+    spread = np.linalg.norm(C - C.mean(0), axis=1).mean()
+    pose = victim.cam_from_world()
+    wrong = pycolmap.Reconstruction(rec)
+    wrong.images[victim.image_id].frame.set_cam_from_world(
+        victim.camera_id, pycolmap.Rigid3d(pose.rotation, pose.translation - np.array([0.0, 0.0, 0.08 * spread])))
+    assert _disagreement(wrong, rec) > 0.03
+    out, moved = _leave_one_out(wrong, {victim.name: 0.02}, db, photos, 1, "held")
+    assert list(moved) == [victim.name] and moved[victim.name] > 0.03, moved
+    assert out.num_reg_images() == rec.num_reg_images()
+    assert _disagreement(out, rec) < 0.01, _disagreement(out, rec)
