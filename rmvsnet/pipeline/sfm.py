@@ -763,8 +763,9 @@ def _leave_one_out(rec, sigma: dict[str, float], db_path: Path, image_dir: Path,
     before (:func:`_disagreement`): SfM's own pose rested on points triangulated with the camera itself, the new
     one on points that do not depend on it. Else, or when the photo is refused, the model stays as it was, and so
     does the database (the pose's guided matches are not kept). Returns the model and, per camera moved, how far
-    the models were apart. Held-out 30-view row 50001: its last camera, σ 2.3 %, was 4.3 % of the spread off, a
-    second minimum of the bundle adjustment; posed again from the rest, 0.81 % (docs/RESULTS.md)."""
+    the models were apart. On a generated 30-view row of wide baselines (seed 50001) the last camera, σ 2.3 %,
+    was 4.3 % of the spread off, a second minimum of the bundle adjustment; posed again from the rest, the row is
+    0.52 % off (docs/RESULTS.md)."""
     from rmvsnet.pipeline.sfm_dense import register_densely
 
     moved: dict[str, float] = {}
@@ -772,17 +773,21 @@ def _leave_one_out(rec, sigma: dict[str, float], db_path: Path, image_dir: Path,
     for name in probes[:PROBE_MAX]:
         backup = db_path.with_name(db_path.name + ".probe")
         shutil.copyfile(db_path, backup)
-        rest = _without(rec, name)
-        rest = _polish(rest, db_path, image_dir, num_threads, principal_point=pp_mode)
-        found = register_densely(rest, db_path, image_dir, [name], progress=say, seed=seed).get(name)
-        if found is not None and found.accepted:
-            after = _polish(rest, db_path, image_dir, num_threads, principal_point=pp_mode)
-            apart = _disagreement(after, rec)
-            if apart > CONFIRM_APART and after.num_reg_images() == rec.num_reg_images():
-                rec, moved[name] = after, apart
+        keep = False
+        try:
+            rest = _polish(_without(rec, name), db_path, image_dir, num_threads, principal_point=pp_mode)
+            found = register_densely(rest, db_path, image_dir, [name], progress=say, seed=seed).get(name)
+            if found is not None and found.accepted:
+                after = _polish(rest, db_path, image_dir, num_threads, principal_point=pp_mode)
+                apart = _disagreement(after, rec)
+                keep = apart > CONFIRM_APART and after.num_reg_images() == rec.num_reg_images()
+                if keep:
+                    rec, moved[name] = after, apart
+        finally:  # the probe's guided matches stay in the database only when its pose is kept
+            if keep:
                 backup.unlink()
-                continue
-        shutil.move(backup, db_path)
+            else:
+                os.replace(backup, db_path)
     return rec, moved
 
 
@@ -1019,7 +1024,10 @@ def run_sfm(
             out for their position uncertainty, are posed again from their SIFT matches with the model or by direct
             photometric alignment against the registered photos' depth maps, checked, and matched along that
             pose (:func:`rmvsnet.pipeline.sfm_dense.register_densely`), after the polish; those that pass join
-            the model, which is polished again.
+            the model, which is polished again. When every camera taken out comes back within
+            :data:`CONFIRM_APART` of where SfM had it, SfM's model is kept (:func:`_take_out_confirmed`). When none
+            is taken out, the least determined cameras are posed again from the rest, and moved when the models
+            then disagree (:func:`_leave_one_out`).
 
     The report also holds each camera's position uncertainty (:func:`position_uncertainty`) and warns when one is
     above :data:`MAX_POSITION_SIGMA` of the camera spread.
