@@ -389,7 +389,8 @@ def test_leave_one_out_moves_a_camera_in_a_second_minimum_and_leaves_a_right_one
     rest within ``CONFIRM_APART``, so the model (the same object) and the database (byte for byte) stay as they were;
     the same camera moved 8 % of the camera spread along its optical axis (as a second minimum of the bundle
     adjustment puts an end camera of a row) is posed again from the rest and moved back, within 1 % of the spread of
-    where SfM had it; cameras outside (PROBE_SIGMA, MAX_POSITION_SIGMA] are not tried."""
+    where SfM had it (measured 0.28 %, the models 6.6 % apart before); cameras outside (PROBE_SIGMA,
+    MAX_POSITION_SIGMA] are not tried."""
     import pycolmap
 
     from rmvsnet.pipeline.sfm import MAX_POSITION_SIGMA, PROBE_SIGMA, _disagreement, _leave_one_out
