@@ -775,7 +775,7 @@ def _leave_one_out(rec, sigma: dict[str, float], db_path: Path, image_dir: Path,
         shutil.copyfile(db_path, backup)
         keep = False
         try:
-            rest = _polish(_without(rec, name), db_path, image_dir, num_threads, principal_point=pp_mode)
+            rest = _polish(_without(rec, {name}), db_path, image_dir, num_threads, principal_point=pp_mode)
             found = register_densely(rest, db_path, image_dir, [name], progress=say, seed=seed).get(name)
             if found is not None and found.accepted:
                 after = _polish(rest, db_path, image_dir, num_threads, principal_point=pp_mode)
@@ -791,13 +791,13 @@ def _leave_one_out(rec, sigma: dict[str, float], db_path: Path, image_dir: Path,
     return rec, moved
 
 
-def _without(rec, name: str):
-    """A copy of the pycolmap model ``rec`` with the photo ``name`` deregistered."""
+def _without(rec, names: set[str]):
+    """A copy of the pycolmap model ``rec`` with the photos ``names`` deregistered."""
     import pycolmap
 
     out = pycolmap.Reconstruction(rec)
     for im in list(out.images.values()):
-        if im.name == name:
+        if im.name in names:
             out.deregister_frame(im.frame_id)
     return out
 
@@ -1277,11 +1277,8 @@ def run_sfm(
         if dense_registration and shared and weak and len(weak) <= MAX_WEAK_FRACTION * rec.num_reg_images():
             # a minority of cameras hangs on the rest by little (tuning rows: a block posed 68 deg wrong, a bent or
             # folded end): they are taken out and posed again densely against the well-determined rest
-            rec = pycolmap.Reconstruction(rec)
-            for im in list(rec.images.values()):
-                if im.name in weak:
-                    dropped[im.name] = sigma[im.name]
-                    rec.deregister_frame(im.frame_id)
+            rec = _without(rec, set(weak))
+            dropped = {n: sigma[n] for n in weak}
             left += weak
             if polish:  # the rest adjusted again without them
                 rec = stage("polish", f"[3/5] {len(weak)} camera(s) poorly determined, taken out: triangulating and "
